@@ -1,0 +1,1 @@
+"""Offline data preparation: raw datasets -> fitted control-point scene records -> array shards."""

@@ -1,0 +1,119 @@
+"""Frozen configuration dataclasses: model, diffusion, training, sampling, data.
+
+Every shape constant comes from one ``Config``; the shard manifest is checked against ``Config.data``.
+Named variants live in ``experiments/configs``; ``replace`` derives small test configs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from epd_jax.schema import SceneSizes
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """EP-Diffuser network (REFERENCE §3-5, §8). Defaults = the released model (3,000,780 params)."""
+
+    hidden: int = 128
+    num_heads: int = 8
+    num_freq_bands: int = 64
+    num_encoder_layers: int = 1  # map-map attention layers
+    num_denoiser_layers: int = 2  # each = pl2a + a2a attention
+    dropout: float = 0.1
+    ff_multiplier: int = 4
+    num_agent_types: int = 10
+    num_map_types: int = 4
+    hist_degree: int = 5
+    fut_degree: int = 6
+    map_degree: int = 3
+    radius: float = 150.0  # graph radius (m) for pl2a, a2a, pl2pl
+    pl2pl_max_neighbors: int = 151  # cap incl. self, then self dropped (REFERENCE §4 item 5)
+    pl2pl_cap_mode: str = "original"  # "original" (151 incl. self) | "fixed" (exactly 150)
+    layer_norm_eps: float = 1e-5
+    representation: str = "polynomial"  # "polynomial" | "sequence" (Seq-Diffuser, REFERENCE §11)
+    fut_steps: int = 60  # steps of the predicted trajectory (0.1 .. 6.0 s)
+    hist_steps: int = 50
+
+    @property
+    def x_dim(self) -> int:
+        """Size of the diffused variable per agent (12 for degree 6)."""
+        if self.representation == "sequence":
+            return 2 * self.fut_steps
+        return 2 * self.fut_degree
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionConfig:
+    """Noise schedule and sampler (REFERENCE §6)."""
+
+    num_train_timesteps: int = 1000  # schedule has num_train_timesteps + 1 entries, indexed by t
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+    schedule: str = "scaled_linear"  # "scaled_linear" (code) | "paper_linear" (paper table)
+    train_t_min: int = 1
+    train_t_max: int = 999  # inclusive
+    ddim_steps: int = 10
+    eta: float = 0.0
+    sampler: str = "ddim"  # "ddim" | "ddpm"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (REFERENCE §7)."""
+
+    batch_size: int = 32
+    epochs: int = 64
+    steps_per_epoch: int | None = None  # None: derived from the dataset size
+    max_steps: int | None = None  # stop early (smoke runs, benchmarks)
+    lr: float = 5e-4
+    warmup_epochs: int = 10
+    warmup_start_factor: float = 0.1
+    lr_floor: float = 1e-8
+    weight_decay: float = 0.0
+    b1: float = 0.9
+    b2: float = 0.999
+    adam_eps: float = 1e-8
+    schedule_granularity: str = "epoch"  # "epoch" (original) | "step"
+    ema_decay: float | None = None  # None: no EMA (the original)
+    seed: int = 2024
+    log_every: int = 50
+    eval_every: int | None = None  # steps; None: once per epoch
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class SampleConfig:
+    num_samples: int = 32
+    ddim_steps: int = 10
+    postprocess: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    name: str = "base"
+    model: ModelConfig = ModelConfig()
+    diffusion: DiffusionConfig = DiffusionConfig()
+    train: TrainConfig = TrainConfig()
+    sample: SampleConfig = SampleConfig()
+    data: SceneSizes = SceneSizes()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def replace(cfg, **changes):
+    """``dataclasses.replace`` that also accepts dotted keys: ``replace(cfg, **{"model.hidden": 16})``."""
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for key, value in changes.items():
+        if "." in key:
+            head, rest = key.split(".", 1)
+            nested.setdefault(head, {})[rest] = value
+        else:
+            flat[key] = value
+    for head, sub in nested.items():
+        flat[head] = replace(getattr(cfg, head), **sub)
+    return dataclasses.replace(cfg, **flat)
