@@ -19,6 +19,21 @@ from epd_jax import polynomials
 from epd_jax._xp import array_namespace
 
 
+def _lead(x, ndim: int):
+    """Prepends unit axes so ``x`` has ``ndim`` dimensions (explicit broadcasting: the test suite
+    runs with ``jax_numpy_rank_promotion='raise'``)."""
+    x_ndim = getattr(x, "ndim", 0)
+    if x_ndim >= ndim:
+        return x
+    return x.reshape((1,) * (ndim - x_ndim) + tuple(getattr(x, "shape", ())))
+
+
+def _bcast(*arrays):
+    """Gives every array the largest rank among them by prepending unit axes."""
+    n = max(getattr(a, "ndim", 0) for a in arrays)
+    return [_lead(a, n) if hasattr(a, "ndim") else a for a in arrays]
+
+
 def wrap_angle(angle):
     """Maps angles to [-pi, pi) as ``-pi + (a + pi) mod 2 pi``."""
     xp = array_namespace(angle)
@@ -35,16 +50,16 @@ def rotation_matrix(theta):
 def rotate(vec, theta):
     """``R(theta) v`` for vectors (..., 2) and angles broadcasting against ``vec[..., 0]``."""
     xp = array_namespace(vec, theta)
+    x, y, theta = _bcast(vec[..., 0], vec[..., 1], xp.asarray(theta))
     c, s = xp.cos(theta), xp.sin(theta)
-    x, y = vec[..., 0], vec[..., 1]
     return xp.stack([c * x - s * y, s * x + c * y], axis=-1)
 
 
 def unrotate(vec, theta):
     """``R(theta)^T v`` (express a direction in a frame rotated by theta)."""
     xp = array_namespace(vec, theta)
+    x, y, theta = _bcast(vec[..., 0], vec[..., 1], xp.asarray(theta))
     c, s = xp.cos(theta), xp.sin(theta)
-    x, y = vec[..., 0], vec[..., 1]
     return xp.stack([c * x + s * y, -s * x + c * y], axis=-1)
 
 
@@ -59,12 +74,15 @@ def to_frame(points, origin, theta):
     Returns:
       (..., 2) points in the frame.
     """
+    points, origin = _bcast(points, origin)
     return unrotate(points - origin, theta)
 
 
 def from_frame(points, origin, theta):
     """Inverse of ``to_frame``: ``R(theta) p' + o``."""
-    return rotate(points, theta) + origin
+    out = rotate(points, theta)
+    out, origin = _bcast(out, origin)
+    return out + origin
 
 
 def relative_pose_features(pos_dst, head_dst, pos_src, head_src):
@@ -82,13 +100,17 @@ def relative_pose_features(pos_dst, head_dst, pos_src, head_src):
       (..., 5) features.
     """
     xp = array_namespace(pos_dst, head_dst, pos_src, head_src)
+    pos_src, pos_dst = _bcast(xp.asarray(pos_src), xp.asarray(pos_dst))
     d = pos_src - pos_dst
+    dx, dy, head_dst, head_src = _bcast(d[..., 0], d[..., 1], xp.asarray(head_dst),
+                                        xp.asarray(head_src))
     hx, hy = xp.cos(head_dst), xp.sin(head_dst)
-    dot = hx * d[..., 0] + hy * d[..., 1]
-    cross = hx * d[..., 1] - hy * d[..., 0]
-    dist = xp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+    dot = hx * dx + hy * dy
+    cross = hx * dy - hy * dx
+    dist = xp.sqrt(dx**2 + dy**2)
     phi = xp.arctan2(cross, dot)
     dpsi = wrap_angle(head_src - head_dst)
+    dist, phi, dpsi = xp.broadcast_arrays(dist, phi, dpsi)
     return xp.stack([dist, xp.cos(phi), xp.sin(phi), xp.cos(dpsi), xp.sin(dpsi)], axis=-1)
 
 

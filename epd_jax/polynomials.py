@@ -184,7 +184,7 @@ def bernstein_to_monomial(ctrl, horizon: float = 1.0):
     a_tau = xp.einsum("ik,...kc->...ic", xp.asarray(m, dtype=ctrl.dtype), ctrl,
                       **matmul_kwargs(xp))
     scale = xp.asarray(float(horizon) ** -np.arange(n + 1), dtype=ctrl.dtype)
-    return a_tau * scale[:, None]
+    return a_tau * scale.reshape((1,) * (ctrl.ndim - 2) + (n + 1, 1))
 
 
 def monomial_to_bernstein(coeffs, horizon: float = 1.0):
@@ -204,7 +204,8 @@ def monomial_to_bernstein(coeffs, horizon: float = 1.0):
     n = coeffs.shape[-2] - 1
     scale = xp.asarray(float(horizon) ** np.arange(n + 1), dtype=coeffs.dtype)
     minv = xp.asarray(np.linalg.inv(bernstein_matrix(n)), dtype=coeffs.dtype)
-    return xp.einsum("ki,...ic->...kc", minv, coeffs * scale[:, None], **matmul_kwargs(xp))
+    scaled = coeffs * scale.reshape((1,) * (coeffs.ndim - 2) + (n + 1, 1))
+    return xp.einsum("ki,...ic->...kc", minv, scaled, **matmul_kwargs(xp))
 
 
 def monomial_to_bernstein_cov(cov, degree: int, horizon: float = 1.0):

@@ -1,0 +1,509 @@
+"""Empirical-Bayes estimation of trajectory priors and observation-noise parameters (REFERENCE §2.3-2.4).
+
+For one agent family and one horizon k seconds, a *window* is a stretch of n = round(k / dt) + 1
+consecutive observed steps of one track. Relative to its first observed position p_0 the positions
+at t_i = 0.1 .. k are modelled as a monomial polynomial without constant term plus noise:
+
+    z_i = p_obs(t_i) - p_obs(t_0) = sum_{j=1..d} a_j t_i^j + e_i - e_0,
+    a = [x1..xd, y1..yd] ~ N(0, A),   e_i ~ N(0, Sigma_i)   (Sigma_i: §2.4 ego or polar model).
+
+Integrating the coefficients out gives a Gaussian marginal for the stacked window
+z = [x_1..x_n, y_1..y_n] (the x block then the y block, n = samples after the start):
+
+    Cov(z) = Phi A Phi^T + blockdiag_i(Sigma_i) + 1 1^T (x) Sigma_0,     Phi = I_2 (x) V,  V[i, j] = t_i^j.
+
+The ``1 1^T (x) Sigma_0`` term is the start point's own noise, shared by every sample of the window
+because the window is expressed relative to the *observed* start. A and the noise parameters are
+found by maximising the summed log marginal likelihood with optax Adam (A = L L^T with L lower
+triangular and a log-diagonal, expressed in normalised time tau = t / k so all coefficients are in
+metres; variances log-parametrised). Everything runs in float64 (``jax.enable_x64``): the window
+covariances span ~1e3 m^2 of motion down to ~1e-4 m^2 of noise.
+
+Output: one JSON per family and horizon, ``<out>/<family>/<family>_<k>s.json``, with the keys of the
+published files (§2.3): ``degree``, ``A_list``, ``B_list``, ``losses`` (mean negative log marginal
+likelihood per window), ``aic_scores`` (= loss + p), ``bic_scores`` (= loss + p ln(n) / 2, n = samples
+per window; the published files follow these two conventions exactly), the ``best_*`` entries, and
+the optimiser bookkeeping (``lr``, ``optimizer``, ``epochs``, ``best_epochs``, ``batch_size``) plus
+``num_windows`` / ``num_tracks`` / ``dataset``.
+
+Dimension letters: W windows, n samples per window after its start, d polynomial degree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+from typing import Iterable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from data_prep.raw import RawDataError, RawScene
+from epd_jax.schema import AGENT_TYPES
+
+FAMILIES = ("ego", "vehicle", "pedestrian", "cyclist")
+_CYCLIST_TYPES = ("motorcyclist", "cyclist", "riderless_bicycle")
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def family_of(object_type: int, is_av: bool) -> str:
+    """Prior family of a track (REFERENCE §2.2).
+
+    Args:
+      object_type: index into ``epd_jax.schema.AGENT_TYPES``.
+      is_av: whether the track is the AV / SDC.
+    """
+    if is_av:
+        return "ego"
+    name = AGENT_TYPES[int(object_type)]
+    if name == "pedestrian":
+        return "pedestrian"
+    if name in _CYCLIST_TYPES:
+        return "cyclist"
+    return "vehicle"
+
+
+@dataclasses.dataclass
+class Windows:
+    """Trajectory windows of one family and horizon (numpy float64).
+
+    Attributes:
+      times: (W, n) seconds since the window start (t_1 .. t_n).
+      rel: (W, n, 2) observed positions minus the observed start position.
+      ego_delta: (W, n + 1, 2) object minus AV position at every step of the window (start first);
+        zeros for the ego family (unused there).
+      ego_heading: (W, n + 1) AV heading (rad) at every step of the window.
+      num_tracks: number of distinct tracks the windows come from.
+    """
+
+    times: np.ndarray
+    rel: np.ndarray
+    ego_delta: np.ndarray
+    ego_heading: np.ndarray
+    num_tracks: int = 0
+
+    @property
+    def num_windows(self) -> int:
+        return int(self.rel.shape[0])
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.rel.shape[1])
+
+    @staticmethod
+    def concatenate(parts: Sequence["Windows"]) -> "Windows":
+        parts = [p for p in parts if p.num_windows > 0]
+        if not parts:
+            raise ValueError("no windows to concatenate")
+        return Windows(
+            times=np.concatenate([p.times for p in parts]),
+            rel=np.concatenate([p.rel for p in parts]),
+            ego_delta=np.concatenate([p.ego_delta for p in parts]),
+            ego_heading=np.concatenate([p.ego_heading for p in parts]),
+            num_tracks=sum(p.num_tracks for p in parts),
+        )
+
+
+def scene_windows(scene: RawScene, horizon_s: float, stride_steps: int = 10,
+                  dt: float = 0.1) -> dict[str, Windows]:
+    """Cut every track of a scene into windows of ``horizon_s`` seconds.
+
+    A window is n + 1 = round(horizon_s / dt) + 1 consecutive valid steps; for non-ego tracks the AV
+    must be valid at those steps too (the noise model is relative to the AV). Windows start every
+    ``stride_steps`` steps inside each fully valid run (overlapping windows are allowed: the
+    estimator treats them as independent, which weights long tracks more but does not bias A).
+
+    Returns:
+      family -> Windows (families without any window are absent).
+    """
+    n = int(round(horizon_s / dt))
+    tr = scene.tracks
+    ts = np.asarray(scene.timestamps, dtype=np.float64)
+    av = scene.av_index
+    av_valid = tr.valid[av]
+    out: dict[str, list[Windows]] = {}
+    for a in range(tr.num_tracks):
+        is_av = a == av
+        fam = family_of(tr.object_type[a], is_av)
+        ok = tr.valid[a] & (av_valid | is_av)
+        starts = _window_starts(ok, n + 1, stride_steps)
+        if not starts:
+            continue
+        idx = np.asarray(starts)[:, None] + np.arange(n + 1)[None, :]  # (W, n+1)
+        pos = tr.position[a][idx]  # (W, n+1, 2)
+        times = ts[idx[:, 1:]] - ts[idx[:, :1]]
+        if is_av:
+            delta = np.zeros_like(pos)
+        else:
+            delta = pos - tr.position[av][idx]
+        w = Windows(times=times, rel=pos[:, 1:] - pos[:, :1], ego_delta=delta,
+                    ego_heading=tr.heading[av][idx], num_tracks=1)
+        out.setdefault(fam, []).append(w)
+    return {f: Windows.concatenate(ws) for f, ws in out.items()}
+
+
+def _window_starts(ok: np.ndarray, length: int, stride: int) -> list[int]:
+    """Start indices of windows of ``length`` all-True steps, every ``stride`` steps per run."""
+    starts, t, T = [], 0, len(ok)
+    while t < T:
+        if not ok[t]:
+            t += 1
+            continue
+        end = t
+        while end < T and ok[end]:
+            end += 1
+        starts.extend(range(t, end - length + 1, max(1, stride)))
+        t = end
+    return starts
+
+
+# ---------------------------------------------------------------- noise models (jnp, any leading shape)
+
+def polar_noise_cov(delta, ego_heading, beta, b_theta, b_const):
+    """REFERENCE §2.4 polar (lidar-like) position covariance in the global frame.
+
+    Args:
+      delta: (..., 2) object minus AV position.
+      ego_heading: (...,) AV heading.
+      beta: (3,) beta0, beta1, beta2 of sigma_r^2 = beta0 + beta1 r + beta2 r^2.
+      b_theta, b_const: scalars, bearing variance and isotropic variance.
+    Returns:
+      (..., 2, 2) covariance.
+    """
+    r2 = jnp.sum(delta * delta, axis=-1)
+    r = jnp.sqrt(r2 + 1e-12)
+    bearing = jnp.arctan2(delta[..., 1], delta[..., 0]) - ego_heading
+    c, s = jnp.cos(bearing), jnp.sin(bearing)
+    sr2 = beta[0] + beta[1] * r + beta[2] * r2
+    sa2 = b_theta * r2
+    lon = sr2 * c * c + sa2 * s * s + b_const
+    lat = sr2 * s * s + sa2 * c * c + b_const
+    off = (sr2 - sa2) * s * c
+    ego_cov = jnp.stack([jnp.stack([lon, off], -1), jnp.stack([off, lat], -1)], -2)
+    ch, sh = jnp.cos(ego_heading), jnp.sin(ego_heading)
+    rot = jnp.stack([jnp.stack([ch, -sh], -1), jnp.stack([sh, ch], -1)], -2)
+    return rot @ ego_cov @ jnp.swapaxes(rot, -1, -2)
+
+
+def ego_noise_cov(b_diag, b_by_diag, shape):
+    """REFERENCE §2.4 ego covariance [[B_diag, B_by_diag], [B_by_diag, B_diag]] broadcast to
+    ``shape + (2, 2)``."""
+    m = jnp.stack([jnp.stack([b_diag, b_by_diag]), jnp.stack([b_by_diag, b_diag])])
+    return jnp.broadcast_to(m, tuple(shape) + (2, 2))
+
+
+# ---------------------------------------------------------------- parameters
+
+def _tril_size(m: int) -> int:
+    return m * (m + 1) // 2
+
+
+def num_params(degree: int, family: str) -> int:
+    """Free parameters: the symmetric 2d x 2d A plus 2 (ego) or 5 (polar) noise parameters."""
+    return degree * (2 * degree + 1) + (2 if family == "ego" else 5)
+
+
+def _unpack_A_tau(lvec, m):
+    """Lower-triangular L from its packed vector (log-diagonal) -> A_tau = L L^T, (m, m)."""
+    rows, cols = np.tril_indices(m)
+    L = jnp.zeros((m, m), dtype=lvec.dtype).at[rows, cols].set(lvec)
+    diag = jnp.exp(jnp.diagonal(L))
+    L = L - jnp.diag(jnp.diagonal(L)) + jnp.diag(diag)
+    return L @ L.T
+
+
+def _scale_vector(degree: int, horizon: float) -> np.ndarray:
+    """S with a = S * b: monomial coefficients a in seconds from normalised-time ones b (tau = t/k)."""
+    s = horizon ** -np.arange(1, degree + 1, dtype=np.float64)
+    return np.concatenate([s, s])
+
+
+def params_to_prior(params, family: str, degree: int, horizon: float) -> dict:
+    """Unconstrained parameters -> {"A": (2d, 2d) in seconds, "B": {...} as in the JSON} (jnp)."""
+    m = 2 * degree
+    s = jnp.asarray(_scale_vector(degree, horizon))
+    A = _unpack_A_tau(params["L"], m) * s[:, None] * s[None, :]
+    if family == "ego":
+        diag = jnp.exp(params["noise"][0])
+        by = diag * jnp.tanh(params["noise"][1])
+        return {"A": A, "B": {"B_diag": diag, "B_by_diag": by}}
+    v = jnp.exp(params["noise"])
+    return {"A": A, "B": {"B_d": v[:3], "B_theta": v[3], "B_const": v[4]}}
+
+
+def prior_to_params(A: np.ndarray, B: dict, family: str, degree: int, horizon: float) -> dict:
+    """Inverse of ``params_to_prior`` (numpy). B in the JSON layout or as plain floats."""
+    s = _scale_vector(degree, horizon)
+    A_tau = np.asarray(A, dtype=np.float64) / s[:, None] / s[None, :]
+    L = np.linalg.cholesky(0.5 * (A_tau + A_tau.T))
+    L[np.diag_indices_from(L)] = np.log(np.diagonal(L))
+    lvec = L[np.tril_indices(2 * degree)]
+    flat = {k: np.ravel(np.asarray(v, dtype=np.float64)) for k, v in B.items()}
+    if family == "ego":
+        diag = float(flat["B_diag"][0])
+        noise = np.array([np.log(diag), np.arctanh(float(flat["B_by_diag"][0]) / diag)])
+    else:
+        noise = np.log(np.concatenate([flat["B_d"], flat["B_theta"], flat["B_const"]]))
+    return {"L": jnp.asarray(lvec), "noise": jnp.asarray(noise)}
+
+
+# ---------------------------------------------------------------- marginal likelihood
+
+def window_nll(prior: dict, family: str, degree: int, times, rel, ego_delta, ego_heading):
+    """Negative log marginal likelihood of each window (jnp).
+
+    Args:
+      prior: {"A": (2d, 2d), "B": noise parameters} (``params_to_prior`` output).
+      times: (W, n); rel: (W, n, 2); ego_delta: (W, n + 1, 2); ego_heading: (W, n + 1).
+    Returns:
+      (W,) NLL per window.
+    """
+    W, n = times.shape
+    powers = jnp.arange(1, degree + 1, dtype=times.dtype)
+    V = times[:, :, None] ** powers[None, None, :]  # (W, n, d)
+    zeros = jnp.zeros_like(V)
+    Phi = jnp.concatenate([jnp.concatenate([V, zeros], -1), jnp.concatenate([zeros, V], -1)], 1)
+    motion = Phi @ prior["A"][None] @ jnp.swapaxes(Phi, 1, 2)  # (W, 2n, 2n)
+    B = prior["B"]
+    if family == "ego":
+        sig = ego_noise_cov(B["B_diag"], B["B_by_diag"], (W, n + 1))
+    else:
+        sig = polar_noise_cov(ego_delta, ego_heading, B["B_d"], B["B_theta"], B["B_const"])
+    eye = jnp.eye(n, dtype=times.dtype)
+    ones = jnp.ones((n, n), dtype=times.dtype)
+    blocks = [[None, None], [None, None]]
+    for c in range(2):
+        for c2 in range(2):
+            # (W, n, n): independent per-sample noise on the diagonal + shared start-point noise.
+            blocks[c][c2] = (eye[None] * sig[:, 1:, c, c2][:, :, None]
+                             + ones[None] * sig[:, 0, c, c2][:, None, None])
+    noise = jnp.concatenate([jnp.concatenate(blocks[0], -1), jnp.concatenate(blocks[1], -1)], 1)
+    cov = motion + noise
+    z = jnp.concatenate([rel[..., 0], rel[..., 1]], -1)  # (W, 2n)
+    chol = jnp.linalg.cholesky(cov)
+    alpha = jax.scipy.linalg.solve_triangular(chol, z[..., None], lower=True)[..., 0]
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
+    return 0.5 * (jnp.sum(alpha * alpha, -1) + logdet + 2 * n * _LOG_2PI)
+
+
+def mean_nll(A: np.ndarray, B: dict, family: str, windows: Windows) -> float:
+    """Mean NLL per window of ``windows`` under a prior given in the JSON layout (numpy in/out)."""
+    degree = np.asarray(A).shape[0] // 2
+    with jax.enable_x64(True):
+        flat = {k: jnp.asarray(np.ravel(np.asarray(v, dtype=np.float64))) for k, v in B.items()}
+        if family == "ego":
+            b = {"B_diag": flat["B_diag"][0], "B_by_diag": flat["B_by_diag"][0]}
+        else:
+            b = {"B_d": flat["B_d"], "B_theta": flat["B_theta"][0], "B_const": flat["B_const"][0]}
+        prior = {"A": jnp.asarray(np.asarray(A, dtype=np.float64)), "B": b}
+        nll = window_nll(prior, family, degree, *(jnp.asarray(x) for x in _arrays(windows)))
+        return float(jnp.mean(nll))
+
+
+def _arrays(w: Windows):
+    return (w.times, w.rel, w.ego_delta, w.ego_heading)
+
+
+# ---------------------------------------------------------------- fitting
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+    """Optimiser settings (the published files used Adam, 100-200 epochs, batch 128-1024)."""
+
+    steps: int = 600
+    learning_rate: float = 0.05
+    final_learning_rate: float = 0.005
+    batch_size: int = 1024
+    seed: int = 0
+
+
+def _initial_params(windows: Windows, family: str, degree: int, horizon: float) -> dict:
+    """Moment-based start: per-window least-squares coefficients -> A, residual variance -> noise."""
+    tau = windows.times / horizon
+    V = tau[:, :, None] ** np.arange(1, degree + 1)[None, None, :]  # (W, n, d)
+    coefs, res = [], []
+    for w in range(windows.num_windows):
+        c, *_ = np.linalg.lstsq(V[w], windows.rel[w], rcond=None)  # (d, 2)
+        coefs.append(np.concatenate([c[:, 0], c[:, 1]]))
+        res.append(windows.rel[w] - V[w] @ c)
+    coefs = np.asarray(coefs)
+    A_tau = coefs.T @ coefs / max(1, len(coefs)) + 1e-4 * np.eye(2 * degree)
+    # Residual variance underestimates the noise (the fit absorbs some); floor keeps logs finite.
+    rv = max(float(np.mean(np.square(res))) * windows.num_samples
+             / max(1, windows.num_samples - degree), 1e-6)
+    s = _scale_vector(degree, horizon)
+    A = A_tau * s[:, None] * s[None, :]
+    if family == "ego":
+        B = {"B_diag": [rv], "B_by_diag": [0.0]}
+    else:
+        r = float(np.median(np.linalg.norm(windows.ego_delta, axis=-1))) + 1.0
+        B = {"B_d": [0.3 * rv, 0.1 * rv / r, 0.1 * rv / r ** 2], "B_theta": [0.1 * rv / r ** 2],
+             "B_const": [0.3 * rv]}
+    return prior_to_params(A, B, family, degree, horizon)
+
+
+def fit_prior(windows: Windows, family: str, degree: int, horizon: float,
+              settings: FitSettings = FitSettings()) -> dict:
+    """Maximise the marginal likelihood of ``windows`` over A and the noise parameters.
+
+    Returns:
+      {"A": (2d, 2d) list, "B": JSON noise dict, "loss": mean NLL per window at the best step,
+       "best_step": int, "num_params": int}
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown prior family {family!r}; expected one of {FAMILIES}")
+    if windows.num_windows == 0:
+        raise ValueError(f"no {family} windows of {horizon} s to fit")
+    with jax.enable_x64(True):
+        params = _initial_params(windows, family, degree, horizon)
+        schedule = optax.cosine_decay_schedule(
+            settings.learning_rate, settings.steps,
+            alpha=settings.final_learning_rate / settings.learning_rate)
+        opt = optax.adam(schedule)
+        data = tuple(jnp.asarray(x) for x in _arrays(windows))
+        W = windows.num_windows
+        bs = min(settings.batch_size, W)
+
+        def loss_fn(p, batch):
+            return jnp.mean(window_nll(params_to_prior(p, family, degree, horizon), family,
+                                       degree, *batch))
+
+        # jit: this optimisation loop is an entry point (hundreds of steps over batched Cholesky).
+        @jax.jit
+        def step(p, state, idx):
+            batch = tuple(x[idx] for x in data)
+            loss, g = jax.value_and_grad(loss_fn)(p, batch)
+            upd, state = opt.update(g, state, p)
+            return optax.apply_updates(p, upd), state, loss
+
+        full_loss = jax.jit(lambda p: loss_fn(p, data))
+        state = opt.init(params)
+        rng = np.random.default_rng(settings.seed)
+        best = (float(full_loss(params)), 0, params)
+        eval_every = max(1, settings.steps // 20)
+        for it in range(1, settings.steps + 1):
+            idx = jnp.asarray(rng.choice(W, size=bs, replace=False) if bs < W else np.arange(W))
+            params, state, _ = step(params, state, idx)
+            if it % eval_every == 0 or it == settings.steps:
+                val = float(full_loss(params))
+                if np.isfinite(val) and val < best[0]:
+                    best = (val, it, params)
+        prior = params_to_prior(best[2], family, degree, horizon)
+        A = np.asarray(prior["A"])
+        B = {k: np.asarray(v) for k, v in prior["B"].items()}
+    return {"A": (0.5 * (A + A.T)).tolist(), "B": _b_json(B, family), "loss": best[0],
+            "best_step": best[1], "num_params": num_params(degree, family)}
+
+
+def _b_json(B: dict, family: str) -> dict:
+    """Noise parameters in the published layout (B_d as a 3 x 1 column, scalars as 1-lists)."""
+    if family == "ego":
+        return {"B_diag": [float(B["B_diag"])], "B_by_diag": [float(B["B_by_diag"])]}
+    return {"B_d": [[float(v)] for v in np.ravel(B["B_d"])], "B_theta": [float(B["B_theta"])],
+            "B_const": [float(B["B_const"])]}
+
+
+def estimate_family(windows: Windows, family: str, horizon: float,
+                    degrees: Iterable[int] = range(1, 9), settings: FitSettings = FitSettings(),
+                    dataset: str = "") -> dict:
+    """Fit every degree and assemble the JSON document of one ``<family>_<k>s.json``."""
+    degrees = list(degrees)
+    n = windows.num_samples
+    fits = [fit_prior(windows, family, d, horizon, settings) for d in degrees]
+    losses = [f["loss"] for f in fits]
+    aic = [f["loss"] + f["num_params"] for f in fits]
+    bic = [f["loss"] + f["num_params"] * math.log(n) / 2.0 for f in fits]
+    ia, ib = int(np.argmin(aic)), int(np.argmin(bic))
+    return {
+        "degree": degrees, "losses": losses,
+        "A_list": [f["A"] for f in fits], "B_list": [f["B"] for f in fits],
+        "bic_scores": bic, "best_bic": bic[ib], "best_bic_A": fits[ib]["A"],
+        "best_bic_B": fits[ib]["B"], "best_bic_deg": degrees[ib], "best_bic_deg_idx": ib,
+        "aic_scores": aic, "best_aic": aic[ia], "best_aic_A": fits[ia]["A"],
+        "best_aic_B": fits[ia]["B"], "best_aic_deg": degrees[ia], "best_aic_deg_idx": ia,
+        "lr": {"schedule": "cosine", "init": settings.learning_rate,
+               "final": settings.final_learning_rate},
+        "optimizer": "optax.adam", "epochs": settings.steps,
+        "best_epochs": [f["best_step"] for f in fits], "batch_size": settings.batch_size,
+        "num_windows": windows.num_windows, "num_tracks": windows.num_tracks,
+        "dataset": dataset, "estimator": "data_prep.priors_estimate (marginal likelihood, "
+                                         "start-point noise included)",
+    }
+
+
+def write_prior_file(doc: dict, out_dir: pathlib.Path, family: str, horizon_s: int) -> pathlib.Path:
+    """Write ``<out_dir>/<family>/<family>_<k>s.json``."""
+    path = pathlib.Path(out_dir) / family / f"{family}_{int(horizon_s)}s.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+# ---------------------------------------------------------------- dataset driver / CLI
+
+def _scenario_folders(raw: pathlib.Path) -> list[pathlib.Path]:
+    """Every folder under ``raw`` that holds a ``*.parquet`` (A2 scenario layout), sorted."""
+    folders = sorted({p.parent for p in raw.rglob("*.parquet")})
+    if not folders:
+        raise RawDataError(f"{raw}: no scenario folders (*.parquet) found")
+    return folders
+
+
+def estimate_dataset(raw: pathlib.Path, out: pathlib.Path, dataset_name: str = "",
+                     max_scenarios: int | None = None, horizons: Sequence[int] = (5, 6),
+                     degrees: Iterable[int] = range(1, 9), settings: FitSettings = FitSettings(),
+                     stride_steps: int = 10, progress: bool = True) -> list[pathlib.Path]:
+    """Read A2-format scenario folders, cut windows, fit every family/horizon, write the JSONs."""
+    from data_prep.argoverse2 import read_scenario  # helper a2-reader's module
+
+    folders = _scenario_folders(pathlib.Path(raw))[:max_scenarios]
+    per = {h: {} for h in horizons}
+    it = folders
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(folders, desc="priors: reading scenarios")
+    for folder in it:
+        scene = read_scenario(folder)
+        for h in horizons:
+            for fam, w in scene_windows(scene, h, stride_steps).items():
+                per[h].setdefault(fam, []).append(w)
+    written = []
+    degrees = list(degrees)
+    for h in horizons:
+        for fam in FAMILIES:
+            if fam not in per[h]:
+                print(f"priors: no {fam} windows of {h} s in {raw}; {fam}_{h}s.json not written")
+                continue
+            w = Windows.concatenate(per[h][fam])
+            doc = estimate_family(w, fam, float(h), degrees, settings, dataset_name)
+            written.append(write_prior_file(doc, out, fam, h))
+            print(f"priors: {written[-1]} ({w.num_windows} windows, {w.num_tracks} tracks)")
+    return written
+
+
+def add_cli(subparsers) -> None:
+    """Register ``python -m data_prep priors``."""
+    p = subparsers.add_parser("priors", help="estimate trajectory priors (REFERENCE §2.3) from a "
+                                             "dataset's own tracks by empirical Bayes")
+    p.add_argument("--raw", required=True, type=pathlib.Path, help="folder of A2-format scenarios")
+    p.add_argument("--out", required=True, type=pathlib.Path, help="output priors/<dataset> folder")
+    p.add_argument("--dataset-name", default="", help="recorded in the JSON files")
+    p.add_argument("--max-scenarios", type=int, default=None)
+    p.add_argument("--horizons", type=int, nargs="+", default=[5, 6])
+    p.add_argument("--degrees", type=int, nargs="+", default=list(range(1, 9)))
+    p.add_argument("--steps", type=int, default=FitSettings.steps)
+    p.add_argument("--batch-size", type=int, default=FitSettings.batch_size)
+    p.add_argument("--stride", type=int, default=10, help="window start stride in steps")
+    p.set_defaults(func=_run_cli)
+
+
+def _run_cli(args: argparse.Namespace) -> int:
+    settings = FitSettings(steps=args.steps, batch_size=args.batch_size)
+    estimate_dataset(args.raw, args.out, args.dataset_name, args.max_scenarios, args.horizons,
+                     args.degrees, settings, args.stride)
+    return 0
