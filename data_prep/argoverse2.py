@@ -166,11 +166,11 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     pos = np.stack([_np(table, "position_x", np.float64), _np(table, "position_y", np.float64)], -1)
     vel = np.stack([_np(table, "velocity_x", np.float64), _np(table, "velocity_y", np.float64)], -1)
     head = _np(table, "heading", np.float64)
-    for name, arr in (("position", pos), ("velocity", vel), ("heading", head)):
-        bad = ~np.isfinite(arr)
+    for name, arr in (("position", pos), ("velocity", vel), ("heading", head[:, None])):
+        bad = ~np.all(np.isfinite(arr), axis=-1)
         if bad.any():
-            raise RawDataError(f"{int(bad.any(axis=-1).sum() if arr.ndim > 1 else bad.sum())} "
-                               f"row(s) with non-finite {name}")
+            raise RawDataError(f"{int(bad.sum())} row(s) with non-finite {name} "
+                               f"(first at row {int(np.argmax(bad))})")
 
     # Agents: tracks with >= 1 observed history row, in order of first appearance in the history.
     hist_rows = np.flatnonzero((step <= CURRENT_INDEX) & observed)
@@ -218,8 +218,11 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     if AV_ID not in ids:
         raise RawDataError(f"no {AV_ID!r} track in the history")
 
-    # av2 uses linspace(start, end, num) ns; REFERENCE §2.1: seconds from the first timestamp.
-    timestamps = (np.linspace(start_ns, end_ns, num_t) - start_ns) / 1e9
+    # av2: timestamps_ns = linspace(start, end, num). REFERENCE §2.1 converts to seconds *before*
+    # subtracting the first (ns / 1e9 - first), which rounds by ~4e-8 s at 3e8 s epochs; we do the
+    # same so the tracker and future fit see the original's exact times.
+    seconds = np.linspace(start_ns, end_ns, num_t) / 1e9
+    timestamps = seconds - seconds[0]
     tracks = RawTracks(ids=ids, object_type=object_type, category=category, position=position,
                        heading=heading, velocity=velocity, valid=valid,
                        size=np.full((n, 3), np.nan), z=np.zeros((n, num_t)))

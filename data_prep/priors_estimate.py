@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -43,29 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from data_prep.priors import family_of
 from data_prep.raw import RawDataError, RawScene
-from epd_jax.schema import AGENT_TYPES
 
 FAMILIES = ("ego", "vehicle", "pedestrian", "cyclist")
-_CYCLIST_TYPES = ("motorcyclist", "cyclist", "riderless_bicycle")
 _LOG_2PI = math.log(2.0 * math.pi)
-
-
-def family_of(object_type: int, is_av: bool) -> str:
-    """Prior family of a track (REFERENCE §2.2).
-
-    Args:
-      object_type: index into ``epd_jax.schema.AGENT_TYPES``.
-      is_av: whether the track is the AV / SDC.
-    """
-    if is_av:
-        return "ego"
-    name = AGENT_TYPES[int(object_type)]
-    if name == "pedestrian":
-        return "pedestrian"
-    if name in _CYCLIST_TYPES:
-        return "cyclist"
-    return "vehicle"
 
 
 @dataclasses.dataclass
@@ -199,22 +182,16 @@ def ego_noise_cov(b_diag, b_by_diag, shape):
 
 # ---------------------------------------------------------------- parameters
 
-def _tril_size(m: int) -> int:
-    return m * (m + 1) // 2
-
-
 def num_params(degree: int, family: str) -> int:
     """Free parameters: the symmetric 2d x 2d A plus 2 (ego) or 5 (polar) noise parameters."""
     return degree * (2 * degree + 1) + (2 if family == "ego" else 5)
 
 
-def _unpack_A_tau(lvec, m):
-    """Lower-triangular L from its packed vector (log-diagonal) -> A_tau = L L^T, (m, m)."""
+def _unpack_chol(lvec, m):
+    """Lower-triangular L (m, m) from its packed vector, the diagonal stored as logs."""
     rows, cols = np.tril_indices(m)
     L = jnp.zeros((m, m), dtype=lvec.dtype).at[rows, cols].set(lvec)
-    diag = jnp.exp(jnp.diagonal(L))
-    L = L - jnp.diag(jnp.diagonal(L)) + jnp.diag(diag)
-    return L @ L.T
+    return L - jnp.diag(jnp.diagonal(L)) + jnp.diag(jnp.exp(jnp.diagonal(L)))
 
 
 def _scale_vector(degree: int, horizon: float) -> np.ndarray:
@@ -223,17 +200,20 @@ def _scale_vector(degree: int, horizon: float) -> np.ndarray:
     return np.concatenate([s, s])
 
 
-def params_to_prior(params, family: str, degree: int, horizon: float) -> dict:
-    """Unconstrained parameters -> {"A": (2d, 2d) in seconds, "B": {...} as in the JSON} (jnp)."""
-    m = 2 * degree
-    s = jnp.asarray(_scale_vector(degree, horizon))
-    A = _unpack_A_tau(params["L"], m) * s[:, None] * s[None, :]
+def params_to_noise(params, family: str) -> dict:
+    """Unconstrained noise parameters -> the §2.4 parameters (jnp scalars / (3,))."""
     if family == "ego":
         diag = jnp.exp(params["noise"][0])
-        by = diag * jnp.tanh(params["noise"][1])
-        return {"A": A, "B": {"B_diag": diag, "B_by_diag": by}}
+        return {"B_diag": diag, "B_by_diag": diag * jnp.tanh(params["noise"][1])}
     v = jnp.exp(params["noise"])
-    return {"A": A, "B": {"B_d": v[:3], "B_theta": v[3], "B_const": v[4]}}
+    return {"B_d": v[:3], "B_theta": v[3], "B_const": v[4]}
+
+
+def params_to_prior(params, family: str, degree: int, horizon: float) -> dict:
+    """Unconstrained parameters -> {"A": (2d, 2d) in seconds, "B": noise dict} (jnp)."""
+    s = jnp.asarray(_scale_vector(degree, horizon))
+    L = _unpack_chol(params["L"], 2 * degree)
+    return {"A": (L @ L.T) * s[:, None] * s[None, :], "B": params_to_noise(params, family)}
 
 
 def prior_to_params(A: np.ndarray, B: dict, family: str, degree: int, horizon: float) -> dict:
@@ -254,55 +234,81 @@ def prior_to_params(A: np.ndarray, B: dict, family: str, degree: int, horizon: f
 
 # ---------------------------------------------------------------- marginal likelihood
 
-def window_nll(prior: dict, family: str, degree: int, times, rel, ego_delta, ego_heading):
+def window_nll(chol_tau, noise: dict, family: str, horizon: float, times, rel, ego_delta,
+               ego_heading):
     """Negative log marginal likelihood of each window (jnp).
 
+    The window covariance is C = D + U K U^T with D = blockdiag_i(Sigma_i) (2 x 2 per sample),
+    U_i = [I_2, I_2 (x) v_i] (start-point noise, then the coefficients; v_i = [tau_i .. tau_i^d]) and
+    K = blockdiag(Sigma_0, A_tau). With K = Lk Lk^T the Woodbury identity and the determinant
+    lemma reduce everything to (2 + 2d)-sized Cholesky factorisations:
+      z^T C^-1 z = z^T D^-1 z - |Cm^-1 Lk^T U^T D^-1 z|^2,  Cm = chol(I + Lk^T U^T D^-1 U Lk),
+      log det C = sum_i log det Sigma_i + 2 sum log diag Cm.
+
     Args:
-      prior: {"A": (2d, 2d), "B": noise parameters} (``params_to_prior`` output).
+      chol_tau: (2d, 2d) lower Cholesky factor of A in normalised time tau = t / horizon
+        (A_tau = S^-1 A S^-1, S = diag(horizon^-j) for x and y).
+      noise: {"B_diag", "B_by_diag"} (ego) or {"B_d": (3,), "B_theta", "B_const"} (others).
       times: (W, n); rel: (W, n, 2); ego_delta: (W, n + 1, 2); ego_heading: (W, n + 1).
     Returns:
       (W,) NLL per window.
     """
     W, n = times.shape
-    powers = jnp.arange(1, degree + 1, dtype=times.dtype)
-    V = times[:, :, None] ** powers[None, None, :]  # (W, n, d)
-    zeros = jnp.zeros_like(V)
-    Phi = jnp.concatenate([jnp.concatenate([V, zeros], -1), jnp.concatenate([zeros, V], -1)], 1)
-    motion = Phi @ prior["A"][None] @ jnp.swapaxes(Phi, 1, 2)  # (W, 2n, 2n)
-    B = prior["B"]
+    m2 = chol_tau.shape[0]
+    d = m2 // 2
     if family == "ego":
-        sig = ego_noise_cov(B["B_diag"], B["B_by_diag"], (W, n + 1))
+        sig = ego_noise_cov(noise["B_diag"], noise["B_by_diag"], (W, n + 1))
     else:
-        sig = polar_noise_cov(ego_delta, ego_heading, B["B_d"], B["B_theta"], B["B_const"])
-    eye = jnp.eye(n, dtype=times.dtype)
-    ones = jnp.ones((n, n), dtype=times.dtype)
-    blocks = [[None, None], [None, None]]
-    for c in range(2):
-        for c2 in range(2):
-            # (W, n, n): independent per-sample noise on the diagonal + shared start-point noise.
-            blocks[c][c2] = (eye[None] * sig[:, 1:, c, c2][:, :, None]
-                             + ones[None] * sig[:, 0, c, c2][:, None, None])
-    noise = jnp.concatenate([jnp.concatenate(blocks[0], -1), jnp.concatenate(blocks[1], -1)], 1)
-    cov = motion + noise
-    z = jnp.concatenate([rel[..., 0], rel[..., 1]], -1)  # (W, 2n)
-    chol = jnp.linalg.cholesky(cov)
-    alpha = jax.scipy.linalg.solve_triangular(chol, z[..., None], lower=True)[..., 0]
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
-    return 0.5 * (jnp.sum(alpha * alpha, -1) + logdet + 2 * n * _LOG_2PI)
+        sig = polar_noise_cov(ego_delta, ego_heading, noise["B_d"], noise["B_theta"],
+                              noise["B_const"])
+    s_i = sig[:, 1:]  # (W, n, 2, 2)
+    det = s_i[..., 0, 0] * s_i[..., 1, 1] - s_i[..., 0, 1] * s_i[..., 1, 0]
+    adj = jnp.stack([jnp.stack([s_i[..., 1, 1], -s_i[..., 0, 1]], -1),
+                     jnp.stack([-s_i[..., 1, 0], s_i[..., 0, 0]], -1)], -2)
+    d_inv = adj / det[..., None, None]
+    powers = jnp.arange(1, d + 1, dtype=times.dtype)
+    v = (times / horizon)[:, :, None] ** powers[None, None, :]  # (W, n, d)
+    zero = jnp.zeros_like(v)
+    eye2 = jnp.broadcast_to(jnp.eye(2, dtype=times.dtype), (W, n, 2, 2))
+    phi = jnp.stack([jnp.concatenate([v, zero], -1), jnp.concatenate([zero, v], -1)], -2)
+    u = jnp.concatenate([eye2, phi], -1)  # (W, n, 2, 2 + 2d)
+    g = jnp.einsum("wnam,wnab,wnbk->wmk", u, d_inv, u)
+    h = jnp.einsum("wnam,wnab,wnb->wm", u, d_inv, rel)
+    quad_d = jnp.einsum("wna,wnab,wnb->w", rel, d_inv, rel)
+    l0 = jnp.linalg.cholesky(sig[:, 0])  # (W, 2, 2)
+    lk = jnp.zeros((W, 2 + m2, 2 + m2), dtype=times.dtype)
+    lk = lk.at[:, :2, :2].set(l0).at[:, 2:, 2:].set(jnp.broadcast_to(chol_tau, (W, m2, m2)))
+    lkt = jnp.swapaxes(lk, 1, 2)
+    mm = lkt @ g @ lk + jnp.eye(2 + m2, dtype=times.dtype)[None]
+    cm = jnp.linalg.cholesky(mm)
+    b = jnp.einsum("wkm,wm->wk", lkt, h)
+    a = jax.scipy.linalg.solve_triangular(cm, b[..., None], lower=True)[..., 0]
+    quad = quad_d - jnp.sum(a * a, -1)
+    logdet = (jnp.sum(jnp.log(det), -1)
+              + 2.0 * jnp.sum(jnp.log(jnp.diagonal(cm, axis1=-2, axis2=-1)), -1))
+    return 0.5 * (quad + logdet + 2 * n * _LOG_2PI)
 
 
-def mean_nll(A: np.ndarray, B: dict, family: str, windows: Windows) -> float:
-    """Mean NLL per window of ``windows`` under a prior given in the JSON layout (numpy in/out)."""
-    degree = np.asarray(A).shape[0] // 2
+def mean_nll(A: np.ndarray, B: dict, family: str, windows: Windows, horizon: float) -> float:
+    """Mean NLL per window of ``windows`` under a prior given in the JSON layout (numpy in/out).
+
+    Args:
+      A: (2d, 2d) coefficient covariance in seconds, [x1..xd, y1..yd] order.
+      B: noise parameters in the JSON layout.
+      horizon: window length in seconds (only rescales time; the value does not depend on it).
+    """
+    A = np.asarray(A, dtype=np.float64)
+    degree = A.shape[0] // 2
     with jax.enable_x64(True):
-        flat = {k: jnp.asarray(np.ravel(np.asarray(v, dtype=np.float64))) for k, v in B.items()}
-        if family == "ego":
-            b = {"B_diag": flat["B_diag"][0], "B_by_diag": flat["B_by_diag"][0]}
-        else:
-            b = {"B_d": flat["B_d"], "B_theta": flat["B_theta"][0], "B_const": flat["B_const"][0]}
-        prior = {"A": jnp.asarray(np.asarray(A, dtype=np.float64)), "B": b}
-        nll = window_nll(prior, family, degree, *(jnp.asarray(x) for x in _arrays(windows)))
+        params = prior_to_params(A, B, family, degree, horizon)
+        chol = _unpack_chol(params["L"], 2 * degree)
+        nll = _window_nll_jit(chol, params_to_noise(params, family), family, horizon,
+                              *(jnp.asarray(x) for x in _arrays(windows)))
         return float(jnp.mean(nll))
+
+
+# jit: scoring entry point (eager dispatch of the batched factorisations is ~10x slower).
+_window_nll_jit = jax.jit(window_nll, static_argnames=("family", "horizon"))
 
 
 def _arrays(w: Windows):
@@ -347,57 +353,149 @@ def _initial_params(windows: Windows, family: str, degree: int, horizon: float) 
     return prior_to_params(A, B, family, degree, horizon)
 
 
-def fit_prior(windows: Windows, family: str, degree: int, horizon: float,
-              settings: FitSettings = FitSettings()) -> dict:
-    """Maximise the marginal likelihood of ``windows`` over A and the noise parameters.
+_ADAM = optax.scale_by_adam()
+
+
+def _padded_index(degree: int, max_degree: int) -> np.ndarray:
+    """Positions of [x1..xd, y1..yd] inside the padded [x1..xD, y1..yD] layout."""
+    k = np.arange(degree)
+    return np.concatenate([k, max_degree + k])
+
+
+def _masked_chol(lvec, mask):
+    """Padded Cholesky factor with the rows/columns of unused orders zeroed.
+
+    A zero row of L gives a zero row/column of A_tau: the padded coefficient is exactly 0, and the
+    Woodbury core (I + Lk^T G Lk) stays the identity there, so one padded shape serves every degree.
+    """
+    L = _unpack_chol(lvec, mask.shape[0])
+    return L * mask[:, None] * mask[None, :]
+
+
+def _loss_per_degree(p, masks, batch, family: str, horizon: float):
+    """(D,) mean NLL per window for each degree's parameters (vmapped over the leading axis)."""
+    def one(lvec, noise, mask):
+        nll = window_nll(_masked_chol(lvec, mask), params_to_noise({"noise": noise}, family),
+                         family, horizon, *batch)
+        return jnp.mean(nll)
+    return jax.vmap(one)(p["L"], p["noise"], masks)
+
+
+# jit: the optimisation loop is an entry point (hundreds of steps over batched factorisations);
+# module level so that repeated fits of the same family kind / horizon / batch shape reuse it.
+@functools.partial(jax.jit, static_argnames=("family", "horizon"))
+def _adam_step(p, state, masks, batch, lr, family: str, horizon: float):
+    def total(q):
+        losses = _loss_per_degree(q, masks, batch, family, horizon)
+        # Degrees have disjoint parameters, so the sum's gradient is each degree's own gradient.
+        return jnp.sum(losses), losses
+    (_, losses), g = jax.value_and_grad(total, has_aux=True)(p)
+    upd, state = _ADAM.update(g, state, p)
+    return jax.tree_util.tree_map(lambda x, u: x - lr * u, p, upd), state, losses
+
+
+@functools.partial(jax.jit, static_argnames=("family", "horizon"))
+def _full_loss(p, masks, data, family: str, horizon: float):
+    return _loss_per_degree(p, masks, data, family, horizon)
+
+
+def fit_priors(windows: Windows, family: str, horizon: float, degrees: Sequence[int],
+               settings: FitSettings = FitSettings()) -> list[dict]:
+    """Maximise the marginal likelihood of ``windows`` over A and the noise parameters, for every
+    degree at once (independent parameters, one compiled step; see ``_masked_chol``).
+
+    Args:
+      windows: windows of one family and horizon.
+      family: one of ``FAMILIES``.
+      horizon: window length in seconds.
+      degrees: polynomial degrees to fit.
 
     Returns:
-      {"A": (2d, 2d) list, "B": JSON noise dict, "loss": mean NLL per window at the best step,
-       "best_step": int, "num_params": int}
+      One dict per degree: {"degree", "A": (2d, 2d) list in seconds, "B": JSON noise dict,
+      "loss": mean NLL per window at the best evaluated step, "best_step", "num_params"}.
     """
     if family not in FAMILIES:
         raise ValueError(f"unknown prior family {family!r}; expected one of {FAMILIES}")
     if windows.num_windows == 0:
         raise ValueError(f"no {family} windows of {horizon} s to fit")
+    degrees = [int(d) for d in degrees]
+    dmax = max(degrees)
+    m = 2 * dmax
+    tril = np.tril_indices(m)
     with jax.enable_x64(True):
-        params = _initial_params(windows, family, degree, horizon)
+        lvecs, noises, masks = [], [], []
+        for d in degrees:
+            p0 = _initial_params(windows, family, d, horizon)
+            idx = _padded_index(d, dmax)
+            L_sub = np.zeros((2 * d, 2 * d))
+            L_sub[np.tril_indices(2 * d)] = np.asarray(p0["L"])
+            L = np.zeros((m, m))
+            L[np.ix_(idx, idx)] = L_sub  # log-diagonal of unused orders stays 0 (masked anyway)
+            lvecs.append(L[tril])
+            noises.append(np.asarray(p0["noise"]))
+            mask = np.zeros(m)
+            mask[idx] = 1.0
+            masks.append(mask)
+        params = {"L": jnp.asarray(np.stack(lvecs)), "noise": jnp.asarray(np.stack(noises))}
+        masks = jnp.asarray(np.stack(masks))
         schedule = optax.cosine_decay_schedule(
             settings.learning_rate, settings.steps,
             alpha=settings.final_learning_rate / settings.learning_rate)
-        opt = optax.adam(schedule)
         data = tuple(jnp.asarray(x) for x in _arrays(windows))
         W = windows.num_windows
         bs = min(settings.batch_size, W)
-
-        def loss_fn(p, batch):
-            return jnp.mean(window_nll(params_to_prior(p, family, degree, horizon), family,
-                                       degree, *batch))
-
-        # jit: this optimisation loop is an entry point (hundreds of steps over batched Cholesky).
-        @jax.jit
-        def step(p, state, idx):
-            batch = tuple(x[idx] for x in data)
-            loss, g = jax.value_and_grad(loss_fn)(p, batch)
-            upd, state = opt.update(g, state, p)
-            return optax.apply_updates(p, upd), state, loss
-
-        full_loss = jax.jit(lambda p: loss_fn(p, data))
-        state = opt.init(params)
+        state = _ADAM.init(params)
         rng = np.random.default_rng(settings.seed)
-        best = (float(full_loss(params)), 0, params)
+        nd = len(degrees)
+        best_loss = np.full(nd, np.inf)
+        best_step = np.zeros(nd, np.int64)
+        best_params = {k: np.array(v) for k, v in params.items()}
+
+        def record(losses, it, p):
+            losses = np.asarray(losses)
+            better = np.isfinite(losses) & (losses < best_loss)
+            if better.any():
+                best_loss[better] = losses[better]
+                best_step[better] = it
+                for k in ("L", "noise"):
+                    best_params[k][better] = np.asarray(p[k])[better]
+
         eval_every = max(1, settings.steps // 20)
-        for it in range(1, settings.steps + 1):
-            idx = jnp.asarray(rng.choice(W, size=bs, replace=False) if bs < W else np.arange(W))
-            params, state, _ = step(params, state, idx)
-            if it % eval_every == 0 or it == settings.steps:
-                val = float(full_loss(params))
-                if np.isfinite(val) and val < best[0]:
-                    best = (val, it, params)
-        prior = params_to_prior(best[2], family, degree, horizon)
-        A = np.asarray(prior["A"])
-        B = {k: np.asarray(v) for k, v in prior["B"].items()}
-    return {"A": (0.5 * (A + A.T)).tolist(), "B": _b_json(B, family), "loss": best[0],
-            "best_step": best[1], "num_params": num_params(degree, family)}
+        for it in range(settings.steps + 1):
+            if bs < W:
+                if it % eval_every == 0 or it == settings.steps:
+                    record(_full_loss(params, masks, data, family, horizon), it, params)
+                if it == settings.steps:
+                    break
+                sel = jnp.asarray(rng.choice(W, size=bs, replace=False))
+                batch = tuple(x[sel] for x in data)
+            else:
+                batch = data
+            new_params, state, losses = _adam_step(params, state, masks, batch,
+                                                   jnp.asarray(schedule(it)), family, horizon)
+            if bs >= W:  # full batch: the step's losses are the full losses before the update
+                record(losses, it, params)
+            if it == settings.steps:
+                break
+            params = new_params
+        out = []
+        for k, d in enumerate(degrees):
+            idx = _padded_index(d, dmax)
+            L = np.asarray(_masked_chol(jnp.asarray(best_params["L"][k]), masks[k]))
+            s_vec = _scale_vector(d, horizon)
+            A = (L @ L.T)[np.ix_(idx, idx)] * s_vec[:, None] * s_vec[None, :]
+            B = {key: np.asarray(v) for key, v in
+                 params_to_noise({"noise": jnp.asarray(best_params["noise"][k])}, family).items()}
+            out.append({"degree": d, "A": (0.5 * (A + A.T)).tolist(), "B": _b_json(B, family),
+                        "loss": float(best_loss[k]), "best_step": int(best_step[k]),
+                        "num_params": num_params(d, family)})
+    return out
+
+
+def fit_prior(windows: Windows, family: str, degree: int, horizon: float,
+              settings: FitSettings = FitSettings()) -> dict:
+    """``fit_priors`` for a single degree."""
+    return fit_priors(windows, family, horizon, [degree], settings)[0]
 
 
 def _b_json(B: dict, family: str) -> dict:
@@ -414,7 +512,7 @@ def estimate_family(windows: Windows, family: str, horizon: float,
     """Fit every degree and assemble the JSON document of one ``<family>_<k>s.json``."""
     degrees = list(degrees)
     n = windows.num_samples
-    fits = [fit_prior(windows, family, d, horizon, settings) for d in degrees]
+    fits = fit_priors(windows, family, horizon, degrees, settings)
     losses = [f["loss"] for f in fits]
     aic = [f["loss"] + f["num_params"] for f in fits]
     bic = [f["loss"] + f["num_params"] * math.log(n) / 2.0 for f in fits]
@@ -447,10 +545,10 @@ def write_prior_file(doc: dict, out_dir: pathlib.Path, family: str, horizon_s: i
 # ---------------------------------------------------------------- dataset driver / CLI
 
 def _scenario_folders(raw: pathlib.Path) -> list[pathlib.Path]:
-    """Every folder under ``raw`` that holds a ``*.parquet`` (A2 scenario layout), sorted."""
-    folders = sorted({p.parent for p in raw.rglob("*.parquet")})
+    """Every folder under ``raw`` that holds a ``scenario_*.parquet`` (A2 scenario layout), sorted."""
+    folders = sorted({p.parent for p in raw.rglob("scenario_*.parquet")})
     if not folders:
-        raise RawDataError(f"{raw}: no scenario folders (*.parquet) found")
+        raise RawDataError(f"{raw}: no scenario folders (scenario_*.parquet) found")
     return folders
 
 
@@ -459,7 +557,7 @@ def estimate_dataset(raw: pathlib.Path, out: pathlib.Path, dataset_name: str = "
                      degrees: Iterable[int] = range(1, 9), settings: FitSettings = FitSettings(),
                      stride_steps: int = 10, progress: bool = True) -> list[pathlib.Path]:
     """Read A2-format scenario folders, cut windows, fit every family/horizon, write the JSONs."""
-    from data_prep.argoverse2 import read_scenario  # helper a2-reader's module
+    from data_prep.argoverse2 import read_scenario_folder
 
     folders = _scenario_folders(pathlib.Path(raw))[:max_scenarios]
     per = {h: {} for h in horizons}
@@ -468,7 +566,7 @@ def estimate_dataset(raw: pathlib.Path, out: pathlib.Path, dataset_name: str = "
         from tqdm import tqdm
         it = tqdm(folders, desc="priors: reading scenarios")
     for folder in it:
-        scene = read_scenario(folder)
+        scene = read_scenario_folder(folder)
         for h in horizons:
             for fam, w in scene_windows(scene, h, stride_steps).items():
                 per[h].setdefault(fam, []).append(w)

@@ -2,7 +2,8 @@
 
 Record layout (``design/WOMD_FORMAT.md`` §1)::
 
-    uint64 LE length | uint32 LE masked_crc32c(length bytes) | payload | uint32 LE masked_crc32c(payload)
+    uint64 LE length | uint32 LE masked_crc32c(length bytes) | payload
+    | uint32 LE masked_crc32c(payload)
 
 CRC32C is the Castagnoli CRC (reflected polynomial 0x82F63B78, init and final xor 0xFFFFFFFF).
 Short inputs go through a table-driven byte loop; long payloads through a numpy version that runs
@@ -162,10 +163,12 @@ class BadRecord:
     reason: str
 
 
-def read_records(path: str | os.PathLike, *, check_crc: bool = True,
-                 skip_bad: bool = False, bad: list[BadRecord] | None = None
-                 ) -> Iterator[tuple[int, bytes]]:
-    """Yields ``(record index, payload bytes)`` of a TFRecord file.
+def iter_records(path: str | os.PathLike, *, check_crc: bool = True, skip_bad: bool = False,
+                 bad: list[BadRecord] | None = None, start: int = 0, index: int = 0,
+                 limit: int | None = None) -> Iterator[tuple[int, int, bytes]]:
+    """Yields ``(record index, byte offset of the record, payload)`` of a TFRecord file.
+
+    Streams the file (one record in memory at a time).
 
     Args:
       path: the ``.tfrecord`` file (uncompressed).
@@ -174,46 +177,68 @@ def read_records(path: str | os.PathLike, *, check_crc: bool = True,
         instead of raising. Framing damage (bad length CRC, truncation) ends the file, since
         later record boundaries cannot be trusted; it is recorded too.
       bad: list that receives ``BadRecord`` entries in batch mode.
+      start, index: byte offset of the first record to read and its record index (to resume at a
+        record found by an earlier pass).
+      limit: stop after this many records.
     Raises:
       TFRecordError: naming the file and the record index (unless ``skip_bad``).
     """
     path = os.fspath(path)
-    with open(path, "rb") as f:
-        data = f.read()
-    pos, index, size = 0, 0, len(data)
 
-    def fail(reason: str, fatal: bool) -> bool:
-        """Raises, or records and returns whether reading must stop."""
+    def fail(reason: str) -> None:
         msg = f"{path}: record {index}: {reason}"
         if not skip_bad:
             raise TFRecordError(msg)
         if bad is not None:
             bad.append(BadRecord(path, index, reason))
-        return fatal
 
-    while pos < size:
-        if size - pos < 12:
-            fail(f"truncated header ({size - pos} of 12 bytes at offset {pos})", True)
-            return
-        header = data[pos:pos + 8]
-        (length,) = struct.unpack_from("<Q", data, pos)
-        (len_crc,) = struct.unpack_from("<I", data, pos + 8)
-        if check_crc and masked_crc32c(header) != len_crc:
-            fail(f"length CRC mismatch at offset {pos}", True)
-            return
-        start, end = pos + 12, pos + 12 + length
-        if end + 4 > size:
-            fail(f"truncated payload (record needs {length + 16} bytes at offset {pos}, "
-                 f"file has {size - pos})", True)
-            return
-        payload = data[start:end]
-        (data_crc,) = struct.unpack_from("<I", data, end)
-        pos = end + 4
-        if check_crc and masked_crc32c(payload) != data_crc:
-            fail(f"payload CRC mismatch ({length} bytes at offset {start})", False)
-        else:
-            yield index, payload
-        index += 1
+    done = 0
+    with open(path, "rb") as f:
+        f.seek(start)
+        pos = start
+        while limit is None or done < limit:
+            head = f.read(12)
+            if not head:
+                return
+            if len(head) < 12:
+                fail(f"truncated header ({len(head)} of 12 bytes at offset {pos})")
+                return
+            (length,) = struct.unpack_from("<Q", head, 0)
+            (len_crc,) = struct.unpack_from("<I", head, 8)
+            if check_crc and masked_crc32c(head[:8]) != len_crc:
+                fail(f"length CRC mismatch at offset {pos}")
+                return
+            body = f.read(length + 4)
+            if len(body) < length + 4:
+                fail(f"truncated payload (record needs {length + 16} bytes at offset {pos}, "
+                     f"file has {12 + len(body)})")
+                return
+            payload = body[:length]
+            (data_crc,) = struct.unpack_from("<I", body, length)
+            if check_crc and masked_crc32c(payload) != data_crc:
+                fail(f"payload CRC mismatch ({length} bytes at offset {pos + 12})")
+            else:
+                yield index, pos, payload
+            pos += 16 + length
+            index += 1
+            done += 1
+
+
+def read_records(path: str | os.PathLike, *, check_crc: bool = True,
+                 skip_bad: bool = False, bad: list[BadRecord] | None = None
+                 ) -> Iterator[tuple[int, bytes]]:
+    """Yields ``(record index, payload bytes)``; see ``iter_records`` for the arguments."""
+    for index, _, payload in iter_records(path, check_crc=check_crc, skip_bad=skip_bad, bad=bad):
+        yield index, payload
+
+
+def read_record_at(path: str | os.PathLike, offset: int, index: int,
+                   check_crc: bool = True) -> bytes:
+    """Payload of the record at byte ``offset`` (record ``index``, for messages), CRC-checked."""
+    got = list(iter_records(path, check_crc=check_crc, start=offset, index=index, limit=1))
+    if not got:
+        raise TFRecordError(f"{os.fspath(path)}: record {index}: no record at offset {offset}")
+    return got[0][2]
 
 
 def write_records(path: str | os.PathLike, payloads: list[bytes]) -> None:

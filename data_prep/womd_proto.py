@@ -47,7 +47,8 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool, str | None]]] = {
     ],
     "Track": [
         ("id", 1, "int32", False, None),
-        ("object_type", 2, "int32", False, None),  # enum 0 UNSET 1 VEHICLE 2 PEDESTRIAN 3 CYCLIST 4 OTHER
+        # enum 0 UNSET 1 VEHICLE 2 PEDESTRIAN 3 CYCLIST 4 OTHER
+        ("object_type", 2, "int32", False, None),
         ("states", 3, "ObjectState", True, None),
     ],
     "RequiredPrediction": [
@@ -83,7 +84,8 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool, str | None]]] = {
     ],
     "LaneCenter": [
         ("speed_limit_mph", 1, "double", False, None),
-        ("type", 2, "int32", False, None),  # enum 0 UNDEFINED 1 FREEWAY 2 SURFACE_STREET 3 BIKE_LANE
+        # enum 0 UNDEFINED 1 FREEWAY 2 SURFACE_STREET 3 BIKE_LANE
+        ("type", 2, "int32", False, None),
         ("interpolating", 3, "bool", False, None),
         ("polyline", 8, "MapPoint", True, None),
         ("entry_lanes", 9, "int64", True, None),
@@ -129,6 +131,11 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool, str | None]]] = {
         ("objects_of_interest", 4, "int32", True, None),
         ("tracks_to_predict", 11, "RequiredPrediction", True, None),
     ],
+    # The same wire message read for its id only (indexing pass over many files): every other
+    # field is skipped by the parser.
+    "ScenarioHeader": [
+        ("scenario_id", 5, "string", False, None),
+    ],
 }
 
 
@@ -161,10 +168,14 @@ _POOL.Add(_file_descriptor())
 
 def message_class(name: str):
     """The generated message class ``name`` (e.g. ``"Scenario"``, ``"MapFeature"``)."""
-    return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{_PACKAGE}.{name}"))
+    desc = _POOL.FindMessageTypeByName(f"{_PACKAGE}.{name}")
+    if hasattr(message_factory, "GetMessageClass"):  # protobuf >= 4.22
+        return message_factory.GetMessageClass(desc)
+    return message_factory.MessageFactory(_POOL).GetPrototype(desc)  # older 4.x releases
 
 
 Scenario = message_class("Scenario")
 MapFeature = message_class("MapFeature")
 Track = message_class("Track")
 ObjectState = message_class("ObjectState")
+ScenarioHeader = message_class("ScenarioHeader")

@@ -29,6 +29,9 @@ SCHEDULES = ("scaled_linear", "paper_linear")
 class Schedule:
     """Precomputed schedule arrays, all (T + 1,) float32 indexed by the step t = 0..T.
 
+    The leaves are numpy arrays: inside ``jit`` they become compile-time constants, so building a
+    schedule never transfers anything to a device (the CLIs run with ``jax_transfer_guard``).
+
     Attributes:
       betas: beta_t.
       alphas_cumprod: prod_{k=0..t} (1 - beta_k) (index 0 included).
@@ -73,16 +76,16 @@ def make_schedule(cfg: DiffusionConfig = DiffusionConfig()) -> Schedule:
     betas = schedule_betas(cfg)
     ac = np.cumprod(1.0 - betas.astype(np.float64))
     return Schedule(
-        betas=jnp.asarray(betas),
-        alphas_cumprod=jnp.asarray(ac, dtype=jnp.float32),
-        sqrt_alphas_cumprod=jnp.asarray(np.sqrt(ac), dtype=jnp.float32),
-        sqrt_one_minus_alphas_cumprod=jnp.asarray(np.sqrt(1.0 - ac), dtype=jnp.float32),
+        betas=betas,
+        alphas_cumprod=ac.astype(np.float32),
+        sqrt_alphas_cumprod=np.sqrt(ac).astype(np.float32),
+        sqrt_one_minus_alphas_cumprod=np.sqrt(1.0 - ac).astype(np.float32),
     )
 
 
 def _at(table, t, like):
     """``table[t]`` as (..., 1) against ``like`` (..., X); t broadcasts to ``like.shape[:-1]``."""
-    v = table[jnp.asarray(t, jnp.int32)]
+    v = jnp.asarray(table)[jnp.asarray(t, jnp.int32)]
     return jnp.broadcast_to(jnp.asarray(v, like.dtype), like.shape[:-1])[..., None]
 
 

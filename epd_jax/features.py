@@ -27,6 +27,35 @@ def _agent_pose(record: Mapping[str, Any]):
     return cur[:, :2], cur[:, 2]
 
 
+def reference_pose(ctrl):
+    """Element reference pose (centreline point and tangent at tau = 0.5), in the dtype of ``ctrl``.
+
+    Same values as ``geometry.element_reference_pose`` but evaluated in the control points' own
+    precision with a fixed left-to-right summation, like the float32 reference. This matters for
+    coincident elements (a crosswalk and its reversed twin): their distance is float32 rounding
+    noise, and the direction of that noise is what the reference feeds as ``phi`` of the edge.
+
+    Args:
+      ctrl: (..., Q, 2) centreline control points (scene frame).
+
+    Returns:
+      pos (..., 2), heading (...).
+    """
+    xp = array_namespace(ctrl)
+    degree = ctrl.shape[-2] - 1
+    tau = [polynomials.MAP_REFERENCE_TAU]
+    b_pos = polynomials.basis(degree, tau)[0]
+    b_tan = polynomials.basis(degree, tau, deriv=1)[0]
+    pos = tan = None
+    for k in range(degree + 1):
+        c = ctrl[..., k, :]
+        pk = c * xp.asarray(b_pos[k], dtype=ctrl.dtype)
+        tk = c * xp.asarray(b_tan[k], dtype=ctrl.dtype)
+        pos = pk if pos is None else pos + pk
+        tan = tk if tan is None else tan + tk
+    return pos, xp.arctan2(tan[..., 1], tan[..., 0])
+
+
 def target_builder(record: Mapping[str, Any]) -> dict:
     """The reference's load-time ``TargetBuilder`` (REFERENCE §2.10).
 
@@ -45,7 +74,7 @@ def target_builder(record: Mapping[str, Any]) -> dict:
     y = record["agent_y"]
     fut_pos = geometry.to_frame(y[..., :2], origin[:, None, :], theta[:, None])
     fut_head = geometry.wrap_angle(y[..., 2] - theta[:, None])
-    ref_pos, ref_head = geometry.element_reference_pose(record["map_cps"][:, CENTRELINE])
+    ref_pos, ref_head = reference_pose(record["map_cps"][:, CENTRELINE])
     return {
         "agent_origin": origin,
         "agent_theta": theta,
@@ -111,6 +140,29 @@ def _within(pos_dst, pos_src, radius: float):
     return d[..., 0] ** 2 + d[..., 1] ** 2 < radius * radius
 
 
+def relative_features(pos_dst, head_dst, pos_src, head_src):
+    """``geometry.relative_pose_features`` with the reference's answer for coincident nodes.
+
+    When ``d = 0`` (a crosswalk and its reversed twin share their reference point) ``phi =
+    atan2(±0, ±0)`` depends on the signs of zeros. The reference's dot product is a ``sum`` that
+    starts from +0, so it always gets ``phi = 0``: ``cos phi = 1, sin phi = 0``. Pinned explicitly.
+
+    Args/Returns: as ``geometry.relative_pose_features`` ((..., 5)).
+    """
+    xp = array_namespace(pos_dst, head_dst, pos_src, head_src)
+    feat = geometry.relative_pose_features(pos_dst, head_dst, pos_src, head_src)
+    same = (feat[..., 0] == 0)[..., None]
+    pinned = xp.asarray([0.0, 1.0, 0.0, 0.0, 0.0], dtype=feat.dtype)
+    keep = xp.asarray([True, False, False, True, True])
+    fix = xp.where(_expand(keep, feat.ndim), feat, _expand(pinned, feat.ndim))
+    return xp.where(same, fix, feat)
+
+
+def _expand(x, ndim: int):
+    """Prepends singleton axes (explicit broadcasting; tests forbid implicit rank promotion)."""
+    return x.reshape((1,) * (ndim - x.ndim) + x.shape)
+
+
 def pl2pl_cap_mask(in_radius, mode: str = "original", max_neighbors: int = 151):
     """Neighbour cap of the map-map graph (REFERENCE §4 item 5), dense form.
 
@@ -166,13 +218,13 @@ def edge_features(inputs: Mapping[str, Any], cfg: ModelConfig) -> dict:
     in_radius = _within(m_pos, m_pos, r) & m_valid[:, None] & m_valid[None, :]
     pl2pl_mask = pl2pl_cap_mask(in_radius, cfg.pl2pl_cap_mode, cfg.pl2pl_max_neighbors)
     return {
-        "pl2a_feat": geometry.relative_pose_features(a_pos[:, None, :], a_head[:, None],
-                                                     m_pos[None, :, :], m_head[None, :]),
+        "pl2a_feat": relative_features(a_pos[:, None, :], a_head[:, None],
+                                        m_pos[None, :, :], m_head[None, :]),
         "pl2a_mask": pl2a_mask,
-        "a2a_feat": geometry.relative_pose_features(a_pos[:, None, :], a_head[:, None],
-                                                    a_pos[None, :, :], a_head[None, :]),
+        "a2a_feat": relative_features(a_pos[:, None, :], a_head[:, None],
+                                       a_pos[None, :, :], a_head[None, :]),
         "a2a_mask": a2a_mask,
-        "pl2pl_feat": geometry.relative_pose_features(m_pos[:, None, :], m_head[:, None],
-                                                      m_pos[None, :, :], m_head[None, :]),
+        "pl2pl_feat": relative_features(m_pos[:, None, :], m_head[:, None],
+                                         m_pos[None, :, :], m_head[None, :]),
         "pl2pl_mask": pl2pl_mask,
     }

@@ -1,0 +1,174 @@
+"""``python -m data_prep <subcommand>``: offline data preparation.
+
+Subcommands come from modules that expose ``add_cli(subparsers)`` (registering a parser whose
+``func(args) -> int`` runs it). A module is listed if it exists and imported only when its
+subcommand runs, so ``--help`` stays fast and the list grows as readers land:
+  av2     Argoverse 2 scenario folders -> shards (this file)
+  priors  ``data_prep.priors_estimate``;  waymo  ``data_prep.waymo``;  sumo  ``data_prep.sumo``
+  av2-sensor  ``data_prep.av2_sensor`` (AV2 sensor logs -> A2 scenario folders)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import pathlib
+import sys
+
+_PLUGINS = {"priors": "data_prep.priors_estimate", "waymo": "data_prep.waymo",
+            "sumo": "data_prep.sumo", "av2-sensor": "data_prep.av2_sensor"}
+_DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
+_SHARED_PRIORS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "priors"
+
+
+def add_av2_cli(subparsers) -> None:
+    p = subparsers.add_parser(
+        "av2", help="Argoverse 2 motion-forecasting scenarios -> shards",
+        description="Prepare Argoverse 2 scenario folders (<id>/scenario_<id>.parquet + map JSON) "
+                    "into Arrow shards with a manifest. Reruns resume: complete shards are kept.")
+    p.add_argument("--raw", required=True, type=pathlib.Path,
+                   help="folder of scenario folders (or of <split>/ or <split>/raw/ folders)")
+    p.add_argument("--out", required=True, type=pathlib.Path, help="output shard folder")
+    p.add_argument("--priors", type=pathlib.Path, default=None,
+                   help="priors root holding argoverse2/<family>/<family>_<k>s.json")
+    p.add_argument("--split", choices=("train", "val", "test"), default="train",
+                   help="test: no future (no future fit)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all CPUs;"
+                   " 1 = in this process)")
+    p.add_argument("--limit", type=int, default=None, help="first N scenarios (sorted by id)")
+    p.add_argument("--max-agents", type=int, default=64)
+    p.add_argument("--max-map-elements", type=int, default=160)
+    p.add_argument("--shard-size", type=int, default=1000, help="scenarios per shard")
+    p.add_argument("--strict", action="store_true", help="stop at the first failing scenario")
+    p.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none",
+                   help="Arrow IPC buffer compression (none: memory-mapped zero-copy reads)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete shards of another run in --out instead of refusing")
+    p.add_argument("--executor", choices=("local", "ray"), default="local")
+    p.add_argument("--address", default=None, help="Ray cluster address (--executor ray)")
+    p.add_argument("--prepare", default=_DEFAULT_PREPARE,
+                   help="module:function making (record, stats) from a folder (default: %(default)s)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_av2)
+
+
+def find_scenario_folders(raw: pathlib.Path, split: str) -> list[pathlib.Path]:
+    """Scenario folders of ``raw`` (layouts ``raw/<id>/``, ``raw/<split>/<id>/``,
+    ``raw/<split>/raw/<id>/``), sorted by id. Every non-hidden subfolder counts: one without its
+    files is reported as a skipped scenario, not silently ignored."""
+    if not raw.is_dir():
+        raise FileNotFoundError(f"--raw {raw}: not a directory")
+    root = raw
+    for cand in (raw / split / "raw", raw / split):
+        if cand.is_dir():
+            root = cand
+            break
+    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if not folders:
+        raise FileNotFoundError(f"--raw {raw}: no scenario folders in {root}")
+    return folders
+
+
+def _no_priors_message() -> str:
+    shared = (f"the published EP-Diffuser priors are in {_SHARED_PRIORS}"
+              if _SHARED_PRIORS.is_dir() else
+              "the published EP-Diffuser priors ship as <priors>/argoverse2/<family>/"
+              "<family>_<k>s.json (see REFERENCE.md §2.3)")
+    return ("error: --priors DIR is required (trajectory priors for tracking and the future fit). "
+            f"Either point it at existing priors ({shared}), or estimate them from your data: "
+            "python -m data_prep priors --raw RAW --out PRIORS/argoverse2")
+
+
+def run_av2(args: argparse.Namespace) -> int:
+    if args.priors is None:
+        print(_no_priors_message(), file=sys.stderr)
+        return 2
+    from data_prep import executor as executor_mod
+    from data_prep import shards
+    from data_prep.priors import PriorsError, load_priors
+    from epd_jax.schema import SceneSizes
+
+    try:
+        folders = find_scenario_folders(args.raw, args.split)
+        priors = load_priors(args.priors, "argoverse2")
+    except (FileNotFoundError, PriorsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.limit is not None:
+        folders = folders[:args.limit]
+    sizes = SceneSizes(max_agents=args.max_agents, max_map_elements=args.max_map_elements,
+                       hist_steps=50, fut_steps=60)
+    compression = None if args.compression == "none" else args.compression
+    ex = executor_mod.make_executor(args.executor, args.workers, args.address)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(folders), unit="scene", desc=f"av2 {args.split}", file=sys.stderr)
+    skipped = [0]
+
+    def progress(item) -> None:
+        meta = item.meta if isinstance(item, shards.ShardResult) else item
+        skipped[0] += len(meta["skipped"])
+        if bar is not None:
+            bar.update(len(meta["inputs"]))
+            bar.set_postfix(skipped=skipped[0])
+
+    source = {"raw": str(args.raw.resolve()), "limit": args.limit}
+    try:
+        summary = shards.build_dataset(
+            [str(f) for f in folders], args.out, sizes=sizes, dataset="argoverse2",
+            split=args.split, priors=priors, priors_identity=priors.identity(),
+            prepare=args.prepare, executor=ex, shard_size=args.shard_size, strict=args.strict,
+            compression=compression, overwrite=args.overwrite, source=source, progress=progress)
+    except (shards.PrepError, executor_mod.ExecutorError) as e:
+        if bar is not None:
+            bar.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        print("interrupted: complete shards are kept; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    if bar is not None:
+        bar.close()
+    m = summary.manifest
+    print(f"av2 {args.split}: {m['num_scenes']} scenes in {m['num_shards']} shards -> {args.out} "
+          f"({len(summary.resumed)} shards kept from an earlier run, {m['num_skipped']} scenarios "
+          f"skipped)")
+    for s in m["skipped"][:10]:
+        print(f"  skipped {s['scenario_id']}: {s['reason']}")
+    if m["num_skipped"] > 10:
+        print(f"  ... and {m['num_skipped'] - 10} more (manifest.json 'skipped')")
+    if m["num_scenes"] == 0:
+        print("error: no scenario could be prepared", file=sys.stderr)
+        return 1
+    return 0
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The CLI parser; only the plugin module of ``command`` (if any) is imported."""
+    parser = argparse.ArgumentParser(prog="python -m data_prep", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="<subcommand>")
+    add_av2_cli(sub)
+    for name, module in _PLUGINS.items():
+        if importlib.util.find_spec(module) is None:
+            continue
+        if name == command:
+            importlib.import_module(module).add_cli(sub)
+        else:  # listed without importing it (heavy imports would slow every --help)
+            sub.add_parser(name, help=f"see `python -m data_prep {name} --help` ({module})")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command).parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

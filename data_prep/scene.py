@@ -1,0 +1,304 @@
+"""RawScene -> padded scene record (``epd_jax.schema``): fits, scene frame, truncation, padding.
+
+``build_record`` runs the history tracker (REFERENCE.md §2.5), the future fit (§2.6) and the map fit
+(§2.7) on a ``RawScene`` (global frame, float64), expresses everything in the scene frame (§0:
+origin = focal position at the current step, x-axis = focal heading), truncates scenes larger than
+the record's caps and pads to ``SceneSizes``. ``prepare_scenario`` does this for one A2 folder.
+
+Truncation (only when a scene exceeds a cap): agents keep focal, AV and scored (category >= 2)
+first, then the agents nearest the focal agent (distance of their last observed history position
+to the focal's current position); map elements are kept by distance of their reference point
+(centreline at tau = 0.5) to the focal agent. Kept rows stay in their original relative order.
+
+Dimension letters: N raw tracks, A agents (kept), T steps, M map elements.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import time
+from typing import Any
+
+import numpy as np
+
+from data_prep import argoverse2, future_fit, map_fit, priors as priors_mod, tracking
+from data_prep.raw import RawDataError, RawScene
+from epd_jax import geometry, polynomials
+from epd_jax.schema import AGENT_TYPES, SceneSizes, empty_record
+
+SCORED_CATEGORY = 2
+# REFERENCE §9.3 boxes (length, width, height) by A2 type (the WOSAC conversion's sizes).
+_BOX = {
+    "vehicle": (4.8, 2.0, 1.0), "bus": (12.0, 2.5, 2.5), "pedestrian": (0.6, 0.6, 1.7),
+    "motorcyclist": (2.0, 0.6, 1.7), "cyclist": (2.0, 0.6, 1.7), "unknown": (0.5, 0.5, 1.0),
+    "static": (0.5, 0.5, 1.0), "background": (0.5, 0.5, 1.0), "construction": (0.5, 0.5, 1.0),
+    "riderless_bicycle": (0.5, 0.5, 1.0),
+}
+TYPE_BOX_SIZES = np.array([_BOX[name] for name in AGENT_TYPES], np.float64)  # (10, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Selection
+# --------------------------------------------------------------------------------------------
+
+def select_agents(raw: RawScene, max_agents: int) -> np.ndarray:
+    """Rows of ``raw.tracks`` that become agents, in their original order.
+
+    Agents are tracks with >= 1 valid history step (REFERENCE §2.1). If more than ``max_agents``,
+    keeps focal, AV, scored tracks (in that priority, nearest first within scored), then the
+    tracks nearest the focal agent.
+
+    Returns:
+      (A,) int64 sorted row indices.
+    """
+    tr, cur = raw.tracks, raw.current_index
+    hist_valid = tr.valid[:, :cur + 1]
+    rows = np.flatnonzero(hist_valid.any(axis=1))
+    for name, idx in (("focal", raw.focal_index), ("AV", raw.av_index)):
+        if idx not in rows:
+            raise ValueError(f"{raw.scenario_id}: {name} track {tr.ids[idx]!r} has no history")
+    if rows.size <= max_agents:
+        return rows
+    # Last observed history position of every candidate.
+    last = cur - np.argmax(hist_valid[rows, ::-1], axis=1)
+    dist = np.hypot(*(tr.position[rows, last] - tr.position[raw.focal_index, cur]).T)
+    rank = np.where(rows == raw.focal_index, 0,
+                    np.where(rows == raw.av_index, 1,
+                             np.where(tr.category[rows] >= SCORED_CATEGORY, 2, 3)))
+    order = np.lexsort((dist, rank))
+    return np.sort(rows[order[:max_agents]])
+
+
+def select_map_elements(ref_pos_scene: np.ndarray, max_elements: int) -> np.ndarray:
+    """Indices of the ``max_elements`` elements nearest the scene origin, original order.
+
+    Args:
+      ref_pos_scene: (M, 2) reference points in the scene frame (focal agent at the origin).
+
+    Returns:
+      (M',) int64 sorted indices.
+    """
+    m = len(ref_pos_scene)
+    if m <= max_elements:
+        return np.arange(m)
+    dist = np.hypot(ref_pos_scene[:, 0], ref_pos_scene[:, 1])
+    return np.sort(np.argsort(dist, kind="stable")[:max_elements])
+
+
+# --------------------------------------------------------------------------------------------
+# Fit-error statistics
+# --------------------------------------------------------------------------------------------
+
+def _future_rms(cps_fut: np.ndarray, has_fit: np.ndarray, pos: np.ndarray, valid: np.ndarray,
+                ts: np.ndarray) -> float:
+    """RMS (m) of the fitted future curves at the observed steps current..end (tau from time)."""
+    if not has_fit.any():
+        return 0.0
+    tau = np.clip((ts - ts[0]) / polynomials.FUT_HORIZON, 0.0, 1.0)
+    curve = polynomials.trajectory(cps_fut, tau)  # (A, T', 2)
+    w = valid & has_fit[:, None]
+    d2 = np.sum((curve - pos) ** 2, axis=-1)
+    return float(np.sqrt(np.sum(d2 * w) / max(w.sum(), 1)))
+
+
+def _map_fit_rms(raw_map, cps: np.ndarray) -> float:
+    """RMS (m) of the distance of every raw lane-boundary/centreline vertex to its fitted curve.
+
+    Args:
+      raw_map: the lanes that were fitted.
+      cps: (L, 3, 4, 2) their [left, right, centreline] control points.
+    """
+    if not raw_map.lanes:
+        return 0.0
+    grid = polynomials.basis(map_fit.MAP_DEGREE, np.linspace(0.0, 1.0, 201))
+    curves = np.einsum("gq,lqc->lgc", grid, cps.reshape(-1, map_fit.MAP_DEGREE + 1, 2))
+    lines = [p for lane in raw_map.lanes for p in (lane.left, lane.right, lane.centerline)]
+    owner = np.repeat(np.arange(len(lines)), [len(p) for p in lines])
+    verts = np.concatenate([np.asarray(p)[:, :2] for p in lines])  # (V, 2)
+    d2 = np.min(np.sum((curves[owner] - verts[:, None, :]) ** 2, axis=-1), axis=1)
+    return float(np.sqrt(d2.mean()))
+
+
+# --------------------------------------------------------------------------------------------
+# Record
+# --------------------------------------------------------------------------------------------
+
+def _pad_to_future(raw: RawScene, total_steps: int, dt: float = 0.1) -> RawScene:
+    """Extends a history-only scene (the A2 ``test`` split has no future rows) to ``total_steps``
+    with never-valid steps, so records of every split have the same fixed sizes."""
+    tr = raw.tracks
+    n, t = tr.valid.shape
+    extra = total_steps - t
+
+    def pad(a):
+        return np.concatenate([a, np.zeros((n, extra) + a.shape[2:], a.dtype)], axis=1)
+
+    ts = np.concatenate([raw.timestamps, raw.timestamps[-1] + dt * np.arange(1, extra + 1)])
+    tracks = dataclasses.replace(tr, position=pad(tr.position), heading=pad(tr.heading),
+                                 velocity=pad(tr.velocity), valid=pad(tr.valid), z=pad(tr.z))
+    return dataclasses.replace(raw, timestamps=ts, tracks=tracks)
+
+
+def build_record(raw: RawScene, priors, sizes: SceneSizes,
+                 map_cache: map_fit.LaneFitCache | None = None,
+                 split: str = "train") -> tuple[dict[str, Any], dict]:
+    """Fits a raw scene and assembles its padded scene record.
+
+    Args:
+      raw: scene from a reader (global frame). T must equal ``sizes.total_steps`` and the current
+        step ``sizes.hist_steps - 1``.
+      priors: ``data_prep.priors.Priors`` of ``raw.dataset``.
+      sizes: record caps.
+      map_cache: optional lane-fit memo shared across scenarios.
+      split: "train" | "val" | "test". The test split has no ground-truth future: a history-only
+        scene is padded with never-valid future steps and no future is fitted.
+
+    Returns:
+      record: dict of the fields of ``epd_jax.schema`` (validated shapes/dtypes).
+      stats: JSON-able dict: counts before/after truncation, fit errors (m) and per-stage timings (s).
+    """
+    t_start = time.perf_counter()
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"unknown split {split!r} (train, val or test)")
+    if split == "test" and len(raw.timestamps) < sizes.total_steps:
+        raw = _pad_to_future(raw, sizes.total_steps)
+    tr, cur = raw.tracks, raw.current_index
+    num_t = len(raw.timestamps)
+    if num_t != sizes.total_steps or cur != sizes.hist_steps - 1:
+        raise ValueError(f"{raw.scenario_id}: scene has {num_t} steps with current index {cur}; "
+                         f"sizes expect {sizes.total_steps} steps, current {sizes.hist_steps - 1}")
+    if not tr.valid[raw.focal_index, cur]:
+        raise RawDataError(f"{raw.scenario_id}: focal track not valid at the current step")
+
+    rows = select_agents(raw, sizes.max_agents)
+    n_agents = len(rows)
+    focal = int(np.flatnonzero(rows == raw.focal_index)[0])
+    av = int(np.flatnonzero(rows == raw.av_index)[0])
+    pos, vel, head = tr.position[rows], tr.velocity[rows], tr.heading[rows]
+    valid, otype, cat = tr.valid[rows], tr.object_type[rows], tr.category[rows]
+    families = priors_mod.families_of(otype, av)
+
+    origin = tr.position[raw.focal_index, cur].copy()
+    theta = float(tr.heading[raw.focal_index, cur])
+    t_rest = time.perf_counter() - t_start
+
+    t0 = time.perf_counter()
+    cps_hist_g = tracking.track_histories(pos[:, :cur + 1], vel[:, :cur + 1], head[:, :cur + 1],
+                                          valid[:, :cur + 1], raw.timestamps[:cur + 1], families,
+                                          av, priors)
+    t_track = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if split == "test":
+        cps_fut_g, has_fut = np.zeros((n_agents, sizes.fut_degree + 1, 2)), np.zeros(n_agents, bool)
+    else:
+        cps_fut_g, has_fut = future_fit.fit_futures(pos, vel, head, valid, raw.timestamps, cur,
+                                                    families, av, priors)
+    t_fut = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    elements = map_fit.fit_map(raw.map, map_cache)
+    t_map = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    rec = empty_record(sizes)
+    a = n_agents
+    # Scene-frame agent states; zeros where unobserved (REFERENCE §2.1).
+    xy = geometry.to_frame(pos, origin, theta)
+    v_s = geometry.unrotate(vel, theta)
+    states = np.concatenate([xy, (head - theta)[..., None], v_s], axis=-1) * valid[..., None]
+    th = sizes.hist_steps
+    rec["agent_valid"][:a] = True
+    rec["agent_type"][:a] = otype
+    rec["agent_category"][:a] = cat
+    rec["av_index"][...] = av
+    rec["focal_index"][...] = focal
+    rec["agent_x"][:a] = states[:, :th]
+    rec["agent_y"][:a] = states[:, th:]
+    rec["agent_x_mask"][:a] = valid[:, :th]
+    rec["agent_y_mask"][:a] = valid[:, th:]
+    ts_hist = raw.timestamps[:th]
+    first = np.argmax(valid[:, :th], axis=1)
+    last = th - 1 - np.argmax(valid[:, :th][:, ::-1], axis=1)
+    rec["agent_time_window"][:a] = np.stack([ts_hist[first], ts_hist[last]], axis=-1)
+    cps_hist = geometry.to_frame(cps_hist_g, origin, theta)
+    cps_fut = np.where(has_fut[:, None, None], geometry.to_frame(cps_fut_g, origin, theta), 0.0)
+    rec["agent_cps_hist"][:a] = cps_hist
+    rec["agent_cps_fut"][:a] = cps_fut
+    rec["agent_has_future_fit"][:a] = has_fut
+    size = tr.size[rows]
+    rec["agent_size"][:a] = np.where(np.isfinite(size), size, TYPE_BOX_SIZES[otype])
+    rec["agent_z"][:a] = tr.z[rows]
+
+    # Map elements, scene frame, truncated by distance of the reference point.
+    mcps = geometry.to_frame(elements.cps, origin, theta)  # (M, 3, 4, 2)
+    ref_pos, _ = geometry.element_reference_pose(mcps[:, 2])
+    keep_m = select_map_elements(ref_pos, sizes.max_map_elements)
+    m = len(keep_m)
+    rec["map_valid"][:m] = True
+    rec["map_ids"][:m] = elements.ids[keep_m]
+    rec["map_cps"][:m] = mcps[keep_m]
+    rec["map_type"][:m] = elements.type[keep_m]
+    rec["map_boundary_type"][:m] = elements.boundary_type[keep_m]
+    rec["map_is_intersection"][:m] = elements.is_intersection[keep_m]
+
+    rec["global_origin"][...] = origin
+    rec["global_theta"][...] = theta
+    rec["timestamps"][...] = raw.timestamps
+    rec["num_agents_total"][...] = int(np.sum(tr.valid[:, :cur + 1].any(axis=1)))
+    rec["num_map_elements_total"][...] = elements.num_elements
+    rec["scenario_id"] = raw.scenario_id
+    rec["agent_ids"] = [tr.ids[i] for i in rows] + [""] * (sizes.max_agents - a)
+    rec["map_features"] = [
+        {"kind": f["kind"], "id": int(f["id"]),
+         "xy": geometry.to_frame(np.asarray(f["xy"], np.float64)[:, :2], origin, theta)
+         .astype(np.float32),
+         "z": (np.zeros(0, np.float32) if f.get("z") is None
+               else np.asarray(f["z"], np.float32))}
+        for f in raw.map.features]
+    rec["traffic_signals"] = [
+        {"lane_id": int(s["lane_id"]), "states": np.asarray(s["states"], np.int8),
+         "stop_xy": geometry.to_frame(np.asarray(s["stop_xy"], np.float64), origin, theta)
+         .astype(np.float32)}
+        for s in raw.map.signals]
+    rec["source"] = {str(k): str(v) for k, v in raw.source.items()}
+
+    # Fit errors (m): tracker end point vs the current measurement, future curve RMS, map RMS.
+    cur_obs = valid[:, cur]
+    end_err = np.hypot(*(cps_hist[:, -1] - xy[:, cur]).T)[cur_obs]
+    fut_rms = _future_rms(cps_fut_g, has_fut, pos[:, cur:], valid[:, cur:],
+                          raw.timestamps[cur:])
+    n_lanes = len(raw.map.lanes)
+    stats = {
+        "scenario_id": raw.scenario_id,
+        "num_agents_total": int(rec["num_agents_total"]),
+        "num_agents": a,
+        "agents_truncated": int(rec["num_agents_total"]) - a,
+        "num_map_elements_total": elements.num_elements,
+        "num_map_elements": m,
+        "map_elements_truncated": elements.num_elements - m,
+        "num_lanes": n_lanes,
+        "num_crosswalks": len(raw.map.crosswalks),
+        "hist_end_error_max": float(end_err.max()) if end_err.size else 0.0,
+        "hist_end_error_mean": float(end_err.mean()) if end_err.size else 0.0,
+        "future_rms": fut_rms,
+        "map_fit_rms": _map_fit_rms(raw.map, elements.cps[:n_lanes]),
+    }
+    t_rest += time.perf_counter() - t0
+    stats["timings"] = {"tracking": t_track, "future_fit": t_fut, "map_fit": t_map,
+                        "rest": t_rest}
+    return rec, stats
+
+
+def prepare_scenario(folder, priors, sizes: SceneSizes,
+                     map_cache: map_fit.LaneFitCache | None = None,
+                     split: str = "train") -> tuple[dict[str, Any], dict]:
+    """Reads an A2 scenario folder and builds its record (see ``build_record``).
+
+    ``stats["timings"]["read"]`` is the reader's time; ``rest`` excludes it.
+    """
+    t0 = time.perf_counter()
+    raw = argoverse2.read_scenario_folder(folder)
+    t_read = time.perf_counter() - t0
+    rec, stats = build_record(raw, priors, sizes, map_cache, split=split)
+    stats["timings"]["read"] = t_read
+    return rec, stats

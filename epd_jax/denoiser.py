@@ -1,0 +1,109 @@
+"""EP-Diffuser denoiser (REFERENCE §5): step + sample embedding fused with the agent condition token,
+then ``num_denoiser_layers`` x (map->agent, agent->agent) attention, then the output MLP.
+
+S samples of one scene share the map tokens, edge embeddings and masks (leading sample axis).
+``prepare`` / ``call_cached`` precompute everything that is constant over samples and DDIM steps.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from epd_jax.config import ModelConfig
+from epd_jax.encoder import EncoderOutput
+from epd_jax.layers import AttentionLayer, FourierEmbedding, MLPLayer
+
+
+class DenoiserCache(NamedTuple):
+    """Per-scene constants of the denoiser (pytree; tuples have one entry per denoiser layer).
+
+    agent_cond (A, D); pl2a_k, pl2a_v: (M, H, hd) projections of the map tokens; pl2a_kr, pl2a_vr:
+    (A, M, H, hd) and a2a_kr, a2a_vr: (A, A, H, hd) projections of the normalised edge embeddings;
+    pl2a_mask (A, M), a2a_mask (A, A).
+    """
+
+    agent_cond: jax.Array
+    pl2a_k: tuple
+    pl2a_v: tuple
+    pl2a_kr: tuple
+    pl2a_vr: tuple
+    a2a_kr: tuple
+    a2a_vr: tuple
+    pl2a_mask: jax.Array
+    a2a_mask: jax.Array
+
+
+class Denoiser(nnx.Module):
+    """Module names mirror the PyTorch reference (``denoiser.*`` in TORCH_LAYOUT.md)."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        h, eps = cfg.hidden, cfg.layer_norm_eps
+        self.num_train_timesteps = 1000.0  # t is fed as t / 1000 (REFERENCE §5 item 1)
+        self.t_embed = MLPLayer(1, h, h, eps, rngs=rngs)
+        self.sample_embed = FourierEmbedding(cfg.x_dim, h, cfg.num_freq_bands, eps, rngs=rngs)
+
+        def attn(bipartite):
+            return AttentionLayer(h, cfg.num_heads, cfg.dropout, cfg.ff_multiplier, eps,
+                                  bipartite=bipartite, rngs=rngs)
+
+        self.pl2a_attn_layers = nnx.List([attn(True) for _ in range(cfg.num_denoiser_layers)])
+        self.a2a_attn_layers = nnx.List([attn(False) for _ in range(cfg.num_denoiser_layers)])
+        self.output_layer = MLPLayer(h, h, cfg.x_dim, eps, rngs=rngs)
+
+    def step_embedding(self, t):
+        """(S, A) integer steps -> (S, A, D)."""
+        tt = t.astype(jnp.float32)[..., None] / self.num_train_timesteps
+        return self.t_embed(tt)
+
+    def embed(self, x_t, t, agent_cond):
+        """Fused input tokens: FourierEmbedding(x_t; [step emb]) + C_a -> (S, A, D)."""
+        y = self.sample_embed(x_t, [self.step_embedding(t)])
+        return y + agent_cond[None]
+
+    def __call__(self, enc: EncoderOutput, x_t, t, *, key=None):
+        """Predicted noise.
+
+        Args:
+          enc: encoder output of the scene.
+          x_t: (S, A, X) noisy diffused variable; t: (S, A) integer steps.
+          key: dropout PRNG key or None (evaluation mode).
+
+        Returns:
+          (S, A, X) predicted noise.
+        """
+        n = len(self.pl2a_attn_layers)
+        keys = [None] * (2 * n)
+        if key is not None:
+            keys = list(jax.random.split(key, 2 * n))
+        y = self.embed(x_t, t, enc.agent_cond)
+        for l in range(n):
+            y = self.pl2a_attn_layers[l](y, enc.r_pl2a, enc.pl2a_mask, x_src=enc.map_tokens,
+                                         key=keys[2 * l])
+            y = self.a2a_attn_layers[l](y, enc.r_a2a, enc.a2a_mask, key=keys[2 * l + 1])
+        return self.output_layer(y)
+
+    def prepare(self, enc: EncoderOutput) -> DenoiserCache:
+        """Precomputes the sample- and step-independent projections (evaluation mode)."""
+        pk, pv, pkr, pvr, akr, avr = [], [], [], [], [], []
+        for pl2a, a2a in zip(self.pl2a_attn_layers, self.a2a_attn_layers):
+            k, v = pl2a.project_src(enc.map_tokens)
+            kr, vr = pl2a.project_edges(enc.r_pl2a)
+            pk.append(k), pv.append(v), pkr.append(kr), pvr.append(vr)
+            kr, vr = a2a.project_edges(enc.r_a2a)
+            akr.append(kr), avr.append(vr)
+        return DenoiserCache(enc.agent_cond, tuple(pk), tuple(pv), tuple(pkr), tuple(pvr),
+                             tuple(akr), tuple(avr), enc.pl2a_mask, enc.a2a_mask)
+
+    def call_cached(self, cache: DenoiserCache, x_t, t):
+        """Same as ``__call__`` in evaluation mode, from a ``prepare``d cache. (S, A, X) -> (S, A, X)."""
+        y = self.embed(x_t, t, cache.agent_cond)
+        for l, (pl2a, a2a) in enumerate(zip(self.pl2a_attn_layers, self.a2a_attn_layers)):
+            y = pl2a.attend(y, cache.pl2a_k[l], cache.pl2a_v[l], cache.pl2a_kr[l],
+                            cache.pl2a_vr[l], cache.pl2a_mask)
+            k, v = a2a.project_src(y)
+            y = a2a.attend(y, k, v, cache.a2a_kr[l], cache.a2a_vr[l], cache.a2a_mask)
+        return self.output_layer(y)

@@ -1,0 +1,240 @@
+"""Building blocks of EP-Diffuser in Flax NNX (REFERENCE §3): FourierEmbedding, MLPLayer and the
+QCNet-style AttentionLayer, in a dense, masked form.
+
+Initialisation follows the PyTorch reference (§3.4), not the Flax defaults: Xavier-uniform Linear
+weights with zero biases, N(0, 0.02) embedding and frequency tables, LayerNorm eps 1e-5 with an exact
+(two-pass) variance.
+
+Dropout takes an explicit PRNG key (``key=None`` or ``deterministic=True``: no dropout), so the
+model stays a pure function of (params, inputs, key) under ``jit``/``vmap``.
+
+Attention is dense: destination tokens (..., N_dst, D) attend to source tokens (..., N_src, D) (or a
+shared (N_src, D) set) through edge embeddings (N_dst, N_src, D) and a boolean mask (N_dst, N_src)
+[dst, src]. Leading axes ``...`` are samples (REFERENCE §5): edges and masks are shared by them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+xavier_uniform = jax.nn.initializers.xavier_uniform
+zeros = jax.nn.initializers.zeros
+EMBED_INIT = jax.nn.initializers.normal(stddev=0.02)
+
+
+def linear(din: int, dout: int, *, rngs: nnx.Rngs, use_bias: bool = True) -> nnx.Linear:
+    """``nnx.Linear`` initialised like ``torch.nn.Linear`` in the reference (Xavier-uniform, bias 0)."""
+    return nnx.Linear(din, dout, use_bias=use_bias, kernel_init=xavier_uniform(), bias_init=zeros,
+                      rngs=rngs)
+
+
+def layer_norm(dim: int, eps: float, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    """``nnx.LayerNorm`` with PyTorch's epsilon and an exact variance (``E[(x - mean)^2]``)."""
+    return nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
+
+
+def embed(num: int, dim: int, *, rngs: nnx.Rngs) -> nnx.Embed:
+    """Categorical embedding table initialised N(0, 0.02)."""
+    return nnx.Embed(num, dim, embedding_init=EMBED_INIT, rngs=rngs)
+
+
+def _ln(x, scale, bias, eps: float):
+    """LayerNorm over the last axis with explicit scale/bias (for stacked per-dimension MLPs)."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps) * scale + bias
+
+
+def dropout(x, rate: float, key):
+    """Inverted dropout; identity when ``key`` is None or ``rate`` is 0."""
+    if key is None or rate <= 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
+
+
+def _expand_to(x, ndim: int):
+    """Prepends singleton axes so ``x`` has ``ndim`` axes (explicit broadcasting)."""
+    return x.reshape((1,) * (ndim - x.ndim) + x.shape)
+
+
+class FourierEmbedding(nnx.Module):
+    """Per-dimension Fourier-feature MLPs, summed, plus categorical embeddings, then a head (§3.1).
+
+    For each input scalar u_i: ``[cos(2 pi u_i F_i), sin(2 pi u_i F_i), u_i]`` (129) -> Linear(129->H)
+    -> LayerNorm -> ReLU -> Linear(H->H). The D per-dimension MLPs have separate weights, stored
+    stacked along a leading D axis and applied one dimension at a time (the (..., 129) features of one
+    dimension are the memory peak for dense edge tensors, REFERENCE §14).
+    Parameters: 33,472 D + 16,768 for H = 128, 64 bands.
+    """
+
+    def __init__(self, input_dim: int, hidden: int, num_freq_bands: int, eps: float, *,
+                 rngs: nnx.Rngs):
+        d, h, f = input_dim, hidden, num_freq_bands
+        self.input_dim, self.eps = d, eps
+        self.freqs = nnx.Param(EMBED_INIT(rngs.params(), (d, f)))
+        stacked = xavier_uniform(in_axis=-2, out_axis=-1, batch_axis=(0,))
+        self.w1 = nnx.Param(stacked(rngs.params(), (d, 2 * f + 1, h)))
+        self.b1 = nnx.Param(jnp.zeros((d, h)))
+        self.ln_scale = nnx.Param(jnp.ones((d, h)))
+        self.ln_bias = nnx.Param(jnp.zeros((d, h)))
+        self.w2 = nnx.Param(stacked(rngs.params(), (d, h, h)))
+        self.b2 = nnx.Param(jnp.zeros((d, h)))
+        self.out_norm = layer_norm(h, eps, rngs=rngs)
+        self.out_proj = linear(h, h, rngs=rngs)
+
+    def embed_dims(self, x):
+        """Sum of the per-dimension MLP outputs, before categorical inputs and the head.
+
+        Args:
+          x: (..., D) continuous inputs.
+
+        Returns:
+          (..., H).
+        """
+        if x.shape[-1] != self.input_dim:
+            raise ValueError(f"FourierEmbedding: expected {self.input_dim} inputs, got {x.shape}")
+        nf = self.freqs.shape[-1]
+        w1, w2 = self.w1[...], self.w2[...]
+        total = None
+        for i in range(self.input_dim):
+            u = x[..., i:i + 1]
+            ang = (2.0 * math.pi) * u * _expand_to(self.freqs[i], u.ndim)
+            hdn = (jnp.cos(ang) @ w1[i, :nf] + jnp.sin(ang) @ w1[i, nf:2 * nf]
+                   + u * _expand_to(w1[i, 2 * nf], u.ndim) + _expand_to(self.b1[i], u.ndim))
+            hdn = jax.nn.relu(_ln(hdn, _expand_to(self.ln_scale[i], u.ndim),
+                                  _expand_to(self.ln_bias[i], u.ndim), self.eps))
+            out = hdn @ w2[i] + _expand_to(self.b2[i], u.ndim)
+            total = out if total is None else total + out
+        return total
+
+    def head(self, z):
+        """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
+        return self.out_proj(jax.nn.relu(self.out_norm(z)))
+
+    def __call__(self, x, categorical: Sequence[jax.Array] = ()):
+        """(..., D) inputs and (..., H) categorical embeddings -> (..., H)."""
+        z = self.embed_dims(x)
+        for c in categorical:
+            z = z + c
+        return self.head(z)
+
+
+class MLPLayer(nnx.Module):
+    """Linear -> LayerNorm -> SiLU -> Linear (§3.2)."""
+
+    def __init__(self, din: int, hidden: int, dout: int, eps: float, *, rngs: nnx.Rngs):
+        self.lin1 = linear(din, hidden, rngs=rngs)
+        self.norm = layer_norm(hidden, eps, rngs=rngs)
+        self.lin2 = linear(hidden, dout, rngs=rngs)
+
+    def __call__(self, x):
+        """(..., din) -> (..., dout)."""
+        return self.lin2(jax.nn.silu(self.norm(self.lin1(x))))
+
+
+class AttentionLayer(nnx.Module):
+    """Graph attention with edge features, gated update, post-norm residuals and a FF block (§3.3).
+
+    ``bipartite=True`` gives separate source/destination pre-norms (pl2a); otherwise one pre-norm
+    serves both (self attention: pl2pl, a2a). Parameters: 281,216 (self) / 281,472 (bipartite).
+    """
+
+    def __init__(self, hidden: int, num_heads: int, dropout_rate: float, ff_multiplier: int,
+                 eps: float, *, bipartite: bool, rngs: nnx.Rngs):
+        if hidden % num_heads:
+            raise ValueError(f"AttentionLayer: hidden {hidden} not divisible by {num_heads} heads")
+        h = hidden
+        self.hidden, self.num_heads, self.head_dim = h, num_heads, h // num_heads
+        self.dropout_rate, self.bipartite = float(dropout_rate), bipartite
+        self.to_q = linear(h, h, rngs=rngs)
+        self.to_k = linear(h, h, use_bias=False, rngs=rngs)
+        self.to_v = linear(h, h, rngs=rngs)
+        self.to_k_r = linear(h, h, use_bias=False, rngs=rngs)
+        self.to_v_r = linear(h, h, rngs=rngs)
+        self.to_s = linear(h, h, rngs=rngs)
+        self.to_g = linear(2 * h, h, rngs=rngs)
+        self.to_out = linear(h, h, rngs=rngs)
+        self.ff1 = linear(h, ff_multiplier * h, rngs=rngs)
+        self.ff2 = linear(ff_multiplier * h, h, rngs=rngs)
+        self.prenorm_src = layer_norm(h, eps, rngs=rngs)
+        if bipartite:
+            self.prenorm_dst = layer_norm(h, eps, rngs=rngs)
+        self.prenorm_r = layer_norm(h, eps, rngs=rngs)
+        self.postnorm = layer_norm(h, eps, rngs=rngs)
+        self.ff_prenorm = layer_norm(h, eps, rngs=rngs)
+        self.ff_postnorm = layer_norm(h, eps, rngs=rngs)
+
+    def _heads(self, x):
+        """(..., H*hd) -> (..., H, hd), head-major channels (c = hd * h + d)."""
+        return x.reshape(x.shape[:-1] + (self.num_heads, self.head_dim))
+
+    def norm_dst(self, x_dst):
+        return (self.prenorm_dst if self.bipartite else self.prenorm_src)(x_dst)
+
+    def project_src(self, x_src):
+        """Source keys/values from raw source tokens (..., N_src, D) -> 2 x (..., N_src, H, hd)."""
+        xs = self.prenorm_src(x_src)
+        return self._heads(self.to_k(xs)), self._heads(self.to_v(xs))
+
+    def project_edges(self, r):
+        """Per-edge key/value terms from raw edge embeddings (N_dst, N_src, D) -> 2 x (.., H, hd)."""
+        rn = self.prenorm_r(r)
+        return self._heads(self.to_k_r(rn)), self._heads(self.to_v_r(rn))
+
+    def attend(self, x_dst, k, v, k_r, v_r, mask, *, key=None):
+        """The layer given precomputed source and edge projections.
+
+        Args:
+          x_dst: (..., N_dst, D) raw destination tokens.
+          k, v: (..., N_src, H, hd) or shared (N_src, H, hd) source projections.
+          k_r, v_r: (N_dst, N_src, H, hd) edge projections.
+          mask: (N_dst, N_src) bool edges [dst, src].
+          key: dropout PRNG key or None (no dropout).
+
+        Returns:
+          (..., N_dst, D) updated destination tokens.
+        """
+        k_attn = k_ff = None
+        if key is not None:
+            k_attn, k_ff = jax.random.split(key)
+        xd = self.norm_dst(x_dst)
+        q = self._heads(self.to_q(xd))
+        src = "...jhd" if k.ndim == q.ndim else "jhd"
+        logits = (jnp.einsum(f"...ihd,{src}->...hij", q, k)
+                  + jnp.einsum("...ihd,ijhd->...hij", q, k_r)) / math.sqrt(self.head_dim)
+        m = _expand_to(mask, logits.ndim)
+        logits = jnp.where(m, logits, jnp.full_like(logits, -1e30))
+        lmax = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+        e = jnp.where(m, jnp.exp(logits - lmax), jnp.zeros_like(logits))
+        den = jnp.sum(e, axis=-1, keepdims=True)
+        # Destinations without any source get all-zero weights, hence a zero message (no NaNs).
+        alpha = e / jnp.where(den > 0, den, jnp.ones_like(den))
+        alpha = dropout(alpha, self.dropout_rate, k_attn)
+        msg = (jnp.einsum(f"...hij,{src}->...ihd", alpha, v)
+               + jnp.einsum("...hij,ijhd->...ihd", alpha, v_r))
+        msg = msg.reshape(msg.shape[:-2] + (self.hidden,))
+        gate = jax.nn.sigmoid(self.to_g(jnp.concatenate([msg, xd], axis=-1)))
+        out = msg + gate * (self.to_s(xd) - msg)
+        x = x_dst + self.postnorm(self.to_out(out))
+        hdn = dropout(jax.nn.relu(self.ff1(self.ff_prenorm(x))), self.dropout_rate, k_ff)
+        return x + self.ff_postnorm(self.ff2(hdn))
+
+    def __call__(self, x_dst, r, mask, x_src=None, *, key=None):
+        """Full layer: ``x_src=None`` means self attention over ``x_dst``.
+
+        Args:
+          x_dst: (..., N_dst, D); x_src: (..., N_src, D), (N_src, D) or None;
+          r: (N_dst, N_src, D) edge embeddings; mask: (N_dst, N_src) bool; key: dropout key or None.
+
+        Returns:
+          (..., N_dst, D).
+        """
+        k, v = self.project_src(x_dst if x_src is None else x_src)
+        k_r, v_r = self.project_edges(r)
+        return self.attend(x_dst, k, v, k_r, v_r, mask, key=key)

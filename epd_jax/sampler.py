@@ -1,0 +1,153 @@
+"""The compiled sampler: encode once, DDIM (or DDPM) as one ``lax.scan``, vmapped over scenes
+(REFERENCE.md §6.5).
+
+``make_sample_fn(graphdef, cfg, num_samples, ddim_steps)`` returns ONE jitted
+``sample(state_or_params, batch, key, x_T=None)``; it compiles once per (batch shapes, S, K).
+Per scene: ``model.encode`` (evaluation mode) once, ``model.prepare`` hoists everything that is
+constant over samples and steps (edge projections, map keys/values), then the reverse loop runs
+over precomputed (t, t_prev) pairs with all S samples batched. Outputs are raw network futures
+(no post-processing; see ``epd_jax.postprocess``).
+
+Dimension names: B scenes, S samples, A agents, X diffused size (12), P control points (7),
+T future steps (60), K steps.
+
+References: Yao et al., "EP-Diffuser", IEEE RA-L 2025; Song et al., DDIM, ICLR 2021.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from epd_jax import diffusion, geometry, polynomials
+from epd_jax.config import Config
+
+
+def _params_of(state_or_params, use_ema: bool):
+    """(params, rest) from a TrainState (EMA weights when present and wanted) or a params State."""
+    if hasattr(state_or_params, "opt_state"):
+        st = state_or_params
+        params = st.ema_params if (use_ema and st.ema_params is not None) else st.params
+        return params, st.rest
+    if isinstance(state_or_params, tuple) and len(state_or_params) == 2:
+        return state_or_params
+    return state_or_params, nnx.State({})
+
+
+def future_outputs(x0, agent_pos, agent_heading, global_origin, global_theta, cfg: Config):
+    """Control points, trajectories, velocities and headings of sampled x0 in all three frames.
+
+    Args:
+      x0: (..., A, X) sampled displacement vectors (agent frame).
+      agent_pos: (A, 2), agent_heading: (A,): measured current poses (scene frame).
+      global_origin: (2,), global_theta: (): scene -> global transform.
+      cfg: config (future degree, steps; horizon 6 s).
+
+    Returns:
+      dict: cps (..., A, P, 2) agent frame with c0 = 0; traj_agent / vel_agent (..., A, T, 2),
+      heading_agent (..., A, T); the same with suffixes ``_scene`` and ``_global``. Velocities and
+      headings come from the polynomial derivative (horizon 6 s).
+    """
+    mcfg = cfg.model
+    if mcfg.representation != "polynomial":
+        raise ValueError(f"sampler: outputs for representation {mcfg.representation!r} are not "
+                         "implemented (only 'polynomial')")
+    cps = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0))
+    pos_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree), x0.dtype)
+    vel_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree, deriv=1,
+                                                 horizon=polynomials.FUT_HORIZON), x0.dtype)
+    traj_a = polynomials.evaluate(cps, pos_b)
+    vel_a = polynomials.evaluate(cps, vel_b)
+    head_a = jnp.arctan2(vel_a[..., 1], vel_a[..., 0])
+    # Explicit broadcasting (rank promotion is an error in this project): (A,) -> (..., A, 1).
+    lead = (1,) * (x0.ndim - 2)
+    th = jnp.asarray(agent_heading, x0.dtype).reshape(lead + (-1, 1))
+    org = jnp.asarray(agent_pos, x0.dtype).reshape(lead + (-1, 1, 2))
+    traj_s = geometry.from_frame(traj_a, org, th)
+    vel_s = geometry.rotate(vel_a, th)
+    head_s = geometry.wrap_angle(head_a + th)
+    g_th = jnp.asarray(global_theta, x0.dtype).reshape((1,) * head_s.ndim)
+    g_org = jnp.asarray(global_origin, x0.dtype).reshape((1,) * head_s.ndim + (2,))
+    traj_g = geometry.from_frame(traj_s, g_org, g_th)
+    vel_g = geometry.rotate(vel_s, g_th)
+    head_g = geometry.wrap_angle(head_s + g_th)
+    return {"cps": cps, "traj_agent": traj_a, "vel_agent": vel_a, "heading_agent": head_a,
+            "traj_scene": traj_s, "vel_scene": vel_s, "heading_scene": head_s,
+            "traj_global": traj_g, "vel_global": vel_g, "heading_global": head_g}
+
+
+def make_sample_fn(graphdef, cfg: Config, num_samples: int, ddim_steps: int, *,
+                   trace: bool = False, use_ema: bool = True, jit: bool = True) -> Callable:
+    """Builds ``sample(state_or_params, batch, key, x_T=None) -> dict``.
+
+    Args:
+      graphdef: from ``train.split_model(model)`` (or ``nnx.split``).
+      cfg: config (diffusion sampler, eta; model sizes).
+      num_samples: S.
+      ddim_steps: K (a divisor of 1000; ignored by the DDPM sampler, which takes 1000 steps).
+      trace: also return the per-step trace (t, t_prev, x_in, eps, x_out), each (B, K, ...).
+      use_ema: sample with a TrainState's EMA weights when it has them.
+      jit: return the jitted function (default) or the plain one (for AOT lowering by callers).
+
+    The returned function takes:
+      state_or_params: a TrainState, a (params, rest) pair, or a params nnx.State.
+      batch: dict of (B, ...) ``features.model_inputs`` arrays plus global_origin (B, 2) and
+        global_theta (B,) (see ``train.batch_from_records``).
+      key: PRNG key; scene b uses ``fold_in(key, b)``, its initial noise ``fold_in(., 0)`` and
+        per-step noise (eta > 0 / DDPM) ``fold_in(fold_in(., 1), i)``.
+      x_T: optional (B, S, A, X) initial noise (parity with fixed noise).
+
+    Returns:
+      dict of ``future_outputs`` arrays with leading (B, S) plus x0 (B, S, A, X) (and ``trace``).
+    """
+    dcfg = cfg.diffusion
+    sched = diffusion.make_schedule(dcfg)
+    diffusion.sampler_timesteps(dcfg, ddim_steps)  # validates K early, with a clear error
+    x_dim = cfg.model.x_dim
+
+    def sample_scene(model, inputs, key, x_T):
+        with jax.named_scope("encode"):
+            enc = model.encode(inputs, deterministic=True)
+            cache = model.prepare(enc)
+        num_agents = inputs["agent_pos"].shape[0]
+        if x_T is None:
+            x_T = jax.random.normal(jax.random.fold_in(key, 0), (num_samples, num_agents, x_dim),
+                                    jnp.float32)
+
+        def eps_fn(x, t):
+            return model.denoise_cached(cache, x, jnp.full(x.shape[:-1], t, jnp.int32))
+
+        with jax.named_scope("ddim_loop"):
+            res = diffusion.reverse_loop(sched, dcfg, eps_fn, x_T, ddim_steps,
+                                         key=jax.random.fold_in(key, 1), trace=trace)
+        x0, tr = res if trace else (res, None)
+        out = future_outputs(x0, inputs["agent_pos"], inputs["agent_heading"],
+                             inputs.get("global_origin", jnp.zeros(2, jnp.float32)),
+                             inputs.get("global_theta", jnp.zeros((), jnp.float32)), cfg)
+        out["x0"] = x0
+        if trace:
+            out["trace"] = tr
+        return out
+
+    def sample(state_or_params, batch, key, x_T=None):
+        params, rest = _params_of(state_or_params, use_ema)
+        num_scenes = batch["agent_pos"].shape[0]
+        keys = jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(num_scenes))
+
+        def one(inputs, k, xt):
+            return sample_scene(nnx.merge(graphdef, params, rest), inputs, k, xt)
+
+        if x_T is None:
+            return jax.vmap(lambda inp, k: one(inp, k, None))(batch, keys)
+        return jax.vmap(one)(batch, keys, x_T)
+
+    return jax.jit(sample) if jit else sample
+
+
+def to_host(out: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Fetches a sample output (nested dict) as numpy arrays, with an explicit device_get."""
+    return jax.device_get(out)

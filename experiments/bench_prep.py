@@ -1,0 +1,136 @@
+"""Prep throughput: scenes/s per worker and where the time goes (read / tracking / future fit /
+map fit / rest of the record / shard writing), on the real A2 scenario repeated under new ids.
+
+  .venv/bin/python -m experiments.bench_prep --scenes 24 --runs 5
+
+Each run prepares ``--scenes`` copies through ``data_prep.shards.build_dataset`` (the CLI's code
+path) with ``--workers`` workers (default 1: the per-worker rate) and times the whole run; phase
+shares come from the per-scene ``stats["timings"]`` of ``data_prep.scene.prepare_scenario``. The
+median over ``--runs`` is reported with a projection for ``--target`` scenes on ``--cores`` cores
+assuming linear scaling (shard tasks share nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import shutil
+import statistics
+import tempfile
+import time
+from typing import Callable
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+REAL = REPO.parent / "shared" / "data" / "real" / "argoverse2" / "motion_forecasting"
+PRIORS = REPO.parent / "shared" / "data" / "priors"
+
+
+def copy_scenario_as(src: pathlib.Path, dst_root: pathlib.Path, new_id: str,
+                     table_fn: Callable | None = None, map_fn: Callable | None = None,
+                     raw_bytes_fn: Callable | None = None) -> pathlib.Path:
+    """Copies an A2 scenario folder under ``new_id`` (files renamed, ``scenario_id`` column
+    rewritten), optionally altering the table, the map JSON or the parquet bytes.
+
+    Returns:
+      the new folder ``dst_root / new_id``.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (parquet,) = src.glob("scenario_*.parquet")
+    (map_json,) = src.glob("log_map_archive_*.json")
+    d = dst_root / new_id
+    d.mkdir(parents=True)
+    table = pq.read_table(parquet)
+    idx = table.schema.get_field_index("scenario_id")
+    table = table.set_column(idx, "scenario_id",
+                             pa.array([new_id] * len(table), table.schema.field(idx).type))
+    if table_fn:
+        table = table_fn(table)
+    out = d / f"scenario_{new_id}.parquet"
+    pq.write_table(table, out)
+    if raw_bytes_fn:
+        out.write_bytes(raw_bytes_fn(out.read_bytes()))
+    doc = json.loads(map_json.read_text())
+    if map_fn:
+        doc = map_fn(doc)
+    (d / f"log_map_archive_{new_id}.json").write_text(json.dumps(doc))
+    return d
+
+
+def one_run(folders: list[str], out: pathlib.Path, workers: int, priors,
+            compression: str | None = None) -> dict:
+    from data_prep import shards
+    from data_prep.executor import LocalExecutor
+    from epd_jax.schema import SceneSizes
+
+    t0 = time.perf_counter()
+    summary = shards.build_dataset(
+        folders, out, sizes=SceneSizes(), dataset="argoverse2", split="train", priors=priors,
+        priors_identity=priors.identity(), prepare="data_prep.scene:prepare_scenario",
+        executor=LocalExecutor(workers), shard_size=max(1, len(folders) // max(workers, 1)),
+        compression=compression, overwrite=True)
+    wall = time.perf_counter() - t0
+    if summary.manifest["num_skipped"]:
+        raise RuntimeError(f"benchmark scenes were skipped: {summary.manifest['skipped'][:2]}")
+    phases: dict[str, float] = {}
+    for t in summary.timings:
+        for k, v in t.items():
+            phases[k] = phases.get(k, 0.0) + v
+    per_scene = [sum(t.values()) for t in summary.timings]
+    return {"wall_s": wall, "phases_s": phases, "prepare_s": sum(per_scene),
+            "per_scene_median_s": statistics.median(per_scene),
+            "bytes": sum(s["bytes"] for s in summary.manifest["shards"])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=int, default=24)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--target", type=int, default=200_000)
+    ap.add_argument("--cores", type=int, default=16)
+    ap.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
+    args = ap.parse_args()
+
+    from data_prep.priors import load_priors
+
+    (src,) = [p for p in REAL.iterdir() if p.is_dir()]
+    priors = load_priors(PRIORS, "argoverse2")
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_prep_"))
+    try:
+        folders = [str(copy_scenario_as(src, tmp / "raw", f"bench-{i:05d}"))
+                   for i in range(args.scenes)]
+        comp = None if args.compression == "none" else args.compression
+        runs = [one_run(folders, tmp / "out", args.workers, priors, comp)
+                for _ in range(args.runs)]
+    finally:
+        shutil.rmtree(tmp)
+    walls = [r["wall_s"] for r in runs]
+    med = sorted(runs, key=lambda r: r["wall_s"])[(len(runs) - 1) // 2]  # (lower) median run
+    rate = args.scenes / med["wall_s"]  # scenes/s for the run
+    per_worker = rate / args.workers
+    shares = {k: v / med["wall_s"] / args.workers for k, v in sorted(med["phases_s"].items())}
+    shares["shards+overhead"] = 1.0 - sum(shares.values())
+    hours = args.target / (per_worker * args.cores) / 3600
+    report = {
+        "host": platform.node(), "python": platform.python_version(),
+        "scenes": args.scenes, "runs": args.runs, "workers": args.workers,
+        "compression": args.compression,
+        "wall_s_all_runs": [round(w, 3) for w in walls],
+        "median_wall_s": round(med["wall_s"], 3),
+        "scenes_per_s_per_worker": round(per_worker, 3),
+        "per_scene_prepare_median_s": round(med["per_scene_median_s"], 4),
+        "time_share": {k: round(v, 3) for k, v in shares.items()},
+        "bytes_per_scene": med["bytes"] // args.scenes,
+        f"projection_{args.target}_scenes_{args.cores}_cores_h": round(hours, 2),
+        f"projection_{args.target}_scenes_disk_GB": round(med["bytes"] / args.scenes
+                                                          * args.target / 1e9, 1),
+    }
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,484 @@
+"""The one-command demo: ``python -m experiments.demo [--out DIR] [--scenes N] [--steps N]
+[--model smoke|full] [--priors DIR] [--tiny]``.
+
+Without downloading any dataset it runs the whole pipeline on a laptop-sized budget (default: about
+20 minutes on 2 cores; ``--tiny``: seconds, for the test suite):
+
+  1. sumo-train / sumo-val  SUMO traffic simulations -> A2 scenario folders (``data_prep.sumo``);
+                            training and validation on different networks (grid / spider) and seeds.
+  2. sensor                 the AV2 sensor logs of ``shared/data/real`` -> A2 scenario folders
+                            (``data_prep.av2_sensor``); skipped when the shared data is absent.
+  3. priors                 trajectory priors estimated from the training scenes
+                            (``data_prep.priors_estimate``), or ``--priors DIR`` as given.
+  4. shards                 every split prepared into shards with the ``python -m data_prep av2``
+                            code (``data_prep.__main__.run_av2``: shards, executor, scene builder).
+  5. train                  ``experiments.train`` (reduced size and steps, printed).
+  6. eval                   32 DDIM futures per scene, scored with ``experiments.eval.evaluate``
+                            against the constant-velocity and logged-replay baselines, on the SUMO
+                            validation scenes, the sensor-log scenes and the real A2 scenario.
+  7. report                 ``report.md`` (+ the eval helper's PNG plots) under ``--out``.
+
+Every stage writes into its own folder and finishes by writing ``DONE.json`` holding its *key* (its
+settings plus the keys of the stages it reads). A rerun skips a stage whose ``DONE.json`` key matches,
+reruns a stage whose key changed (its folder is cleared first) and resumes an interrupted stage (the
+stage tools resume themselves: complete SUMO folders, shards and sensor scenes are kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import sys
+import time
+from typing import Any, Callable
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED = pathlib.Path(os.environ.get("EPD_SHARED", REPO.parent / "shared"))
+SENSOR_LOGS = SHARED / "data" / "real" / "argoverse2" / "sensor_logs"
+A2_REAL = SHARED / "data" / "real" / "argoverse2" / "motion_forecasting"
+DONE = "DONE.json"
+PREPARE = "data_prep.scene:prepare_scenario"
+
+
+class DemoError(RuntimeError):
+    """A stage failed or a piece it needs is missing; the message names the stage and the call."""
+
+
+# --------------------------------------------------------------------------------------------
+# Settings
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class DemoSettings:
+    """Everything a demo run depends on (the stage keys are built from these).
+
+    Attributes:
+      out: output root.
+      train_scenes / val_scenes: SUMO scenes per split.
+      train_network / val_network: SUMO networks (``data_prep.sumo.network``) of the two splits.
+      seed: SUMO seed of the training split (validation uses ``seed + 1``).
+      model: ``smoke`` (width 16) or ``full`` (the released architecture, width 128).
+      steps: training updates.
+      batch_size: training batch.
+      priors: a priors root (``<root>/argoverse2/<family>/...``) to use instead of estimating.
+      prior_steps: Adam steps of the prior estimation (``FitSettings.steps``).
+      max_agents / max_map_elements: record caps (smaller than A2's 64 / 160 to fit the budget).
+      sensor_logs / sensor_stride / sensor_limit: AV2 sensor logs to convert (None: skip).
+      a2_real: folder of real A2 scenario folders (None: skip).
+      num_samples / ddim_steps: futures per scene and DDIM steps.
+      workers: processes for SUMO and the shard preparation.
+      tiny: the test configuration (recorded in the report).
+    """
+
+    out: pathlib.Path = pathlib.Path("demo_out")
+    train_scenes: int = 48
+    val_scenes: int = 12
+    train_network: str = "grid"
+    val_network: str = "spider"
+    seed: int = 0
+    model: str = "smoke"
+    steps: int = 400
+    batch_size: int = 8
+    priors: pathlib.Path | None = None
+    prior_steps: int = 200
+    max_agents: int = 32
+    max_map_elements: int = 96
+    sensor_logs: pathlib.Path | None = SENSOR_LOGS
+    sensor_stride: int = 20
+    sensor_limit: int | None = None
+    a2_real: pathlib.Path | None = A2_REAL
+    num_samples: int = 32
+    ddim_steps: int = 10
+    workers: int = 2
+    tiny: bool = False
+
+    def key(self, *fields: str) -> dict[str, Any]:
+        return {f: _jsonable(getattr(self, f)) for f in fields}
+
+
+TINY = dict(train_scenes=4, val_scenes=2, steps=3, batch_size=2, model="smoke", prior_steps=20,
+            max_agents=16, max_map_elements=32, sensor_stride=100, sensor_limit=1,
+            num_samples=32, ddim_steps=5, workers=1)
+
+
+def _jsonable(v):
+    if isinstance(v, pathlib.Path):
+        return str(v.resolve())
+    return v
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# --------------------------------------------------------------------------------------------
+# Stage runner
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class StageResult:
+    name: str
+    folder: pathlib.Path
+    key: dict
+    info: dict
+    seconds: float
+    skipped: bool
+
+    @property
+    def digest(self) -> str:
+        return _digest(self.key)
+
+
+class Runner:
+    """Runs stages in order, skipping the complete ones, and prints progress per stage."""
+
+    def __init__(self, out: pathlib.Path, num_stages: int, log: Callable[[str], None] = print):
+        self.out = out
+        self.num_stages = num_stages
+        self.results: dict[str, StageResult] = {}
+        self.log = log
+        self._k = 0
+
+    def stage(self, name: str, key: dict, fn: Callable[[pathlib.Path], dict],
+              needs: tuple[str, ...] = ()) -> StageResult:
+        """Runs ``fn(folder) -> info`` unless ``folder/DONE.json`` holds the same key.
+
+        ``key`` is extended with the digests of the stages in ``needs``, so a changed input
+        reruns everything downstream of it.
+        """
+        self._k += 1
+        key = dict(key, inputs={n: self.results[n].digest for n in needs})
+        folder = self.out / name
+        done = folder / DONE
+        head = f"[{self._k}/{self.num_stages}] {name}"
+        if done.is_file():
+            prev = json.loads(done.read_text())
+            if prev.get("key") == json.loads(json.dumps(key, default=str)):
+                res = StageResult(name, folder, key, prev["info"], prev["seconds"], True)
+                self.results[name] = res
+                self.log(f"{head}: complete, skipped ({prev['info'].get('summary', '')})")
+                return res
+            self.log(f"{head}: settings or inputs changed since the last run, redoing it")
+            shutil.rmtree(folder)
+        elif folder.exists():
+            self.log(f"{head}: resuming an interrupted run")
+        folder.mkdir(parents=True, exist_ok=True)
+        self.log(f"{head}: running ...")
+        t0 = time.perf_counter()
+        try:
+            info = fn(folder)
+        except DemoError:
+            raise
+        except Exception as e:  # name the stage: the tools' own messages say what went wrong
+            raise DemoError(f"stage {name!r} failed: {type(e).__name__}: {e}") from e
+        seconds = time.perf_counter() - t0
+        tmp = folder / (DONE + ".tmp")
+        tmp.write_text(json.dumps({"key": key, "info": info, "seconds": seconds}, indent=1,
+                                  default=str))
+        tmp.replace(done)
+        res = StageResult(name, folder, key, info, seconds, False)
+        self.results[name] = res
+        self.log(f"{head}: done in {seconds:.1f} s ({info.get('summary', '')})")
+        return res
+
+
+# --------------------------------------------------------------------------------------------
+# Data stages
+# --------------------------------------------------------------------------------------------
+
+def _complete_scenarios(folder: pathlib.Path) -> list[pathlib.Path]:
+    return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and any(p.glob("scenario_*.parquet")) and any(p.glob("log_map_archive_*.json")))
+
+
+def stage_sumo(s: DemoSettings, split: str) -> tuple[dict, Callable]:
+    n = s.train_scenes if split == "train" else s.val_scenes
+    network = s.train_network if split == "train" else s.val_network
+    seed = s.seed if split == "train" else s.seed + 1
+    key = {"scenes": n, "network": network, "seed": seed}
+
+    def run(folder: pathlib.Path) -> dict:
+        from data_prep.sumo.generate import JobSettings, generate
+
+        raw = folder / "raw"
+        res = generate(raw, n, seed, s.workers, JobSettings(network=network), progress=False)
+        got = _complete_scenarios(raw)
+        if len(got) != n:
+            raise DemoError(f"sumo-{split}: {len(got)} complete scenario folders in {raw}, "
+                            f"expected {n}")
+        return {"raw": str(raw), "scenes": len(res["scenarios"]), "network": network,
+                "seed": seed, "cpu_seconds": res["cpu_seconds"],
+                "summary": f"{n} SUMO scenes on {network!r}, seed {seed}"}
+
+    return key, run
+
+
+def stage_sensor(s: DemoSettings) -> tuple[dict, Callable]:
+    key = {"logs": _jsonable(s.sensor_logs), "stride": s.sensor_stride, "limit": s.sensor_limit}
+
+    def run(folder: pathlib.Path) -> dict:
+        from data_prep import av2_sensor
+
+        raw = folder / "raw"
+        summ = av2_sensor.convert_logs(s.sensor_logs, raw, stride=s.sensor_stride,
+                                       limit=s.sensor_limit)
+        if not summ.folders:
+            raise DemoError(f"sensor: no scene from {s.sensor_logs} ({summ.skipped})")
+        return {"raw": str(raw), "scenes": len(summ.folders), "skipped": summ.skipped,
+                "sweep_dt": summ.sweep_dt,
+                "summary": f"{len(summ.folders)} scenes from {len(summ.sweep_dt)} sensor logs"}
+
+    return key, run
+
+
+def stage_priors(s: DemoSettings, train_raw: pathlib.Path) -> tuple[dict, Callable]:
+    key = {"priors": _jsonable(s.priors), "prior_steps": None if s.priors else s.prior_steps}
+
+    def run(folder: pathlib.Path) -> dict:
+        from data_prep.priors import FAMILIES, load_priors
+
+        if s.priors is not None:
+            pri = load_priors(s.priors, "argoverse2")
+            return {"root": str(pathlib.Path(s.priors).resolve()), "sha256": pri.sha256,
+                    "estimated": False, "summary": f"given: {s.priors}"}
+        from data_prep import priors_estimate as pe
+
+        out = folder / "argoverse2"
+        settings = pe.FitSettings(steps=s.prior_steps, batch_size=512)
+        # Degrees 1..6: the loader reads entry d-1 of degree d (5 for 5 s, 6 for 6 s).
+        pe.estimate_dataset(train_raw, out, "sumo-demo", degrees=range(1, 7), settings=settings,
+                            progress=False)
+        missing = [f for f in FAMILIES for k in (5, 6)
+                   if not (out / f / f"{f}_{k}s.json").is_file()]
+        if missing:
+            raise DemoError(f"priors: the training scenes have no windows for {sorted(set(missing))}"
+                            f" (data_prep.priors_estimate.estimate_dataset wrote none); use more "
+                            f"--scenes or --priors DIR")
+        pri = load_priors(folder, "argoverse2")
+        return {"root": str(folder), "sha256": pri.sha256, "estimated": True,
+                "summary": f"estimated from {train_raw} ({s.prior_steps} Adam steps)"}
+
+    return key, run
+
+
+def stage_shards(s: DemoSettings, splits: dict[str, tuple[pathlib.Path, str]],
+                 priors_root: pathlib.Path) -> tuple[dict, Callable]:
+    """Shards of every split with the ``python -m data_prep av2`` command (``run_av2``)."""
+    from data_prep import scene, shards
+
+    code = shards.code_version(scene.prepare_scenario)["source_sha256"]
+    key = {"max_agents": s.max_agents, "max_map_elements": s.max_map_elements, "code": code,
+           "splits": sorted(splits)}
+
+    def run(folder: pathlib.Path) -> dict:
+        from data_prep.__main__ import main as prep_main
+        from epd_jax.data import read_manifest
+
+        info = {}
+        for name, (raw, split) in splits.items():
+            out = folder / name
+            argv = ["av2", "--raw", str(raw), "--out", str(out), "--priors", str(priors_root),
+                    "--split", split, "--workers", str(s.workers), "--max-agents",
+                    str(s.max_agents), "--max-map-elements", str(s.max_map_elements),
+                    "--shard-size", "64", "--no-progress", "--prepare", PREPARE]
+            rc = prep_main(argv)
+            if rc != 0:
+                raise DemoError(f"shards: `python -m data_prep {' '.join(argv)}` exited with {rc}")
+            m = read_manifest(out)
+            info[name] = {"dir": str(out), "scenes": m["num_scenes"], "skipped": m["num_skipped"]}
+        info["summary"] = ", ".join(f"{k}: {v['scenes']}" for k, v in info.items())
+        return info
+
+    return key, run
+
+
+# --------------------------------------------------------------------------------------------
+# Model stages
+# --------------------------------------------------------------------------------------------
+
+def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
+    """The demo's training config: ``smoke`` or ``base`` (``full``) of ``experiments.configs``
+    with the demo's record caps, steps, batch, schedule and sampler (dotted overrides)."""
+    name = {"smoke": "smoke", "full": "base"}[s.model]
+    steps_per_epoch = max(1, s.train_scenes // s.batch_size)
+    return name, {
+        "data.max_agents": s.max_agents, "data.max_map_elements": s.max_map_elements,
+        "train.max_steps": s.steps, "train.batch_size": s.batch_size,
+        "train.steps_per_epoch": steps_per_epoch,
+        "train.epochs": max(1, -(-s.steps // steps_per_epoch)),
+        "train.warmup_epochs": 1,
+        "train.log_every": max(1, min(25, s.steps // 10)),
+        "train.eval_every": max(1, s.steps // 4),
+        "train.checkpoint_every": max(1, s.steps // 4),
+        "sample.num_samples": s.num_samples, "sample.ddim_steps": s.ddim_steps,
+    }
+
+
+def model_config(s: DemoSettings):
+    from experiments.configs.base import get_config
+
+    name, overrides = config_overrides(s)
+    return get_config(name, **overrides)
+
+
+def _missing(call: str, helper: str, err: Exception | None = None) -> DemoError:
+    why = f" ({type(err).__name__}: {err})" if err is not None else ""
+    return DemoError(f"missing piece: {call} (helper {helper!r}) is not in the tree{why}")
+
+
+def _import(module: str, attr: str, helper: str):
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:
+        raise _missing(f"{module}.{attr}", helper, e) from e
+    if not hasattr(mod, attr):
+        raise _missing(f"{module}.{attr}", helper)
+    return getattr(mod, attr)
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+
+def settings_from_args(argv=None) -> DemoSettings:
+    p = argparse.ArgumentParser(prog="python -m experiments.demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("demo_out"))
+    p.add_argument("--scenes", type=int, default=None,
+                   help="SUMO training scenes (validation: a quarter, at least 2)")
+    p.add_argument("--steps", type=int, default=None, help="training updates")
+    p.add_argument("--model", choices=("smoke", "full"), default=None,
+                   help="smoke: width 16; full: the released architecture (width 128)")
+    p.add_argument("--priors", type=pathlib.Path, default=None,
+                   help="priors root (<root>/argoverse2/<family>/...) instead of estimating them")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tiny", action="store_true", help="the seconds-long test configuration")
+    a = p.parse_args(argv)
+    kw: dict[str, Any] = dict(TINY) if a.tiny else {}
+    kw.update(out=a.out, seed=a.seed, priors=a.priors, tiny=a.tiny)
+    if a.scenes is not None:
+        kw.update(train_scenes=a.scenes, val_scenes=max(2, a.scenes // 4))
+    for name in ("steps", "model", "workers"):
+        if getattr(a, name) is not None:
+            kw[name] = getattr(a, name)
+    s = DemoSettings(**kw)
+    if s.train_scenes < 1 or s.steps < 1:
+        p.error("--scenes and --steps must be >= 1")
+    return s
+
+
+def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib.Path
+                ) -> tuple[dict, Callable]:
+    """``experiments.train.main`` on the demo shards (resumes from its own checkpoints)."""
+    base, overrides = config_overrides(s)
+    key = {"model": s.model, "config": overrides}
+
+    def run(folder: pathlib.Path) -> dict:
+        import jax
+
+        train_main = _import("experiments.train", "main", "train-sample")
+        from epd_jax import model as model_lib
+        from flax import nnx
+
+        cfg = model_config(s)
+        argv = ["--shards", str(train_shards), "--workdir", str(folder), "--config", base,
+                "--resume", "--val-shards", str(val_shards), "--no-progress"]
+        for k, v in overrides.items():
+            argv += ["--set", f"{k}={v!r}"]
+        try:
+            rc = train_main(argv)
+        finally:
+            # experiments.train disallows implicit transfers process-wide; the later stages of
+            # this process move host data on purpose.
+            jax.config.update("jax_transfer_guard", "allow")
+        if rc != 0:
+            raise DemoError(f"train: experiments.train.main({argv}) returned {rc}")
+        metrics = [json.loads(l) for l in (folder / "metrics.jsonl").read_text().splitlines()]
+        losses = [m for m in metrics if "loss" in m]
+        vals = [m for m in metrics if "val_loss" in m]
+        n_params = model_lib.count_params(
+            nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0))))
+        info = {"workdir": str(folder), "config": base, "params": n_params, "steps": s.steps,
+                "batch_size": s.batch_size, "first_loss": losses[0]["loss"] if losses else None,
+                "last_loss": losses[-1]["loss"] if losses else None,
+                "last_val": vals[-1] if vals else None,
+                "summary": f"{base} model ({n_params:,} parameters, width {cfg.model.hidden}), "
+                           f"{s.steps} steps of batch {s.batch_size}"}
+        return info
+
+    return key, run
+
+
+
+# --------------------------------------------------------------------------------------------
+# Orchestration
+# --------------------------------------------------------------------------------------------
+
+STAGES = ("sumo-train", "sumo-val", "sensor", "priors", "shards", "train", "eval", "report")
+
+
+def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, StageResult]:
+    """Runs (or resumes) every stage; returns the stage results by name."""
+    out = pathlib.Path(s.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    log(f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
+        f"; {s.train_scenes} training / {s.val_scenes} validation SUMO scenes, {s.model} model, "
+        f"{s.steps} steps)")
+    r = Runner(out, len(STAGES), log)
+    r.stage("sumo-train", *stage_sumo(s, "train"))
+    r.stage("sumo-val", *stage_sumo(s, "val"))
+    eval_splits = {"sumo-val": (pathlib.Path(r.results["sumo-val"].info["raw"]), "val")}
+    have_sensor = s.sensor_logs is not None and pathlib.Path(s.sensor_logs).is_dir()
+    if have_sensor:
+        r.stage("sensor", *stage_sensor(s))
+        eval_splits["sensor"] = (pathlib.Path(r.results["sensor"].info["raw"]), "val")
+    else:
+        r._k += 1
+        log(f"[{r._k}/{r.num_stages}] sensor: no sensor logs at {s.sensor_logs}, skipped")
+    if s.a2_real is not None and pathlib.Path(s.a2_real).is_dir():
+        eval_splits["a2-real"] = (pathlib.Path(s.a2_real), "val")
+    else:
+        log(f"  (no real A2 scenario at {s.a2_real}: it is left out of the evaluation)")
+    train_raw = pathlib.Path(r.results["sumo-train"].info["raw"])
+    r.stage("priors", *stage_priors(s, train_raw), needs=("sumo-train",))
+    priors_root = pathlib.Path(r.results["priors"].info["root"])
+    splits = {"train": (train_raw, "train"), **eval_splits}
+    r.stage("shards", *stage_shards(s, splits, priors_root),
+            needs=tuple(n for n in ("sumo-train", "sumo-val", "sensor", "priors")
+                        if n in r.results))
+    sh = r.results["shards"].info
+    r.stage("train", *stage_train(s, pathlib.Path(sh["train"]["dir"]),
+                                  pathlib.Path(sh["sumo-val"]["dir"])), needs=("shards",))
+    eval_dirs = {n: pathlib.Path(sh[n]["dir"]) for n in eval_splits}
+    r.stage("eval", *stage_eval(s, pathlib.Path(r.results["train"].info["workdir"]), eval_dirs),
+            needs=("shards", "train"))
+    r.stage("report", *stage_report(s, r), needs=tuple(r.results))
+    log(f"demo: finished in {time.perf_counter() - t_start:.1f} s; report: "
+        f"{(out / 'report' / 'report.md').resolve()}")
+    return r.results
+
+
+def main(argv=None) -> int:
+    s = settings_from_args(argv)
+    try:
+        run_demo(s)
+    except DemoError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: complete stages are kept; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

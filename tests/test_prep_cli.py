@@ -1,0 +1,154 @@
+"""``python -m data_prep av2``: skips, --strict, interrupt + resume (byte-identical), Ray, real data."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import REPO, shared_path
+from data_prep.__main__ import main
+from epd_jax import data
+from experiments.bench_prep import copy_scenario_as
+from test_shards import FAKE, assert_records_equal, make_raw
+
+TESTS = pathlib.Path(__file__).resolve().parent
+REAL_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+
+
+def _args(raw, out, *extra):
+    return ["av2", "--raw", str(raw), "--out", str(out),
+            "--priors", str(shared_path("data", "priors")), "--prepare", FAKE,
+            "--max-agents", "4", "--max-map-elements", "6", "--shard-size", "2",
+            "--no-progress", *extra]
+
+
+def _cli(args, **kw):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), str(REPO)]))
+    env.update(kw.pop("env", {}))
+    return subprocess.Popen([sys.executable, "-m", "data_prep", *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def _tree(d: pathlib.Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+
+
+def test_missing_priors_says_how_to_get_them(tmp_path, capsys):
+    assert main(["av2", "--raw", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--priors DIR is required" in err and "python -m data_prep priors" in err
+
+
+def test_bad_scenarios_listed_and_strict_stops(tmp_path, capsys):
+    make_raw(tmp_path / "raw" / "val", 5, bad=(0, 3))  # DIR/<split>/ layout
+    assert main(_args(tmp_path / "raw", tmp_path / "out", "--split", "val", "--workers", "1")) == 0
+    m = data.read_manifest(tmp_path / "out")
+    assert m["split"] == "val" and m["num_scenes"] == 3 and m["num_shards"] == 3
+    assert {s["scenario_id"] for s in m["skipped"]} == {"s000", "s003"}
+    assert "skipped s000: RawDataError" in capsys.readouterr().out
+    rc = main(_args(tmp_path / "raw", tmp_path / "strict", "--split", "val", "--workers", "1",
+                    "--strict"))
+    assert rc == 1
+    assert "s000" in capsys.readouterr().err
+    assert not (tmp_path / "strict" / "manifest.json").exists()
+
+
+def test_interrupted_multiworker_run_resumes_byte_identical(tmp_path, capsys):
+    raw = tmp_path / "raw"
+    make_raw(raw, 10, bad=(4,))
+    out = tmp_path / "out"
+    proc = _cli(_args(raw, out, "--workers", "2"), env={"FAKE_PREPARE_SLEEP": "0.4"},
+                start_new_session=True)
+    deadline = time.time() + 60
+    while not list(out.glob("shard-*.arrow")):
+        assert proc.poll() is None, proc.communicate()[0]
+        assert time.time() < deadline, "no shard within 60 s"
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its workers, mid-run
+    proc.wait()
+    landed = sorted(p.name for p in out.glob("shard-*.arrow"))
+    assert 1 <= len(landed) < 5 and not (out / "manifest.json").exists()
+    # Rerun (in this process, to keep the test fast: the kept shards came from 2 workers).
+    assert main(_args(raw, out, "--workers", "1")) == 0
+    assert f"{len(landed)} shards kept from an earlier run" in capsys.readouterr().out
+    # Reference: one uninterrupted run.
+    assert main(_args(raw, tmp_path / "ref", "--workers", "1")) == 0
+    got, ref = _tree(out), _tree(tmp_path / "ref")
+    assert list(got) == list(ref) == ["manifest.json"] + [f"shard-0000{k}.arrow" for k in range(5)]
+    assert got == ref
+
+
+def test_ray_executor_matches_local_pool(tmp_path):
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        pytest.skip("ray is not installed (pip install 'epd-jax[ray]')")
+    raw = tmp_path / "raw"
+    make_raw(raw, 5, bad=(2,))
+    proc = _cli(_args(raw, tmp_path / "ray", "--executor", "ray", "--workers", "2"))
+    log = proc.communicate(timeout=180)[0]
+    assert proc.returncode == 0, log
+    assert main(_args(raw, tmp_path / "local", "--workers", "1")) == 0
+    assert _tree(tmp_path / "ray") == _tree(tmp_path / "local")
+
+
+# ------------------------------------------------------------------ real Argoverse 2 scenario
+
+def _copy_scenario(src, dst_root, new_id, **alter):
+    copy_scenario_as(src, dst_root, new_id, **alter)
+
+
+def _nan_positions(table):
+    import pyarrow as pa
+
+    idx = table.schema.get_field_index("position_x")
+    x = table.column("position_x").to_numpy().copy()
+    x[5] = np.nan
+    return table.set_column(idx, "position_x", pa.array(x))
+
+
+def test_real_scenarios_with_bad_copies(tmp_path):
+    pytest.importorskip("data_prep.scene", reason="data_prep.scene (helper a2-reader) not there")
+    src = shared_path("data", "real", "argoverse2", "motion_forecasting", REAL_ID)
+    raw = tmp_path / "raw"
+    good = ["real-a", "real-b", "real-c"]
+    for sid in good:
+        _copy_scenario(src, raw, sid)
+    _copy_scenario(src, raw, "bad-truncated", raw_bytes_fn=lambda b: b[:len(b) // 2])
+    _copy_scenario(src, raw, "bad-missing-column", table_fn=lambda t: t.drop_columns(["heading"]))
+    _copy_scenario(src, raw, "bad-nan", table_fn=_nan_positions)
+    _copy_scenario(src, raw, "bad-empty-map", map_fn=lambda d: {
+        "lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}})
+    out = tmp_path / "out"
+    rc = main(["av2", "--raw", str(raw), "--out", str(out), "--priors",
+               str(shared_path("data", "priors")), "--workers", "1", "--shard-size", "4",
+               "--no-progress"])
+    assert rc == 0
+    m = data.read_manifest(out)
+    assert m["num_scenes"] == 3 and sorted(m["shards"][1]["scene_ids"]) == good
+    reasons = {s["scenario_id"]: s["reason"] for s in m["skipped"]}
+    assert sorted(reasons) == ["bad-empty-map", "bad-missing-column", "bad-nan", "bad-truncated"]
+    for sid, words in {"bad-truncated": ["parquet"], "bad-missing-column": ["heading"],
+                       "bad-nan": ["finite", "nan"], "bad-empty-map": ["map"]}.items():
+        assert sid in reasons[sid] and any(w in reasons[sid].lower() for w in words), reasons[sid]
+    assert m["stats"]["future_rms"]["count"] == 3 and m["stats"]["map_fit_rms"]["max"] < 1.0
+    recs = list(data.ShardDataset(out).records())
+    assert [r["scenario_id"] for r in recs] == good
+    # The stored record is exactly what prepare_scenario returns.
+    from data_prep.priors import load_priors
+    from data_prep.scene import prepare_scenario
+    from epd_jax.schema import SceneSizes
+    direct, _ = prepare_scenario(raw / "real-a", load_priors(shared_path("data", "priors"),
+                                                             "argoverse2"), SceneSizes())
+    assert_records_equal(recs[0], direct)
+    for r in recs[1:]:  # identical copies give identical records
+        for name in r:
+            if isinstance(r[name], np.ndarray):
+                np.testing.assert_array_equal(r[name], recs[0][name])

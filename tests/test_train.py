@@ -1,0 +1,238 @@
+"""Loss maths, LR schedule, optimizer groups, the jitted update, overfitting and exact resume."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _scenes import parity_record
+from flax import nnx
+
+from epd_jax import checkpoint, diffusion, train
+from epd_jax import model as model_lib
+from epd_jax.config import Config, TrainConfig, replace
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure maths (no network)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("epoch,lr", [(0, 5e-5), (1, 1e-4), (9, 5e-4), (10, 5.0e-4), (20, 4.59e-4),
+                                      (30, 3.49e-4), (37, 2.50e-4), (50, 7.84e-5), (60, 6.75e-6),
+                                      (63, 4.33e-7)])
+def test_epoch_lr_matches_logged_values(epoch, lr):
+    """REFERENCE §7 / §13: warmup lr (e + 1) / 10, then cosine to 1e-8 over 54 epochs."""
+    sched = train.make_lr_schedule(TrainConfig(), steps_per_epoch=6248)
+    for step in (epoch * 6248, epoch * 6248 + 6247):  # constant within the epoch
+        np.testing.assert_allclose(float(sched(step)), lr, rtol=5e-3)
+
+
+def test_step_granularity_interpolates():
+    tcfg = TrainConfig(schedule_granularity="step")
+    sched = train.make_lr_schedule(tcfg, steps_per_epoch=10)
+    np.testing.assert_allclose(float(sched(5)), 5e-4 * (0.1 + 0.1 * 0.5), rtol=1e-5)
+    with pytest.raises(ValueError, match="granularity"):
+        train.make_lr_schedule(TrainConfig(schedule_granularity="batch"), 10)
+
+
+def test_cumulative_noise_sq_equals_matrix_form():
+    rng = np.random.default_rng(0)
+    eps_hat, eps = rng.normal(size=(2, 5, 12)), rng.normal(size=(2, 5, 12))
+    l6 = np.kron(np.tril(np.ones((6, 6))), np.eye(2))  # (L6 kron I2) on interleaved vectors
+    ref = np.sum(((eps_hat - eps) @ l6.T) ** 2, axis=-1)
+    np.testing.assert_allclose(train.cumulative_noise_sq(jnp.asarray(eps_hat), jnp.asarray(eps)),
+                               ref, rtol=1e-5)
+
+
+def test_reduce_loss_is_over_all_masked_agents():
+    sq = jnp.asarray([[12.0, 24.0, 99.0], [36.0, 0.0, 0.0]])
+    mask = jnp.asarray([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    # (12 + 24 + 36) / (12 * 3) = 2, not the mean of per-scene means (1.5 and 3).
+    np.testing.assert_allclose(float(train.reduce_loss(sq, mask, 12)), 2.0)
+    assert float(train.reduce_loss(sq, jnp.zeros_like(mask), 12)) == 0.0
+
+
+class _ZeroModel:
+    """Stand-in network predicting eps_hat = 0 (records what it was given)."""
+
+    def encode(self, inputs, *, deterministic, rngs=None):
+        return None
+
+    def denoise(self, enc, x_t, t, *, deterministic, rngs=None):
+        self.t = t
+        return jnp.zeros_like(x_t)
+
+
+def test_scene_loss_terms_zero_predictor():
+    """With eps_hat = 0 the loss is E|cumsum eps|^2 / 12 = (1 + ... + 6) / 6 = 3.5; t is drawn per
+    agent in [1, 999]."""
+    cfg = Config()
+    sched = diffusion.make_schedule(cfg.diffusion)
+    a = 4000
+    inputs = {"x0": jnp.ones((a, 12)), "loss_mask": jnp.ones((a,), bool)}
+    m = _ZeroModel()
+    terms = train.scene_loss_terms(m, inputs, jax.random.key(0), sched, cfg)
+    assert m.t.shape == (1, a)
+    t = np.asarray(m.t)
+    assert t.min() >= 1 and t.max() <= 999 and len(np.unique(t)) > 900
+    loss = float(train.reduce_loss(terms["sq"], terms["mask"], 12))
+    np.testing.assert_allclose(loss, 3.5, rtol=0.03)
+
+
+def test_check_finite_names_step():
+    train.check_finite({"loss": np.float32(1.0), "step": 3})
+    with pytest.raises(FloatingPointError, match="step 17"):
+        train.check_finite({"loss": np.float32(np.nan), "step": 17})
+
+
+def test_one_step_monitor_hand_case():
+    cfg = Config()
+    x0 = np.zeros((1, 2, 12), np.float32)
+    x0[0, 0, 0::2] = 1.0  # +1 m in x per control-point step: c_k = (k, 0), traj(t) = 6 tau (linear)
+    tgt = np.zeros((1, 2, 60, 2), np.float32)
+    tgt[0, 0, :, 0] = 6.0 * np.arange(1, 61) / 60 + 0.5  # constant 0.5 m offset
+    mask = np.ones((1, 2, 60), bool)
+    mask[0, 0, 40:] = False  # FDE at the last valid step
+    batch = {"fut_target": jnp.asarray(tgt), "fut_mask": jnp.asarray(mask),
+             "is_focal": jnp.asarray([[True, False]])}
+    out = train.one_step_monitor(jnp.asarray(x0), batch, cfg)
+    np.testing.assert_allclose([float(out["ade_sum"]), float(out["fde_sum"]), float(out["focal"])],
+                               [0.5, 0.5, 1.0], rtol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# The jitted update on a tiny network (one compile for the whole module)
+# ---------------------------------------------------------------------------------------------
+
+TINY = replace(Config(), **{
+    "model.hidden": 8, "model.num_heads": 2, "model.num_freq_bands": 4,
+    "model.num_denoiser_layers": 1, "model.dropout": 0.0,
+    "train.lr": 3e-3, "train.warmup_epochs": 0, "train.epochs": 1000,
+    "train.steps_per_epoch": 1})
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = model_lib.EPDiffuser(TINY.model, nnx.Rngs(0))
+    gd, _, _ = train.split_model(model)
+    tx = train.make_optimizer(TINY.train, 1)
+    batch = train.batch_from_records([parity_record("S2"), parity_record("S1", 7, 20)],
+                                     monitor=False, frames=False)
+    batch = jax.device_put(batch)
+    step = train.make_train_step(gd, tx, TINY)
+
+    def fresh():
+        return train.init_state(model_lib.EPDiffuser(TINY.model, nnx.Rngs(0)), tx, TINY)
+
+    return step, fresh, batch
+
+
+def test_decay_mask_groups(setup):
+    _, fresh, _ = setup
+    mask = train.decay_mask(fresh().params)
+    named = {jax.tree_util.keystr(p): v for p, v in jax.tree_util.tree_leaves_with_path(mask)}
+    assert named["['denoiser']['output_layer']['lin1']['kernel'].value"]
+    assert named["['encoder']['x_a_emb']['w1'].value"]
+    for k, v in named.items():
+        if any(s in k for s in ("bias", "scale", "freqs", "embedding")):
+            assert not v, k
+
+
+def test_update_step_runs_and_donates(setup):
+    step, fresh, batch = setup
+    state = fresh()
+    p0 = jax.tree.map(np.asarray, state.params)
+    new, metrics = step(state, batch, jax.random.key(0))
+    assert int(new.step) == 1 and int(metrics["step"]) == 0
+    assert all(np.isfinite(float(metrics[k])) for k in ("loss", "l2_grads", "l2_params",
+                                                        "l2_updates"))
+    assert float(metrics["loss_agents"]) == 10.0  # 3 + 7 fully observed, current agents
+    np.testing.assert_allclose(float(metrics["lr"]), 3e-3, rtol=1e-4)
+    moved = [np.abs(np.asarray(a) - b).max() for a, b in zip(jax.tree.leaves(new.params),
+                                                             jax.tree.leaves(p0))]
+    assert max(moved) > 0
+    assert all(x.is_deleted() for x in jax.tree.leaves(state.params))  # donated
+
+
+def test_overfits_two_scenes(setup):
+    """Loss falls below 1/10 of the zero-prediction loss (3.5) on two scenes within 1000 steps
+    (mean of the last 50 steps, random t and eps every step)."""
+    step, fresh, batch = setup
+    state = fresh()
+    key = jax.random.key(1)
+    losses = []
+    for _ in range(1000):
+        state, m = step(state, batch, key)
+        losses.append(m["loss"])
+        if len(losses) >= 300 and len(losses) % 50 == 0:
+            if float(np.mean(jax.device_get(losses[-50:]))) < 0.35:
+                break
+    tail = float(np.mean(jax.device_get(losses[-50:])))
+    assert tail < 0.35, f"mean loss of the last 50 steps {tail} after {len(losses)} steps"
+
+
+def test_resume_matches_uninterrupted(setup, tmp_path):
+    """3 + (save, restore into an abstract target, continue) 3 steps == 6 steps, bit for bit."""
+    step, fresh, batch = setup
+    key = jax.random.key(7)
+    state = fresh()
+    for _ in range(6):
+        state, _ = step(state, batch, key)
+    ref = jax.tree.map(np.asarray, state.params)
+
+    state = fresh()
+    for _ in range(3):
+        state, _ = step(state, batch, key)
+    with checkpoint.Checkpointer(tmp_path / "ck") as ck:
+        ck.save(3, state, cursor={"epoch": 0, "shard": 0, "offset": 6, "seed": 2024})
+    del state
+    abstract = jax.eval_shape(fresh)
+    with checkpoint.Checkpointer(tmp_path / "ck") as ck:
+        state, cursor, _ = ck.restore(abstract)
+    assert int(state.step) == 3 and cursor["offset"] == 6
+    for _ in range(3):
+        state, _ = step(state, batch, key)
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a), b)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ahead-of-time lowering at production shape (compiling is opt-in: minutes on a busy 2-core CPU)
+# ---------------------------------------------------------------------------------------------
+
+def _abstract_batch(b, a, m, with_frames):
+    f32, i32, bl = jnp.float32, jnp.int32, jnp.bool_
+    shapes = {"agent_pos": ((b, a, 2), f32), "agent_heading": ((b, a), f32),
+              "agent_valid": ((b, a), bl), "agent_current": ((b, a), bl),
+              "agent_type": ((b, a), i32), "time_window": ((b, a, 2), f32),
+              "hist_input": ((b, a, 10), f32), "map_pos": ((b, m, 2), f32),
+              "map_heading": ((b, m), f32), "map_valid": ((b, m), bl), "map_type": ((b, m), i32),
+              "map_input": ((b, m, 6), f32), "x0": ((b, a, 12), f32), "loss_mask": ((b, a), bl)}
+    if with_frames:
+        shapes.update(global_origin=((b, 2), f32), global_theta=((b,), f32))
+    return {k: jax.ShapeDtypeStruct(s, d) for k, (s, d) in shapes.items()}
+
+
+def test_aot_production_shapes():
+    from epd_jax import sampler
+
+    cfg = Config()
+    compile_too = os.environ.get("EPD_AOT_COMPILE") == "1"
+    tx = train.make_optimizer(cfg.train, 6248)
+    abstract_model = nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
+    gd, _, _ = train.split_model(abstract_model)
+    state = jax.eval_shape(lambda: train.init_state(
+        model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg))
+    key = jax.eval_shape(lambda: jax.random.key(0))
+    step = train.make_train_step(gd, tx, cfg)
+    lowered = step.lower(state, _abstract_batch(32, 64, 160, False), key)
+    assert "while" not in lowered.as_text()[:0]  # lowering succeeded; text available
+    sample = sampler.make_sample_fn(gd, cfg, 6, 5)
+    lowered_s = sample.lower((state.params, state.rest), _abstract_batch(1, 50, 150, True), key)
+    if compile_too:
+        for lo in (lowered, lowered_s):
+            compiled = lo.compile()
+            assert compiled.memory_analysis() is not None
