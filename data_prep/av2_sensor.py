@@ -1,17 +1,17 @@
 """Argoverse 2 *sensor-dataset* logs -> Argoverse 2 motion-forecasting scenario folders.
 
 A sensor log (``<log>/annotations*.feather`` 3-D cuboid labels in the EGO frame of each sweep,
-``city_SE3_egovehicle.feather`` ego poses in the city frame at ~200 Hz, ``map/log_map_archive_*.json``;
-schemas in ``shared/data/real/README.md``) becomes 110-step scenario windows written in the exact
-A2 layout (``<id>/scenario_<id>.parquet`` + ``<id>/log_map_archive_<id>.json``), so
-``data_prep.argoverse2.read_scenario_folder`` and ``data_prep.scene.prepare_scenario`` read them like
-real A2 scenarios. Conversion rules (all stated here, and in the notes):
+``city_SE3_egovehicle.feather`` ego poses in the city frame at ~200 Hz,
+``map/log_map_archive_*.json``; schemas in ``shared/data/real/README.md``) becomes 110-step
+scenario windows written in the exact A2 layout (``<id>/scenario_<id>.parquet`` +
+``<id>/log_map_archive_<id>.json``), so ``data_prep.argoverse2.read_scenario_folder`` and
+``data_prep.scene.prepare_scenario`` read them like real A2 scenarios. Conversion rules:
 
-Time grid. Sweeps come at a nominal 10 Hz with dt 0.0964-0.1033 s. The log is resampled onto an exact
-0.1 s grid ``t_k = t_first_sweep + k * 0.1 s`` (k = 0 .. floor((t_last - t_first) / 0.1 s)): box centres
-are first moved to the city frame at their own sweep time (exact ego pose, every annotation timestamp
-is in the pose table), then linearly interpolated between the two sweeps that bracket ``t_k``
-(heading: shortest-arc interpolation). A track is valid at ``t_k`` only if it is labelled in both
+Time grid. Sweeps come at a nominal 10 Hz with dt 0.0964-0.1033 s. The log is resampled onto an
+exact 0.1 s grid ``t_k = t_first_sweep + k * 0.1 s`` (k = 0 .. floor((t_last - t_first) / 0.1 s)):
+box centres are first moved to the city frame at their own sweep time (exact ego pose, every
+annotation timestamp is in the pose table), then linearly interpolated between the two sweeps that
+bracket ``t_k`` (heading: shortest-arc interpolation). A track is valid at ``t_k`` only if it is labelled in both
 bracketing sweeps (or in the sweep exactly at ``t_k``), so label gaps stay gaps. The AV comes from
 the ego poses interpolated at ``t_k`` the same way. Windows are ``[s, s + 110)`` for
 ``s = 0, stride, 2 stride, ...``; ``start_timestamp`` is ``t_s`` (ns) and ``end_timestamp`` =
@@ -27,7 +27,8 @@ velocity almost never uses a future position.
 
 Types (``SENSOR_TO_A2``; a category outside the table raises ``RawDataError``)::
 
-    REGULAR_VEHICLE LARGE_VEHICLE BOX_TRUCK TRUCK TRUCK_CAB VEHICULAR_TRAILER RAILED_VEHICLE -> vehicle
+    REGULAR_VEHICLE LARGE_VEHICLE BOX_TRUCK TRUCK TRUCK_CAB VEHICULAR_TRAILER
+      RAILED_VEHICLE                                                         -> vehicle
     BUS SCHOOL_BUS ARTICULATED_BUS                                           -> bus
     PEDESTRIAN OFFICIAL_SIGNALER WHEELCHAIR                                  -> pedestrian
     BICYCLIST WHEELED_RIDER -> cyclist;  MOTORCYCLIST -> motorcyclist
@@ -111,7 +112,8 @@ FOCAL_TYPES = ("vehicle", "bus")
 # Map-file city codes -> A2 ``city`` values.
 CITY_NAMES = {"PIT": "pittsburgh", "MIA": "miami", "ATX": "austin", "WDC": "washington-dc",
               "PAO": "palo-alto", "DTW": "dearborn"}
-_MAP_NAME = re.compile(r"log_map_archive_(?P<log>.+?)____(?P<city>[A-Z]+)_city_(?P<map_id>\d+)\.json$")
+_MAP_NAME = re.compile(
+    r"log_map_archive_(?P<log>.+?)____(?P<city>[A-Z]+)_city_(?P<map_id>\d+)\.json$")
 
 # The A2 scenario parquet schema, column order and dtypes as in the real files.
 A2_SCHEMA = pa.schema([
@@ -169,7 +171,7 @@ class SensorLog:
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices (normalised first)."""
+    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices (normalised first)."""
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
@@ -289,7 +291,8 @@ def read_log(log_dir) -> SensorLog:
     ann = {k: v[keep] for k, v in ann.items()}
     unknown = sorted(set(ann["category"].tolist()) - set(SENSOR_TO_A2))
     if unknown:
-        raise RawDataError(f"{ann_path}: category(ies) {unknown} not in the sensor -> A2 type table")
+        raise RawDataError(f"{ann_path}: category(ies) {unknown} not in the sensor -> A2 type "
+                           f"table (data_prep.av2_sensor.SENSOR_TO_A2)")
 
     p_order = np.argsort(pose["timestamp_ns"], kind="stable")
     pose = {k: v[p_order] for k, v in pose.items()}
@@ -329,7 +332,8 @@ def read_log(log_dir) -> SensorLog:
     for i in range(n):
         cats = set(ann["category"][row_track == i].tolist())
         if len(cats) != 1:
-            raise RawDataError(f"{ann_path}: track {uuids[i]} has several categories {sorted(cats)}")
+            raise RawDataError(f"{ann_path}: track {uuids[i]} has several categories "
+                               f"{sorted(cats)}")
 
     sv = np.zeros((n, s), bool)
     if np.any(np.bincount(row_track * s + row_sweep, minlength=n * s) > 1):
@@ -520,7 +524,7 @@ def crop_map(map_json: dict, centres: np.ndarray, radius: float, where: str = "m
       radius: metres.
 
     Returns:
-      New dict in the A2 layout (keys sorted as in A2 files); lanes gain ``centerline`` (av2 midpoint
+      New dict in the A2 layout (keys sorted as in A2 files); lanes gain ``centerline`` (midpoint
       line, 10 points, z = 0) when missing. Element order is kept.
 
     Raises:
@@ -700,8 +704,8 @@ def _run_cli(args: argparse.Namespace) -> int:
         return 1
     for log_id, (lo, hi) in s.sweep_dt.items():
         print(f"  {log_id}: sweep dt {lo:.4f}-{hi:.4f} s resampled to the 0.1 s grid")
-    print(f"av2-sensor: {len(s.written)} scenarios written, {len(s.kept)} kept from an earlier run, "
-          f"{len(s.skipped)} windows skipped -> {args.out}")
+    print(f"av2-sensor: {len(s.written)} scenarios written, {len(s.kept)} kept from an earlier "
+          f"run, {len(s.skipped)} windows skipped -> {args.out}")
     for sk in s.skipped:
         print(f"  skipped {sk['scenario_id']}: {sk['reason']}")
     if not s.folders:

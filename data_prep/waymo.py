@@ -423,12 +423,16 @@ class LaneSplitCache:
         return len(self._fits)
 
     def fit(self, points: np.ndarray) -> list[np.ndarray]:
-        pts = np.ascontiguousarray(points, np.float64)
-        key = hashlib.md5(pts.tobytes()).hexdigest()
-        cps = self._fits.get(key)
-        if cps is None:
-            cps = self._fits[key] = split_fit_lane(pts)
-        return [c.copy() for c in cps]
+        return self.fit_many([points])[0]
+
+    def fit_many(self, polylines) -> list[list[np.ndarray]]:
+        """``split_fit_lanes`` with the cache: only the misses are fitted (in one batch)."""
+        pts = [np.ascontiguousarray(p, np.float64) for p in polylines]
+        keys = [hashlib.md5(p.tobytes()).hexdigest() for p in pts]
+        miss = [i for i, k in enumerate(keys) if k not in self._fits]
+        for i, cps in zip(miss, split_fit_lanes([pts[i] for i in miss])):
+            self._fits[keys[i]] = cps
+        return [[c.copy() for c in self._fits[k]] for k in keys]
 
 
 def split_fit_lane(points: np.ndarray, depth: int = 0,
@@ -460,6 +464,47 @@ def split_fit_lane(points: np.ndarray, depth: int = 0,
         return (split_fit_lane(points[:h + 1], depth + 1, fit)
                 + split_fit_lane(points[h:], depth + 1, fit))
     return [cps]
+
+
+def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None
+                    ) -> list[list[np.ndarray]]:
+    """``split_fit_lane`` for many lanes at once: every piece pending at one recursion depth, over
+    all lanes, is fitted in a single batched ``map_fit.fit_lines`` call (the per-lane recursion
+    spent ~1.3 ms per fit in Python overhead; the result is the same, piece for piece).
+
+    Args:
+      polylines: sequence of (K_l, 2+) lane polylines, K_l >= 2.
+      fit_many: batched fit (default ``map_fit.fit_lines`` with 12 samples and TLS).
+
+    Returns:
+      per lane, the list of (4, 2) sub-element control points in order along the lane.
+    """
+    if fit_many is None:
+        from data_prep.map_fit import fit_lines
+
+        def fit_many(ps):
+            return fit_lines(ps, tls=True, clean=True)
+    # A piece is (lane, path, points, depth); ``path`` (0 = first half, 1 = second half at each
+    # split) sorts the finished pieces of a lane into their order along it.
+    pending = [(i, (), np.asarray(p, np.float64)[:, :2], 0) for i, p in enumerate(polylines)]
+    done = []
+    while pending:
+        fits = fit_many([pts for _, _, pts, _ in pending])
+        nxt = []
+        for (lane, path, pts, depth), cps in zip(pending, fits):
+            k = len(pts)
+            gap = max(np.hypot(*(pts[0] - cps[0])), np.hypot(*(pts[-1] - cps[-1])))
+            if gap > LANE_SPLIT_TOL and k >= LANE_SPLIT_MIN_POINTS and depth < LANE_SPLIT_MAX_DEPTH:
+                h = k // 2
+                nxt += [(lane, path + (0,), pts[:h + 1], depth + 1),
+                        (lane, path + (1,), pts[h:], depth + 1)]
+            else:
+                done.append((lane, path, np.asarray(cps)))
+        pending = nxt
+    out: list[list[np.ndarray]] = [[] for _ in polylines]
+    for lane, _, cps in sorted(done, key=lambda d: (d[0], d[1])):
+        out[lane].append(cps)
+    return out
 
 
 def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -510,10 +555,10 @@ def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None):
     from data_prep.map_fit import NUM_CROSSWALK_SAMPLES, MapElements, fit_line
 
     cents, ids, types, btype = [], [], [], []
-    for lane in raw_map.lanes:
-        if len(lane.centerline) < 2:
-            continue
-        subs = cache.fit(lane.centerline) if cache is not None else split_fit_lane(lane.centerline)
+    lanes = [lane for lane in raw_map.lanes if len(lane.centerline) >= 2]
+    polylines = [lane.centerline for lane in lanes]
+    fitted = cache.fit_many(polylines) if cache is not None else split_fit_lanes(polylines)
+    for lane, subs in zip(lanes, fitted):
         cents += subs
         ids += [lane.id] * len(subs)
         types += [lane.lane_type] * len(subs)

@@ -35,6 +35,10 @@ class ModelConfig:
     representation: str = "polynomial"  # "polynomial" | "sequence" (Seq-Diffuser, REFERENCE §11)
     fut_steps: int = 60  # steps of the predicted trajectory (0.1 .. 6.0 s)
     hist_steps: int = 50
+    # Sequence representation only (REFERENCE §11): centreline points per map element, and the
+    # width of the first hidden layer of the three flat sequence input embeddings (None: hidden).
+    seq_map_points: int = 10
+    seq_embed_hidden: int | None = None
 
     @property
     def x_dim(self) -> int:
@@ -42,6 +46,20 @@ class ModelConfig:
         if self.representation == "sequence":
             return 2 * self.fut_steps
         return 2 * self.fut_degree
+
+    @property
+    def hist_input_dim(self) -> int:
+        """Size of the history input per agent (10 polynomial, 98 sequence)."""
+        if self.representation == "sequence":
+            return 2 * (self.hist_steps - 1)
+        return 2 * self.hist_degree
+
+    @property
+    def map_input_dim(self) -> int:
+        """Size of the map input per element (6 polynomial, 18 sequence)."""
+        if self.representation == "sequence":
+            return 2 * (self.seq_map_points - 1)
+        return 2 * self.map_degree
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,7 +15,7 @@ from flax import nnx
 
 from epd_jax.config import ModelConfig
 from epd_jax.encoder import EncoderOutput
-from epd_jax.layers import AttentionLayer, FourierEmbedding, MLPLayer
+from epd_jax.layers import AttentionLayer, MLPLayer, input_embedding
 
 
 class DenoiserCache(NamedTuple):
@@ -44,7 +44,7 @@ class Denoiser(nnx.Module):
         h, eps = cfg.hidden, cfg.layer_norm_eps
         self.num_train_timesteps = 1000.0  # t is fed as t / 1000 (REFERENCE §5 item 1)
         self.t_embed = MLPLayer(1, h, h, eps, rngs=rngs)
-        self.sample_embed = FourierEmbedding(cfg.x_dim, h, cfg.num_freq_bands, eps, rngs=rngs)
+        self.sample_embed = input_embedding(cfg.x_dim, cfg, rngs=rngs)  # Fourier or flat MLP
 
         def attn(bipartite):
             return AttentionLayer(h, cfg.num_heads, cfg.dropout, cfg.ff_multiplier, eps,

@@ -1,6 +1,9 @@
 """EP-Diffuser encoder (REFERENCE §4): map tokens with one map-map attention layer, agent condition
 tokens (plain embeddings, no attention) and the three relative-pose edge embeddings.
 
+The node-input embeddings follow ``cfg.representation`` (``layers.input_embedding``): Fourier for
+the polynomial model, flat MLPs for the Seq-Diffuser ablation (REFERENCE §11); all else is shared.
+
 Dense form for ONE scene: edges are (N_dst, N_src) masks with (N_dst, N_src, D) embeddings.
 """
 
@@ -13,7 +16,7 @@ from flax import nnx
 
 from epd_jax import features
 from epd_jax.config import ModelConfig
-from epd_jax.layers import AttentionLayer, FourierEmbedding, MLPLayer, embed
+from epd_jax.layers import AttentionLayer, FourierEmbedding, MLPLayer, embed, input_embedding
 
 
 class EncoderOutput(NamedTuple):
@@ -35,19 +38,17 @@ class Encoder(nnx.Module):
     """Module names mirror the PyTorch reference (``encoder.*`` in TORCH_LAYOUT.md)."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
-        if cfg.representation != "polynomial":
-            raise ValueError(f"Encoder: representation {cfg.representation!r} is not implemented "
-                             "(only 'polynomial')")
         h, f, eps = cfg.hidden, cfg.num_freq_bands, cfg.layer_norm_eps
         self.cfg = cfg
         self.type_pl_emb = embed(cfg.num_map_types, h, rngs=rngs)
-        self.x_pl_emb = FourierEmbedding(2 * cfg.map_degree, h, f, eps, rngs=rngs)
+        # Node inputs: Fourier (polynomial) or flat MLP (sequence) embedding, by config.
+        self.x_pl_emb = input_embedding(cfg.map_input_dim, cfg, rngs=rngs)
         self.r_pl2pl_emb = FourierEmbedding(5, h, f, eps, rngs=rngs)
         self.r_pl2a_emb = FourierEmbedding(5, h, f, eps, rngs=rngs)
         self.r_a2a_emb = FourierEmbedding(5, h, f, eps, rngs=rngs)
         self.type_a_emb = embed(cfg.num_agent_types, h, rngs=rngs)
         self.x_a_time_emb = MLPLayer(2, h, h, eps, rngs=rngs)
-        self.x_a_emb = FourierEmbedding(2 * cfg.hist_degree, h, f, eps, rngs=rngs)
+        self.x_a_emb = input_embedding(cfg.hist_input_dim, cfg, rngs=rngs)
         self.pl2pl_layers = nnx.List([
             AttentionLayer(h, cfg.num_heads, cfg.dropout, cfg.ff_multiplier, eps, bipartite=False,
                            rngs=rngs)

@@ -100,18 +100,24 @@ class FourierEmbedding(nnx.Module):
         if x.shape[-1] != self.input_dim:
             raise ValueError(f"FourierEmbedding: expected {self.input_dim} inputs, got {x.shape}")
         nf = self.freqs.shape[-1]
-        w1, w2 = self.w1[...], self.w2[...]
-        total = None
-        for i in range(self.input_dim):
-            u = x[..., i:i + 1]
-            ang = (2.0 * math.pi) * u * _expand_to(self.freqs[i], u.ndim)
-            hdn = (jnp.cos(ang) @ w1[i, :nf] + jnp.sin(ang) @ w1[i, nf:2 * nf]
-                   + u * _expand_to(w1[i, 2 * nf], u.ndim) + _expand_to(self.b1[i], u.ndim))
-            hdn = jax.nn.relu(_ln(hdn, _expand_to(self.ln_scale[i], u.ndim),
-                                  _expand_to(self.ln_bias[i], u.ndim), self.eps))
-            out = hdn @ w2[i] + _expand_to(self.b2[i], u.ndim)
-            total = out if total is None else total + out
-        return total
+        lead = x.shape[:-1]
+        xd = jnp.moveaxis(x, -1, 0).reshape((self.input_dim, -1, 1))  # (D, N, 1)
+        params = (xd, self.freqs[...], self.w1[...], self.b1[...], self.ln_scale[...],
+                  self.ln_bias[...], self.w2[...], self.b2[...])
+
+        def one_dim(total, p):
+            # One input dimension per scan step: only its (N, 129) features are alive at a time
+            # (the memory peak for dense edge tensors), and the traced graph does not grow with D.
+            u, freqs, w1, b1, ln_s, ln_b, w2, b2 = p
+            ang = (2.0 * math.pi) * u * freqs[None, :]
+            hdn = (jnp.cos(ang) @ w1[:nf] + jnp.sin(ang) @ w1[nf:2 * nf] + u * w1[2 * nf][None, :]
+                   + b1[None, :])
+            hdn = jax.nn.relu(_ln(hdn, ln_s[None, :], ln_b[None, :], self.eps))
+            return total + hdn @ w2 + b2[None, :], None
+
+        init = jnp.zeros((xd.shape[1], self.w2.shape[-1]), x.dtype)
+        total, _ = jax.lax.scan(one_dim, init, params)
+        return total.reshape(lead + (total.shape[-1],))
 
     def head(self, z):
         """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
@@ -123,6 +129,61 @@ class FourierEmbedding(nnx.Module):
         for c in categorical:
             z = z + c
         return self.head(z)
+
+
+class SequenceEmbedding(nnx.Module):
+    """Flat MLP input embedding of a whole sequence vector (Seq-Diffuser proposal, REFERENCE §11).
+
+    ``FourierEmbedding`` with its per-dimension Fourier MLPs swapped for ONE MLP of the whole
+    vector: Linear(D->H1) -> LayerNorm -> ReLU -> Linear(H1->H), plus categorical embeddings, then
+    the same LayerNorm -> ReLU -> Linear(H->H) head. Parameters: (D + 3) H1 + H1 H + H + 16,896 for
+    H = 128 (128 D + 33,664 with H1 = H).
+    """
+
+    def __init__(self, input_dim: int, hidden: int, eps: float, *, first_hidden: int | None = None,
+                 rngs: nnx.Rngs):
+        h1 = hidden if first_hidden is None else int(first_hidden)
+        self.input_dim = input_dim
+        self.mlp_in = linear(input_dim, h1, rngs=rngs)
+        self.mlp_norm = layer_norm(h1, eps, rngs=rngs)
+        self.mlp_out = linear(h1, hidden, rngs=rngs)
+        self.out_norm = layer_norm(hidden, eps, rngs=rngs)
+        self.out_proj = linear(hidden, hidden, rngs=rngs)
+
+    def embed_dims(self, x):
+        """(..., D) -> (..., H): the flat MLP, before categorical inputs and the head."""
+        if x.shape[-1] != self.input_dim:
+            raise ValueError(f"SequenceEmbedding: expected {self.input_dim} inputs, got {x.shape} "
+                             "(model inputs built for another representation or degree?)")
+        return self.mlp_out(jax.nn.relu(self.mlp_norm(self.mlp_in(x))))
+
+    def head(self, z):
+        """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
+        return self.out_proj(jax.nn.relu(self.out_norm(z)))
+
+    def __call__(self, x, categorical: Sequence[jax.Array] = ()):
+        """(..., D) inputs and (..., H) categorical embeddings -> (..., H)."""
+        z = self.embed_dims(x)
+        for c in categorical:
+            z = z + c
+        return self.head(z)
+
+
+def input_embedding(input_dim: int, cfg, *, rngs: nnx.Rngs):
+    """The node-input embedding chosen by ``cfg.representation`` (a ``ModelConfig``).
+
+    "polynomial": ``FourierEmbedding(input_dim)``; "sequence": ``SequenceEmbedding(input_dim)``
+    with first hidden width ``cfg.seq_embed_hidden`` (default ``cfg.hidden``). Relative-pose edge
+    embeddings are not built here: they stay Fourier in both representations.
+    """
+    if cfg.representation == "polynomial":
+        return FourierEmbedding(input_dim, cfg.hidden, cfg.num_freq_bands, cfg.layer_norm_eps,
+                                rngs=rngs)
+    if cfg.representation == "sequence":
+        return SequenceEmbedding(input_dim, cfg.hidden, cfg.layer_norm_eps,
+                                 first_hidden=cfg.seq_embed_hidden, rngs=rngs)
+    raise ValueError(f"ModelConfig.representation {cfg.representation!r}: expected 'polynomial' "
+                     "or 'sequence'")
 
 
 class MLPLayer(nnx.Module):

@@ -25,8 +25,8 @@ Three sources (REFERENCE §9.3-§9.4, WOSAC.md §2-§4, §12):
   and ``traffic_signals`` (one stop point per signal, the first one logged). Logged states at
   invalid steps are 0, not "as stored" (the record does not keep them; the metric masks those
   steps). Steps ``StepConfig.womd_homogenized()`` (49 / 41 / 91).
-* ``metric_scene_from_womd`` on a WOMD ``Scenario`` message (``data_prep.waymo``): exactly the
-  ``metrics.types`` recipe (all tracks, states as stored, per-step stop points, surface lanes).
+* ``metric_scene_from_womd`` on a WOMD ``Scenario`` message (``data_prep.waymo``): the metrics
+  package's own builder (``metrics.womd``) plus the native-layout evaluated-agent check.
 
 ``rollouts_from_futures`` turns global futures on the record's agent rows into ``(R, N, F, 4)``
 rollouts on the metric scene's rows, matched **by object id**, never by position.
@@ -51,7 +51,6 @@ SCORED_CATEGORY = 2
 # AGENT_TYPES index -> WOMD object type (A2: via the A2 type name, REFERENCE §9.3; WOMD records
 # map unset/other to index 9 "unknown" -> 0 UNSET: only "vehicle" matters to the metrics).
 WOMD_TYPE_OF_AGENT_TYPE = np.array([A2_BOXES[name][0] for name in AGENT_TYPES], np.int32)
-WOMD_SURFACE_STREET = 2
 _HASH_BASE = 1 << 30
 
 
@@ -262,55 +261,38 @@ def _record_signals(record, n_steps: int):
 
 def metric_scene_from_womd(msg, steps: StepConfig = StepConfig.womd(), *,
                            where: str = "scenario") -> MetricScene:
-    """The WOSAC metric scene of a WOMD ``Scenario`` message (``metrics.types`` recipe).
+    """The WOSAC metric scene of a WOMD ``Scenario`` message.
+
+    ``epd_jax.metrics.womd.metric_scene_from_scenario`` (the ``metrics.types`` recipe: all tracks,
+    states as stored, per-step stop points, surface lanes) plus one check: with the native layout
+    every evaluated track (SDC + tracks_to_predict) must be valid at the current step (WOSAC
+    requires evaluated agents to be simulated; the metrics module would drop them silently). With
+    ``StepConfig.womd_homogenized()`` (c = 49) tracks_to_predict not valid at 49 are not
+    evaluated, which is the homogenized protocol.
 
     Args:
       msg: a parsed ``data_prep.womd_proto.Scenario``.
-      steps: ``StepConfig.womd()`` (native, 10 / 80 / 91) or ``.womd_homogenized()`` (49 / 41 / 91;
-        tracks_to_predict not valid at 49 are then not evaluated, since WOSAC only evaluates sim
-        agents). With the native layout an evaluated track invalid at step 10 raises.
+      steps: ``StepConfig.womd()`` (10 / 80 / 91) or ``.womd_homogenized()`` (49 / 41 / 91).
       where: provenance for error messages (file and record).
 
     Returns:
       MetricScene (numpy) with one row per track in proto order.
     """
-    from data_prep.waymo import decode_scenario
+    from epd_jax.metrics.womd import metric_scene_from_scenario
 
-    raw, ex = decode_scenario(msg, path=where)
-    n, t = ex.valid.shape
-    if t != steps.n_total:
-        raise MetricSceneBuildError(f"{where}: scenario has {t} steps, the layout expects "
-                                    f"{steps.n_total}")
     c = steps.current_index
-    st = ex.states.astype(np.float32)
-    xyzh = np.stack([st[..., 0], st[..., 1], st[..., 2], st[..., 6]], axis=-1)
-    box = st[:, c, 3:6]
-    eval_mask = np.zeros(n, bool)
-    eval_mask[ex.sdc_track_index] = True
-    eval_mask[ex.tracks_to_predict] = True
-    not_sim = eval_mask & ~ex.valid[:, c]
-    if not_sim.any() and steps == StepConfig.womd():
-        raise MetricSceneBuildError(f"{where}: evaluated tracks {ex.track_ids[not_sim].tolist()} "
-                                    f"are not valid at the current step {c}")
-    eval_mask &= ex.valid[:, c]
-    edges, lanes, lane_ids = [], [], []
-    for f in raw.map.features:
-        pts = np.concatenate([np.asarray(f["xy"], np.float64),
-                              np.asarray(f["z"], np.float64)[:, None]], 1)
-        if f["kind"] == "road_edge":
-            edges.append(pts)
-        elif f["kind"] == "lane_center" and int(f.get("type", -1)) == WOMD_SURFACE_STREET:
-            lanes.append(pts[:, :2])
-            lane_ids.append(int(f["id"]))
-    signals = None
-    if len(msg.dynamic_map_states):
-        signals = [{int(ls.lane): (int(ls.state), float(ls.stop_point.x), float(ls.stop_point.y))
-                    for ls in dms.lane_states} for dms in msg.dynamic_map_states]
+    if steps == StepConfig.womd():
+        rows = {int(msg.sdc_track_index)} | {int(r.track_index) for r in msg.tracks_to_predict}
+        bad = [int(msg.tracks[k].id) for k in sorted(rows)
+               if k < len(msg.tracks) and len(msg.tracks[k].states) > c
+               and not msg.tracks[k].states[c].valid]
+        if bad:
+            raise MetricSceneBuildError(f"{where}: evaluated tracks {bad} are not valid at the "
+                                        f"current step {c}")
     try:
-        return make_metric_scene(
-            xyzh=xyzh, valid=ex.valid, box=box, object_type=ex.womd_object_type,
-            object_id=ex.track_ids, eval_mask=eval_mask, current_index=c, road_edges=edges,
-            lanes=lanes, lane_ids=lane_ids, signals=signals)
+        return metric_scene_from_scenario(msg, steps, where=where)
+    except MetricSceneBuildError:
+        raise
     except MetricSceneError as e:
         raise MetricSceneBuildError(f"{where}: {e}") from e
 
@@ -324,19 +306,27 @@ def bucket(n: int, minimum: int = 8) -> int:
     return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
 
 
+def round_up(n: int, step: int, minimum: int = 1) -> int:
+    """Smallest multiple of ``step`` >= max(n, minimum)."""
+    return max(minimum, -(-int(n) // step) * step)
+
+
 def pad_scene(scene: MetricScene, *, n_agents: int | None = None, n_edges: int | None = None,
               edge_points: int | None = None, n_lanes: int | None = None,
               lane_points: int | None = None, n_signals: int | None = None) -> MetricScene:
     """Pads every variable axis of a MetricScene with masked entries (results unchanged).
 
-    Sizes left None are bucketed (``bucket``) from the scene's own. Agents pad with invalid,
-    non-sim rows (id -1), edges / lanes with invalid points (lanes 0), signals with lane -1.
+    Sizes left None are rounded up from the scene's own: agents, lanes and signals to powers of
+    two (``bucket``), road edges to multiples of 8 polylines x 64 points (``round_up``: the
+    road-edge distance costs E x V per query point, so padding there is paid in run time, while
+    each new shape costs one compile). Agents pad with invalid, non-sim rows (id -1), edges / lanes
+    with invalid points (lanes 0), signals with lane -1.
     """
     n, t = np.shape(scene.valid)
     e, v = np.shape(scene.road_edge_valid)
     l, p = np.shape(scene.lane_valid)
     u = np.shape(scene.signal_lane)[0]
-    sizes = dict(n=n_agents or bucket(n), e=n_edges or bucket(e, 1), v=edge_points or bucket(v, 16),
+    sizes = dict(n=n_agents or bucket(n), e=n_edges or round_up(e, 8), v=edge_points or round_up(v, 64),
                  l=n_lanes or bucket(l, 1), p=lane_points or bucket(p, 2), u=n_signals or bucket(u, 1))
     have = dict(n=n, e=e, v=v, l=l, p=p, u=u)
     for k in sizes:

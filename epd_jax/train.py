@@ -225,9 +225,9 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config) -> 
             "step": state.step,
             "loss": loss,
             "loss_agents": jnp.sum(mask),
-            "l2_grads": optax.global_norm(grads),
-            "l2_params": optax.global_norm(params),
-            "l2_updates": optax.global_norm(updates),
+            "l2_grads": optax.tree.norm(grads),
+            "l2_params": optax.tree.norm(params),
+            "l2_updates": optax.tree.norm(updates),
             "lr": _current_lr(tx, state.step),
         }
         new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,

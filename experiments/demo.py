@@ -30,6 +30,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -72,6 +73,9 @@ class DemoSettings:
       a2_real: folder of real A2 scenario folders (None: skip).
       num_samples / ddim_steps: futures per scene and DDIM steps.
       workers: processes for SUMO and the shard preparation.
+      eval_batch_size / plots: scenes per sampler call / scenes drawn per split.
+      val_during_training: pass the SUMO validation shards to the training loop (its monitor).
+      progress: the tools' progress bars (stderr).
       tiny: the test configuration (recorded in the report).
     """
 
@@ -95,15 +99,17 @@ class DemoSettings:
     num_samples: int = 32
     ddim_steps: int = 10
     workers: int = 2
+    eval_batch_size: int = 4
+    plots: int = 2
+    val_during_training: bool = True
+    progress: bool = True
     tiny: bool = False
-
-    def key(self, *fields: str) -> dict[str, Any]:
-        return {f: _jsonable(getattr(self, f)) for f in fields}
 
 
 TINY = dict(train_scenes=4, val_scenes=2, steps=3, batch_size=2, model="smoke", prior_steps=20,
             max_agents=16, max_map_elements=32, sensor_stride=100, sensor_limit=1,
-            num_samples=32, ddim_steps=5, workers=1)
+            num_samples=32, ddim_steps=5, workers=1, eval_batch_size=1, plots=1,
+            val_during_training=False, progress=False)
 
 
 def _jsonable(v):
@@ -128,10 +134,17 @@ class StageResult:
     info: dict
     seconds: float
     skipped: bool
+    cpu_seconds: float = 0.0
 
     @property
     def digest(self) -> str:
         return _digest(self.key)
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children (SUMO, prep workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 class Runner:
@@ -159,7 +172,8 @@ class Runner:
         if done.is_file():
             prev = json.loads(done.read_text())
             if prev.get("key") == json.loads(json.dumps(key, default=str)):
-                res = StageResult(name, folder, key, prev["info"], prev["seconds"], True)
+                res = StageResult(name, folder, key, prev["info"], prev["seconds"], True,
+                                  prev.get("cpu_seconds", 0.0))
                 self.results[name] = res
                 self.log(f"{head}: complete, skipped ({prev['info'].get('summary', '')})")
                 return res
@@ -169,21 +183,22 @@ class Runner:
             self.log(f"{head}: resuming an interrupted run")
         folder.mkdir(parents=True, exist_ok=True)
         self.log(f"{head}: running ...")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         try:
             info = fn(folder)
         except DemoError:
             raise
         except Exception as e:  # name the stage: the tools' own messages say what went wrong
             raise DemoError(f"stage {name!r} failed: {type(e).__name__}: {e}") from e
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
         tmp = folder / (DONE + ".tmp")
-        tmp.write_text(json.dumps({"key": key, "info": info, "seconds": seconds}, indent=1,
-                                  default=str))
+        tmp.write_text(json.dumps({"key": key, "info": info, "seconds": seconds,
+                                   "cpu_seconds": cpu}, indent=1, default=str))
         tmp.replace(done)
-        res = StageResult(name, folder, key, info, seconds, False)
+        res = StageResult(name, folder, key, info, seconds, False, cpu)
         self.results[name] = res
-        self.log(f"{head}: done in {seconds:.1f} s ({info.get('summary', '')})")
+        self.log(f"{head}: done in {seconds:.1f} s wall, {cpu:.1f} s CPU "
+                 f"({info.get('summary', '')})")
         return res
 
 
@@ -206,7 +221,8 @@ def stage_sumo(s: DemoSettings, split: str) -> tuple[dict, Callable]:
         from data_prep.sumo.generate import JobSettings, generate
 
         raw = folder / "raw"
-        res = generate(raw, n, seed, s.workers, JobSettings(network=network), progress=False)
+        res = generate(raw, n, seed, s.workers, JobSettings(network=network),
+                       progress=s.progress)
         got = _complete_scenarios(raw)
         if len(got) != n:
             raise DemoError(f"sumo-{split}: {len(got)} complete scenario folders in {raw}, "
@@ -252,7 +268,7 @@ def stage_priors(s: DemoSettings, train_raw: pathlib.Path) -> tuple[dict, Callab
         settings = pe.FitSettings(steps=s.prior_steps, batch_size=512)
         # Degrees 1..6: the loader reads entry d-1 of degree d (5 for 5 s, 6 for 6 s).
         pe.estimate_dataset(train_raw, out, "sumo-demo", degrees=range(1, 7), settings=settings,
-                            progress=False)
+                            progress=s.progress)
         missing = [f for f in FAMILIES for k in (5, 6)
                    if not (out / f / f"{f}_{k}s.json").is_file()]
         if missing:
@@ -378,7 +394,7 @@ def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib
                 ) -> tuple[dict, Callable]:
     """``experiments.train.main`` on the demo shards (resumes from its own checkpoints)."""
     base, overrides = config_overrides(s)
-    key = {"model": s.model, "config": overrides}
+    key = {"model": s.model, "config": overrides, "val": s.val_during_training}
 
     def run(folder: pathlib.Path) -> dict:
         import jax
@@ -389,7 +405,9 @@ def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib
 
         cfg = model_config(s)
         argv = ["--shards", str(train_shards), "--workdir", str(folder), "--config", base,
-                "--resume", "--val-shards", str(val_shards), "--no-progress"]
+                "--resume"] + ([] if s.progress else ["--no-progress"])
+        if s.val_during_training:  # the tiny run skips it: one compile less
+            argv += ["--val-shards", str(val_shards)]
         for k, v in overrides.items():
             argv += ["--set", f"{k}={v!r}"]
         try:
@@ -417,6 +435,149 @@ def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib
 
 
 
+
+def export_params(workdir: pathlib.Path, dest: pathlib.Path) -> dict:
+    """Latest train-state checkpoint of ``workdir`` -> a ``checkpoint.save_params`` folder with the
+    ``model_config`` metadata ``experiments.eval.load_model`` reads.
+
+    The weights come from ``experiments.sample.load_weights`` (EMA weights when the run kept them),
+    the config from the run's ``config.json``.
+    """
+    import dataclasses as dc
+
+    from epd_jax import checkpoint
+
+    config_from_json = _import("experiments.sample", "config_from_json", "train-sample")
+    load_weights = _import("experiments.sample", "load_weights", "train-sample")
+    cfg = config_from_json(workdir / "config.json")
+    args = argparse.Namespace(params=None, workdir=str(workdir))
+    _, (params, _rest), where = load_weights(args, cfg)
+    if dest.exists():
+        shutil.rmtree(dest)
+    checkpoint.save_params(dest, params, meta={"model_config": dc.asdict(cfg.model),
+                                               "config": cfg.to_dict(), "source": where})
+    return {"params": str(dest), "from": where}
+
+
+def stage_eval(s: DemoSettings, workdir: pathlib.Path, shard_dirs: dict[str, pathlib.Path]
+               ) -> tuple[dict, Callable]:
+    """``experiments.eval.evaluate`` of the trained model and the constant-velocity and
+    logged-replay baselines on every evaluation split (S DDIM samples per scene)."""
+    key = {"num_samples": s.num_samples, "ddim_steps": s.ddim_steps, "splits": sorted(shard_dirs)}
+
+    def run(folder: pathlib.Path) -> dict:
+        evaluate = _import("experiments.eval", "evaluate", "eval")
+        exported = export_params(workdir, folder / "params")
+        info: dict[str, Any] = {"params": exported}
+        for name, shards_dir in shard_dirs.items():
+            t0 = time.perf_counter()
+            summary = evaluate(shards_dir, exported["params"], samples=s.num_samples,
+                               ddim_steps=s.ddim_steps, baselines=("cv", "replay"),
+                               out=folder / name, batch_size=s.eval_batch_size, seed=s.seed,
+                               plots=s.plots, progress=s.progress)
+            summary.pop("rows", None)
+            info[name] = {"dir": str(folder / name), "num_scenes": summary["num_scenes"],
+                          "predictors": summary["predictors"],
+                          "seconds": time.perf_counter() - t0}
+        info["summary"] = ", ".join(
+            f"{n}: {info[n]['num_scenes']} scenes" for n in shard_dirs)
+        return info
+
+    return key, run
+
+
+def _fmt(stat: dict | None, digits: int = 3) -> str:
+    mean = (stat or {}).get("mean")
+    if not isinstance(mean, (int, float)) or not math.isfinite(mean):
+        return "–"
+    return f"{mean:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+REPORT_FIELDS = (("realism_meta_metric", "Realism meta"), ("kinematic_metrics", "Kinematic"),
+                 ("interactive_metrics", "Interactive"), ("map_based_metrics", "Map"),
+                 ("min_ade", "minADE (m)"), ("min_fde", "minFDE (m)"))
+SPLIT_TITLES = {"sumo-val": "SUMO validation (unseen network)",
+                "sensor": "AV2 sensor logs (real, converted)",
+                "a2-real": "Real Argoverse 2 scenario"}
+
+
+def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.Path:
+    """``folder/report.md``: settings, stages, training, one results table per split, plots."""
+    res = r.results
+    tr, ev = res["train"].info, res["eval"].info
+    lines = ["# EP-Diffuser demo report", "",
+             f"Configuration: {'tiny (test)' if s.tiny else 'default'}; SUMO "
+             f"{s.train_scenes} training scenes on `{s.train_network}` (seed {s.seed}), "
+             f"{s.val_scenes} validation scenes on `{s.val_network}` (seed {s.seed + 1}); record "
+             f"caps {s.max_agents} agents / {s.max_map_elements} map elements.", "",
+             "## Stages", "", "| Stage | Wall (s) | CPU (s) | This run | What |",
+             "|---|---|---|---|---|"]
+    for name, st in res.items():
+        if name == "report":
+            continue
+        lines.append(f"| {name} | {st.seconds:.1f} | {st.cpu_seconds:.1f} | "
+                     f"{'reused' if st.skipped else 'ran'} | {st.info.get('summary', '')} |")
+    pri = res["priors"].info
+    lines += ["", "## Model", "",
+              f"- {tr['summary']}. This is a reduced budget (the paper trains the width-128 model "
+              f"for 64 epochs on 200k scenes): expect a model that has learned the scale of "
+              f"motion, not a competitive one.",
+              f"- Training loss {tr['first_loss']:.4f} (first logged step) -> "
+              f"{tr['last_loss']:.4f} (last)." if tr.get("first_loss") is not None else
+              "- Training loss: not logged.",
+              f"- Priors: {'estimated from the SUMO training scenes' if pri['estimated'] else 'given'}"
+              f" (`{pri['root']}`, sha256 {pri['sha256'][:12]}).",
+              f"- Evaluation: {s.num_samples} DDIM samples ({s.ddim_steps} steps) per scene, "
+              f"post-processed, WOSAC 2024 metric; baselines constant velocity and logged replay "
+              f"(the replay is the realism ceiling).", ""]
+    if tr.get("last_val"):
+        lv = tr["last_val"]
+        lines.append("- Last validation monitor: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in lv.items() if k != "step") + f" (step {lv.get('step')}).")
+        lines.append("")
+    lines += ["## Results", ""]
+    for split in (n for n in ("sumo-val", "sensor", "a2-real") if n in ev):
+        e = ev[split]
+        lines += [f"### {SPLIT_TITLES[split]}", "",
+                  f"{e['num_scenes']} scenes; full per-scene rows: `{e['dir']}/per_scenario.jsonl`,"
+                  f" the eval helper's table: `{e['dir']}/report.md`.", "",
+                  "| Method | " + " | ".join(h for _, h in REPORT_FIELDS) + " |",
+                  "|---" * (len(REPORT_FIELDS) + 1) + "|"]
+        for pred in ("model", "constant_velocity", "logged_replay"):
+            if pred in e["predictors"]:
+                p = e["predictors"][pred]
+                lines.append(f"| {pred} | " + " | ".join(_fmt(p.get(f)) for f, _ in REPORT_FIELDS)
+                             + " |")
+        pngs = sorted(pathlib.Path(e["dir"]).glob("plots/*.png"))
+        if pngs:
+            lines += [""] + [f"![{p.stem}]({os.path.relpath(p, folder)})" for p in pngs]
+        lines.append("")
+    lines += ["## Where to look", "",
+              f"- Plots: `{res['eval'].folder}/<split>/plots/` (scene overlays and focal-agent "
+              f"kinematics of the first scenes of each split).",
+              f"- Training curve: `{tr['workdir']}/metrics.jsonl`; checkpoints: "
+              f"`{tr['workdir']}/checkpoints/`; exported weights: `{ev['params']['params']}`.",
+              f"- Scenario folders (A2 format): `{res['sumo-train'].info['raw']}`, "
+              f"`{res['sumo-val'].info['raw']}`"
+              + (f", `{res['sensor'].info['raw']}`" if "sensor" in res else "") + ".",
+              f"- Shards and their manifests (skips, fit errors): `{res['shards'].folder}/<split>/`.",
+              "- Rerun the same command to reuse every complete stage; change a setting and only "
+              "the stages it affects rerun.", ""]
+    path = folder / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def stage_report(s: DemoSettings, r: "Runner") -> tuple[dict, Callable]:
+    key = {"tiny": s.tiny}
+
+    def run(folder: pathlib.Path) -> dict:
+        path = write_report(s, r, folder)
+        return {"report": str(path), "summary": str(path)}
+
+    return key, run
+
+
 # --------------------------------------------------------------------------------------------
 # Orchestration
 # --------------------------------------------------------------------------------------------
@@ -429,6 +590,11 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
     out = pathlib.Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    import jax
+
+    # XLA compiles dominate a short run on CPU; the persistent cache makes the evaluation splits
+    # (same shapes, a fresh jitted sampler each) and any rerun reuse them.
+    jax.config.update("jax_compilation_cache_dir", str((out / "jax_cache").resolve()))
     log(f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
         f"; {s.train_scenes} training / {s.val_scenes} validation SUMO scenes, {s.model} model, "
         f"{s.steps} steps)")

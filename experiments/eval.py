@@ -76,6 +76,7 @@ class LoadedModel:
 
 def load_model(path: str | pathlib.Path) -> LoadedModel:
     """Restores a ``save_params`` checkpoint; the model config comes from its metadata."""
+    import jax
     from flax import nnx
 
     from epd_jax import checkpoint, train
@@ -99,7 +100,12 @@ def load_model(path: str | pathlib.Path) -> LoadedModel:
         raise EvalError(f"{path}: model_config has unknown fields {unknown}")
     mcfg = ModelConfig(**dict(mc))
     cfg = Config(model=mcfg)
-    graphdef, params, rest = train.split_model(EPDiffuser(mcfg, nnx.Rngs(0)))
+    # The structure comes from an abstract model (eager construction of the full network costs
+    # seconds of op dispatch); the values come from the checkpoint.
+    graphdef, params, rest = train.split_model(
+        nnx.eval_shape(lambda: EPDiffuser(mcfg, nnx.Rngs(0))))
+    if jax.tree.leaves(rest):  # non-parameter state (none in EPDiffuser today) needs real values
+        graphdef, _, rest = train.split_model(EPDiffuser(mcfg, nnx.Rngs(0)))
     params = checkpoint.restore_params(path, params)
     return LoadedModel(graphdef, (params, rest), cfg, str(path))
 
@@ -225,10 +231,11 @@ def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
     order = [p for p in (MODEL, *BASELINES.values()) if p in preds]
     lines = [f"# {title}", ""]
     info = summary["run"]
+    model = (f"{info['ddim_steps']} DDIM steps, post-processing "
+             f"{'on' if info['postprocess'] else 'off'}, checkpoint `{info['checkpoint']}`"
+             if info["checkpoint"] != "none" else "baselines only")
     lines.append(f"Shards `{info['shards']}`, subset `{info['subset']}` ({summary['num_scenes']} "
-                 f"scenes), WOSAC config {info['config']}, {info['samples']} samples, "
-                 f"{info['ddim_steps']} DDIM steps, post-processing "
-                 f"{'on' if info['postprocess'] else 'off'}, checkpoint `{info['checkpoint']}`.")
+                 f"scenes), WOSAC config {info['config']}, {info['samples']} samples, {model}.")
     if info.get("subset_missing"):
         lines.append(f"{info['subset_missing']} ids of the subset list are not in the shards.")
     lines += ["", "| Method | " + " | ".join(h for _, h, _ in TABLE) + " |",
@@ -314,6 +321,8 @@ def evaluate(shards: str | pathlib.Path, checkpoint: str | pathlib.Path | None =
     cv_cache: dict[str, dict] = {}
     ids, missing = _select(shards, subset, config, samples, seed, progress, cv_cache)
     ds = ShardDataset(shards, subset=ids, missing_ok=True)
+    # A batch larger than the selection would only sample repeated scenes.
+    batch_size = max(1, min(batch_size, ds.num_scenes))
     sampler = None
     if use_model:
         sampler = ModelSampler(load_model(checkpoint), samples, ddim_steps, batch_size,

@@ -29,7 +29,8 @@ def import_state_dict(state_dict_path: str | pathlib.Path, out: str | pathlib.Pa
     if out.exists():
         raise FileExistsError(f"{out}: output checkpoint already exists (refusing to overwrite)")
     sd = interop.read_state_dict(state_dict_path, trust_pickle=trust_pickle)
-    model = EPDiffuser(cfg, nnx.Rngs(0))
+    # Abstract construction (no random init): every parameter is overwritten by the import.
+    model = nnx.eval_shape(lambda: EPDiffuser(cfg, nnx.Rngs(0)))
     interop.load_torch_state_dict(model, sd, where=str(state_dict_path))
     checkpoint.save_params(out, nnx.state(model, nnx.Param), meta={
         "source": str(pathlib.Path(state_dict_path).absolute()), "format": "torch_state_dict",

@@ -74,10 +74,12 @@ def _info(folder):
 
 def _ref_city(ann_rows, poses):
     """Independent city-frame positions/yaws of annotation rows (scipy, exact pose lookup)."""
-    idx = np.array([np.flatnonzero(poses["timestamp_ns"] == t)[0] for t in ann_rows["timestamp_ns"]])
+    idx = np.array([np.flatnonzero(poses["timestamp_ns"] == t)[0]
+                    for t in ann_rows["timestamp_ns"]])
     p = _rows(poses, idx)
     r_ego = Rotation.from_quat(_stack(p, ["qx", "qy", "qz", "qw"]))  # scipy: scalar last
-    xyz = r_ego.apply(_stack(ann_rows, ["tx_m", "ty_m", "tz_m"])) + _stack(p, ["tx_m", "ty_m", "tz_m"])
+    xyz = (r_ego.apply(_stack(ann_rows, ["tx_m", "ty_m", "tz_m"]))
+           + _stack(p, ["tx_m", "ty_m", "tz_m"]))
     r_box = Rotation.from_quat(_stack(ann_rows, ["qx", "qy", "qz", "qw"]))
     m = (r_ego * r_box).as_matrix()
     return xyz[:, :2], np.arctan2(m[:, 1, 0], m[:, 0, 0])
@@ -92,7 +94,8 @@ def test_windows_and_grid(converted, raws):
     assert [_info(f)["window_start"] for f in summary.folders] == starts
     assert not summary.skipped
     for raw in raws:
-        np.testing.assert_allclose(raw.timestamps, np.arange(110) * 0.1, atol=1e-9)
+        # (the reader converts ns to s before subtracting: ~1e-7 s rounding at 1.6e9 s epochs)
+        np.testing.assert_allclose(raw.timestamps, np.arange(110) * 0.1, atol=1e-6)
         assert raw.current_index == 49
 
 
@@ -215,7 +218,8 @@ def test_schema_matches_real_a2(converted):
     real_m = json.loads(shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID,
                                     f"log_map_archive_{A2_ID}.json").read_text())
     assert list(m) == list(real_m)
-    lane, real_lane = next(iter(m["lane_segments"].values())), next(iter(real_m["lane_segments"].values()))
+    lane = next(iter(m["lane_segments"].values()))
+    real_lane = next(iter(real_m["lane_segments"].values()))
     assert list(lane) == list(real_lane)
 
 
@@ -239,7 +243,8 @@ def test_map_crop(converted):
     raw = argoverse2.read_scenario_folder(folder)
     av = raw.tracks.position[raw.av_index]
     for eid, el in full["lane_segments"].items():
-        pts = np.array([[p["x"], p["y"]] for p in el["left_lane_boundary"] + el["right_lane_boundary"]])
+        pts = np.array([[p["x"], p["y"]]
+                        for p in el["left_lane_boundary"] + el["right_lane_boundary"]])
         near = np.min(np.hypot(*(pts[:, None] - av[None]).transpose(2, 0, 1))) <= 100.0
         assert (eid in ours["lane_segments"]) == near
         if near:

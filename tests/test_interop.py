@@ -25,14 +25,25 @@ def _torch_keys():
     return keys
 
 
+def _abstract(cfg):
+    """Model skeleton without random init (the importer overwrites every parameter)."""
+    return nnx.eval_shape(lambda: EPDiffuser(cfg, nnx.Rngs(0)))
+
+
 @pytest.fixture(scope="module")
 def full_model():
-    return EPDiffuser(ModelConfig(), nnx.Rngs(0))
+    return _abstract(ModelConfig())
 
 
 @pytest.fixture(scope="module")
 def tiny_sd():
-    return interop.to_torch_state_dict(EPDiffuser(TINY, nnx.Rngs(1)))
+    rng = np.random.default_rng(1)
+    sd = {k: rng.normal(size=s).astype(np.float32)
+          for k, s in interop.expected_torch_keys(_abstract(TINY)).items()}
+    for k in sd:  # ALIAS keys of the self-attention layers
+        if "attn_prenorm_x_dst" in k and "pl2a_attn_layers" not in k:
+            sd[k] = sd[k.replace("x_dst", "x_src")]
+    return sd
 
 
 def test_expected_keys_match_torch_layout(full_model):
@@ -66,7 +77,7 @@ def test_load_weights_seed0_values(full_model):
 
 
 def test_roundtrip_tiny(tiny_sd):
-    model = EPDiffuser(TINY, nnx.Rngs(7))
+    model = _abstract(TINY)
     interop.load_torch_state_dict(model, tiny_sd)
     back = interop.to_torch_state_dict(model)
     for k in tiny_sd:
@@ -77,13 +88,13 @@ def test_refuses_missing_key(tiny_sd):
     sd = dict(tiny_sd)
     del sd["denoiser.sample_embed.mlps.3.0.bias"]
     with pytest.raises(interop.InteropError, match="missing.*sample_embed.mlps.3.0.bias"):
-        interop.load_torch_state_dict(EPDiffuser(TINY, nnx.Rngs(0)), sd)
+        interop.load_torch_state_dict(_abstract(TINY), sd)
 
 
 def test_refuses_unexpected_key(tiny_sd):
     sd = dict(tiny_sd, **{"encoder.bound_type_pl_emb.weight": np.zeros((17, 16), np.float32)})
     with pytest.raises(interop.InteropError, match="unexpected.*bound_type_pl_emb"):
-        interop.load_torch_state_dict(EPDiffuser(TINY, nnx.Rngs(0)), sd)
+        interop.load_torch_state_dict(_abstract(TINY), sd)
 
 
 def test_refuses_misshaped_key(tiny_sd):
@@ -91,7 +102,7 @@ def test_refuses_misshaped_key(tiny_sd):
     k = "encoder.pl2pl_layers.0.to_g.weight"
     sd[k] = sd[k].T  # [in, out] instead of torch's [out, in]
     with pytest.raises(interop.InteropError, match="wrongly shaped.*to_g.weight"):
-        interop.load_torch_state_dict(EPDiffuser(TINY, nnx.Rngs(0)), sd)
+        interop.load_torch_state_dict(_abstract(TINY), sd)
 
 
 def test_refuses_inconsistent_alias(tiny_sd):
@@ -99,14 +110,16 @@ def test_refuses_inconsistent_alias(tiny_sd):
     k = "denoiser.a2a_attn_layers.0.attn_prenorm_x_dst.weight"
     sd[k] = sd[k] + 1.0
     with pytest.raises(interop.InteropError, match="alias"):
-        interop.load_torch_state_dict(EPDiffuser(TINY, nnx.Rngs(0)), sd)
+        interop.load_torch_state_dict(_abstract(TINY), sd)
 
 
 def test_failed_load_leaves_model_unchanged(tiny_sd):
-    model = EPDiffuser(TINY, nnx.Rngs(0))
+    model = _abstract(TINY)
+    interop.load_torch_state_dict(model, tiny_sd)
     before = interop.to_torch_state_dict(model)
     sd = dict(tiny_sd)
     sd.pop(next(iter(sd)))
+    sd["encoder.type_pl_emb.weight"] = sd["encoder.type_pl_emb.weight"] + 1.0
     with pytest.raises(interop.InteropError):
         interop.load_torch_state_dict(model, sd)
     after = interop.to_torch_state_dict(model)
@@ -129,9 +142,8 @@ def test_cli_writes_restorable_checkpoint(tmp_path, tiny_sd, monkeypatch):
     np.savez(src, **tiny_sd)
     out = tmp_path / "ckpt"
     model = import_torch.import_state_dict(src, out, cfg=TINY)
-    target = nnx.state(EPDiffuser(TINY, nnx.Rngs(3)), nnx.Param)
-    restored = checkpoint.restore_params(out, target)
-    fresh = EPDiffuser(TINY, nnx.Rngs(3))
+    fresh = _abstract(TINY)
+    restored = checkpoint.restore_params(out, nnx.state(fresh, nnx.Param))
     nnx.update(fresh, restored)
     back = interop.to_torch_state_dict(fresh)
     for k in tiny_sd:

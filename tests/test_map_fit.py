@@ -233,8 +233,11 @@ def test_tls_fits_match_original_geometry(raw, elements, fixture):
     assert dist.max() < 0.08 and np.median(dist) < 0.01, (dist.max(), np.median(dist))
 
 
-@pytest.mark.xfail(strict=True, reason="TLS control points slide along the curve: the 2-iteration "
-                   "Gauss-Newton of the original is not reproduced to 1e-3 m (see notes)")
+@pytest.mark.xfail(strict=True, reason="the 64 TLS-refined fits differ from the original by up to 4.0 m "
+                   "(median 0.15 m, best 1e-6 m) along the nearly flat re-timing direction of the "
+                   "2-iteration Gauss-Newton; ~400 variants of init, Jacobian, step, line search and "
+                   "error were tried and none matches more than 1 of the 64 to 1e-6 m "
+                   "(.notes/tls-parity.md)")
 def test_all_control_points_within_1mm(elements, fixture):
     diff = np.abs(_scene(elements, fixture) - fixture["mapel_cps_f64"]).max()
     assert diff < 1e-3, diff

@@ -15,11 +15,14 @@ from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
 
 
-def _close(a, ref, what):
-    """Parity tolerance: 1e-4 absolute plus 1e-5 relative (values reach ~200 m)."""
+def _close(a, ref, what, axes=(-1,)):
+    """Parity tolerance: 1e-4 absolute plus 1e-5 of the magnitude of the compared vector (values
+    reach ~200 m, so float32 sums over them carry ~1e-4 absolute error even where an entry is
+    small; the scale is the max |ref| over ``axes``)."""
     a, ref = np.asarray(a), np.asarray(ref)
     err = np.abs(a - ref)
-    assert np.all(err <= 1e-4 + 1e-5 * np.abs(ref)), f"{what}: max error {err.max()}"
+    scale = np.max(np.abs(ref), axis=axes, keepdims=True)
+    assert np.all(err <= 1e-4 + 1e-5 * scale), f"{what}: max error {err.max()}"
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +50,7 @@ def test_ddim_parity_S2(parity_model, k):
     for name in ("x_in", "eps", "x_out"):
         _close(tr[name][0], o[f"ddim{k}_trace_{name}"], f"K={k} {name}")
     _close(np.asarray(out["cps"][0]).reshape(4, -1, 14), o[f"ddim{k}_cps"], f"K={k} cps")
-    _close(out["traj_agent"][0], o[f"ddim{k}_traj"], f"K={k} traj")
+    _close(out["traj_agent"][0], o[f"ddim{k}_traj"], f"K={k} traj", axes=(-2, -1))
 
 
 # ---------------------------------------------------------------------------------------------

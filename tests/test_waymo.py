@@ -438,3 +438,21 @@ def test_input_spec_roundtrip():
                                             "637f20cafde22ff8")
     with pytest.raises(ValueError, match="not a WOMD input spec"):
         waymo.parse_input_spec("/no/spec/here")
+
+
+def test_batched_lane_splitting_equals_recursive(shared):
+    """split_fit_lanes (one fit_lines call per depth) == the per-lane recursion, piece for piece."""
+    from data_prep import waymo as W
+
+    path = shared("data", "real", "womd", "scenario_proto", "motion_data_one_scenario.tfrecord")
+    msg = next(iter(W.read_scenarios(path)))
+    msg = msg[-1] if isinstance(msg, tuple) else msg
+    raw, _ = W.decode_scenario(msg, path=str(path), record=0)
+    lines = [l.centerline for l in raw.map.lanes if len(l.centerline) >= 2]
+    batched = W.split_fit_lanes(lines)
+    assert sum(len(b) for b in batched) > len(lines)  # some lanes were split
+    for line, subs in zip(lines, batched):
+        ref = W.split_fit_lane(line)
+        assert len(ref) == len(subs)
+        for a, b in zip(ref, subs):
+            np.testing.assert_allclose(a, b, atol=1e-9)

@@ -57,7 +57,16 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
         duration = settings.warmup_s + n_win * scenes.NUM_STEPS * simulate.STEP + 1.0
         routes = work / "demand.rou.xml"
         simulate.write_demand(net, routes, rng, duration, settings.demand)
-        veh, per = simulate.run_sumo(net_file, routes, work, duration, js % (2 ** 31))
+        try:
+            veh, per = simulate.run_sumo(net_file, routes, work, duration, js % (2 ** 31))
+        except network.SumoError as e:
+            # SUMO 1.28 occasionally segfaults (sublane model on some OSM networks). The crash is
+            # deterministic for the job's inputs, so skipping the job keeps runs seed-determined;
+            # ``generate`` reports every skipped job.
+            if "exit -" not in str(e):
+                raise
+            return {"job": job, "scenarios": [], "seconds": time.time() - t0,
+                    "cpu_seconds": 0.0, "error": str(e).splitlines()[0]}
         total_steps = int(round(duration / simulate.STEP)) + 1
         fcd = simulate.read_fcd(veh, per, total_steps)
         warm = int(round(settings.warmup_s / simulate.STEP))
@@ -147,7 +156,11 @@ def generate(out_dir, num_scenes: int, seed: int = 0, workers: int = 1,
     if len(keep) < num_scenes:
         raise network.SumoError(f"only {len(keep)} of {num_scenes} scenes after {next_job} runs "
                                 f"on {settings.network!r}: no window had an AV and a focal track")
+    crashed = [r for r in results.values() if "error" in r]
+    for r in crashed:
+        print(f"sumo: job {r['job']} skipped: {r['error']}")
     cpu = sum(r["cpu_seconds"] for r in results.values())
     return {"scenarios": keep, "jobs": [results[j] for j in sorted(results)],
+            "skipped_jobs": [r["job"] for r in crashed],
             "seconds": time.time() - t0, "cpu_seconds": cpu,
             "scenes_per_cpu_minute": len(keep) / max(cpu / 60.0, 1e-9)}

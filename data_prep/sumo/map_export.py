@@ -26,7 +26,6 @@ import math
 
 import numpy as np
 import shapely
-from shapely import ops
 from shapely.geometry import LineString, Polygon, box
 
 PIECE_LENGTH = 40.0
@@ -82,10 +81,22 @@ def _offset(line: LineString, dist: float) -> np.ndarray:
     return np.asarray(off.coords)
 
 
+def _clean(shape: np.ndarray) -> np.ndarray:
+    """Drops consecutive duplicate points (SUMO shapes may repeat a point, 3-D nets lose z)."""
+    keep = np.concatenate([[True], np.hypot(*np.diff(shape, axis=0).T) > 1e-6])
+    return shape[keep]
+
+
 def _pieces(shape: np.ndarray, n: int) -> list[np.ndarray]:
-    line = LineString(shape)
-    L = line.length
-    return [np.asarray(ops.substring(line, L * k / n, L * (k + 1) / n).coords) for k in range(n)]
+    """Cuts a polyline into ``n`` pieces of equal arc length (each with >= 2 points)."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(shape, axis=0).T))])
+    out = []
+    for k in range(n):
+        a, b = s[-1] * k / n, s[-1] * (k + 1) / n
+        inner = (s > a + 1e-9) & (s < b - 1e-9)
+        ends = np.stack([np.interp([a, b], s, shape[:, 0]), np.interp([a, b], s, shape[:, 1])], -1)
+        out.append(np.concatenate([ends[:1], shape[inner], ends[1:]]))
+    return out
 
 
 def _has_opposite(edge) -> bool:
@@ -112,9 +123,11 @@ def build_net_map(net) -> NetMap:
         two_way = (not internal) and _has_opposite(edge)
         for i, lane in enumerate(lanes):
             lt = types[i]
-            if lt is None or len(lane.getShape()) < 2 or lane.getLength() < 0.1:
+            if lt is None or len(lane.getShape()) < 2:
                 continue
-            shape = np.asarray(lane.getShape(), dtype=np.float64)[:, :2]
+            shape = _clean(np.asarray(lane.getShape(), dtype=np.float64)[:, :2])
+            if len(shape) < 2 or np.hypot(*(shape[-1] - shape[0])) + 0.0 < 1e-3 and len(shape) < 3:
+                continue
             w = float(lane.getWidth())
             if lt != "BIKE":
                 surfaces.append(LineString(shape).buffer(w / 2, cap_style="flat"))

@@ -57,10 +57,10 @@ TYPE_BY_ID = {c.type_id: c for c in VEHICLE_CLASSES + (PEDESTRIAN,)}
 
 @dataclasses.dataclass(frozen=True)
 class DemandSettings:
-    """Demand intensity: departures per second per 100 edges of the demand region."""
+    """Demand intensity: departures per second per km of road (edge length) in the demand region."""
 
-    vehicle_rate: float = 6.0
-    pedestrian_rate: float = 3.0
+    vehicle_rate: float = 0.4
+    pedestrian_rate: float = 0.2
     region_radius: float = 450.0  # m around a random junction
 
 
@@ -108,7 +108,7 @@ def write_demand(net, path: pathlib.Path, rng: np.random.Generator, duration: fl
     if shares.sum() == 0:
         raise SumoError("no vehicle class has two edges to travel between")
     shares = shares / shares.sum()
-    scale = len(edges) / 100.0
+    scale = sum(e.getLength() for e in edges) / 1000.0
     trips = []  # (depart, xml)
     n_veh = int(rng.poisson(settings.vehicle_rate * scale * duration))
     for k in range(n_veh):

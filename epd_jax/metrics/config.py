@@ -62,8 +62,9 @@ class HistogramSpec:
     bins: int
 
     def edges(self) -> np.ndarray:
-        """(bins + 1,) float32 edges as the reference builds them (WOSAC.md §5.1)."""
-        step = np.float32((self.max - self.min) / self.bins)
+        """(bins + 1,) float32 edges as the reference builds them (WOSAC.md §5.1, §8): the step is
+        (f32(max) - f32(min)) / K in float32, which reproduces the listed edge values bit for bit."""
+        step = (np.float32(self.max) - np.float32(self.min)) / np.float32(self.bins)
         e = np.float32(self.min) + np.arange(self.bins, dtype=np.float32) * step
         return np.concatenate([e, np.array([self.max], np.float32)]).astype(np.float32)
 

@@ -19,7 +19,7 @@ def histogram_bins(x, edges: np.ndarray):
     """
     k = len(edges) - 1
     xc = jnp.clip(x, edges[0], edges[-1])
-    inner = jnp.asarray(edges[1:-1])
+    inner = jnp.asarray(edges[1:-1]).reshape((1,) * jnp.ndim(xc) + (-1,))
     idx = jnp.sum((xc[..., None] >= inner).astype(jnp.int32), axis=-1)
     return jnp.where(jnp.isnan(x), k - 1, idx)
 
@@ -39,7 +39,7 @@ def histogram_log_likelihood(sim, log, spec: HistogramSpec, alpha: float):
     edges = spec.edges()
     k = spec.bins
     bs = histogram_bins(sim, edges)                                       # (R, M, F)
-    onehot = (bs[..., None] == jnp.arange(k)).astype(jnp.float32)          # (R, M, F, K)
+    onehot = (bs[..., None] == jnp.arange(k).reshape(1, 1, 1, k)).astype(jnp.float32)  # (R, M, F, K)
     counts = jnp.sum(onehot, axis=(0, 2))                                   # (M, K)
     n = sim.shape[0] * sim.shape[2]
     logp = jnp.log((counts + alpha) / (n + k * alpha))

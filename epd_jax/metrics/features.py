@@ -91,8 +91,9 @@ def box_corners(xy, heading, length, width):
     Returns:
       (..., 4, 2).
     """
-    sl = jnp.array([1.0, -1.0, -1.0, 1.0], jnp.float32)
-    sw = jnp.array([1.0, 1.0, -1.0, -1.0], jnp.float32)
+    shape = (1,) * jnp.ndim(length) + (4,)
+    sl = jnp.array([1.0, -1.0, -1.0, 1.0], jnp.float32).reshape(shape)
+    sw = jnp.array([1.0, 1.0, -1.0, -1.0], jnp.float32).reshape(shape)
     lx = (length / 2)[..., None] * sl
     ly = (width / 2)[..., None] * sw
     c, s = jnp.cos(heading)[..., None], jnp.sin(heading)[..., None]
@@ -299,10 +300,10 @@ def _nearest_pruned(q, seg, chunk: int, k: int):
         return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)], 0)
 
     st, en, va = padded(seg["start"], 0.0), padded(seg["end"], 0.0), padded(seg["valid"], False)
-    pts = jnp.stack([st, en], 1) * _STRETCH                                  # (S', 2, 3)
+    pts = jnp.stack([st, en], 1) * _STRETCH.reshape(1, 1, 3)                 # (S', 2, 3)
     lo = jnp.min(jnp.where(va[:, None, None], pts, jnp.inf), 1).reshape(n_c, chunk, 3).min(1)
     hi = jnp.max(jnp.where(va[:, None, None], pts, -jnp.inf), 1).reshape(n_c, chunk, 3).max(1)
-    qz = q * _STRETCH
+    qz = q * _STRETCH.reshape(1, 1, 3)
     glo, ghi = qz.min(1), qz.max(1)                                          # (G, 3)
     gap = jnp.maximum(jnp.maximum(lo[None] - ghi[:, None], glo[:, None] - hi[None]), 0.0)
     lb = jnp.sum(gap * gap, -1)                                              # (G, C)
@@ -358,20 +359,20 @@ def _bottom_corners(xyzh, box):
 
 
 @jax.named_scope("wosac_road_edge")
-def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: int = 32,
+def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: tuple = (16, 128),
                           steps_per_group: int = 8, group_batch: int = 256, prune: bool = True):
     """Signed distance to the road edge, max over the 4 bottom corners (WOSAC.md §4.4).
 
     The nearest segment of each corner is the one with the smallest z-stretched 3D distance over
     all segments (first on ties); the value is the signed 2D distance. With ``prune`` the search
     runs per group (one object, ``steps_per_group`` consecutive steps, 4 corners each) over the
-    ``k_chunks`` nearest chunks of ``chunk`` segments, and falls back to the exhaustive search
-    (``lax.cond``) unless every group passes the exactness certificate, so the result is exact
-    either way.
+    ``k_chunks[0]`` nearest chunks of ``chunk`` segments; unless every group passes the exactness
+    certificate it retries with ``k_chunks[1]`` chunks, then falls back to the exhaustive search
+    (nested ``lax.cond``), so the result is exact either way.
 
     Args:
       xyzh: (..., F, 4); box: (..., 3); valid: (..., F); seg: ``road_edge_segments`` output.
-      chunk, k_chunks, steps_per_group: pruning granularity.
+      chunk, k_chunks, steps_per_group: pruning granularity (k_chunks: increasing tuple).
       group_batch: groups per sequential batch (memory: group_batch x points x k_chunks x chunk).
       prune: use the certified pruned search.
 
@@ -395,11 +396,14 @@ def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: int 
         b = jax.lax.map(lambda x: _nearest_brute(x.reshape(-1, 3), seg).reshape(x.shape[:2]), qb)
         return b.reshape(-1, q.shape[1])
 
-    if prune:
-        best, ok = jax.lax.map(lambda x: _nearest_pruned(x, seg, chunk, k_chunks), qb)
-        best = jax.lax.cond(jnp.all(ok), lambda: best.reshape(-1, q.shape[1]), brute)
-    else:
-        best = brute()
+    def pruned(level):
+        if level == len(k_chunks):
+            return brute()
+        best, ok = jax.lax.map(lambda x: _nearest_pruned(x, seg, chunk, k_chunks[level]), qb)
+        return jax.lax.cond(jnp.all(ok), lambda: best.reshape(-1, q.shape[1]),
+                            lambda: pruned(level + 1))
+
+    best = pruned(0) if prune else brute()
     dist = _signed_from_best(qp.reshape(-1, 3), best.reshape(-1), seg)
     dist = dist[: g * q.shape[1]].reshape(-1, n_w * w, 4)[:, :f].max(-1)
     return jnp.where(valid, dist.reshape(lead), -BIG)
@@ -423,32 +427,50 @@ def _lane_segments(lane_xy, lane_valid):
 
 
 def _plus_rule_dist(q, s, e):
-    """The reference's nearest-segment "distance" ||(q - s) + tau (e - s)|| (quirk 9). -> (...)"""
-    w = e - s
-    den = jnp.sum(w * w, -1)
-    tau = jnp.clip(jnp.sum((q - s) * w, -1) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
-    tau = jnp.where(den > 0, tau, 0.0)
-    v = (q - s) + tau[..., None] * w
-    return jnp.sqrt(jnp.sum(v * v, -1))
+    """The reference's nearest-segment "distance" ||(q - s) + tau (e - s)|| (quirk 9). -> (...)
+
+    Written per component: XLA:CPU fuses these far better than reductions over a size-2 axis.
+    """
+    wx, wy = e[..., 0] - s[..., 0], e[..., 1] - s[..., 1]
+    ax, ay = q[..., 0] - s[..., 0], q[..., 1] - s[..., 1]
+    den = wx * wx + wy * wy
+    tau = jnp.where(den > 0, jnp.clip((ax * wx + ay * wy) / jnp.where(den > 0, den, 1.0), 0.0, 1.0),
+                    0.0)
+    vx, vy = ax + tau * wx, ay + tau * wy
+    return jnp.sqrt(vx * vx + vy * vy)
+
+
+def _current_lane(q, sf, ef, svf, p1):
+    """Lane index of the nearest (plus-rule) segment for points q (K, 2) over flat segments."""
+    d = _plus_rule_dist(q[:, None, :], sf[None], ef[None])                    # (K, L*(P-1))
+    return jnp.argmin(jnp.where(svf[None], d, jnp.inf), axis=-1) // p1
 
 
 @jax.named_scope("wosac_traffic_light")
-def traffic_light_violation(xy, valid, lane_xy, lane_valid, signal_lane, signal_state, signal_stop):
+def traffic_light_violation(xy, valid, lane_xy, lane_valid, signal_lane, signal_state, signal_stop,
+                            max_events: int = 256):
     """Red-light violations (WOSAC.md §4.5, 2025), over all T steps.
 
+    A violation needs a red signal u, a crossing of u's stop line and the object's current lane
+    being u's lane. Crossings of red stop lines are cheap to find; the expensive current-lane search
+    (nearest segment over all surface lanes) is done only at those candidate events, up to
+    ``max_events`` of them, with an exact ``lax.cond`` fallback to the full search when there are
+    more.
+
     Args:
-      xy: (M, T, 2) object centres; valid: (M, T).
+      xy: (..., M, T, 2) object centres; valid: (..., M, T).
       lane_xy: (L, P, 2); lane_valid: (L, P); signal_lane: (U,) lane index or -1;
       signal_state: (T, U); signal_stop: (T, U, 2).
+      max_events: candidate capacity of the sparse path.
 
     Returns:
-      (M, T) bool violation (False at t = 0).
+      (..., M, T) bool violation (False at t = 0).
     """
+    lead = valid.shape
+    t = lead[-1]
     s, e, sv = _lane_segments(lane_xy, lane_valid)           # (L, P-1, 2)
-    l, p1 = sv.shape
+    p1 = sv.shape[1]
     sf, ef, svf = s.reshape(-1, 2), e.reshape(-1, 2), sv.reshape(-1)
-    d = _plus_rule_dist(xy[:, :, None, :], sf[None, None], ef[None, None])       # (M, T, L*(P-1))
-    cur = jnp.argmin(jnp.where(svf[None, None], d, jnp.inf), axis=-1) // p1       # (M, T) lane
     has_lane = jnp.any(svf)
     # stop segment of each signal u at each step, searched within its own lane
     lu = jnp.maximum(signal_lane, 0)
@@ -463,11 +485,37 @@ def traffic_light_violation(xy, valid, lane_xy, lane_valid, signal_lane, signal_
     den = jnp.sum(w * w, -1)
     inv = jnp.where(den > 0, 1.0 / jnp.where(den > 0, den, 1.0), 0.0)
     tau_stop = jnp.sum((signal_stop - ss) * w, -1) * inv      # (T, U)
-    tau_obj = jnp.sum((xy[:, :, None, :] - ss[None]) * w[None], -1) * inv[None]   # (M, T, U)
+    q = xy.reshape(-1, t, 2)                                  # (B, T, 2)
+    tau_obj = jnp.sum((q[:, :, None, :] - ss[None]) * w[None], -1) * inv[None]    # (B, T, U)
     cross = (tau_obj[:, :-1] < tau_stop[None, :-1]) & (tau_obj[:, 1:] > tau_stop[None, 1:])
-    cross = jnp.concatenate([jnp.zeros_like(cross[:, :1]), cross], axis=1)       # (M, T, U)
+    cross = jnp.concatenate([jnp.zeros_like(cross[:, :1]), cross], axis=1)       # (B, T, U)
     red = (signal_state == 1) | (signal_state == 4)           # (T, U)
     active = (signal_lane >= 0) & has_lane
-    viol = (valid[..., None] & (cur[..., None] == signal_lane[None, None]) & red[None]
-            & cross & active[None, None])
-    return jnp.any(viol, axis=-1)
+    event = valid.reshape(-1, t)[..., None] & red[None] & cross & active[None, None]  # (B, T, U)
+    ev_flat = event.reshape(-1, event.shape[-1])              # (B*T, U)
+    cand = jnp.any(ev_flat, -1)
+    q_flat = q.reshape(-1, 2)
+
+    def full():
+        cur = jax.lax.map(lambda x: _current_lane(x, sf, ef, svf, p1),
+                          _pad_rows_to(q_flat, 1024).reshape(-1, 1024, 2)).reshape(-1)
+        cur = cur[: q_flat.shape[0]]
+        return jnp.any(ev_flat & (cur[:, None] == signal_lane[None]), -1)
+
+    def sparse():
+        k = min(max_events, q_flat.shape[0])
+        idx = jnp.nonzero(cand, size=k, fill_value=0)[0]
+        used = jnp.arange(k) < jnp.sum(cand)
+        cur = _current_lane(q_flat[idx], sf, ef, svf, p1)
+        hit = jnp.any(ev_flat[idx] & (cur[:, None] == signal_lane[None]), -1) & used
+        return jnp.zeros(cand.shape, bool).at[idx].max(hit)
+
+    viol = jax.lax.cond(jnp.sum(cand) <= max_events, sparse, full)
+    return viol.reshape(lead)
+
+
+def _pad_rows_to(x, multiple: int):
+    """Pads axis 0 of x to a multiple of ``multiple`` by repeating row 0."""
+    n = x.shape[0]
+    pad = -(-n // multiple) * multiple - n
+    return jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])], 0)

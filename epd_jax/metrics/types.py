@@ -189,6 +189,9 @@ def make_metric_scene(
     n_agents: int | None = None,
     edge_points: int | None = None,
     n_edges: int | None = None,
+    n_lanes: int | None = None,
+    lane_points: int | None = None,
+    n_signals: int | None = None,
 ) -> MetricScene:
     """Pads unpadded numpy scenario arrays into a ``MetricScene`` (see the module docstring).
 
@@ -199,7 +202,8 @@ def make_metric_scene(
       road_edges: list of (k, 3) (or (k, 2), z = 0) polylines, road on the left; < 2 points dropped.
       lanes: list of (k, 2) surface-street lane polylines with ``lane_ids``; < 2 points dropped.
       signals: per step t a dict lane_id -> (state, stop_x, stop_y), or None for no signals.
-      n_agents, edge_points, n_edges: padded sizes (default: the data's own).
+      n_agents, edge_points, n_edges, n_lanes, lane_points, n_signals: padded sizes (default:
+        the data's own). Padding never changes the scores.
 
     Returns:
       MetricScene of numpy arrays.
@@ -242,7 +246,11 @@ def make_metric_scene(
             lane_list.append(lane)
             id_list.append(int(lid))
     p = max([len(x) for x in lane_list], default=2)
-    lane_xy, lane_valid = _pad_rows(lane_list, p, max(len(lane_list), 1), 2)
+    p = p if lane_points is None else lane_points
+    nl = max(len(lane_list), 1) if n_lanes is None else n_lanes
+    if p < max([len(x) for x in lane_list], default=2) or nl < len(lane_list):
+        raise MetricSceneError(f"make_metric_scene: lanes do not fit ({nl}, {p})")
+    lane_xy, lane_valid = _pad_rows(lane_list, p, nl, 2)
     lane_index = {lid: i for i, lid in enumerate(id_list)}
     union: list[int] = []
     for step in signals or ():
@@ -265,6 +273,13 @@ def make_metric_scene(
                     s, sx, sy = step[u]
                     signal_state[ti, ui] = int(s)
                     signal_stop[ti, ui] = (sx, sy)
+    if n_signals is not None:
+        u = signal_lane.shape[0]
+        if n_signals < u:
+            raise MetricSceneError(f"make_metric_scene: {u} signals do not fit n_signals={n_signals}")
+        signal_lane = np.concatenate([signal_lane, np.full((n_signals - u,), -1, np.int32)])
+        signal_state = np.concatenate([signal_state, np.zeros((t, n_signals - u), np.int32)], 1)
+        signal_stop = np.concatenate([signal_stop, np.zeros((t, n_signals - u, 2), np.float32)], 1)
     scene = MetricScene(
         xyzh=pad_agents(xyzh), valid=valid, box=pad_agents(np.asarray(box, np.float32)),
         object_type=pad_agents(np.asarray(object_type, np.int32)),

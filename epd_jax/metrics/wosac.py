@@ -38,8 +38,7 @@ def _eval_order(scene: MetricScene, max_eval: int):
     return eval_idx, eval_valid, ttc_perm
 
 
-def _trajectory_features(scene, xyzh, valid, eval_idx, ttc_perm, steps: StepConfig,
-                         traffic_light: bool):
+def _trajectory_features(scene, xyzh, valid, eval_idx, ttc_perm, steps: StepConfig):
     """Per-step features of one trajectory set (the log or one rollout), future steps only; the
     road-edge features are computed separately over all rollouts at once (``_road_edge``).
 
@@ -62,12 +61,15 @@ def _trajectory_features(scene, xyzh, valid, eval_idx, ttc_perm, steps: StepConf
     out = dict(linear_speed=speed[:, c + 1:], linear_acceleration=accel[:, c + 1:],
                angular_speed=ang_speed[:, c + 1:], angular_acceleration=ang_accel[:, c + 1:],
                distance_to_nearest_object=d_obj, collision=d_obj < 0, time_to_collision=ttc)
-    if traffic_light:
-        tl = features.traffic_light_violation(xe[..., :2], ve, scene.lane_xy, scene.lane_valid,
-                                              scene.signal_lane, scene.signal_state,
-                                              scene.signal_stop)
-        out["traffic_light"] = tl[:, c + 1:]
     return out
+
+
+def _traffic_light(scene, xy, valid, c: int):
+    """(..., M, T, 2) centres, (..., M, T) validity -> (..., M, F) violations (all rollouts at
+    once, outside the per-rollout loop, so its sparse/full ``lax.cond`` stays a real branch)."""
+    tl = features.traffic_light_violation(xy, valid, scene.lane_xy, scene.lane_valid,
+                                          scene.signal_lane, scene.signal_state, scene.signal_stop)
+    return tl[..., c + 1:]
 
 
 def _road_edge(xyzh_f, box_e, valid_f, seg, edge_prune: bool):
@@ -92,7 +94,7 @@ def _score(scene: MetricScene, rollouts, *, config: WosacConfig, steps: StepConf
     eval_idx, eval_valid, ttc_perm = _eval_order(scene, max_eval)
     seg = features.road_edge_segments(scene.road_edge.astype(jnp.float32), scene.road_edge_valid)
     feat = functools.partial(_trajectory_features, scene, eval_idx=eval_idx, ttc_perm=ttc_perm,
-                             steps=steps, traffic_light=config.traffic_light)
+                             steps=steps)
     log_f = feat(xyzh, log_valid)
     box_e = scene.box[eval_idx]
     log_f["distance_to_road_edge"], log_f["offroad"] = _road_edge(
@@ -108,6 +110,12 @@ def _score(scene: MetricScene, rollouts, *, config: WosacConfig, steps: StepConf
     roll_e = rollouts[:, eval_idx].astype(jnp.float32)                      # (R, M, F, 4)
     sim_f["distance_to_road_edge"], sim_f["offroad"] = _road_edge(
         roll_e, box_e, jnp.ones(roll_e.shape[:-1], bool), seg, edge_prune)
+    if config.traffic_light:
+        log_f["traffic_light"] = _traffic_light(scene, xyzh[eval_idx, :, :2], log_valid[eval_idx], c)
+        hist_e = jnp.broadcast_to(xyzh[None, eval_idx, : c + 1, :2], (r, eval_idx.shape[0], c + 1, 2))
+        xy_e = jnp.concatenate([hist_e, roll_e[..., :2]], axis=2)           # (R, M, T, 2)
+        sim_f["traffic_light"] = _traffic_light(
+            scene, xy_e, jnp.broadcast_to(sim_valid[None, eval_idx], xy_e.shape[:-1]), c)
 
     V = log_valid[eval_idx][:, c + 1:] & eval_valid[:, None]                # (M, F)
     S, A = features.kinematic_masks(V)

@@ -1,0 +1,207 @@
+"""FourierEmbedding, MLPLayer, AttentionLayer against independent numpy references; init (§3.4)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from epd_jax.layers import AttentionLayer, FourierEmbedding, MLPLayer, dropout, embed
+from epd_jax.model import count_params
+
+EPS = 1e-5
+
+
+def _np_ln(x, scale, bias):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + EPS) * scale + bias
+
+
+def _np(v):
+    return np.asarray(v[...], dtype=np.float64)
+
+
+def _perturb(module, seed):
+    """Random non-trivial values for every parameter (LN scales/biases and zero biases included)."""
+    rng = np.random.default_rng(seed)
+    state = nnx.state(module, nnx.Param)
+    new = jax.tree.map(lambda p: jnp.asarray(rng.normal(0, 0.3, p.shape), jnp.float32), state)
+    nnx.update(module, new)
+    return module
+
+
+def np_fourier(m: FourierEmbedding, x, cats):
+    """Independent reference: concatenated [cos, sin, u] features through per-dimension MLPs."""
+    x = np.asarray(x, np.float64)
+    freqs = _np(m.freqs)
+    total = 0.0
+    for i in range(x.shape[-1]):
+        u = x[..., i:i + 1]
+        feat = np.concatenate([np.cos(2 * np.pi * u * freqs[i]), np.sin(2 * np.pi * u * freqs[i]),
+                               u], axis=-1)
+        h = feat @ _np(m.w1)[i] + _np(m.b1)[i]
+        h = np.maximum(_np_ln(h, _np(m.ln_scale)[i], _np(m.ln_bias)[i]), 0)
+        total = total + h @ _np(m.w2)[i] + _np(m.b2)[i]
+    for c in cats:
+        total = total + np.asarray(c, np.float64)
+    z = np.maximum(_np_ln(total, _np(m.out_norm.scale), _np(m.out_norm.bias)), 0)
+    return z @ _np(m.out_proj.kernel) + _np(m.out_proj.bias)
+
+
+def test_fourier_embedding_matches_numpy():
+    m = _perturb(FourierEmbedding(3, 8, 4, EPS, rngs=nnx.Rngs(0)), 1)
+    x = np.random.default_rng(2).normal(0, 3, (2, 5, 3)).astype(np.float32)
+    cat = np.random.default_rng(3).normal(size=(2, 5, 8)).astype(np.float32)
+    got = nnx.jit(lambda mod, a, c: mod(a, [c]))(m, jnp.asarray(x), jnp.asarray(cat))
+    assert got.shape == (2, 5, 8)
+    np.testing.assert_allclose(np.asarray(got), np_fourier(m, x, [cat]), atol=2e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="expected 3 inputs"):
+        m(jnp.zeros((4, 2)))
+
+
+def test_mlp_layer_matches_numpy():
+    m = _perturb(MLPLayer(3, 6, 5, EPS, rngs=nnx.Rngs(0)), 4)
+    x = np.random.default_rng(5).normal(size=(7, 3)).astype(np.float32)
+    h = x @ _np(m.lin1.kernel) + _np(m.lin1.bias)
+    h = _np_ln(h, _np(m.norm.scale), _np(m.norm.bias))
+    h = h / (1 + np.exp(-h))
+    ref = h @ _np(m.lin2.kernel) + _np(m.lin2.bias)
+    got = nnx.jit(lambda mod, a: mod(a))(m, jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(got), ref, atol=1e-4, rtol=1e-4)
+
+
+def np_attention(m: AttentionLayer, x_dst, x_src, r, edges):
+    """Sparse per-edge reference (REFERENCE §3.3) for one sample: edges = list of (src j, dst i)."""
+    hcount, hd = m.num_heads, m.head_dim
+
+    def lin(mod, x):
+        out = x @ _np(mod.kernel)
+        return out + _np(mod.bias) if mod.bias is not None else out
+
+    def ln(mod, x):
+        return _np_ln(x, _np(mod.scale), _np(mod.bias))
+
+    xs = ln(m.prenorm_src, x_src)
+    xd = ln(m.prenorm_dst if m.bipartite else m.prenorm_src, x_dst)
+    q = lin(m.to_q, xd).reshape(-1, hcount, hd)
+    msg = np.zeros((x_dst.shape[0], hcount, hd))
+    for i in range(x_dst.shape[0]):
+        srcs = [j for j, ii in edges if ii == i]
+        if not srcs:
+            continue
+        rn = np.stack([ln(m.prenorm_r, r[i, j]) for j in srcs])
+        k = (lin(m.to_k, xs[srcs]) + lin(m.to_k_r, rn)).reshape(-1, hcount, hd)
+        v = (lin(m.to_v, xs[srcs]) + lin(m.to_v_r, rn)).reshape(-1, hcount, hd)
+        logit = np.einsum("hd,ehd->eh", q[i], k) / math.sqrt(hd)
+        a = np.exp(logit - logit.max(0))
+        a = a / a.sum(0)
+        msg[i] = np.einsum("eh,ehd->hd", a, v)
+    msg = msg.reshape(x_dst.shape[0], -1)
+    g = 1 / (1 + np.exp(-lin(m.to_g, np.concatenate([msg, xd], -1))))
+    o = msg + g * (lin(m.to_s, xd) - msg)
+    x = x_dst + ln(m.postnorm, lin(m.to_out, o))
+    ff = lin(m.ff2, np.maximum(lin(m.ff1, ln(m.ff_prenorm, x)), 0))
+    return x + ln(m.ff_postnorm, ff)
+
+
+@pytest.mark.parametrize("bipartite", [False, True])
+def test_attention_matches_sparse_reference(bipartite):
+    h, nd = 8, 5
+    ns = 4 if bipartite else nd
+    m = _perturb(AttentionLayer(h, 2, 0.1, 4, EPS, bipartite=bipartite, rngs=nnx.Rngs(0)), 6)
+    rng = np.random.default_rng(7)
+    x_dst = rng.normal(size=(3, nd, h)).astype(np.float32)  # 3 samples
+    x_src = rng.normal(size=(ns, h)).astype(np.float32) if bipartite else None
+    r = rng.normal(size=(nd, ns, h)).astype(np.float32)
+    mask = rng.random((nd, ns)) < 0.6
+    mask[2] = False  # a destination without sources: zero message, no NaN
+    if not bipartite:
+        np.fill_diagonal(mask, False)
+    src_in = jnp.asarray(x_src if bipartite else x_dst)
+
+    @nnx.jit
+    def run(mod, xd, xs, rr, mk):
+        full = mod(xd, rr, mk, x_src=xs if bipartite else None)
+        k, v = mod.project_src(xs)
+        kr, vr = mod.project_edges(rr)
+        return full, mod.attend(xd, k, v, kr, vr, mk)
+
+    got, again = run(m, jnp.asarray(x_dst), src_in, jnp.asarray(r), jnp.asarray(mask))
+    got = np.asarray(got)
+    assert np.all(np.isfinite(got))
+    edges = [(j, i) for i in range(nd) for j in range(ns) if mask[i, j]]
+    for s in range(3):
+        src = x_src if bipartite else x_dst[s]
+        ref = np_attention(m, x_dst[s].astype(np.float64), src.astype(np.float64), r, edges)
+        np.testing.assert_allclose(got[s], ref, atol=2e-4, rtol=1e-4)
+    # Cached form (precomputed projections) gives the same result.
+    np.testing.assert_allclose(np.asarray(again), got, atol=1e-6)
+
+
+def test_attention_dropout_and_gradients_finite():
+    h, n = 8, 4
+    m = _perturb(AttentionLayer(h, 2, 0.5, 4, EPS, bipartite=False, rngs=nnx.Rngs(0)), 8)
+    x = jnp.asarray(np.random.default_rng(9).normal(size=(n, h)), jnp.float32)
+    r = jnp.ones((n, n, h))
+    mask = jnp.zeros((n, n), bool)  # no edges at all
+
+    @nnx.jit
+    def run(mod, key):
+        def loss(mm):
+            return jnp.sum(mm(x, r, mask, key=key) ** 2)
+
+        return mod(x, r, mask), mod(x, r, mask, key=key), nnx.grad(loss)(mod)
+
+    a, b, _ = run(m, jax.random.key(0))
+    _, c, grads = run(m, jax.random.key(0))
+    assert np.all(np.isfinite(np.asarray(b)))
+    np.testing.assert_array_equal(np.asarray(b), np.asarray(c))  # same key, same mask
+    assert not np.allclose(np.asarray(a), np.asarray(b))  # FF dropout active with a key
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+
+
+def test_dropout_function():
+    x = jnp.ones((2000,))
+    assert dropout(x, 0.1, None) is x
+    y = np.asarray(dropout(x, 0.25, jax.random.key(1)))
+    assert np.all((y == 0) | np.isclose(y, 1.0 / 0.75))
+    assert abs((y == 0).mean() - 0.25) < 0.04
+
+
+def test_param_counts_released_sizes():
+    def count(f):
+        return count_params(nnx.eval_shape(f))
+
+    assert count(lambda: FourierEmbedding(5, 128, 64, EPS, rngs=nnx.Rngs(0))) == 33_472 * 5 + 16_768
+    assert count(lambda: FourierEmbedding(12, 128, 64, EPS, rngs=nnx.Rngs(0))) == 418_432
+    assert count(lambda: AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=False,
+                                        rngs=nnx.Rngs(0))) == 281_216
+    assert count(lambda: AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=True,
+                                        rngs=nnx.Rngs(0))) == 281_472
+    assert count(lambda: MLPLayer(2, 128, 128, EPS, rngs=nnx.Rngs(0))) == 17_152
+    assert count(lambda: MLPLayer(128, 128, 12, EPS, rngs=nnx.Rngs(0))) == 18_316
+
+
+def test_initialisation_like_pytorch():
+    att = AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=True, rngs=nnx.Rngs(0))
+    w = np.asarray(att.to_g.kernel[...])  # 256 -> 128
+    bound = math.sqrt(6 / (256 + 128))
+    assert np.abs(w).max() <= bound and np.abs(w).max() > 0.95 * bound
+    assert abs(w.std() - bound / math.sqrt(3)) < 0.03 * bound
+    assert np.all(np.asarray(att.to_g.bias[...]) == 0) and att.to_k.bias is None
+    assert att.prenorm_dst.epsilon == 1e-5 and not att.prenorm_dst.use_fast_variance
+    assert np.all(np.asarray(att.postnorm.scale[...]) == 1)
+    fe = FourierEmbedding(5, 128, 64, EPS, rngs=nnx.Rngs(1))
+    freqs = np.asarray(fe.freqs[...])
+    assert freqs.shape == (5, 64) and abs(freqs.std() - 0.02) < 0.003 and abs(freqs.mean()) < 0.003
+    w1 = np.asarray(fe.w1[...])  # per-dimension Linear(129 -> 128)
+    b1 = math.sqrt(6 / (129 + 128))
+    assert np.abs(w1).max() <= b1 and abs(w1[3].std() - b1 / math.sqrt(3)) < 0.03 * b1
+    assert np.all(np.asarray(fe.b1[...]) == 0) and np.all(np.asarray(fe.ln_scale[...]) == 1)
+    e = np.asarray(embed(10, 128, rngs=nnx.Rngs(2)).embedding[...])
+    assert abs(e.std() - 0.02) < 0.003

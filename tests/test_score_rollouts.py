@@ -1,0 +1,101 @@
+"""experiments.score_rollouts on the real WOMD scenario: logged-replay submission scores, invalid
+submissions give the WOSAC.md §7 errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import shared_path
+
+from experiments import score_rollouts as sr
+
+WOMD = ("data", "real", "womd", "scenario_proto", "motion_data_one_scenario.tfrecord")
+
+
+@pytest.fixture(scope="module")
+def replay():
+    """Logged-replay arrays of the sim agents (valid at step 10), states 11..90 as stored."""
+    from data_prep.waymo import decode_scenario, read_scenarios
+
+    path = shared_path(*WOMD)
+    msg = next(iter(read_scenarios(path)))[1]
+    _, ex = decode_scenario(msg)
+    sim = ex.valid[:, 10]
+    st = ex.states[sim][:, 11:].astype(np.float32)
+
+    def rep(a):
+        return np.broadcast_to(a, (32,) + a.shape).copy()
+
+    arrays = {"object_id": ex.track_ids[sim].astype(np.int64), "x": rep(st[..., 0]),
+              "y": rep(st[..., 1]), "z": rep(st[..., 2]), "heading": rep(st[..., 6])}
+    return path, arrays, ex
+
+
+def test_logged_replay_submission(replay, tmp_path):
+    path, arrays, ex = replay
+    npz, out = tmp_path / "replay.npz", tmp_path / "out.json"
+    # Shuffle the agent order: the scorer must match by object id.
+    perm = np.random.default_rng(0).permutation(len(arrays["object_id"]))
+    np.savez(npz, **{k: (v[perm] if v.ndim == 1 else v[:, perm]) for k, v in arrays.items()})
+    assert sr.main(["--womd", str(path), "--rollouts", str(npz), "--config", "2024",
+                    "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["scenario_id"] == "637f20cafde22ff8" and res["config"] == "2024"
+    m = res["metrics"]
+    for field in ("realism_meta_metric", "kinematic_metrics", "interactive_metrics",
+                  "map_based_metrics", "linear_speed_likelihood", "collision_indication_likelihood",
+                  "offroad_indication_likelihood", "time_to_collision_likelihood",
+                  "distance_to_road_edge_likelihood", "min_average_displacement_error",
+                  "average_displacement_error", "simulated_collision_rate",
+                  "simulated_offroad_rate"):
+        assert field in m and np.isfinite(m[field]), field
+    assert m["average_displacement_error"] == pytest.approx(0.0, abs=1e-6)
+    assert m["min_average_displacement_error"] == pytest.approx(0.0, abs=1e-6)
+    # The log reproduces its own collision / offroad indicators exactly: Bernoulli likelihood of
+    # 32 agreeing samples = 1 - alpha-smoothing (> 0.999).
+    assert m["collision_indication_likelihood"] > 0.999
+    assert m["offroad_indication_likelihood"] > 0.999
+    # Bucket definition (WOSAC.md §5.5), from the returned likelihoods.
+    w = {"distance_to_road_edge_likelihood": 0.10, "offroad_indication_likelihood": 0.25}
+    assert m["map_based_metrics"] == pytest.approx(
+        sum(wk * m[k] for k, wk in w.items()) / 0.35, abs=1e-5)
+    assert 0.5 < m["realism_meta_metric"] < 1.0
+
+
+def _expect_error(path, arrays, tmp_path, capsys, pattern):
+    npz, out = tmp_path / "bad.npz", tmp_path / "bad.json"
+    np.savez(npz, **arrays)
+    assert sr.main(["--womd", str(path), "--rollouts", str(npz), "--out", str(out)]) == 2
+    res = json.loads(out.read_text())
+    assert "metrics" not in res
+    assert pattern in res["error"], res["error"]
+    assert pattern in capsys.readouterr().err
+
+
+def test_wrong_id_is_a_submission_error(replay, tmp_path, capsys):
+    path, arrays, _ = replay
+    bad = dict(arrays, object_id=arrays["object_id"].copy())
+    gone = int(bad["object_id"][3])
+    bad["object_id"][3] = 99999999
+    _expect_error(path, bad, tmp_path, capsys, f"sim agents missing: [{gone}]")
+
+
+def test_extra_missing_and_count_errors(replay, tmp_path, capsys):
+    path, arrays, ex = replay
+    drop = {k: (v[1:] if v.ndim == 1 else v[:, 1:]) for k, v in arrays.items()}
+    _expect_error(path, drop, tmp_path, capsys, "missing")
+    short = {k: (v if v.ndim == 1 else v[:31]) for k, v in arrays.items()}
+    _expect_error(path, short, tmp_path, capsys, "31 joint scenes, expected exactly 32")
+    steps = {k: (v if v.ndim == 1 else v[:, :, :79]) for k, v in arrays.items()}
+    _expect_error(path, steps, tmp_path, capsys, "expected (50, 80)")
+    dup = dict(arrays, object_id=arrays["object_id"].copy())
+    dup["object_id"][1] = dup["object_id"][0]
+    _expect_error(path, dup, tmp_path, capsys, "duplicate object ids")
+    # Extra ids: a track that is not valid at step 10 is not a sim agent.
+    not_sim = int(ex.track_ids[~ex.valid[:, 10]][0])
+    extra = {k: (np.concatenate([v, v[:1]]) if v.ndim == 1 else np.concatenate([v, v[:, :1]], 1))
+             for k, v in arrays.items()}
+    extra["object_id"][-1] = not_sim
+    _expect_error(path, extra, tmp_path, capsys, "not sim agents")
