@@ -268,13 +268,17 @@ def window_nll(chol_tau, noise: dict, family: str, horizon: float, times, rel, e
     d_inv = adj / det[..., None, None]
     powers = jnp.arange(1, d + 1, dtype=times.dtype)
     v = (times / horizon)[:, :, None] ** powers[None, None, :]  # (W, n, d)
-    zero = jnp.zeros_like(v)
-    eye2 = jnp.broadcast_to(jnp.eye(2, dtype=times.dtype), (W, n, 2, 2))
-    phi = jnp.stack([jnp.concatenate([v, zero], -1), jnp.concatenate([zero, v], -1)], -2)
-    u = jnp.concatenate([eye2, phi], -1)  # (W, n, 2, 2 + 2d)
-    g = jnp.einsum("wnam,wnab,wnbk->wmk", u, d_inv, u)
-    h = jnp.einsum("wnam,wnab,wnb->wm", u, d_inv, rel)
-    quad_d = jnp.einsum("wna,wnab,wnb->w", rel, d_inv, rel)
+    # U^T D^-1 U and U^T D^-1 z from the structure U_i = [I_2, I_2 (x) v_i]: the coefficient block
+    # is sum_i D_i^-1[b, c] v_ij v_ik (4 d^2 products per sample instead of (2 + 2d)^2 x 4).
+    dz = jnp.einsum("wnab,wnb->wna", d_inv, rel)  # (W, n, 2)
+    g00 = jnp.sum(d_inv, axis=1)  # (W, 2, 2)
+    g0c = jnp.einsum("wnac,wnk->wack", d_inv, v).reshape(W, 2, m2)
+    gcc = jnp.einsum("wnbc,wnj,wnk->wbjck", d_inv, v, v).reshape(W, m2, m2)
+    g = jnp.concatenate([jnp.concatenate([g00, g0c], -1),
+                         jnp.concatenate([jnp.swapaxes(g0c, 1, 2), gcc], -1)], 1)
+    h = jnp.concatenate([jnp.sum(dz, axis=1), jnp.einsum("wnb,wnj->wbj", dz, v).reshape(W, m2)],
+                        -1)
+    quad_d = jnp.sum(rel * dz, axis=(1, 2))
     l0 = jnp.linalg.cholesky(sig[:, 0])  # (W, 2, 2)
     lk = jnp.zeros((W, 2 + m2, 2 + m2), dtype=times.dtype)
     lk = lk.at[:, :2, :2].set(l0).at[:, 2:, 2:].set(jnp.broadcast_to(chol_tau, (W, m2, m2)))
@@ -509,8 +513,14 @@ def _b_json(B: dict, family: str) -> dict:
 def estimate_family(windows: Windows, family: str, horizon: float,
                     degrees: Iterable[int] = range(1, 9), settings: FitSettings = FitSettings(),
                     dataset: str = "") -> dict:
-    """Fit every degree and assemble the JSON document of one ``<family>_<k>s.json``."""
-    degrees = list(degrees)
+    """Fit every degree and assemble the JSON document of one ``<family>_<k>s.json``.
+
+    ``degrees`` must be 1..D: the files are read by index (entry degree - 1).
+    """
+    degrees = [int(d) for d in degrees]
+    if degrees != list(range(1, len(degrees) + 1)):
+        raise ValueError(f"degrees must be 1..D without gaps (the files are indexed by degree - 1), "
+                         f"got {degrees}")
     n = windows.num_samples
     fits = fit_priors(windows, family, horizon, degrees, settings)
     losses = [f["loss"] for f in fits]

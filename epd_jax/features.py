@@ -12,7 +12,10 @@ tangent at tau = 0.5 (``geometry.element_reference_pose``).
 
 from __future__ import annotations
 
+import math
 from typing import Any, Mapping
+
+import numpy as np
 
 from epd_jax import geometry, polynomials
 from epd_jax._xp import array_namespace
@@ -89,8 +92,12 @@ def target_builder(record: Mapping[str, Any]) -> dict:
     }
 
 
-def model_inputs(record: Mapping[str, Any]) -> dict:
+def model_inputs(record: Mapping[str, Any], representation: str = "polynomial", *,
+                 seq_map_points: int = 10) -> dict:
     """Per-node network inputs and diffusion targets of one scene (REFERENCE §1.3, §4, §6.3).
+
+    ``representation="sequence"`` gives the Seq-Diffuser inputs instead (``sequence_inputs``,
+    REFERENCE §11; same keys, other sizes and map reference poses).
 
     Args:
       record: a scene record (schema fields agent_x, agent_x_mask, agent_y_mask, agent_cps_hist,
@@ -109,6 +116,11 @@ def model_inputs(record: Mapping[str, Any]) -> dict:
         x0 (A, 2*(PF-1)): differences of the agent-frame future cps (the diffused variable);
         loss_mask (A,) bool = current-observed and observed at every future step and valid.
     """
+    if representation == "sequence":
+        return sequence_inputs(record, seq_map_points)
+    if representation != "polynomial":
+        raise ValueError(f"features.model_inputs: unknown representation {representation!r} "
+                         "(expected 'polynomial' or 'sequence')")
     xp = array_namespace(record["agent_x"])
     tb = target_builder(record)
     valid = record["agent_valid"].astype(bool)
@@ -131,6 +143,139 @@ def model_inputs(record: Mapping[str, Any]) -> dict:
         "map_input": polynomials.flatten_interleaved(polynomials.ctrl_to_deltas(map_local)),
         "x0": polynomials.flatten_interleaved(polynomials.ctrl_to_deltas(tb["cps_fut_agent"])),
         "loss_mask": current & full_future,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Sequence representation (Seq-Diffuser ablation, REFERENCE §11)
+# ----------------------------------------------------------------------------------------------
+
+ARC_DENSE = 257  # dense tau samples of a map cubic for the arc-length resampling
+
+
+def masked_displacements(points, mask):
+    """Per-step displacement vectors of a sequence, zero where a step pair is not both observed.
+
+    Args:
+      points: (..., T, 2) positions; mask: (..., T) bool observed.
+
+    Returns:
+      (..., T - 1, 2): ``p_k - p_{k-1}`` for k = 1..T-1, 0 where step k or k-1 is unobserved.
+    """
+    xp = array_namespace(points)
+    d = points[..., 1:, :] - points[..., :-1, :]
+    both = (mask[..., 1:] & mask[..., :-1])[..., None]
+    return xp.where(both, d, xp.zeros_like(d))
+
+
+def _interp_along(s, values, u):
+    """Linear interpolation of ``values`` (M, N, 2) given at abscissae ``s`` (M, N) (non-decreasing)
+    at ``u`` (M, K); also returns the (M, K) segment index used. Zero-length segments give their
+    left end."""
+    xp = array_namespace(s, values, u)
+    n = s.shape[-1]
+    idx = xp.sum((s[:, None, :] <= u[:, :, None]).astype(xp.int32), axis=-1) - 1
+    idx = xp.clip(idx, 0, n - 2)
+    s0 = xp.take_along_axis(s, idx, axis=-1)
+    s1 = xp.take_along_axis(s, idx + 1, axis=-1)
+    span = s1 - s0
+    w = xp.where(span > 0, (u - s0) / xp.where(span > 0, span, xp.ones_like(span)), 0.0 * span)
+    v0 = xp.take_along_axis(values, idx[..., None], axis=-2)
+    v1 = xp.take_along_axis(values, (idx + 1)[..., None], axis=-2)
+    return v0 + w[..., None] * (v1 - v0), idx
+
+
+def resample_centreline(ctrl, num_points: int = 10, dense: int = ARC_DENSE):
+    """Resamples Bernstein centrelines at arc-length-equidistant points.
+
+    The scene record stores only the fitted cubic control points (``map_cps``), not the raw
+    polylines, so the curve is evaluated densely (``dense`` uniform tau values), its arc length
+    accumulated along that polyline and the ``num_points`` points interpolated at equal arc length
+    (first and last points are the curve's ends). The reference pose is the curve's point and
+    tangent at half arc length (REFERENCE §11): the point on the dense polyline, the tangent the
+    curve's exact derivative at the tau interpolated on the dense grid.
+
+    Args:
+      ctrl: (M, Q, 2) centreline control points (scene frame).
+      num_points: K points per element.
+      dense: evaluation points of the dense polyline.
+
+    Returns:
+      points (M, K, 2), ref_pos (M, 2), ref_heading (M,) (scene frame).
+    """
+    xp = array_namespace(ctrl)
+    degree = ctrl.shape[-2] - 1
+    p = polynomials.evaluate(ctrl, polynomials.basis(degree, np.linspace(0.0, 1.0, dense)))
+    seg = xp.sqrt(xp.sum((p[:, 1:] - p[:, :-1]) ** 2, axis=-1))  # (M, N-1)
+    s = xp.concatenate([xp.zeros_like(seg[:, :1]), xp.cumsum(seg, axis=-1)], axis=-1)
+    length = s[:, -1:]
+    frac = xp.asarray(np.linspace(0.0, 1.0, num_points), dtype=s.dtype)
+    pts, _ = _interp_along(s, p, length * frac[None, :])
+    # tau of the half-arc-length point (interpolated on the dense grid), then the exact tangent of
+    # the curve there: d/dtau = n sum_k (c_{k+1} - c_k) B_{k, n-1}(tau).
+    taus = xp.broadcast_to(xp.asarray(np.linspace(0.0, 1.0, dense), dtype=s.dtype), s.shape)
+    tau_grid = xp.stack([taus, taus], axis=-1)
+    mid_tau, _ = _interp_along(s, tau_grid, 0.5 * length)
+    mid, _ = _interp_along(s, p, 0.5 * length)  # on the same polyline as the resampled points
+    tan = polynomials_point(polynomials.ctrl_to_deltas(ctrl), mid_tau[:, 0, 0])
+    return pts, mid[:, 0], xp.arctan2(tan[..., 1], tan[..., 0])
+
+
+def polynomials_point(ctrl, tau):
+    """Bernstein curves (M, P, 2) evaluated at one tau per curve (M,) -> (M, 2) (xp-generic)."""
+    xp = array_namespace(ctrl, tau)
+    n = ctrl.shape[-2] - 1
+    coef = [math.comb(n, k) for k in range(n + 1)]
+    rows = xp.stack([coef[k] * tau ** k * (1.0 - tau) ** (n - k) for k in range(n + 1)], axis=-1)
+    return xp.sum(rows[..., None] * ctrl, axis=-2)
+
+
+def sequence_inputs(record: Mapping[str, Any], seq_map_points: int = 10) -> dict:
+    """Seq-Diffuser inputs of one scene (REFERENCE §11): ``model_inputs`` keys, sequence sizes.
+
+    * hist_input (A, 2 (TH-1)): agent-frame measured positions at steps 0..TH-1, the TH-1
+      per-step displacements (interleaved), 0 where either step is unobserved (98-d for TH = 50).
+    * x0 (A, 2 TF): the TF per-step displacements of the raw future (``agent_y`` in the agent
+      frame), ``p_0 = 0`` (measured current position), 0 where either step is unobserved (120-d).
+    * map_input (M, 2 (K-1)): the centreline resampled at K arc-length-equidistant points
+      (``resample_centreline``) in the element frame, K-1 displacements (18-d for K = 10);
+      map_pos / map_heading: the half-arc-length reference pose (used by the edge features).
+    * all other keys (poses, masks, types, time window, loss_mask) as in ``model_inputs``.
+
+    Args:
+      record: a scene record.
+      seq_map_points: K.
+
+    Returns:
+      dict like ``model_inputs``.
+    """
+    xp = array_namespace(record["agent_x"])
+    origin, theta = _agent_pose(record)
+    valid = record["agent_valid"].astype(bool)
+    x_mask = record["agent_x_mask"].astype(bool)
+    y_mask = record["agent_y_mask"].astype(bool)
+    current = valid & x_mask[:, -1]
+    hist = geometry.to_frame(record["agent_x"][..., :2], origin[:, None, :], theta[:, None])
+    fut = geometry.to_frame(record["agent_y"][..., :2], origin[:, None, :], theta[:, None])
+    fut = xp.concatenate([xp.zeros_like(fut[:, :1]), fut], axis=1)  # p_0 = 0 (current position)
+    fut_mask = xp.concatenate([x_mask[:, -1:], y_mask], axis=1)
+    pts, ref_pos, ref_head = resample_centreline(record["map_cps"][:, CENTRELINE], seq_map_points)
+    map_local = geometry.to_frame(pts, ref_pos[:, None, :], ref_head[:, None])
+    return {
+        "agent_pos": origin,
+        "agent_heading": theta,
+        "agent_valid": valid,
+        "agent_current": current,
+        "agent_type": xp.maximum(record["agent_type"], 0).astype(xp.int32),
+        "time_window": record["agent_time_window"],
+        "hist_input": polynomials.flatten_interleaved(masked_displacements(hist, x_mask)),
+        "map_pos": ref_pos,
+        "map_heading": ref_head,
+        "map_valid": record["map_valid"].astype(bool),
+        "map_type": xp.maximum(record["map_type"], 0).astype(xp.int32),
+        "map_input": polynomials.flatten_interleaved(polynomials.ctrl_to_deltas(map_local)),
+        "x0": polynomials.flatten_interleaved(masked_displacements(fut, fut_mask)),
+        "loss_mask": current & xp.all(y_mask, axis=-1),
     }
 
 

@@ -5,14 +5,15 @@ Three sources (REFERENCE §9.3-§9.4, WOSAC.md §2-§4, §12):
 * ``metric_scene_from_record`` on an **A2** record (``source["dataset"] == "argoverse2"``): tracks =
   the record's valid agents (the actors observed at least once in steps 0..49; agents dropped by the
   record's ``max_agents`` truncation are missing from the metric scene too), global x, y, heading
-  from the scene frame via ``global_origin`` / ``global_theta``, z = 0, x = y = heading = 0 where not
-  observed, valid = observed over the 110 steps; object id: AV -> 0, numeric ids -> int(track_id),
-  any other string -> ``2**30 + crc32(id) mod 2**30`` (a stable mapping; A2 ids are numeric, so it
-  only guards odd inputs; a collision raises); box = the record's ``agent_size`` (the §9.3 fixed
-  sizes) and the WOMD object type of the A2 type (``metrics.A2_BOXES``); evaluated = AV + category
-  >= 2; road edge = ``metrics.a2_road_edges`` of the record's ``drivable_area`` map features (in the
-  global frame, where the reference merged them: the bounding-box closing is not rotation
-  invariant), one CCW ring; no lanes, no signals. Steps ``StepConfig.a2()`` (49 / 60 / 110).
+  from the scene frame via ``global_origin`` / ``global_theta``, z = 0, x = y = heading = 0 where
+  not observed, valid = observed over the 110 steps; object id: AV -> 0, numeric ids ->
+  int(track_id), any other string -> ``2**30 + crc32(id) mod 2**30`` (a stable mapping; A2 ids are
+  numeric, so it only guards odd inputs; a collision raises); box = the record's ``agent_size`` (the
+  §9.3 fixed sizes) and the WOMD object type of the A2 type (``metrics.A2_BOXES``); evaluated = AV +
+  category >= 2; road edge = ``metrics.a2_road_edges`` of the record's ``drivable_area`` map
+  features (in the global frame, where the reference merged them: the bounding-box closing is not
+  rotation invariant), one CCW ring; no lanes, no signals. Steps ``StepConfig.a2()`` (49 / 60 /
+  110).
 * ``metric_scene_from_record`` on a **homogenized WOMD** record (``source["dataset"] == "waymo"``,
   41 future steps): tracks = the record's agents (tracks valid at least once in 0..49; a track
   never valid there cannot be a sim agent, so nothing the metric reads is lost), logged z from
@@ -326,8 +327,9 @@ def pad_scene(scene: MetricScene, *, n_agents: int | None = None, n_edges: int |
     e, v = np.shape(scene.road_edge_valid)
     l, p = np.shape(scene.lane_valid)
     u = np.shape(scene.signal_lane)[0]
-    sizes = dict(n=n_agents or bucket(n), e=n_edges or round_up(e, 8), v=edge_points or round_up(v, 64),
-                 l=n_lanes or bucket(l, 1), p=lane_points or bucket(p, 2), u=n_signals or bucket(u, 1))
+    sizes = dict(n=n_agents or bucket(n), e=n_edges or round_up(e, 8),
+                 v=edge_points or round_up(v, 64), l=n_lanes or bucket(l, 1),
+                 p=lane_points or bucket(p, 2), u=n_signals or bucket(u, 1))
     have = dict(n=n, e=e, v=v, l=l, p=p, u=u)
     for k in sizes:
         if sizes[k] < have[k]:

@@ -26,6 +26,8 @@ from flax import nnx
 from epd_jax import diffusion, geometry, polynomials
 from epd_jax.config import Config
 
+SEQUENCE_DT = 0.1  # s, step of the sequence representation's trajectory grid
+
 
 def _params_of(state_or_params, use_ema: bool):
     """(params, rest) from a TrainState (EMA weights when present and wanted) or a params State."""
@@ -50,18 +52,26 @@ def future_outputs(x0, agent_pos, agent_heading, global_origin, global_theta, cf
     Returns:
       dict: cps (..., A, P, 2) agent frame with c0 = 0; traj_agent / vel_agent (..., A, T, 2),
       heading_agent (..., A, T); the same with suffixes ``_scene`` and ``_global``. Velocities and
-      headings come from the polynomial derivative (horizon 6 s).
+      headings come from the polynomial derivative (horizon 6 s). Sequence representation
+      (REFERENCE §11): no ``cps``; trajectories are the cumulative sums of the per-step
+      displacements, velocities / headings finite differences over 0.1 s steps.
     """
     mcfg = cfg.model
-    if mcfg.representation != "polynomial":
-        raise ValueError(f"sampler: outputs for representation {mcfg.representation!r} are not "
-                         "implemented (only 'polynomial')")
-    cps = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0))
-    pos_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree), x0.dtype)
-    vel_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree, deriv=1,
-                                                 horizon=polynomials.FUT_HORIZON), x0.dtype)
-    traj_a = polynomials.evaluate(cps, pos_b)
-    vel_a = polynomials.evaluate(cps, vel_b)
+    if mcfg.representation == "sequence":
+        # --- Seq-Diffuser (REFERENCE §11; ablations helper): x0 = per-step displacements ---
+        cps = None
+        traj_a = jnp.cumsum(polynomials.unflatten_interleaved(x0), axis=-2)  # (..., A, T, 2)
+        prev = jnp.concatenate([jnp.zeros_like(traj_a[..., :1, :]), traj_a[..., :-1, :]], axis=-2)
+        vel_a = (traj_a - prev) / SEQUENCE_DT  # finite differences, p_0 = 0
+    elif mcfg.representation == "polynomial":
+        cps = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0))
+        pos_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree), x0.dtype)
+        vel_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree, deriv=1,
+                                                     horizon=polynomials.FUT_HORIZON), x0.dtype)
+        traj_a = polynomials.evaluate(cps, pos_b)
+        vel_a = polynomials.evaluate(cps, vel_b)
+    else:
+        raise ValueError(f"sampler: unknown representation {mcfg.representation!r}")
     head_a = jnp.arctan2(vel_a[..., 1], vel_a[..., 0])
     # Explicit broadcasting (rank promotion is an error in this project): (A,) -> (..., A, 1).
     lead = (1,) * (x0.ndim - 2)
@@ -75,9 +85,12 @@ def future_outputs(x0, agent_pos, agent_heading, global_origin, global_theta, cf
     traj_g = geometry.from_frame(traj_s, g_org, g_th)
     vel_g = geometry.rotate(vel_s, g_th)
     head_g = geometry.wrap_angle(head_s + g_th)
-    return {"cps": cps, "traj_agent": traj_a, "vel_agent": vel_a, "heading_agent": head_a,
-            "traj_scene": traj_s, "vel_scene": vel_s, "heading_scene": head_s,
-            "traj_global": traj_g, "vel_global": vel_g, "heading_global": head_g}
+    out = {"cps": cps, "traj_agent": traj_a, "vel_agent": vel_a, "heading_agent": head_a,
+           "traj_scene": traj_s, "vel_scene": vel_s, "heading_scene": head_s,
+           "traj_global": traj_g, "vel_global": vel_g, "heading_global": head_g}
+    if cps is None:  # sequence representation: no control points
+        del out["cps"]
+    return out
 
 
 def make_sample_fn(graphdef, cfg: Config, num_samples: int, ddim_steps: int, *,

@@ -165,9 +165,11 @@ def reduce_loss(sq, mask, x_dim: int):
     return jnp.sum(sq * mask) / (x_dim * jnp.maximum(jnp.sum(mask), 1.0))
 
 
-def _batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic, t=None):
-    num_scenes = batch["x0"].shape[0]
-    keys = jax.random.split(key, num_scenes)
+def _batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic, t=None,
+                   keys=None):
+    """Per-scene terms vmapped over the batch; scene b uses ``split(key, B)[b]`` (or ``keys[b]``)."""
+    if keys is None:
+        keys = jax.random.split(key, batch["x0"].shape[0])
 
     def one(inputs, k):
         model = nnx.merge(graphdef, params, rest)
@@ -197,25 +199,63 @@ def init_state(model, tx: optax.GradientTransformation, cfg: Config, base_key=No
         base_key=jax.random.key_data(base_key))
 
 
-def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config) -> Callable:
+def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config,
+                    micro_batch: int | None = None) -> Callable:
     """Returns the jitted, donated ``update(state, batch, base_key) -> (state, metrics)``.
 
     ``base_key`` is a typed PRNG key (``jax.random.key(seed)``); the step's key is
     ``fold_in(base_key, state.step)``. Metrics: loss, l2_grads, l2_params, l2_updates, lr,
     loss_agents, step (the step the metrics belong to).
+
+    ``micro_batch``: scenes per gradient chunk. None vmaps the whole batch at once; a divisor m of
+    B runs ``lax.scan`` over B / m chunks and sums their gradients. The loss is a sum over scenes
+    divided by the batch's masked-agent count (known up front from ``loss_mask``), so the chunked
+    gradient is the same quantity (up to summation order) with the activation memory of m scenes
+    (the dense edge Fourier embeddings dominate: ~1 GB per 64/160 scene in the backward pass).
     """
     sched = diffusion.make_schedule(cfg.diffusion)
     x_dim = cfg.model.x_dim
     ema = cfg.train.ema_decay
 
-    def update(state: TrainState, batch, base_key):
-        key = jax.random.fold_in(base_key, state.step)
-
+    def grads_full(state, batch, key):
         def loss_fn(params):
             terms = _batched_terms(graphdef, params, state.rest, batch, key, sched, cfg, False)
             return reduce_loss(terms["sq"], terms["mask"], x_dim), terms["mask"]
 
         (loss, mask), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        return loss, jnp.sum(mask), grads
+
+    def grads_chunked(state, batch, key):
+        num_scenes = batch["x0"].shape[0]
+        if num_scenes % micro_batch:
+            raise ValueError(f"micro_batch {micro_batch} does not divide the batch size "
+                             f"{num_scenes}")
+        n = num_scenes // micro_batch
+        keys = jax.random.split(key, num_scenes)  # the same per-scene keys as grads_full
+        n_mask = jnp.sum(batch["loss_mask"].astype(jnp.float32))
+        denom = x_dim * jnp.maximum(n_mask, 1.0)
+        chunks = jax.tree.map(lambda x: x.reshape((n, micro_batch) + x.shape[1:]),
+                              {"batch": batch, "keys": keys})
+
+        def chunk_loss(params, ch):
+            terms = _batched_terms(graphdef, params, state.rest, ch["batch"], None, sched, cfg,
+                                   False, keys=ch["keys"])
+            return jnp.sum(terms["sq"] * terms["mask"]) / denom
+
+        def body(acc, ch):
+            loss_c, g = jax.value_and_grad(chunk_loss)(state.params, ch)
+            return (acc[0] + loss_c, jax.tree.map(jnp.add, acc[1], g)), None
+
+        zeros = jax.tree.map(jnp.zeros_like, state.params)
+        (loss, grads), _ = jax.lax.scan(body, (jnp.zeros((), jnp.float32), zeros), chunks)
+        return loss, n_mask, grads
+
+    def update(state: TrainState, batch, base_key):
+        key = jax.random.fold_in(base_key, state.step)
+        if micro_batch is None or micro_batch >= batch["x0"].shape[0]:
+            loss, n_mask, grads = grads_full(state, batch, key)
+        else:
+            loss, n_mask, grads = grads_chunked(state, batch, key)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         ema_params = state.ema_params
@@ -224,7 +264,7 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config) -> 
         metrics = {
             "step": state.step,
             "loss": loss,
-            "loss_agents": jnp.sum(mask),
+            "loss_agents": n_mask,
             "l2_grads": optax.tree.norm(grads),
             "l2_params": optax.tree.norm(params),
             "l2_updates": optax.tree.norm(updates),
@@ -287,13 +327,16 @@ def one_step_monitor(x0_hat, batch, cfg: Config):
     Returns:
       dict of ade_sum, fde_sum and focal count (scalars).
     """
-    if cfg.model.representation != "polynomial":
-        raise ValueError("one_step_monitor: only the polynomial representation is supported")
     tf = batch["fut_target"].shape[-2]
-    ctrl = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0_hat))
-    basis = jnp.asarray(polynomials.future_basis(cfg.model.fut_steps, cfg.model.fut_degree),
-                        jnp.float32)[:tf]
-    traj = polynomials.evaluate(ctrl, basis)  # (B, A, TF, 2)
+    if cfg.model.representation == "sequence":  # Seq-Diffuser: positions = cumsum of displacements
+        traj = jnp.cumsum(polynomials.unflatten_interleaved(x0_hat), axis=-2)[..., :tf, :]
+    elif cfg.model.representation == "polynomial":
+        ctrl = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0_hat))
+        basis = jnp.asarray(polynomials.future_basis(cfg.model.fut_steps, cfg.model.fut_degree),
+                            jnp.float32)[:tf]
+        traj = polynomials.evaluate(ctrl, basis)  # (B, A, TF, 2)
+    else:
+        raise ValueError(f"one_step_monitor: unknown representation {cfg.model.representation!r}")
     m = batch["fut_mask"].astype(jnp.float32)
     err = jnp.linalg.norm(traj - batch["fut_target"], axis=-1)
     n_valid = jnp.sum(m, axis=-1)
@@ -318,7 +361,8 @@ def check_finite(metrics: Mapping[str, Any]) -> None:
 # ----------------------------------------------------------------------------------------------
 
 def batch_from_records(records: Sequence[Mapping[str, Any]], monitor: bool = True,
-                       frames: bool = True) -> dict[str, np.ndarray]:
+                       frames: bool = True, representation: str = "polynomial",
+                       seq_map_points: int = 10) -> dict[str, np.ndarray]:
     """Stacks per-scene ``features.model_inputs`` of scene records into a numpy batch (host side).
 
     Args:
@@ -326,13 +370,15 @@ def batch_from_records(records: Sequence[Mapping[str, Any]], monitor: bool = Tru
       monitor: add fut_target (A, TF, 2) agent-frame future positions, fut_mask (A, TF) and
         is_focal (A,) for the validation monitor.
       frames: add global_origin (2,) and global_theta () (float32) for the sampler's global output.
+      representation, seq_map_points: ``ModelConfig`` fields passed to ``features.model_inputs``
+        ("sequence": Seq-Diffuser inputs, REFERENCE §11).
 
     Returns:
       dict of (B, ...) arrays; float64 inputs are cast to float32.
     """
     rows = []
     for rec in records:
-        row = dict(features.model_inputs(rec))
+        row = dict(features.model_inputs(rec, representation, seq_map_points=seq_map_points))
         if monitor:
             tb = features.target_builder(rec)
             row["fut_target"] = tb["target"][..., :2]

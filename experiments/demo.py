@@ -2,7 +2,8 @@
 [--model smoke|full] [--priors DIR] [--tiny]``.
 
 Without downloading any dataset it runs the whole pipeline on a laptop-sized budget (default: about
-20 minutes on 2 cores; ``--tiny``: seconds, for the test suite):
+10-15 minutes of CPU on 2 cores by the per-stage measurements in the notes; ``--tiny``: the test
+configuration, 2-3 CPU-minutes, nearly all of it XLA compiles):
 
   1. sumo-train / sumo-val  SUMO traffic simulations -> A2 scenario folders (``data_prep.sumo``);
                             training and validation on different networks (grid / spider) and seeds.
@@ -86,7 +87,7 @@ class DemoSettings:
     val_network: str = "spider"
     seed: int = 0
     model: str = "smoke"
-    steps: int = 400
+    steps: int = 600
     batch_size: int = 8
     priors: pathlib.Path | None = None
     prior_steps: int = 200
@@ -110,6 +111,11 @@ TINY = dict(train_scenes=4, val_scenes=2, steps=3, batch_size=2, model="smoke", 
             max_agents=16, max_map_elements=32, sensor_stride=100, sensor_limit=1,
             num_samples=32, ddim_steps=5, workers=1, eval_batch_size=1, plots=1,
             val_during_training=False, progress=False)
+
+
+# The released architecture costs ~12x the smoke model per step on CPU (6.1 vs 0.51 CPU-s at batch
+# 8, 32 agents, 96 map elements): its default step count keeps the run near the same budget.
+FULL_DEFAULT_STEPS = 60
 
 
 def _jsonable(v):
@@ -330,7 +336,8 @@ def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
         "train.warmup_epochs": 1,
         "train.log_every": max(1, min(25, s.steps // 10)),
         "train.eval_every": max(1, s.steps // 4),
-        "train.checkpoint_every": max(1, s.steps // 4),
+        # A few checkpoints (each save costs ~1 s): the last step always saves.
+        "train.checkpoint_every": max(1, s.steps // 4) if s.steps >= 8 else s.steps,
         "sample.num_samples": s.num_samples, "sample.ddim_steps": s.ddim_steps,
     }
 
@@ -365,17 +372,24 @@ def _import(module: str, attr: str, helper: str):
 
 def settings_from_args(argv=None) -> DemoSettings:
     p = argparse.ArgumentParser(prog="python -m experiments.demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("demo_out"))
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("demo_out"),
+                   help="output root (default %(default)s); rerun with the same --out to resume")
     p.add_argument("--scenes", type=int, default=None,
-                   help="SUMO training scenes (validation: a quarter, at least 2)")
-    p.add_argument("--steps", type=int, default=None, help="training updates")
+                   help=f"SUMO training scenes (default {DemoSettings.train_scenes}; validation: a "
+                        f"quarter, at least 2)")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"training updates (default {DemoSettings.steps} smoke, "
+                        f"{FULL_DEFAULT_STEPS} full)")
     p.add_argument("--model", choices=("smoke", "full"), default=None,
                    help="smoke: width 16; full: the released architecture (width 128)")
     p.add_argument("--priors", type=pathlib.Path, default=None,
                    help="priors root (<root>/argoverse2/<family>/...) instead of estimating them")
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tiny", action="store_true", help="the seconds-long test configuration")
+    p.add_argument("--workers", type=int, default=None,
+                   help=f"processes for SUMO and shard preparation (default {DemoSettings.workers})")
+    p.add_argument("--seed", type=int, default=0, help="SUMO seed of the training split")
+    p.add_argument("--tiny", action="store_true",
+                   help="the test configuration (4 + 2 scenes, 3 steps; ~2-3 CPU-minutes, nearly "
+                        "all of it XLA compiles)")
     a = p.parse_args(argv)
     kw: dict[str, Any] = dict(TINY) if a.tiny else {}
     kw.update(out=a.out, seed=a.seed, priors=a.priors, tiny=a.tiny)
@@ -384,6 +398,8 @@ def settings_from_args(argv=None) -> DemoSettings:
     for name in ("steps", "model", "workers"):
         if getattr(a, name) is not None:
             kw[name] = getattr(a, name)
+    if kw.get("model") == "full" and a.steps is None and not a.tiny:
+        kw["steps"] = FULL_DEFAULT_STEPS  # ~6 CPU-s per step at batch 8 (BENCHMARKS below)
     s = DemoSettings(**kw)
     if s.train_scenes < 1 or s.steps < 1:
         p.error("--scenes and --steps must be >= 1")

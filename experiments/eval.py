@@ -123,7 +123,10 @@ class ModelSampler:
         self.model = model
         self.batch_size = batch_size
         self.fn = sampler.make_sample_fn(model.graphdef, model.config, num_samples, ddim_steps)
-        self.pp = PostprocessConfig(enabled=postprocess)
+        # Seq-Diffuser samples have no control points: finite-difference headings (REFERENCE §9.2).
+        self.sequence = model.config.model.representation == "sequence"
+        self.pp = PostprocessConfig(enabled=postprocess, heading_source=(
+            "finite_difference" if self.sequence else "derivative"))
         self.key = jax.random.key(seed)
         self.calls = 0
 
@@ -135,14 +138,16 @@ class ModelSampler:
         from epd_jax.postprocess import postprocess
 
         recs = list(records) + [records[-1]] * (self.batch_size - len(records))
-        batch = train.batch_from_records(recs, monitor=False)
+        batch = train.batch_from_records(recs, monitor=False,
+                                         representation=self.model.config.model.representation)
         key = jax.random.fold_in(self.key, self.calls)
         self.calls += 1
         out = jax.device_get(self.fn(self.model.params, batch, key))
         results = []
         for b, rec in enumerate(records):
             tb = features.target_builder(rec)
-            fut = postprocess(out["traj_agent"][b], out["cps"][b], tb["agent_origin"],
+            ctrl = None if self.sequence else out["cps"][b]
+            fut = postprocess(out["traj_agent"][b], ctrl, tb["agent_origin"],
                               tb["agent_theta"], np.zeros(2, np.float32), np.float32(0.0), self.pp)
             # The scene -> global step in float64 (city coordinates reach ~1e4 m); headings
             # include global_theta.
@@ -403,7 +408,8 @@ def _plot(rec, preds: Mapping[str, Mapping[str, np.ndarray]], folder: pathlib.Pa
                      title=f"{sid}: {name}")
     plots.plot_kinematics(rec, fut["global_xy"], fut["global_heading"],
                           int(rec["focal_index"]), path=folder / f"{sid}_{name}_kinematics.png",
-                          title=f"{sid}: {name}, focal agent {rec['agent_ids'][int(rec['focal_index'])]}")
+                          title=f"{sid}: {name}, focal agent "
+                                f"{rec['agent_ids'][int(rec['focal_index'])]}")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -107,7 +107,8 @@ def main(argv=None) -> int:
         n = len(chunk)
         recs = chunk + [pad] * (args.batch_size - n)  # fixed batch shape: compile once
         host = train.batch_from_records(recs, monitor=False, frames=True)
-        res = jax.device_get(fn(weights, jax.device_put(host), jax.random.fold_in(key, n_done)))
+        k = jax.random.fold_in(key, jax.device_put(np.uint32(n_done)))  # explicit transfer
+        res = jax.device_get(fn(weights, jax.device_put(host), k))
         for f in fields:
             if f not in res:
                 raise SystemExit(f"--fields: unknown sampler output {f!r}")

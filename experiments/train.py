@@ -49,6 +49,8 @@ def parse_args(argv=None):
     p.add_argument("--val-batches", type=int, default=None, help="limit validation batches")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help='config override, e.g. --set train.lr=1e-3 (repeatable)')
+    p.add_argument("--micro-batch", type=int, default=None,
+                   help="scenes per gradient chunk (lax.scan accumulation; bounds memory)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
@@ -136,7 +138,7 @@ def main(argv=None) -> int:
     rep = train.replicated(mesh)
     abstract_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
                                   abstract_state)
-    update = train.make_train_step(gd, tx, cfg)
+    update = train.make_train_step(gd, tx, cfg, micro_batch=args.micro_batch)
     eval_step = train.make_eval_step(gd, cfg) if val is not None else None
 
     # --- resume (order: own workdir with --resume, then --init-from, then scratch) ---

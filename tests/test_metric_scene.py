@@ -106,7 +106,8 @@ def test_a2_fields_match_the_raw_scenario(a2):
     tr = raw.tracks
     row = {tid: i for i, tid in enumerate(tr.ids)}
     n = int(np.sum(rec["agent_valid"]))
-    assert scene.xyzh.shape == (n, 110, 4) and scene.sim_mask.sum() == rec["agent_x_mask"][:, -1].sum()
+    assert scene.xyzh.shape == (n, 110, 4)
+    assert scene.sim_mask.sum() == rec["agent_x_mask"][:, -1].sum()
     for k in range(n):
         tid = rec["agent_ids"][k]
         i = row[tid]
@@ -122,10 +123,11 @@ def test_a2_fields_match_the_raw_scenario(a2):
         assert bool(scene.eval_mask[k]) == want_eval
     # Boxes / WOMD types of REFERENCE §9.3 (vehicle 4.8 x 2.0 x 1.0 -> type 1; pedestrian 2).
     atype = rec["agent_type"][:n]
-    np.testing.assert_allclose(scene.box[atype == 0], np.tile([4.8, 2.0, 1.0], ((atype == 0).sum(), 1)))
+    veh, ped = atype == 0, atype == 1
+    np.testing.assert_allclose(scene.box[veh], np.tile([4.8, 2.0, 1.0], (veh.sum(), 1)))
     np.testing.assert_array_equal(scene.object_type[atype == 0], 1)
     np.testing.assert_array_equal(scene.object_type[atype == 1], 2)
-    np.testing.assert_allclose(scene.box[atype == 1], np.tile([0.6, 0.6, 1.7], ((atype == 1).sum(), 1)))
+    np.testing.assert_allclose(scene.box[ped], np.tile([0.6, 0.6, 1.7], (ped.sum(), 1)))
 
 
 def test_a2_ids_non_numeric_are_stable_and_unique(a2):
@@ -134,7 +136,8 @@ def test_a2_ids_non_numeric_are_stable_and_unique(a2):
     r2["agent_ids"][0] = "ped-x"
     a, b = ms.agent_object_ids(r2), ms.agent_object_ids(dict(r2))
     np.testing.assert_array_equal(a, b)
-    assert a[0] >= 2**30 and len(set(a[rec["agent_valid"]].tolist())) == int(rec["agent_valid"].sum())
+    assert a[0] >= 2**30
+    assert len(set(a[rec["agent_valid"]].tolist())) == int(rec["agent_valid"].sum())
     r2["agent_ids"][1] = r2["agent_ids"][2]
     with pytest.raises(ms.MetricSceneBuildError, match="duplicate"):
         ms.agent_object_ids(r2)
@@ -215,3 +218,41 @@ def test_womd_logged_replay_beats_constant_velocity(womd):
         assert rep["min_average_displacement_error"] == pytest.approx(0.0, abs=1e-3)
         assert rep["realism_meta_metric"] > cv["realism_meta_metric"], rec["scenario_id"]
         assert rep["kinematic_metrics"] > cv["kinematic_metrics"], rec["scenario_id"]
+
+
+def test_pad_scene_is_neutral(a2, womd):
+    """Padding keeps every real entry, masks the rest, and leaves the road-edge segment graph
+    (closed-ring wrap-around included) unchanged."""
+    import jax
+
+    from epd_jax.metrics import features
+
+    segments = jax.jit(features.road_edge_segments)  # eager op-by-op dispatch is slower
+    for rec in (a2[0], womd[0][0]):
+        s = ms.metric_scene_from_record(rec)
+        p = ms.pad_scene(s, n_agents=128)
+        n, e, v = s.valid.shape[0], *s.road_edge_valid.shape
+        np.testing.assert_array_equal(p.xyzh[:n], s.xyzh)
+        np.testing.assert_array_equal(p.object_id[n:], -1)
+        assert not p.sim_mask[n:].any() and not p.eval_mask[n:].any() and not p.valid[n:].any()
+        assert p.road_edge.shape[0] % 8 == 0 and p.road_edge.shape[1] % 64 == 0
+        np.testing.assert_array_equal(p.road_edge[:e, :v], s.road_edge)
+        assert not p.road_edge_valid[e:].any() and not p.road_edge_valid[:, v:].any()
+
+        def graph(scene):
+            g = segments(scene.road_edge, scene.road_edge_valid)
+            ok = np.asarray(g["valid"])
+            starts = np.asarray(g["start"])[ok]
+            nxt = np.asarray(g["next"])[ok]
+            # Successor as coordinates (indices differ between layouts).
+            succ = np.where(nxt[:, None] >= 0, np.asarray(g["start"])[np.maximum(nxt, 0)], np.nan)
+            return starts, succ
+
+        a, b = graph(s), graph(p)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    # The A2 ring is closed: its last segment links back to the first.
+    q = ms.metric_scene_from_record(a2[0])
+    g = segments(q.road_edge, q.road_edge_valid)
+    nseg = int(np.asarray(g["valid"]).sum())
+    assert int(np.asarray(g["next"])[nseg - 1]) == 0

@@ -5,7 +5,6 @@ Skipped (with the reason) only when the [sumo] extra (eclipse-sumo, sumolib) is 
 
 from __future__ import annotations
 
-import pathlib
 
 import numpy as np
 import pytest

@@ -198,6 +198,30 @@ def test_resume_matches_uninterrupted(setup, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), b)
 
 
+def test_micro_batch_accumulation_matches_full_batch(setup):
+    """lax.scan over 1-scene chunks with summed gradients == the vmapped full batch. Plain SGD so
+    that the parameter change is linear in the gradient (Adam's first step is ~lr sign(g), which
+    flips on float-noise-sized gradient entries)."""
+    import optax
+
+    _, fresh, batch = setup
+    gd, _, _ = train.split_model(model_lib.EPDiffuser(TINY.model, nnx.Rngs(0)))
+    tx = optax.sgd(1.0)
+    full = train.make_train_step(gd, tx, TINY)
+    chunked = train.make_train_step(gd, tx, TINY, micro_batch=1)
+    init = lambda: train.init_state(model_lib.EPDiffuser(TINY.model, nnx.Rngs(0)), tx, TINY)
+    p0 = jax.tree.map(np.asarray, init().params)
+    key = jax.random.key(11)
+    a, ma = full(init(), batch, key)
+    b, mb = chunked(init(), batch, key)
+    np.testing.assert_allclose(float(ma["loss"]), float(mb["loss"]), rtol=1e-5)
+    np.testing.assert_allclose(float(ma["l2_grads"]), float(mb["l2_grads"]), rtol=1e-4)
+    assert float(mb["loss_agents"]) == 10.0
+    for x, y, z in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), jax.tree.leaves(p0)):
+        ga, gb = z - np.asarray(x), z - np.asarray(y)  # = gradients (lr 1)
+        np.testing.assert_allclose(ga, gb, rtol=1e-3, atol=1e-5 * max(1.0, np.abs(ga).max()))
+
+
 # ---------------------------------------------------------------------------------------------
 # Ahead-of-time lowering at production shape (compiling is opt-in: minutes on a busy 2-core CPU)
 # ---------------------------------------------------------------------------------------------
@@ -228,9 +252,10 @@ def test_aot_production_shapes():
     key = jax.eval_shape(lambda: jax.random.key(0))
     step = train.make_train_step(gd, tx, cfg)
     lowered = step.lower(state, _abstract_batch(32, 64, 160, False), key)
-    assert "while" not in lowered.as_text()[:0]  # lowering succeeded; text available
+    assert "tensor<32x64x12xf32>" in lowered.as_text()  # the batch's x0 at production shape
     sample = sampler.make_sample_fn(gd, cfg, 6, 5)
     lowered_s = sample.lower((state.params, state.rest), _abstract_batch(1, 50, 150, True), key)
+    assert "tensor<1x6x50x60x2xf32>" in lowered_s.as_text()  # (B, S, A, T, 2) trajectories
     if compile_too:
         for lo in (lowered, lowered_s):
             compiled = lo.compile()

@@ -22,7 +22,6 @@ All coordinates are SUMO network coordinates (metres); z = 0.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import shapely

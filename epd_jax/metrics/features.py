@@ -381,6 +381,15 @@ def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: tupl
     """
     lead = valid.shape
     f = lead[-1]
+    # Invalid steps (log only; their value is -BIG anyway) are moved to a valid step of the same
+    # object, or onto the first road-edge point, so they cannot break the pruning certificate
+    # (WOMD stores them at (0, 0), kilometres from the map).
+    first = jnp.argmax(valid, axis=-1)[..., None, None]
+    anchor = jnp.take_along_axis(xyzh, jnp.broadcast_to(first, lead[:-1] + (1, 4)), axis=-2)
+    edge_pt = jnp.concatenate([seg["start"][0], jnp.zeros((1,), xyzh.dtype)])
+    anchor = jnp.where(jnp.any(valid, -1)[..., None, None], anchor,
+                       jnp.broadcast_to(edge_pt, anchor.shape))
+    xyzh = jnp.where(valid[..., None], xyzh, anchor)
     corners = _bottom_corners(xyzh, box).reshape((-1, f, 4, 3))                 # (B, F, 4, 3)
     w = max(1, min(steps_per_group, f))
     n_w = -(-f // w)
