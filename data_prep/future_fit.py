@@ -62,7 +62,8 @@ def _sample_weights(pos_cov, vel_cov, valid, is_ego):
 
 
 def fit_futures(position, velocity, heading, valid, timestamps, current_index: int, families,
-                av_index: int, priors: Priors) -> tuple[np.ndarray, np.ndarray]:
+                av_index: int, priors: Priors,
+                horizon: float = HORIZON) -> tuple[np.ndarray, np.ndarray]:
     """Fits degree-6 Bernstein futures to the observed steps ``current_index..T-1``.
 
     Args:
@@ -75,6 +76,8 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
       families: (A,) prior family names (``data_prep.priors.families_of``).
       av_index: row of the AV.
       priors: ``load_priors`` output of the dataset.
+      horizon: seconds mapped to tau in [0, 1] (6.0 for A2 and homogenized WOMD, REFERENCE §1.2;
+        8.0 for the native WOMD layout, whose logged future is 8 s long).
 
     Returns:
       cps: (A, 7, 2) float64 control points, global frame (zeros where ``has_fit`` is False).
@@ -142,5 +145,5 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
     lam = gram + np.stack([priors[f].fut_precision for f in families])
     coeffs = np.linalg.solve(lam, rhs[..., None])[..., 0].reshape(a, NUM_COEFFS, 2)
 
-    cps = polynomials.monomial_to_bernstein(coeffs, HORIZON) + p0[:, None]
+    cps = polynomials.monomial_to_bernstein(coeffs, horizon) + p0[:, None]
     return np.where(has_fit[:, None, None], cps, 0.0), has_fit

@@ -90,12 +90,20 @@ def select_map_elements(ref_pos_scene: np.ndarray, max_elements: int) -> np.ndar
 # Fit-error statistics
 # --------------------------------------------------------------------------------------------
 
+def future_horizon(timestamps: np.ndarray, current_index: int) -> float:
+    """Seconds of the future polynomial: 6 s (REFERENCE §1.2: A2, and homogenized WOMD whose 4.1 s of
+    ground truth still use the 6 s horizon), or the logged span when it is longer (native WOMD:
+    8 s), so the fit never extrapolates past tau = 1."""
+    span = float(timestamps[-1] - timestamps[current_index])
+    return polynomials.FUT_HORIZON if span <= polynomials.FUT_HORIZON + 0.05 else round(span, 1)
+
+
 def _future_rms(cps_fut: np.ndarray, has_fit: np.ndarray, pos: np.ndarray, valid: np.ndarray,
-                ts: np.ndarray) -> float:
+                ts: np.ndarray, horizon: float = polynomials.FUT_HORIZON) -> float:
     """RMS (m) of the fitted future curves at the observed steps current..end (tau from time)."""
     if not has_fit.any():
         return 0.0
-    tau = np.clip((ts - ts[0]) / polynomials.FUT_HORIZON, 0.0, 1.0)
+    tau = np.clip((ts - ts[0]) / horizon, 0.0, 1.0)
     curve = polynomials.trajectory(cps_fut, tau)  # (A, T', 2)
     w = valid & has_fit[:, None]
     d2 = np.sum((curve - pos) ** 2, axis=-1)
@@ -189,11 +197,12 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
                                           av, priors)
     t_track = time.perf_counter() - t0
     t0 = time.perf_counter()
+    fut_horizon = future_horizon(raw.timestamps, cur)
     if split == "test":
         cps_fut_g, has_fut = np.zeros((n_agents, sizes.fut_degree + 1, 2)), np.zeros(n_agents, bool)
     else:
         cps_fut_g, has_fut = future_fit.fit_futures(pos, vel, head, valid, raw.timestamps, cur,
-                                                    families, av, priors)
+                                                    families, av, priors, horizon=fut_horizon)
     t_fut = time.perf_counter() - t0
     t0 = time.perf_counter()
     elements = map_fit.fit_map(raw.map, map_cache)
@@ -261,12 +270,14 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
          .astype(np.float32)}
         for s in raw.map.signals]
     rec["source"] = {str(k): str(v) for k, v in raw.source.items()}
+    if fut_horizon != polynomials.FUT_HORIZON:  # only the native WOMD layout; the model assumes 6 s
+        rec["source"]["fut_horizon"] = str(fut_horizon)
 
     # Fit errors (m): tracker end point vs the current measurement, future curve RMS, map RMS.
     cur_obs = valid[:, cur]
     end_err = np.hypot(*(cps_hist[:, -1] - xy[:, cur]).T)[cur_obs]
     fut_rms = _future_rms(cps_fut_g, has_fut, pos[:, cur:], valid[:, cur:],
-                          raw.timestamps[cur:])
+                          raw.timestamps[cur:], fut_horizon)
     n_lanes = len(raw.map.lanes)
     stats = {
         "scenario_id": raw.scenario_id,

@@ -21,16 +21,14 @@ from epd_jax.layers import AttentionLayer, MLPLayer, input_embedding
 class DenoiserCache(NamedTuple):
     """Per-scene constants of the denoiser (pytree; tuples have one entry per denoiser layer).
 
-    agent_cond (A, D); pl2a_k, pl2a_v: (M, H, hd) projections of the map tokens; pl2a_kr, pl2a_vr:
-    (A, M, H, hd) and a2a_kr, a2a_vr: (A, A, H, hd) projections of the normalised edge embeddings;
-    pl2a_mask (A, M), a2a_mask (A, A).
+    agent_cond (A, D); pl2a_kf, pl2a_vf: (A, H, M, hd) map-token keys/values plus the edge terms
+    (``AttentionLayer.fuse_shared_src``); a2a_kr, a2a_vr: (A, H, A, hd) edge projections
+    (``AttentionLayer.edge_major`` layout); pl2a_mask (A, M), a2a_mask (A, A).
     """
 
     agent_cond: jax.Array
-    pl2a_k: tuple
-    pl2a_v: tuple
-    pl2a_kr: tuple
-    pl2a_vr: tuple
+    pl2a_kf: tuple
+    pl2a_vf: tuple
     a2a_kr: tuple
     a2a_vr: tuple
     pl2a_mask: jax.Array
@@ -88,22 +86,20 @@ class Denoiser(nnx.Module):
 
     def prepare(self, enc: EncoderOutput) -> DenoiserCache:
         """Precomputes the sample- and step-independent projections (evaluation mode)."""
-        pk, pv, pkr, pvr, akr, avr = [], [], [], [], [], []
+        pk, pv, akr, avr = [], [], [], []
         for pl2a, a2a in zip(self.pl2a_attn_layers, self.a2a_attn_layers):
             k, v = pl2a.project_src(enc.map_tokens)
-            kr, vr = pl2a.project_edges(enc.r_pl2a)
-            pk.append(k), pv.append(v), pkr.append(kr), pvr.append(vr)
+            kf, vf = pl2a.fuse_shared_src(k, v, *pl2a.project_edges(enc.r_pl2a))
+            pk.append(kf), pv.append(vf)
             kr, vr = a2a.project_edges(enc.r_a2a)
-            akr.append(kr), avr.append(vr)
-        return DenoiserCache(enc.agent_cond, tuple(pk), tuple(pv), tuple(pkr), tuple(pvr),
-                             tuple(akr), tuple(avr), enc.pl2a_mask, enc.a2a_mask)
+            akr.append(a2a.edge_major(kr)), avr.append(a2a.edge_major(vr))
+        return DenoiserCache(enc.agent_cond, tuple(pk), tuple(pv), tuple(akr), tuple(avr),
+                             enc.pl2a_mask, enc.a2a_mask)
 
     def call_cached(self, cache: DenoiserCache, x_t, t):
         """Same as ``__call__`` in evaluation mode, from a ``prepare``d cache. (S, A, X) -> (S, A, X)."""
         y = self.embed(x_t, t, cache.agent_cond)
         for l, (pl2a, a2a) in enumerate(zip(self.pl2a_attn_layers, self.a2a_attn_layers)):
-            y = pl2a.attend(y, cache.pl2a_k[l], cache.pl2a_v[l], cache.pl2a_kr[l],
-                            cache.pl2a_vr[l], cache.pl2a_mask)
-            k, v = a2a.project_src(y)
-            y = a2a.attend(y, k, v, cache.a2a_kr[l], cache.a2a_vr[l], cache.a2a_mask)
+            y = pl2a.attend_fused(y, cache.pl2a_kf[l], cache.pl2a_vf[l], cache.pl2a_mask)
+            y = a2a.attend_self_cached(y, cache.a2a_kr[l], cache.a2a_vr[l], cache.a2a_mask)
         return self.output_layer(y)

@@ -58,6 +58,19 @@ def dropout(x, rate: float, key):
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
 
 
+def _masked_softmax(logits, m):
+    """Softmax over the last (source) axis restricted to ``m`` (broadcastable bool).
+
+    Masked entries get exactly zero weight; rows without any source get all-zero weights, hence a
+    zero message (no NaNs).
+    """
+    logits = jnp.where(m, logits, jnp.full_like(logits, -1e30))
+    lmax = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+    e = jnp.where(m, jnp.exp(logits - lmax), jnp.zeros_like(logits))
+    den = jnp.sum(e, axis=-1, keepdims=True)
+    return e / jnp.where(den > 0, den, jnp.ones_like(den))
+
+
 def _expand_to(x, ndim: int):
     """Prepends singleton axes so ``x`` has ``ndim`` axes (explicit broadcasting)."""
     return x.reshape((1,) * (ndim - x.ndim) + x.shape)
@@ -269,22 +282,83 @@ class AttentionLayer(nnx.Module):
         src = "...jhd" if k.ndim == q.ndim else "jhd"
         logits = (jnp.einsum(f"...ihd,{src}->...hij", q, k)
                   + jnp.einsum("...ihd,ijhd->...hij", q, k_r)) / math.sqrt(self.head_dim)
-        m = _expand_to(mask, logits.ndim)
-        logits = jnp.where(m, logits, jnp.full_like(logits, -1e30))
-        lmax = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
-        e = jnp.where(m, jnp.exp(logits - lmax), jnp.zeros_like(logits))
-        den = jnp.sum(e, axis=-1, keepdims=True)
-        # Destinations without any source get all-zero weights, hence a zero message (no NaNs).
-        alpha = e / jnp.where(den > 0, den, jnp.ones_like(den))
+        alpha = _masked_softmax(logits, _expand_to(mask, logits.ndim))
         alpha = dropout(alpha, self.dropout_rate, k_attn)
         msg = (jnp.einsum(f"...hij,{src}->...ihd", alpha, v)
                + jnp.einsum("...hij,ijhd->...ihd", alpha, v_r))
+        return self._update(x_dst, xd, msg, k_ff)
+
+    def _update(self, x_dst, xd, msg, k_ff=None):
+        """Gated update, output projection, post-norm residual and FF block.
+
+        Args:
+          x_dst: (..., N_dst, D) raw and xd (..., N_dst, D) normalised destination tokens;
+          msg: (..., N_dst, H, hd) aggregated messages; k_ff: FF dropout key or None.
+        """
         msg = msg.reshape(msg.shape[:-2] + (self.hidden,))
         gate = jax.nn.sigmoid(self.to_g(jnp.concatenate([msg, xd], axis=-1)))
         out = msg + gate * (self.to_s(xd) - msg)
         x = x_dst + self.postnorm(self.to_out(out))
         hdn = dropout(jax.nn.relu(self.ff1(self.ff_prenorm(x))), self.dropout_rate, k_ff)
         return x + self.ff_postnorm(self.ff2(hdn))
+
+    # --- Evaluation-mode fast path (sampler; no dropout) -------------------------------------
+    # Layouts put the per-destination (i, h) axes first so every per-edge contraction is one
+    # batched dot_general with the samples as rows (batch (i, h): (S, hd) x (hd, N_src)), with no
+    # per-step transpose of the (N_dst, N_src, H, hd) edge tensors (they are stored transposed).
+
+    @staticmethod
+    def edge_major(k_r):
+        """(N_dst, N_src, H, hd) -> (N_dst, H, N_src, hd), the cached per-edge layout."""
+        return jnp.transpose(k_r, (0, 2, 1, 3))
+
+    def fuse_shared_src(self, k, v, k_r, v_r):
+        """Source + edge keys/values of a source set shared by all samples (pl2a map tokens).
+
+        q.k + q.k_r = q.(k + k_r) and alpha v + alpha v_r = alpha (v + v_r): the sums are done once.
+
+        Args:
+          k, v: (N_src, H, hd); k_r, v_r: (N_dst, N_src, H, hd).
+
+        Returns:
+          kf, vf: (N_dst, H, N_src, hd).
+        """
+        return (self.edge_major(_expand_to(k, k_r.ndim) + k_r),
+                self.edge_major(_expand_to(v, v_r.ndim) + v_r))
+
+    def attend_fused(self, x_dst, kf, vf, mask):
+        """``attend`` (evaluation mode) from ``fuse_shared_src`` keys/values.
+
+        Args:
+          x_dst: (S, N_dst, D); kf, vf: (N_dst, H, N_src, hd); mask: (N_dst, N_src) bool.
+
+        Returns:
+          (S, N_dst, D).
+        """
+        xd = self.norm_dst(x_dst)
+        q = self._heads(self.to_q(xd))
+        logits = jnp.einsum("sihd,ihjd->ihsj", q, kf) / math.sqrt(self.head_dim)
+        alpha = _masked_softmax(logits, mask[:, None, None, :])
+        return self._update(x_dst, xd, jnp.einsum("ihsj,ihjd->sihd", alpha, vf))
+
+    def attend_self_cached(self, x_dst, kr_t, vr_t, mask):
+        """``__call__`` (self attention, evaluation mode) from ``edge_major`` edge projections.
+
+        Args:
+          x_dst: (S, N, D); kr_t, vr_t: (N, H, N, hd) [dst, head, src]; mask: (N, N) bool.
+
+        Returns:
+          (S, N, D).
+        """
+        k, v = self.project_src(x_dst)
+        xd = self.norm_dst(x_dst)
+        q = self._heads(self.to_q(xd))
+        logits = (jnp.einsum("sihd,sjhd->ihsj", q, k)
+                  + jnp.einsum("sihd,ihjd->ihsj", q, kr_t)) / math.sqrt(self.head_dim)
+        alpha = _masked_softmax(logits, mask[:, None, None, :])
+        msg = (jnp.einsum("ihsj,sjhd->sihd", alpha, v)
+               + jnp.einsum("ihsj,ihjd->sihd", alpha, vr_t))
+        return self._update(x_dst, xd, msg)
 
     def __call__(self, x_dst, r, mask, x_src=None, *, key=None):
         """Full layer: ``x_src=None`` means self attention over ``x_dst``.

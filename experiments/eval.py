@@ -74,6 +74,14 @@ class LoadedModel:
     path: str
 
 
+def resolve_weights(path: pathlib.Path) -> pathlib.Path:
+    """A weights checkpoint, or a training workdir: then its newest ``export/step_<N>``."""
+    exports = sorted((path / "export").glob("step_*")) if (path / "export").is_dir() else []
+    if not (path / "params").is_dir() and exports:
+        return exports[-1]
+    return path
+
+
 def load_model(path: str | pathlib.Path) -> LoadedModel:
     """Restores a ``save_params`` checkpoint; the model config comes from its metadata."""
     import jax
@@ -83,10 +91,11 @@ def load_model(path: str | pathlib.Path) -> LoadedModel:
     from epd_jax.config import Config, ModelConfig
     from epd_jax.model import EPDiffuser
 
-    path = pathlib.Path(path)
+    path = resolve_weights(pathlib.Path(path))
     if not (path / "params").is_dir():
         raise EvalError(f"{path}: not a params checkpoint (expected {path / 'params'}; write one "
-                        f"with epd_jax.checkpoint.save_params or experiments.import_torch)")
+                        f"with epd_jax.checkpoint.save_params or experiments.import_torch, or pass a "
+                        f"training workdir that has export/step_<N>)")
     meta = checkpoint.read_params_meta(path)
     mc = meta.get("model_config")
     if mc is None and isinstance(meta.get("config"), Mapping):

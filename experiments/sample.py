@@ -106,7 +106,9 @@ def main(argv=None) -> int:
     def flush(chunk):
         n = len(chunk)
         recs = chunk + [pad] * (args.batch_size - n)  # fixed batch shape: compile once
-        host = train.batch_from_records(recs, monitor=False, frames=True)
+        host = train.batch_from_records(recs, monitor=False, frames=True,
+                                         representation=cfg.model.representation,
+                                         seq_map_points=cfg.model.seq_map_points)
         k = jax.random.fold_in(key, jax.device_put(np.uint32(n_done)))  # explicit transfer
         res = jax.device_get(fn(weights, jax.device_put(host), k))
         for f in fields:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import json
 import pathlib
 import sys
@@ -68,11 +69,13 @@ def _overrides(items):
     return out
 
 
-def host_batch(arrays, monitor: bool = False):
+def host_batch(arrays, model_cfg, monitor: bool = False):
     """Data-loader arrays (stacked schema fields) -> numpy model-input batch (host)."""
     n = next(iter(arrays.values())).shape[0]
     records = [{k: v[i] for k, v in arrays.items()} for i in range(n)]
-    return train.batch_from_records(records, monitor=monitor, frames=False)
+    return train.batch_from_records(records, monitor=monitor, frames=False,
+                                    representation=model_cfg.representation,
+                                    seq_map_points=model_cfg.seq_map_points)
 
 
 def evaluate(eval_step, state, dataset, cfg, mesh, key, max_batches=None):
@@ -82,7 +85,7 @@ def evaluate(eval_step, state, dataset, cfg, mesh, key, max_batches=None):
                                           num_epochs=1)):
         if max_batches is not None and i >= max_batches:
             break
-        dev = train.shard_batch(host_batch(b.arrays, monitor=True), mesh)
+        dev = train.shard_batch(host_batch(b.arrays, cfg.model, monitor=True), mesh)
         out = jax.device_get(eval_step(state.params, state.rest, dev, key))
         for k, v in out.items():
             tot[k] = tot.get(k, 0.0) + float(v)
@@ -181,7 +184,7 @@ def main(argv=None) -> int:
     try:
         while step < total_steps:
             b = next(batches)
-            dev = train.shard_batch(host_batch(b.arrays), mesh)
+            dev = train.shard_batch(host_batch(b.arrays, cfg.model), mesh)
             state, metrics = update(state, dev, base_key)
             step += 1
             last_cursor = b.cursor
@@ -198,12 +201,29 @@ def main(argv=None) -> int:
                 print(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in res.items()))
         if pending is not None:
             _report(pending, log, bar, t0, cfg, force=True)
+        out = export_params(workdir, state, cfg, step)
+        print(f"weights for sampling/evaluation: {out}")
     finally:
         if bar is not None:
             bar.close()
         log.close()
         ckpt.close()
     return 0
+
+
+def export_params(workdir: pathlib.Path, state, cfg, step: int) -> pathlib.Path:
+    """Writes the weights the sampler should use (EMA when kept, else the parameters) as a
+    weights-only checkpoint ``workdir/export/step_<N>`` with the model config in its metadata, so
+    ``experiments.eval`` / ``sample`` / ``sweep`` can load a training run by its workdir."""
+    out = workdir / "export" / f"step_{step:08d}"
+    if out.exists():  # a rerun that trained no further steps
+        return out
+    params = state.ema_params if state.ema_params is not None else state.params
+    with jax.transfer_guard("allow"):
+        host = jax.device_get(params)
+    checkpoint.save_params(out, host, meta={"model_config": dataclasses.asdict(cfg.model),
+                                            "config": cfg.to_dict(), "step": int(step)})
+    return out
 
 
 def _report(metrics, log, bar, t0, cfg, force=False):

@@ -456,3 +456,21 @@ def test_batched_lane_splitting_equals_recursive(shared):
         assert len(ref) == len(subs)
         for a, b in zip(ref, subs):
             np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_native_layout_future_fit_covers_the_8s_future(shared):
+    """Native records (80 future steps) fit the future on an 8 s horizon, not the 6 s one."""
+    from data_prep import waymo as W
+    from data_prep.priors import load_priors
+
+    path = shared("data", "real", "womd", "scenario_proto", "motion_data_one_scenario.tfrecord")
+    pri = load_priors(shared("data", "priors"), "waymo")
+    _, msg = next(iter(W.read_scenarios(path)))
+    raw, extras = W.decode_scenario(msg, path=str(path), record=0)
+    rmss = {}
+    for layout in ("homogenized", "native"):
+        scene = W.homogenize(raw, extras, layout)
+        rec, stats = W.build_womd_record(scene, pri, W.sizes_for_layout(layout))
+        rmss[layout] = stats["future_rms"]
+        assert (rec["source"].get("fut_horizon") == "8.0") == (layout == "native")
+    assert rmss["homogenized"] < 0.1 and rmss["native"] < 0.1, rmss  # native was 2.07 m on 6 s
