@@ -27,6 +27,18 @@ import pyarrow.parquet as pq
 from data_prep.raw import Crosswalk, LaneSegment, RawDataError, RawMap, RawScene, RawTracks
 from epd_jax.schema import AGENT_TYPES, BOUNDARY_TYPES, MAP_TYPES
 
+# The A2 scenario parquet schema, column order and dtypes as in the real files (what the SUMO and
+# sensor-log converters write).
+A2_PARQUET_SCHEMA = pa.schema([
+    ("observed", pa.bool_()), ("track_id", pa.string()), ("object_type", pa.string()),
+    ("object_category", pa.int64()), ("timestep", pa.int64()), ("position_x", pa.float64()),
+    ("position_y", pa.float64()), ("heading", pa.float64()), ("velocity_x", pa.float64()),
+    ("velocity_y", pa.float64()), ("scenario_id", pa.string()), ("start_timestamp", pa.float64()),
+    ("end_timestamp", pa.float64()), ("num_timestamps", pa.int64()),
+    ("focal_track_id", pa.string()), ("city", pa.string()), ("map_id", pa.uint64()),
+    ("slice_id", pa.string()),
+])
+
 CURRENT_INDEX = 49
 NUM_CENTERLINE_POINTS = 10  # av2 NUM_CENTERLINE_INTERP_PTS
 AV_ID = "AV"

@@ -80,6 +80,7 @@ import pyarrow.parquet as pq
 
 from data_prep import argoverse2
 from data_prep.raw import RawDataError
+from data_prep.argoverse2 import A2_PARQUET_SCHEMA
 
 NUM_STEPS = 110
 CURRENT_INDEX = argoverse2.CURRENT_INDEX  # 49
@@ -115,16 +116,7 @@ CITY_NAMES = {"PIT": "pittsburgh", "MIA": "miami", "ATX": "austin", "WDC": "wash
 _MAP_NAME = re.compile(
     r"log_map_archive_(?P<log>.+?)____(?P<city>[A-Z]+)_city_(?P<map_id>\d+)\.json$")
 
-# The A2 scenario parquet schema, column order and dtypes as in the real files.
-A2_SCHEMA = pa.schema([
-    ("observed", pa.bool_()), ("track_id", pa.string()), ("object_type", pa.string()),
-    ("object_category", pa.int64()), ("timestep", pa.int64()), ("position_x", pa.float64()),
-    ("position_y", pa.float64()), ("heading", pa.float64()), ("velocity_x", pa.float64()),
-    ("velocity_y", pa.float64()), ("scenario_id", pa.string()), ("start_timestamp", pa.float64()),
-    ("end_timestamp", pa.float64()), ("num_timestamps", pa.int64()),
-    ("focal_track_id", pa.string()), ("city", pa.string()), ("map_id", pa.uint64()),
-    ("slice_id", pa.string()),
-])
+A2_SCHEMA = A2_PARQUET_SCHEMA
 _ANNOTATION_COLUMNS = ("timestamp_ns", "track_uuid", "category", "qw", "qx", "qy", "qz", "tx_m",
                        "ty_m", "tz_m")
 _POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")

@@ -58,6 +58,36 @@ def dropout(x, rate: float, key):
     return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
 
 
+# Cody-Waite split of pi/2 (the first two parts have few significant bits, so q * part is exact
+# for |q| < 2^16) and minimax coefficients on [-pi/4, pi/4] (Cephes sinf / cosf).
+_PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+_SIN_C = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_COS_C = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+
+
+def sincos(x):
+    """(sin x, cos x) of a float32 array from one shared range reduction.
+
+    Elementwise mul/add/select only, so XLA fuses and vectorises it; on this CPU it measured ~4x
+    faster than ``jnp.sin`` + ``jnp.cos`` (which do not vectorise there) and those dominate the
+    dense edge Fourier embeddings. Absolute error < 1e-7 for |x| < 1e5 rad (measured 9e-8 vs
+    3e-8 for jnp); beyond that the reduction error grows like ulp(x), i.e. like the rounding of
+    the float32 angle itself. Differentiable (the quadrant index is piecewise constant).
+    """
+    dt = x.dtype
+    q = jnp.round(x * jnp.asarray(2.0 / math.pi, dt))
+    r = x
+    for part in _PIO2:
+        r = r - q * jnp.asarray(part, dt)
+    z = r * r
+    s = r + r * z * (_SIN_C[0] + z * (_SIN_C[1] + z * _SIN_C[2]))
+    c = (1.0 - 0.5 * z) + z * z * (_COS_C[0] + z * (_COS_C[1] + z * _COS_C[2]))
+    quad = q.astype(jnp.int32) & 3
+    sin = jnp.where(quad == 0, s, jnp.where(quad == 1, c, jnp.where(quad == 2, -s, -c)))
+    cos = jnp.where(quad == 0, c, jnp.where(quad == 1, -s, jnp.where(quad == 2, -c, s)))
+    return sin, cos
+
+
 def _masked_softmax(logits, m):
     """Softmax over the last (source) axis restricted to ``m`` (broadcastable bool).
 
@@ -123,8 +153,8 @@ class FourierEmbedding(nnx.Module):
             # (the memory peak for dense edge tensors), and the traced graph does not grow with D.
             u, freqs, w1, b1, ln_s, ln_b, w2, b2 = p
             ang = (2.0 * math.pi) * u * freqs[None, :]
-            hdn = (jnp.cos(ang) @ w1[:nf] + jnp.sin(ang) @ w1[nf:2 * nf] + u * w1[2 * nf][None, :]
-                   + b1[None, :])
+            sin, cos = sincos(ang)
+            hdn = cos @ w1[:nf] + sin @ w1[nf:2 * nf] + u * w1[2 * nf][None, :] + b1[None, :]
             hdn = jax.nn.relu(_ln(hdn, ln_s[None, :], ln_b[None, :], self.eps))
             return total + hdn @ w2 + b2[None, :], None
 
@@ -330,35 +360,63 @@ class AttentionLayer(nnx.Module):
         """``attend`` (evaluation mode) from ``fuse_shared_src`` keys/values.
 
         Args:
-          x_dst: (S, N_dst, D); kf, vf: (N_dst, H, N_src, hd); mask: (N_dst, N_src) bool.
+          x_dst: (S, N_dst, D); kf, vf: ``fuse_shared_src`` outputs; mask: (N_dst, N_src) bool.
 
         Returns:
           (S, N_dst, D).
         """
-        xd = self.norm_dst(x_dst)
-        q = self._heads(self.to_q(xd))
-        logits = jnp.einsum("sihd,ihjd->ihsj", q, kf) / math.sqrt(self.head_dim)
+        q, s, gx = self._dst_proj(self.norm_dst(x_dst), (self.to_q, self.to_s))
+        logits = jnp.einsum("sihd,ihjd->ihsj", self._heads(q), kf) / math.sqrt(self.head_dim)
         alpha = _masked_softmax(logits, mask[:, None, None, :])
-        return self._update(x_dst, xd, jnp.einsum("ihsj,ihjd->sihd", alpha, vf))
+        return self._update_cached(x_dst, jnp.einsum("ihsj,ihjd->sihd", alpha, vf), s, gx)
 
     def attend_self_cached(self, x_dst, kr_t, vr_t, mask):
         """``__call__`` (self attention, evaluation mode) from ``edge_major`` edge projections.
 
         Args:
-          x_dst: (S, N, D); kr_t, vr_t: (N, H, N, hd) [dst, head, src]; mask: (N, N) bool.
+          x_dst: (S, N, D); kr_t, vr_t: (N, H, N, hd) [dst, head, src] (``edge_major``);
+          mask: (N, N) bool.
 
         Returns:
           (S, N, D).
         """
-        k, v = self.project_src(x_dst)
-        xd = self.norm_dst(x_dst)
-        q = self._heads(self.to_q(xd))
+        if self.bipartite:
+            raise ValueError("AttentionLayer.attend_self_cached: needs a self-attention layer")
+        # Self attention: destination and source share prenorm_src, so q, k, v, s and the x part
+        # of the gate come from one matmul.
+        q, k, v, s, gx = self._dst_proj(self.prenorm_src(x_dst),
+                                        (self.to_q, self.to_k, self.to_v, self.to_s))
+        q, k, v = self._heads(q), self._heads(k), self._heads(v)
         logits = (jnp.einsum("sihd,sjhd->ihsj", q, k)
                   + jnp.einsum("sihd,ihjd->ihsj", q, kr_t)) / math.sqrt(self.head_dim)
         alpha = _masked_softmax(logits, mask[:, None, None, :])
         msg = (jnp.einsum("ihsj,sjhd->sihd", alpha, v)
                + jnp.einsum("ihsj,ihjd->sihd", alpha, vr_t))
-        return self._update(x_dst, xd, msg)
+        return self._update_cached(x_dst, msg, s, gx)
+
+    def _dst_proj(self, xd, linears):
+        """The given Linear layers of ``xd`` plus ``xd``'s part of the gate, as ONE matmul.
+
+        (Fewer, wider matmuls run closer to peak on CPU; each output column is the same dot
+        product as in the separate layers.)
+
+        Returns:
+          a tuple of (..., D) arrays: one per layer in ``linears``, then ``xd W_g[D:] + b_g``.
+        """
+        h = self.hidden
+        zero = jnp.zeros((h,), xd.dtype)
+        ws = [l.kernel[...] for l in linears] + [self.to_g.kernel[...][h:]]
+        bs = [l.bias[...] if l.bias is not None else zero for l in linears] + [self.to_g.bias[...]]
+        y = xd @ jnp.concatenate(ws, axis=1) + _expand_to(jnp.concatenate(bs), xd.ndim)
+        return tuple(y[..., i * h:(i + 1) * h] for i in range(len(ws)))
+
+    def _update_cached(self, x_dst, msg, s, gx):
+        """``_update`` (evaluation mode) given ``s = to_s(xd)`` and ``gx`` from ``_dst_proj``."""
+        msg = msg.reshape(msg.shape[:-2] + (self.hidden,))
+        gate = jax.nn.sigmoid(msg @ self.to_g.kernel[...][:self.hidden] + gx)
+        out = msg + gate * (s - msg)
+        x = x_dst + self.postnorm(self.to_out(out))
+        return x + self.ff_postnorm(self.ff2(jax.nn.relu(self.ff1(self.ff_prenorm(x)))))
 
     def __call__(self, x_dst, r, mask, x_src=None, *, key=None):
         """Full layer: ``x_src=None`` means self attention over ``x_dst``.

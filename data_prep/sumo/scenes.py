@@ -34,21 +34,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from data_prep.argoverse2 import A2_PARQUET_SCHEMA
 from data_prep.sumo.simulate import STEP, TYPE_BY_ID, Fcd
 
 NUM_STEPS = 110
 CURRENT = 49
 DYNAMIC_TYPES = ("vehicle", "bus", "motorcyclist", "cyclist", "pedestrian")
 
-A2_SCHEMA = pa.schema([
-    ("observed", pa.bool_()), ("track_id", pa.string()), ("object_type", pa.string()),
-    ("object_category", pa.int64()), ("timestep", pa.int64()), ("position_x", pa.float64()),
-    ("position_y", pa.float64()), ("heading", pa.float64()), ("velocity_x", pa.float64()),
-    ("velocity_y", pa.float64()), ("scenario_id", pa.string()), ("start_timestamp", pa.float64()),
-    ("end_timestamp", pa.float64()), ("num_timestamps", pa.int64()),
-    ("focal_track_id", pa.string()), ("city", pa.string()), ("map_id", pa.uint64()),
-    ("slice_id", pa.string()),
-])
+A2_SCHEMA = A2_PARQUET_SCHEMA
 
 
 @dataclasses.dataclass(frozen=True)
