@@ -106,7 +106,24 @@ def _expand_to(x, ndim: int):
     return x.reshape((1,) * (ndim - x.ndim) + x.shape)
 
 
-class FourierEmbedding(nnx.Module):
+class _EmbeddingHead:
+    """What the input embeddings share: per-dimension (or flat) features from ``embed_dims``, plus
+    the categorical embeddings, through the head LayerNorm -> ReLU -> Linear (``out_norm``,
+    ``out_proj``; REFERENCE §3.1)."""
+
+    def head(self, z):
+        """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
+        return self.out_proj(jax.nn.relu(self.out_norm(z)))
+
+    def __call__(self, x, categorical: Sequence[jax.Array] = ()):
+        """(..., D) inputs and (..., H) categorical embeddings -> (..., H)."""
+        z = self.embed_dims(x)
+        for c in categorical:
+            z = z + c
+        return self.head(z)
+
+
+class FourierEmbedding(_EmbeddingHead, nnx.Module):
     """Per-dimension Fourier-feature MLPs, summed, plus categorical embeddings, then a head (§3.1).
 
     For each input scalar u_i: ``[cos(2 pi u_i F_i), sin(2 pi u_i F_i), u_i]`` (129) -> Linear(129->H)
@@ -162,19 +179,9 @@ class FourierEmbedding(nnx.Module):
         total, _ = jax.lax.scan(one_dim, init, params)
         return total.reshape(lead + (total.shape[-1],))
 
-    def head(self, z):
-        """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
-        return self.out_proj(jax.nn.relu(self.out_norm(z)))
-
-    def __call__(self, x, categorical: Sequence[jax.Array] = ()):
-        """(..., D) inputs and (..., H) categorical embeddings -> (..., H)."""
-        z = self.embed_dims(x)
-        for c in categorical:
-            z = z + c
-        return self.head(z)
 
 
-class SequenceEmbedding(nnx.Module):
+class SequenceEmbedding(_EmbeddingHead, nnx.Module):
     """Flat MLP input embedding of a whole sequence vector (Seq-Diffuser proposal, REFERENCE §11).
 
     ``FourierEmbedding`` with its per-dimension Fourier MLPs swapped for ONE MLP of the whole
@@ -200,16 +207,6 @@ class SequenceEmbedding(nnx.Module):
                              "(model inputs built for another representation or degree?)")
         return self.mlp_out(jax.nn.relu(self.mlp_norm(self.mlp_in(x))))
 
-    def head(self, z):
-        """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
-        return self.out_proj(jax.nn.relu(self.out_norm(z)))
-
-    def __call__(self, x, categorical: Sequence[jax.Array] = ()):
-        """(..., D) inputs and (..., H) categorical embeddings -> (..., H)."""
-        z = self.embed_dims(x)
-        for c in categorical:
-            z = z + c
-        return self.head(z)
 
 
 def input_embedding(input_dim: int, cfg, *, rngs: nnx.Rngs):
