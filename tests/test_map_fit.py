@@ -237,7 +237,7 @@ def test_tls_fits_match_original_geometry(raw, elements, fixture):
                    "(median 0.15 m, best 1e-6 m) along the nearly flat re-timing direction of the "
                    "2-iteration Gauss-Newton; ~400 variants of init, Jacobian, step, line search and "
                    "error were tried and none matches more than 1 of the 64 to 1e-6 m "
-                   "(.notes/tls-parity.md)")
+                   "(docs/tls_parity_investigation.md)")
 def test_all_control_points_within_1mm(elements, fixture):
     diff = np.abs(_scene(elements, fixture) - fixture["mapel_cps_f64"]).max()
     assert diff < 1e-3, diff
