@@ -15,7 +15,7 @@ from flax import nnx
 
 from epd_jax.config import ModelConfig
 from epd_jax.encoder import EncoderOutput
-from epd_jax.layers import AttentionLayer, MLPLayer, input_embedding
+from epd_jax.layers import AttentionLayer, MLPLayer, input_embedding, project_edges_shared
 
 
 class DenoiserCache(NamedTuple):
@@ -87,11 +87,12 @@ class Denoiser(nnx.Module):
     def prepare(self, enc: EncoderOutput) -> DenoiserCache:
         """Precomputes the sample- and step-independent projections (evaluation mode)."""
         pk, pv, akr, avr = [], [], [], []
-        for pl2a, a2a in zip(self.pl2a_attn_layers, self.a2a_attn_layers):
-            k, v = pl2a.project_src(enc.map_tokens)
-            kf, vf = pl2a.fuse_shared_src(k, v, *pl2a.project_edges(enc.r_pl2a))
+        pl2a_edges = project_edges_shared(list(self.pl2a_attn_layers), enc.r_pl2a)
+        a2a_edges = project_edges_shared(list(self.a2a_attn_layers), enc.r_a2a)
+        for pl2a, a2a, (pkr, pvr), (kr, vr) in zip(self.pl2a_attn_layers, self.a2a_attn_layers,
+                                                   pl2a_edges, a2a_edges):
+            kf, vf = pl2a.fuse_shared_src(*pl2a.project_src(enc.map_tokens), pkr, pvr)
             pk.append(kf), pv.append(vf)
-            kr, vr = a2a.project_edges(enc.r_a2a)
             akr.append(a2a.edge_major(kr)), avr.append(a2a.edge_major(vr))
         return DenoiserCache(enc.agent_cond, tuple(pk), tuple(pv), tuple(akr), tuple(avr),
                              enc.pl2a_mask, enc.a2a_mask)

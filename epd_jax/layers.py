@@ -15,6 +15,7 @@ shared (N_src, D) set) through edge embeddings (N_dst, N_src, D) and a boolean m
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -65,6 +66,7 @@ _SIN_C = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
 _COS_C = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
 
 
+@jax.custom_jvp
 def sincos(x):
     """(sin x, cos x) of a float32 array from one shared range reduction.
 
@@ -88,6 +90,108 @@ def sincos(x):
     return sin, cos
 
 
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    # The closed-form derivative: differentiating the range reduction and the selects instead
+    # measured ~8x slower in the backward pass of the edge embeddings.
+    (x,), (dx,) = primals, tangents
+    sin, cos = sincos(x)
+    return (sin, cos), (cos * dx, -sin * dx)
+
+
+def _fourier_dim_hidden(u, freqs, w1, b1, ln_s, ln_b, eps: float):
+    """One input dimension's Fourier features through Linear -> LayerNorm (pre-ReLU).
+
+    Args: u (N, 1); freqs (F,); w1 (2F+1, H); b1, ln_s, ln_b (H,).
+    Returns: sin, cos (N, F); normalised zn (N, H); rstd (N, 1); y = zn ln_s + ln_b (N, H).
+    """
+    nf = freqs.shape[0]
+    sin, cos = sincos((2.0 * math.pi) * u * freqs[None, :])
+    z = cos @ w1[:nf] + sin @ w1[nf:2 * nf] + u * w1[2 * nf][None, :] + b1[None, :]
+    zc = z - jnp.mean(z, axis=-1, keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.mean(jnp.square(zc), axis=-1, keepdims=True) + eps)
+    zn = zc * rstd
+    return sin, cos, zn, rstd, zn * ln_s[None, :] + ln_b[None, :]
+
+
+# Up to this many (row, dimension) pairs the Fourier MLPs run for all dimensions at once.
+_FOURIER_VECTORISE_ROWS = 8192
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(8,))
+def fourier_mlp_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps: float):
+    """Sum over input dimensions d of MLP_d([cos(2 pi x_d F_d), sin(2 pi x_d F_d), x_d]).
+
+    MLP_d: Linear(2F+1 -> H) -> LayerNorm -> ReLU -> Linear(H -> H), weights stacked on a leading
+    D axis. Dimensions run one at a time (``lax.scan``): only one dimension's (N, 2F+1) features
+    are alive (the memory peak of the dense edge tensors). The backward pass is written out and
+    recomputes each dimension's activations instead of storing them: it keeps no (D, N, H)
+    residuals, and measured ~2x faster than autodiff of the forward scan on CPU.
+
+    Args:
+      x: (N, D); freqs (D, F); w1 (D, 2F+1, H); b1, ln_s, ln_b, b2 (D, H); w2 (D, H, H).
+
+    Returns:
+      (N, H).
+    """
+    xd = jnp.moveaxis(x, -1, 0)[..., None]  # (D, N, 1)
+    if x.shape[0] * x.shape[1] <= _FOURIER_VECTORISE_ROWS:
+        # Few rows (the per-step sample embedding: S A rows): all dimensions at once, as batched
+        # matmuls; a scan of D tiny matmuls is bound by per-iteration overhead there.
+        *_, y = jax.vmap(_fourier_dim_hidden, in_axes=(0,) * 6 + (None,))(
+            xd, freqs, w1, b1, ln_s, ln_b, eps)
+        # sum_d h_d W2_d as ONE (N, D H) x (D H, H) product.
+        d, n, h = y.shape
+        hid = jnp.transpose(jax.nn.relu(y), (1, 0, 2)).reshape(n, d * h)
+        return hid @ w2.reshape(d * h, -1) + jnp.sum(b2, axis=0)[None, :]
+
+    def one_dim(total, p):
+        u, fr, a1, c1, s1, t1, a2, c2 = p
+        *_, y = _fourier_dim_hidden(u, fr, a1, c1, s1, t1, eps)
+        return total + jax.nn.relu(y) @ a2 + c2[None, :], None
+
+    init = jnp.zeros((x.shape[0], w2.shape[-1]), x.dtype)
+    total, _ = jax.lax.scan(one_dim, init, (xd, freqs, w1, b1, ln_s, ln_b, w2, b2))
+    return total
+
+
+def _fourier_mlp_sum_fwd(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps):
+    out = fourier_mlp_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps)
+    return out, (x, freqs, w1, b1, ln_s, ln_b, w2)
+
+
+def _fourier_mlp_sum_bwd(eps, res, g):
+    x, freqs, w1, b1, ln_s, ln_b, w2 = res
+    nf = freqs.shape[-1]
+    two_pi = 2.0 * math.pi
+
+    def one_dim(_, p):
+        u, fr, a1, c1, s1, t1, a2 = p
+        sin, cos, zn, rstd, y = _fourier_dim_hidden(u, fr, a1, c1, s1, t1, eps)
+        h = jax.nn.relu(y)
+        dw2 = h.T @ g
+        dy = jnp.where(y > 0, g @ a2.T, jnp.zeros_like(y))
+        d_ln_s, d_ln_b = jnp.sum(dy * zn, axis=0), jnp.sum(dy, axis=0)
+        gn = dy * s1[None, :]
+        dz = rstd * (gn - jnp.mean(gn, axis=-1, keepdims=True)
+                     - zn * jnp.mean(gn * zn, axis=-1, keepdims=True))
+        dw1 = jnp.concatenate([cos.T @ dz, sin.T @ dz, jnp.sum(u * dz, axis=0)[None, :]], axis=0)
+        d_cos, d_sin = dz @ a1[:nf].T, dz @ a1[nf:2 * nf].T
+        d_ang = d_sin * cos - d_cos * sin  # (N, F), d/d(2 pi u F)
+        d_fr = two_pi * jnp.sum(d_ang * u, axis=0)
+        du = dz @ a1[2 * nf] + two_pi * (d_ang @ fr)
+        return None, (du, d_fr, dw1, jnp.sum(dz, axis=0), d_ln_s, d_ln_b, dw2)
+
+    xd = jnp.moveaxis(x, -1, 0)[..., None]
+    _, (du, d_fr, dw1, db1, d_ln_s, d_ln_b, dw2) = jax.lax.scan(
+        one_dim, None, (xd, freqs, w1, b1, ln_s, ln_b, w2))
+    db2 = jnp.broadcast_to(jnp.sum(g, axis=0), (x.shape[-1], g.shape[-1]))
+    return jnp.moveaxis(du, 0, -1), d_fr, dw1, db1, d_ln_s, d_ln_b, dw2, db2
+
+
+fourier_mlp_sum.defvjp(_fourier_mlp_sum_fwd, _fourier_mlp_sum_bwd)
+
+
 def _masked_softmax(logits, m):
     """Softmax over the last (source) axis restricted to ``m`` (broadcastable bool).
 
@@ -99,6 +203,24 @@ def _masked_softmax(logits, m):
     e = jnp.where(m, jnp.exp(logits - lmax), jnp.zeros_like(logits))
     den = jnp.sum(e, axis=-1, keepdims=True)
     return e / jnp.where(den > 0, den, jnp.ones_like(den))
+
+
+def _edge_logits(q, kf):
+    """Per-edge query-key products of the cached layout: q (S, N_dst, H, hd), kf (N_dst, H, N_src,
+    hd) -> (N_dst, H, S, N_src).
+
+    A broadcast multiply + reduce over hd, not a batched matmul: with few samples the N_dst H
+    batches are (S, hd) x (hd, N_src) products too small for a GEMM, and the fused elementwise
+    loop measured ~2x faster at 6 samples (equal at 32) on CPU.
+    """
+    return jnp.sum(jnp.transpose(q, (1, 2, 0, 3))[:, :, :, None, :] * kf[:, :, None, :, :], axis=-1)
+
+
+def _edge_messages(alpha, vf):
+    """Attention-weighted per-edge values: alpha (N_dst, H, S, N_src), vf (N_dst, H, N_src, hd) ->
+    (S, N_dst, H, hd) (the same broadcast-reduce form as ``_edge_logits``)."""
+    msg = jnp.sum(alpha[..., None] * vf[:, :, None, :, :], axis=-2)
+    return jnp.transpose(msg, (2, 0, 1, 3))
 
 
 def _expand_to(x, ndim: int):
@@ -159,24 +281,10 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
         """
         if x.shape[-1] != self.input_dim:
             raise ValueError(f"FourierEmbedding: expected {self.input_dim} inputs, got {x.shape}")
-        nf = self.freqs.shape[-1]
         lead = x.shape[:-1]
-        xd = jnp.moveaxis(x, -1, 0).reshape((self.input_dim, -1, 1))  # (D, N, 1)
-        params = (xd, self.freqs[...], self.w1[...], self.b1[...], self.ln_scale[...],
-                  self.ln_bias[...], self.w2[...], self.b2[...])
-
-        def one_dim(total, p):
-            # One input dimension per scan step: only its (N, 129) features are alive at a time
-            # (the memory peak for dense edge tensors), and the traced graph does not grow with D.
-            u, freqs, w1, b1, ln_s, ln_b, w2, b2 = p
-            ang = (2.0 * math.pi) * u * freqs[None, :]
-            sin, cos = sincos(ang)
-            hdn = cos @ w1[:nf] + sin @ w1[nf:2 * nf] + u * w1[2 * nf][None, :] + b1[None, :]
-            hdn = jax.nn.relu(_ln(hdn, ln_s[None, :], ln_b[None, :], self.eps))
-            return total + hdn @ w2 + b2[None, :], None
-
-        init = jnp.zeros((xd.shape[1], self.w2.shape[-1]), x.dtype)
-        total, _ = jax.lax.scan(one_dim, init, params)
+        total = fourier_mlp_sum(x.reshape((-1, self.input_dim)), self.freqs[...], self.w1[...],
+                                self.b1[...], self.ln_scale[...], self.ln_bias[...], self.w2[...],
+                                self.b2[...], self.eps)
         return total.reshape(lead + (total.shape[-1],))
 
 
@@ -224,6 +332,39 @@ def input_embedding(input_dim: int, cfg, *, rngs: nnx.Rngs):
                                  first_hidden=cfg.seq_embed_hidden, rngs=rngs)
     raise ValueError(f"ModelConfig.representation {cfg.representation!r}: expected 'polynomial' "
                      "or 'sequence'")
+
+
+def project_edges_shared(layers: Sequence["AttentionLayer"], r):
+    """``[l.project_edges(r) for l in layers]`` from ONE normalisation and ONE matmul.
+
+    Layers that read the same edges differ only in their LayerNorm affine and projections:
+    LN_l(r) W = n (scale_l * W) + bias_l W with n the normalised r, so the statistics are taken
+    once and every layer's keys and values come from one (E, D) x (D, 2 L D) product (one pass
+    over the big edge tensor instead of 3 L passes).
+
+    Args:
+      layers: attention layers with the same width, heads and LayerNorm epsilon.
+      r: (N_dst, N_src, D) edge embeddings.
+
+    Returns:
+      list of (k_r, v_r) pairs, each (N_dst, N_src, H, hd).
+    """
+    eps = {l.prenorm_r.epsilon for l in layers}
+    if len(eps) != 1:
+        raise ValueError(f"project_edges_shared: layers disagree on the LayerNorm epsilon {eps}")
+    mean = jnp.mean(r, axis=-1, keepdims=True)
+    n = (r - mean) * jax.lax.rsqrt(jnp.mean(jnp.square(r - mean), axis=-1, keepdims=True)
+                                   + eps.pop())
+    ws, bs = [], []
+    for l in layers:
+        g, b = l.prenorm_r.scale[...], l.prenorm_r.bias[...]
+        wk, wv = l.to_k_r.kernel[...], l.to_v_r.kernel[...]
+        ws += [g[:, None] * wk, g[:, None] * wv]
+        bs += [b @ wk, b @ wv + l.to_v_r.bias[...]]
+    y = n @ jnp.concatenate(ws, axis=1) + _expand_to(jnp.concatenate(bs), n.ndim)
+    d = layers[0].hidden
+    parts = [layers[0]._heads(y[..., i * d:(i + 1) * d]) for i in range(len(ws))]
+    return [(parts[2 * i], parts[2 * i + 1]) for i in range(len(layers))]
 
 
 class MLPLayer(nnx.Module):
@@ -363,9 +504,9 @@ class AttentionLayer(nnx.Module):
           (S, N_dst, D).
         """
         q, s, gx = self._dst_proj(self.norm_dst(x_dst), (self.to_q, self.to_s))
-        logits = jnp.einsum("sihd,ihjd->ihsj", self._heads(q), kf) / math.sqrt(self.head_dim)
+        logits = _edge_logits(self._heads(q), kf) / math.sqrt(self.head_dim)
         alpha = _masked_softmax(logits, mask[:, None, None, :])
-        return self._update_cached(x_dst, jnp.einsum("ihsj,ihjd->sihd", alpha, vf), s, gx)
+        return self._update_cached(x_dst, _edge_messages(alpha, vf), s, gx)
 
     def attend_self_cached(self, x_dst, kr_t, vr_t, mask):
         """``__call__`` (self attention, evaluation mode) from ``edge_major`` edge projections.
@@ -385,10 +526,9 @@ class AttentionLayer(nnx.Module):
                                         (self.to_q, self.to_k, self.to_v, self.to_s))
         q, k, v = self._heads(q), self._heads(k), self._heads(v)
         logits = (jnp.einsum("sihd,sjhd->ihsj", q, k)
-                  + jnp.einsum("sihd,ihjd->ihsj", q, kr_t)) / math.sqrt(self.head_dim)
+                  + _edge_logits(q, kr_t)) / math.sqrt(self.head_dim)
         alpha = _masked_softmax(logits, mask[:, None, None, :])
-        msg = (jnp.einsum("ihsj,sjhd->sihd", alpha, v)
-               + jnp.einsum("ihsj,ihjd->sihd", alpha, vr_t))
+        msg = jnp.einsum("ihsj,sjhd->sihd", alpha, v) + _edge_messages(alpha, vr_t)
         return self._update_cached(x_dst, msg, s, gx)
 
     def _dst_proj(self, xd, linears):
@@ -415,6 +555,38 @@ class AttentionLayer(nnx.Module):
         x = x_dst + self.postnorm(self.to_out(out))
         return x + self.ff_postnorm(self.ff2(jax.nn.relu(self.ff1(self.ff_prenorm(x)))))
 
+    def attend_edges(self, x_dst, k, v, r, mask, *, key=None):
+        """``attend`` from raw edge embeddings, without materialising the per-edge projections.
+
+        The edge terms are linear in the normalised edges rn = prenorm_r(r), so they reassociate:
+        q_ih . (rn_ij W_k,h) = (W_k,h q_ih) . rn_ij and sum_j a_hij (rn_ij W_v,h + b_v,h) =
+        (sum_j a_hij rn_ij) W_v,h + (sum_j a_hij) b_v,h. That costs 2 S H D per edge instead of
+        the 4 D^2 of projecting every edge (S samples, H heads, width D): 16x fewer for one sample
+        at D = 128, H = 8, and no (N_dst, N_src, D) key/value tensors kept for the backward pass.
+        Same arguments as ``attend`` with ``r`` (N_dst, N_src, D) in place of ``k_r, v_r``.
+        """
+        k_attn = k_ff = None
+        if key is not None:
+            k_attn, k_ff = jax.random.split(key)
+        h, hd = self.num_heads, self.head_dim
+        rn = self.prenorm_r(r)
+        wk = self.to_k_r.kernel[...].reshape(self.hidden, h, hd)
+        wv = self.to_v_r.kernel[...].reshape(self.hidden, h, hd)
+        bv = self.to_v_r.bias[...].reshape(h, hd)
+        xd = self.norm_dst(x_dst)
+        q = self._heads(self.to_q(xd))
+        src = "...jhd" if k.ndim == q.ndim else "jhd"
+        q_r = jnp.einsum("...ihd,chd->...ihc", q, wk)
+        logits = (jnp.einsum(f"...ihd,{src}->...hij", q, k)
+                  + jnp.einsum("...ihc,ijc->...hij", q_r, rn)) / math.sqrt(hd)
+        alpha = _masked_softmax(logits, _expand_to(mask, logits.ndim))
+        alpha = dropout(alpha, self.dropout_rate, k_attn)
+        a_r = jnp.einsum("...hij,ijc->...ihc", alpha, rn)
+        msg = (jnp.einsum(f"...hij,{src}->...ihd", alpha, v)
+               + jnp.einsum("...ihc,chd->...ihd", a_r, wv)
+               + jnp.swapaxes(jnp.sum(alpha, axis=-1), -1, -2)[..., None] * _expand_to(bv, q.ndim))
+        return self._update(x_dst, xd, msg, k_ff)
+
     def __call__(self, x_dst, r, mask, x_src=None, *, key=None):
         """Full layer: ``x_src=None`` means self attention over ``x_dst``.
 
@@ -426,5 +598,8 @@ class AttentionLayer(nnx.Module):
           (..., N_dst, D).
         """
         k, v = self.project_src(x_dst if x_src is None else x_src)
+        samples = math.prod(x_dst.shape[:-2])
+        if samples * self.num_heads < self.hidden:  # reassociated edge terms are cheaper
+            return self.attend_edges(x_dst, k, v, r, mask, key=key)
         k_r, v_r = self.project_edges(r)
         return self.attend(x_dst, k, v, k_r, v_r, mask, key=key)

@@ -205,3 +205,47 @@ def test_initialisation_like_pytorch():
     assert np.all(np.asarray(fe.b1[...]) == 0) and np.all(np.asarray(fe.ln_scale[...]) == 1)
     e = np.asarray(embed(10, 128, rngs=nnx.Rngs(2)).embedding[...])
     assert abs(e.std() - 0.02) < 0.003
+
+
+def _autodiff_fourier_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2):
+    """Plain-jnp reference of ``fourier_mlp_sum`` (jnp.sin/cos, two-pass LN), left to autodiff."""
+    out = 0.0
+    for d in range(x.shape[-1]):
+        u = x[:, d:d + 1]
+        ang = 2.0 * math.pi * u * freqs[d][None, :]
+        feat = jnp.concatenate([jnp.cos(ang), jnp.sin(ang), u], axis=-1)
+        z = feat @ w1[d] + b1[d][None, :]
+        mu = jnp.mean(z, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(z - mu), axis=-1, keepdims=True)
+        y = (z - mu) / jnp.sqrt(var + EPS) * ln_s[d][None, :] + ln_b[d][None, :]
+        out = out + jax.nn.relu(y) @ w2[d] + b2[d][None, :]
+    return out
+
+
+def test_fourier_mlp_sum_handwritten_backward_matches_autodiff():
+    """The custom VJP (recomputing each dimension) against autodiff of a plain reference, for every
+    argument (inputs included), under vmap as in training."""
+    from epd_jax.layers import fourier_mlp_sum
+
+    m = _perturb(FourierEmbedding(3, 16, 4, EPS, rngs=nnx.Rngs(0)), 11)
+    params = [jnp.asarray(getattr(m, k)[...]) for k in
+              ("freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")]
+    params[0] = params[0] * 40.0  # frequencies of a trained model, not the N(0, 0.02) init
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(0, 2.0, (2, 37, 3)), jnp.float32)  # 2 "scenes" of 37 rows
+    ct = jnp.asarray(rng.normal(0, 1.0, (2, 37, 16)), jnp.float32)
+
+    def loss(f):
+        return lambda x, *p: jnp.sum(jax.vmap(lambda xs: f(xs, *p))(x) * ct)
+
+    ours = jax.jit(jax.grad(loss(lambda xs, *p: fourier_mlp_sum(xs, *p, EPS)),
+                            argnums=tuple(range(8))))(x, *params)
+    ref = jax.jit(jax.grad(loss(_autodiff_fourier_sum), argnums=tuple(range(8))))(x, *params)
+    fwd = jax.vmap(lambda xs: fourier_mlp_sum(xs, *params, EPS))(x)
+    np.testing.assert_allclose(fwd, jax.vmap(lambda xs: _autodiff_fourier_sum(xs, *params))(x),
+                               rtol=1e-4, atol=1e-4)
+    names = ("x", "freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")
+    for name, a, b in zip(names, ours, ref):
+        scale = float(jnp.max(jnp.abs(b)))
+        assert scale > 0, name
+        np.testing.assert_allclose(a, b, rtol=0, atol=2e-4 * scale, err_msg=name)
