@@ -22,6 +22,35 @@ _DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
 _SHARED_PRIORS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "priors"
 
 
+def add_degree_args(p: argparse.ArgumentParser) -> None:
+    """``--hist-degree``, ``--fut-degree``, ``--map-degree`` (shared by the av2 and waymo parsers):
+    polynomial degrees of the tracker, the future fit and the map fit. They go into ``SceneSizes``
+    (hence the manifest's ``sizes`` and ``degrees``) and choose the prior entries read."""
+    g = p.add_argument_group("polynomial degrees (ablations; the model config must match them)")
+    g.add_argument("--hist-degree", type=_degree, default=5, metavar="D",
+                   help="history tracker degree; reads entry D of the 5 s priors (default: 5)")
+    g.add_argument("--fut-degree", type=_degree, default=6, metavar="D",
+                   help="future fit degree; reads entry D of the 6 s priors (default: 6)")
+    g.add_argument("--map-degree", type=_degree, default=3, metavar="D",
+                   help="map element degree (default: 3)")
+
+
+def _degree(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer degree, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"a degree must be >= 1, got {value}")
+    return value
+
+
+def degree_kwargs(args: argparse.Namespace) -> dict[str, int]:
+    """The ``SceneSizes`` degree fields given on the command line."""
+    return {"hist_degree": args.hist_degree, "fut_degree": args.fut_degree,
+            "map_degree": args.map_degree}
+
+
 def add_av2_cli(subparsers) -> None:
     p = subparsers.add_parser(
         "av2", help="Argoverse 2 motion-forecasting scenarios -> shards",
@@ -50,6 +79,7 @@ def add_av2_cli(subparsers) -> None:
     p.add_argument("--prepare", default=_DEFAULT_PREPARE,
                    help="module:function making (record, stats) from a folder (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true")
+    add_degree_args(p)
     p.set_defaults(func=run_av2)
 
 
@@ -91,14 +121,15 @@ def run_av2(args: argparse.Namespace) -> int:
 
     try:
         folders = find_scenario_folders(args.raw, args.split)
-        priors = load_priors(args.priors, "argoverse2")
+        priors = load_priors(args.priors, "argoverse2", hist_degree=args.hist_degree,
+                             fut_degree=args.fut_degree)
     except (FileNotFoundError, PriorsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.limit is not None:
         folders = folders[:args.limit]
     sizes = SceneSizes(max_agents=args.max_agents, max_map_elements=args.max_map_elements,
-                       hist_steps=50, fut_steps=60)
+                       hist_steps=50, fut_steps=60, **degree_kwargs(args))
     compression = None if args.compression == "none" else args.compression
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None

@@ -1,5 +1,8 @@
 """Future fitting: Bayesian linear regression of degree-6 futures (REFERENCE §2.6), train/val only.
 
+The degree (6 by default) is that of the priors' future precisions (``load_priors(...,
+fut_degree=d)``); everything below holds for any degree d with P = d + 1 coefficients.
+
 For each agent with >= 1 observation in steps current..end, all its observed samples from the current
 step on (current included) are fitted with a degree-6 monomial in seconds since the current step,
 relative to the first sample's position p0:
@@ -14,7 +17,8 @@ relative to the first sample's position p0:
 
 Vectorised over agents: samples are padded to the T - current future steps with zero weights.
 
-Dimension letters: A agents, T scenario steps, F = T - current_index fitted steps, P = 7 coefficients.
+Dimension letters: A agents, T scenario steps, F = T - current_index fitted steps, P = d + 1
+coefficients (7 at the default degree 6).
 
 References: REFERENCE.md §2.6 and pitfall §12.24.
 """
@@ -27,7 +31,7 @@ from data_prep import noise
 from data_prep.priors import Priors
 from epd_jax import polynomials
 
-DEGREE = polynomials.FUT_DEGREE  # 6
+DEGREE = polynomials.FUT_DEGREE  # 6 (default; the priors' future precisions set the degree)
 HORIZON = polynomials.FUT_HORIZON  # 6.0 s
 NUM_COEFFS = DEGREE + 1
 VEL_START = 15  # first sample index with a velocity row
@@ -62,9 +66,9 @@ def _sample_weights(pos_cov, vel_cov, valid, is_ego):
 
 
 def fit_futures(position, velocity, heading, valid, timestamps, current_index: int, families,
-                av_index: int, priors: Priors,
-                horizon: float = HORIZON) -> tuple[np.ndarray, np.ndarray]:
-    """Fits degree-6 Bernstein futures to the observed steps ``current_index..T-1``.
+                av_index: int, priors: Priors, horizon: float = HORIZON,
+                degree: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Fits Bernstein futures (degree 6 by default) to the observed steps ``current_index..T-1``.
 
     Args:
       position: (A, T, 2) global positions over all scenario steps.
@@ -75,16 +79,20 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
       current_index: the current step (49); tau = 0 of the fit is ``timestamps[current_index]``.
       families: (A,) prior family names (``data_prep.priors.families_of``).
       av_index: row of the AV.
-      priors: ``load_priors`` output of the dataset.
+      priors: ``load_priors`` output of the dataset; the size of its future precisions sets the
+        degree (``load_priors(..., fut_degree=d)``).
       horizon: seconds mapped to tau in [0, 1] (6.0 for A2 and homogenized WOMD, REFERENCE §1.2;
         8.0 for the native WOMD layout, whose logged future is 8 s long).
+      degree: expected degree (None: the priors'); a mismatch with the priors is an error.
 
     Returns:
-      cps: (A, 7, 2) float64 control points, global frame (zeros where ``has_fit`` is False).
+      cps: (A, d + 1, 2) float64 control points ((A, 7, 2) at the default degree 6), global frame
+        (zeros where ``has_fit`` is False).
       has_fit: (A,) bool, the agent has >= 1 observation in ``current_index..T-1``.
 
     Raises:
-      ValueError: inconsistent shapes, or the AV unobserved at a future step where another agent is.
+      ValueError: inconsistent shapes, the AV unobserved at a future step where another agent is,
+        or ``degree`` differing from the priors' degree.
     """
     position = np.asarray(position, np.float64)
     velocity = np.asarray(velocity, np.float64)
@@ -118,6 +126,18 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
                          f"{(missing + cur).tolist()} where other agents are; the polar noise "
                          "model needs it")
 
+    precision = np.stack([priors[f].fut_precision for f in families])
+    n = precision.shape[-1]
+    if n % 2 or n < 4 or precision.shape[-2] != n:
+        raise ValueError(f"future prior precision has shape {precision.shape}, expected "
+                         "(..., 2P, 2P) with P >= 2 coefficients")
+    prior_degree = n // 2 - 1
+    if degree is not None and int(degree) != prior_degree:
+        raise ValueError(f"future degree {degree} asked, but the priors hold degree-{prior_degree} "
+                         f"future precisions; load them with load_priors(..., fut_degree={degree})")
+    degree = prior_degree
+    num_coeffs = degree + 1
+
     params = noise.family_noise_arrays(priors, families, "fut")
     is_ego = params["is_ego"]
     pos_cov = noise.position_noise(pos, pos[av_index], hd[av_index], params)
@@ -130,20 +150,20 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
     p0 = pos[np.arange(a), first]  # (A, 2)
     target = (pos - p0[:, None]) * vf[..., None]
     tt = timestamps[cur:] - timestamps[cur]
-    phi = polynomials.monomial_row(tt, DEGREE)  # (F, P)
-    dphi = polynomials.monomial_row(tt, DEGREE, deriv=1)
+    phi = polynomials.monomial_row(tt, degree)  # (F, P)
+    dphi = polynomials.monomial_row(tt, degree, deriv=1)
 
     # Normal equations on interleaved coefficients (j, c): sum over rows i (positions, then
     # velocities) of (phi_i phi_i^T) kron W_i, and phi_i kron (W_i y_i); as matmuls over i.
     rows = np.concatenate([phi, dphi])  # (2F, P)
     w = np.concatenate([w_pos, w_vel], axis=1)  # (A, 2F, 2, 2)
     y = np.concatenate([target, vel * vf[..., None]], axis=1)  # (A, 2F, 2)
-    outer = (rows[:, :, None] * rows[:, None, :]).reshape(rows.shape[0], NUM_COEFFS ** 2)
-    gram = (np.swapaxes(w.reshape(a, -1, 4), 1, 2) @ outer).reshape(a, 2, 2, NUM_COEFFS, NUM_COEFFS)
-    gram = gram.transpose(0, 3, 1, 4, 2).reshape(a, 2 * NUM_COEFFS, 2 * NUM_COEFFS)
-    rhs = (rows.T @ (w @ y[..., None])[..., 0]).reshape(a, 2 * NUM_COEFFS)
-    lam = gram + np.stack([priors[f].fut_precision for f in families])
-    coeffs = np.linalg.solve(lam, rhs[..., None])[..., 0].reshape(a, NUM_COEFFS, 2)
+    outer = (rows[:, :, None] * rows[:, None, :]).reshape(rows.shape[0], num_coeffs ** 2)
+    gram = (np.swapaxes(w.reshape(a, -1, 4), 1, 2) @ outer).reshape(a, 2, 2, num_coeffs, num_coeffs)
+    gram = gram.transpose(0, 3, 1, 4, 2).reshape(a, 2 * num_coeffs, 2 * num_coeffs)
+    rhs = (rows.T @ (w @ y[..., None])[..., 0]).reshape(a, 2 * num_coeffs)
+    lam = gram + precision
+    coeffs = np.linalg.solve(lam, rhs[..., None])[..., 0].reshape(a, num_coeffs, 2)
 
     cps = polynomials.monomial_to_bernstein(coeffs, horizon) + p0[:, None]
     return np.where(has_fit[:, None, None], cps, 0.0), has_fit

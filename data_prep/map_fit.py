@@ -9,7 +9,11 @@ Everything is float64 numpy in the global frame (the scene builder rotates after
 depend only on the boundary coordinates, so ``LaneFitCache`` can memoise them across scenarios of the
 same city by an md5 of the coordinates, as the original did.
 
-Dimension letters: K raw points, N resampled points, Q = degree + 1 control points (4), M elements.
+The curve degree is ``MAP_DEGREE`` (3) unless a ``degree`` argument says otherwise (degree
+ablations; ``data_prep.scene`` passes ``SceneSizes.map_degree``).
+
+Dimension letters: K raw points, N resampled points, Q = degree + 1 control points (4 at the default
+degree 3), M elements.
 
 References: C. F. Borges, T. Pastva, "Total least squares fitting of Bézier and B-spline curves to
 ordered data", Computer Aided Geometric Design 19 (2002) 275-289.
@@ -359,7 +363,13 @@ def fit_line(points: np.ndarray, num_samples: int = NUM_SAMPLES, tls: bool = Fal
 # Lanes and crosswalks
 # --------------------------------------------------------------------------------------------
 
-def fit_lanes(lanes) -> np.ndarray:
+def _check_degree(degree) -> int:
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+        raise ValueError(f"map degree must be an integer >= 1, got {degree!r}")
+    return int(degree)
+
+
+def fit_lanes(lanes, degree: int = MAP_DEGREE) -> np.ndarray:
     """[left, right, centreline] control points of lane segments, batched.
 
     TLS is used for a boundary iff it has > 6 raw points, for the centreline iff either boundary
@@ -367,28 +377,31 @@ def fit_lanes(lanes) -> np.ndarray:
 
     Args:
       lanes: sequence of (left (K, 2), right (K', 2), centreline (K'', 2)).
+      degree: curve degree (3).
 
     Returns:
-      (L, 3, 4, 2) float64, global frame.
+      (L, 3, Q, 2) float64 ((L, 3, 4, 2) at degree 3), global frame.
     """
+    degree = _check_degree(degree)
     if len(lanes) == 0:
-        return np.zeros((0, 3, MAP_DEGREE + 1, 2))
+        return np.zeros((0, 3, degree + 1, 2))
     lines, tls, clean = [], [], []
     for left, right, centre in lanes:
         tl, tr = len(left) >= TLS_MIN_POINTS, len(right) >= TLS_MIN_POINTS
         lines += [left, right, centre]
         tls += [tl, tr, tl or tr]
         clean += [True, True, False]
-    cps = fit_lines(lines, NUM_SAMPLES, np.array(tls), np.array(clean))
-    return cps.reshape(len(lanes), 3, MAP_DEGREE + 1, 2)
+    cps = fit_lines(lines, NUM_SAMPLES, np.array(tls), np.array(clean), degree)
+    return cps.reshape(len(lanes), 3, degree + 1, 2)
 
 
-def fit_lane(left: np.ndarray, right: np.ndarray, centerline: np.ndarray) -> np.ndarray:
-    """(3, 4, 2) [left, right, centreline] control points of one lane segment (see ``fit_lanes``)."""
-    return fit_lanes([(left, right, centerline)])[0]
+def fit_lane(left: np.ndarray, right: np.ndarray, centerline: np.ndarray,
+             degree: int = MAP_DEGREE) -> np.ndarray:
+    """(3, Q, 2) [left, right, centreline] control points of one lane segment (see ``fit_lanes``)."""
+    return fit_lanes([(left, right, centerline)], degree)[0]
 
 
-def fit_crosswalks(crosswalks) -> tuple[np.ndarray, np.ndarray]:
+def fit_crosswalks(crosswalks, degree: int = MAP_DEGREE) -> tuple[np.ndarray, np.ndarray]:
     """The two map elements of each crosswalk (both walking directions), batched.
 
     Each edge is fitted with 4 samples and no TLS. Direction = mean of the edge starts -> mean of the
@@ -397,17 +410,19 @@ def fit_crosswalks(crosswalks) -> tuple[np.ndarray, np.ndarray]:
 
     Args:
       crosswalks: sequence of (edge1 (K, 2), edge2 (K', 2)).
+      degree: curve degree (3).
 
     Returns:
-      dir1 (C, 3, 4, 2) = [left, right, mean of both], dir2 (C, 3, 4, 2) = dir1 with reversed
-      control points and left/right swapped.
+      dir1 (C, 3, Q, 2) = [left, right, mean of both], dir2 (C, 3, Q, 2) = dir1 with reversed
+      control points and left/right swapped (Q = 4 at degree 3).
     """
+    degree = _check_degree(degree)
     c = len(crosswalks)
     if c == 0:
-        z = np.zeros((0, 3, MAP_DEGREE + 1, 2))
+        z = np.zeros((0, 3, degree + 1, 2))
         return z, z.copy()
     edges = [np.asarray(e, np.float64)[:, :2] for pair in crosswalks for e in pair]
-    fits = fit_lines(edges, NUM_CROSSWALK_SAMPLES).reshape(c, 2, MAP_DEGREE + 1, 2)
+    fits = fit_lines(edges, NUM_CROSSWALK_SAMPLES, degree=degree).reshape(c, 2, degree + 1, 2)
     e1s = np.array([[e[0], e[-1]] for e in edges[0::2]])  # (C, 2 ends, 2)
     e2s = np.array([[e[0], e[-1]] for e in edges[1::2]])
     start = 0.5 * (e1s[:, 0] + e2s[:, 0])
@@ -423,9 +438,10 @@ def fit_crosswalks(crosswalks) -> tuple[np.ndarray, np.ndarray]:
     return dir1, dir2
 
 
-def fit_crosswalk(edge1: np.ndarray, edge2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(3, 4, 2) dir1 and dir2 elements of one crosswalk (see ``fit_crosswalks``)."""
-    d1, d2 = fit_crosswalks([(edge1, edge2)])
+def fit_crosswalk(edge1: np.ndarray, edge2: np.ndarray,
+                  degree: int = MAP_DEGREE) -> tuple[np.ndarray, np.ndarray]:
+    """(3, Q, 2) dir1 and dir2 elements of one crosswalk (see ``fit_crosswalks``)."""
+    d1, d2 = fit_crosswalks([(edge1, edge2)], degree)
     return d1[0], d2[0]
 
 
@@ -433,11 +449,11 @@ class LaneFitCache:
     """md5(boundary coordinates) -> lane control points, shared across scenarios of one process.
 
     The original cached lane fits the same way (``processed_map.pkl``); A2 scenarios of one city
-    share most lane segments.
+    share most lane segments. Fits of different degrees are kept apart.
     """
 
     def __init__(self):
-        self._fits: dict[str, np.ndarray] = {}
+        self._fits: dict[tuple[int, str], np.ndarray] = {}
         self.hits = 0
 
     def __len__(self) -> int:
@@ -451,16 +467,17 @@ class LaneFitCache:
             h.update(b"|")
         return h.hexdigest()
 
-    def fit_lanes(self, lanes) -> np.ndarray:
-        """Like module ``fit_lanes`` but fitting only the lanes not seen before."""
-        keys = [self.key(*lane) for lane in lanes]
+    def fit_lanes(self, lanes, degree: int = MAP_DEGREE) -> np.ndarray:
+        """Like module ``fit_lanes`` but fitting only the lanes not seen before (at ``degree``)."""
+        degree = _check_degree(degree)
+        keys = [(degree, self.key(*lane)) for lane in lanes]
         missing = [i for i, k in enumerate(keys) if k not in self._fits]
         self.hits += len(keys) - len(missing)
         if missing:
-            fits = fit_lanes([lanes[i] for i in missing])
+            fits = fit_lanes([lanes[i] for i in missing], degree)
             for i, f in zip(missing, fits):
                 self._fits[keys[i]] = f
-        return np.array([self._fits[k] for k in keys]).reshape(len(keys), 3, MAP_DEGREE + 1, 2)
+        return np.array([self._fits[k] for k in keys]).reshape(len(keys), 3, degree + 1, 2)
 
 
 @dataclasses.dataclass
@@ -468,7 +485,7 @@ class MapElements:
     """Fitted map elements, global frame, unpadded (M = lanes + 2 x crosswalks).
 
     Attributes:
-      cps: (M, 3, 4, 2) float64 [left, right, centreline] control points.
+      cps: (M, 3, Q, 2) float64 [left, right, centreline] control points (Q = 4 at degree 3).
       ids: (M,) int64 lane / crosswalk ids (a crosswalk id appears twice).
       type: (M,) int32 MAP_TYPES index.
       boundary_type: (M, 2) int32 BOUNDARY_TYPES index (left, right).
@@ -486,12 +503,14 @@ class MapElements:
         return len(self.ids)
 
 
-def fit_map(raw_map: RawMap, cache: LaneFitCache | None = None) -> MapElements:
+def fit_map(raw_map: RawMap, cache: LaneFitCache | None = None,
+            degree: int = MAP_DEGREE) -> MapElements:
     """Fits every lane segment and crosswalk of an A2 map (element order of REFERENCE §2.7).
 
     Args:
       raw_map: lanes with left/right boundaries and centrelines; crosswalks with edge1/edge2.
       cache: optional lane-fit memo.
+      degree: curve degree (3; ``SceneSizes.map_degree``).
 
     Returns:
       MapElements (global frame): lanes, then crosswalks direction 1, then direction 2.
@@ -500,8 +519,8 @@ def fit_map(raw_map: RawMap, cache: LaneFitCache | None = None) -> MapElements:
         if lane.left is None or lane.right is None:
             raise ValueError(f"lane {lane.id}: A2 map fitting needs both boundaries")
     lanes = [(lane.left, lane.right, lane.centerline) for lane in raw_map.lanes]
-    lane_cps = cache.fit_lanes(lanes) if cache is not None else fit_lanes(lanes)
-    dir1, dir2 = fit_crosswalks([(cw.edge1, cw.edge2) for cw in raw_map.crosswalks])
+    lane_cps = cache.fit_lanes(lanes, degree) if cache is not None else fit_lanes(lanes, degree)
+    dir1, dir2 = fit_crosswalks([(cw.edge1, cw.edge2) for cw in raw_map.crosswalks], degree)
     n_c = len(raw_map.crosswalks)
     cps = np.concatenate([lane_cps, dir1, dir2])
     cw_ids = [cw.id for cw in raw_map.crosswalks]

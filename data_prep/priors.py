@@ -2,7 +2,8 @@
 
 The priors are the results of an empirical-Bayes analysis of monomial trajectory models, one JSON file
 per (dataset, family, horizon): ``<priors_dir>/<dataset>/<family>/<family>_<k>s.json``. Only the 5 s
-files (degree-5 entries, history tracker) and the 6 s files (degree-6 entries, future fit) are used.
+files (degree-5 entries, history tracker) and the 6 s files (degree-6 entries, future fit) are used;
+``load_priors(..., hist_degree=, fut_degree=)`` reads other entries of the same files (ablations).
 
 Derived quantities:
   * ``monomial_prior``: the interleaved ``[c0x, c0y, c1x, c1y, ...]`` prior covariance of the monomial
@@ -115,11 +116,14 @@ class FamilyPriors:
 
     Attributes:
       family: one of ``FAMILIES``.
-      hist_cov: (12, 12) Bernstein history prior (degree 5, 4.9 s, reversed cp order).
-      hist_noise: position noise from the degree-5 entry of the 5 s file (tracker).
-      fut_cov: (14, 14) monomial regression prior (degree 6, seconds, 1e8 intercept), interleaved.
-      fut_noise: position noise from the degree-6 entry of the 6 s file (future fit).
-      fut_precision: (14, 14) inverse of ``fut_cov`` (the regression adds it to the data information).
+      hist_cov: (2PH, 2PH) Bernstein history prior (4.9 s, reversed cp order; (12, 12) at the
+        default degree 5, PH = hist_degree + 1).
+      hist_noise: position noise from the hist_degree entry of the 5 s file (tracker).
+      fut_cov: (2PF, 2PF) monomial regression prior (seconds, 1e8 intercept), interleaved ((14, 14)
+        at the default degree 6, PF = fut_degree + 1).
+      fut_noise: position noise from the fut_degree entry of the 6 s file (future fit).
+      fut_precision: (2PF, 2PF) inverse of ``fut_cov`` (the regression adds it to the data
+        information).
     """
 
     family: str
@@ -140,6 +144,8 @@ class Priors:
       families: family name -> ``FamilyPriors``.
       file_sha256: relative file path (``<dataset>/<family>/<file>``) -> sha256 of its bytes.
       sha256: stable identity: sha256 over the sorted (relative path, file sha256) pairs.
+      hist_degree: degree of the entries read from the 5 s files (history tracker).
+      fut_degree: degree of the entries read from the 6 s files (future fit).
     """
 
     dataset: str
@@ -147,6 +153,8 @@ class Priors:
     families: dict[str, FamilyPriors]
     file_sha256: dict[str, str]
     sha256: str
+    hist_degree: int = polynomials.HIST_DEGREE
+    fut_degree: int = polynomials.FUT_DEGREE
 
     def __getitem__(self, family: str) -> FamilyPriors:
         if family not in self.families:
@@ -154,8 +162,14 @@ class Priors:
         return self.families[family]
 
     def identity(self) -> dict[str, Any]:
-        """JSON-serialisable identity of the priors used (for shard manifests)."""
-        return {"dataset": self.dataset, "sha256": self.sha256, "files": dict(self.file_sha256)}
+        """JSON-serialisable identity of the priors used (for shard manifests).
+
+        The entries read depend on the degrees: non-default ones are recorded (``degrees``), the
+        default identity is unchanged."""
+        out = {"dataset": self.dataset, "sha256": self.sha256, "files": dict(self.file_sha256)}
+        if (self.hist_degree, self.fut_degree) != (polynomials.HIST_DEGREE, polynomials.FUT_DEGREE):
+            out["degrees"] = {"hist": self.hist_degree, "fut": self.fut_degree}
+        return out
 
 
 def interleave_coefficients(a_matrix: np.ndarray, intercept_var: float) -> np.ndarray:
@@ -257,8 +271,10 @@ def _read_entry(path: pathlib.Path, degree: int, ego: bool) -> tuple[np.ndarray,
         if key not in doc:
             raise _fail(path, f"key {key!r} missing")
         if not isinstance(doc[key], list) or len(doc[key]) < degree:
+            has = (f"; it has {len(doc[key])}, too few for degree {degree}"
+                   if isinstance(doc[key], list) else "")
             raise _fail(path, f"{key} must be a list with >= {degree} entries (degree {degree} is "
-                              f"entry {degree - 1})")
+                              f"entry {degree - 1}){has}")
     if "degree" in doc:
         degrees = doc["degree"]
         if not isinstance(degrees, list) or len(degrees) < degree or int(degrees[degree - 1]) != degree:
@@ -305,12 +321,17 @@ def prior_file(priors_dir, dataset: str, family: str, seconds: int) -> pathlib.P
     return pathlib.Path(priors_dir) / dataset / family / f"{family}_{seconds}s.json"
 
 
-def load_priors(priors_dir: str | os.PathLike, dataset: str) -> Priors:
+def load_priors(priors_dir: str | os.PathLike, dataset: str,
+                hist_degree: int = polynomials.HIST_DEGREE,
+                fut_degree: int = polynomials.FUT_DEGREE) -> Priors:
     """Loads and validates the 5 s and 6 s prior files of every family of a dataset.
 
     Args:
       priors_dir: folder holding ``<dataset>/<family>/<family>_<k>s.json``.
       dataset: ``argoverse2`` | ``waymo`` (or any folder written by ``data_prep priors``).
+      hist_degree: degree of the history tracker: entry ``hist_degree - 1`` of the 5 s files
+        (5, REFERENCE §2.3; other values for degree ablations).
+      fut_degree: degree of the future fit: entry ``fut_degree - 1`` of the 6 s files (6).
 
     Returns:
       ``Priors`` with the derived matrices of every family and a sha256 identity of the files read.
@@ -318,12 +339,13 @@ def load_priors(priors_dir: str | os.PathLike, dataset: str) -> Priors:
     Raises:
       PriorsError: a file is missing or malformed (the message names it and says how to get priors).
     """
+    hist_deg, fut_deg = _check_degree("hist_degree", hist_degree), _check_degree("fut_degree",
+                                                                                 fut_degree)
     root = pathlib.Path(priors_dir)
     if not (root / dataset).is_dir():
         raise PriorsError(f"prior folder {root / dataset} does not exist. {_HOW_TO_GET}")
     families: dict[str, FamilyPriors] = {}
     file_sha: dict[str, str] = {}
-    hist_deg, fut_deg = polynomials.HIST_DEGREE, polynomials.FUT_DEGREE
     for fam in FAMILIES:
         ego = fam == "ego"
         entries = {}
@@ -347,4 +369,10 @@ def load_priors(priors_dir: str | os.PathLike, dataset: str) -> Priors:
     for name in sorted(file_sha):
         digest.update(f"{name}\0{file_sha[name]}\n".encode())
     return Priors(dataset=dataset, root=str(root), families=families, file_sha256=file_sha,
-                  sha256=digest.hexdigest())
+                  sha256=digest.hexdigest(), hist_degree=hist_deg, fut_degree=fut_deg)
+
+
+def _check_degree(name: str, degree) -> int:
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {degree!r}")
+    return int(degree)

@@ -115,12 +115,13 @@ def _map_fit_rms(raw_map, cps: np.ndarray) -> float:
 
     Args:
       raw_map: the lanes that were fitted.
-      cps: (L, 3, 4, 2) their [left, right, centreline] control points.
+      cps: (L, 3, Q, 2) their [left, right, centreline] control points (Q = map degree + 1).
     """
     if not raw_map.lanes:
         return 0.0
-    grid = polynomials.basis(map_fit.MAP_DEGREE, np.linspace(0.0, 1.0, 201))
-    curves = np.einsum("gq,lqc->lgc", grid, cps.reshape(-1, map_fit.MAP_DEGREE + 1, 2))
+    degree = cps.shape[-2] - 1
+    grid = polynomials.basis(degree, np.linspace(0.0, 1.0, 201))
+    curves = np.einsum("gq,lqc->lgc", grid, cps.reshape(-1, degree + 1, 2))
     lines = [p for lane in raw_map.lanes for p in (lane.left, lane.right, lane.centerline)]
     owner = np.repeat(np.arange(len(lines)), [len(p) for p in lines])
     verts = np.concatenate([np.asarray(p)[:, :2] for p in lines])  # (V, 2)
@@ -156,8 +157,10 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     Args:
       raw: scene from a reader (global frame). T must equal ``sizes.total_steps`` and the current
         step ``sizes.hist_steps - 1``.
-      priors: ``data_prep.priors.Priors`` of ``raw.dataset``.
-      sizes: record caps.
+      priors: ``data_prep.priors.Priors`` of ``raw.dataset``, loaded at the sizes' degrees
+        (``load_priors(dir, dataset, sizes.hist_degree, sizes.fut_degree)``; a mismatch is an error).
+      sizes: record caps and the polynomial degrees of the fits (``hist_degree`` for the tracker,
+        ``fut_degree`` for the future fit, ``map_degree`` for the map elements).
       map_cache: optional lane-fit memo shared across scenarios.
       split: "train" | "val" | "test". The test split has no ground-truth future: a history-only
         scene is padded with never-valid future steps and no future is fitted.
@@ -194,7 +197,7 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     t0 = time.perf_counter()
     cps_hist_g = tracking.track_histories(pos[:, :cur + 1], vel[:, :cur + 1], head[:, :cur + 1],
                                           valid[:, :cur + 1], raw.timestamps[:cur + 1], families,
-                                          av, priors)
+                                          av, priors, degree=sizes.hist_degree)
     t_track = time.perf_counter() - t0
     t0 = time.perf_counter()
     fut_horizon = future_horizon(raw.timestamps, cur)
@@ -202,10 +205,11 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
         cps_fut_g, has_fut = np.zeros((n_agents, sizes.fut_degree + 1, 2)), np.zeros(n_agents, bool)
     else:
         cps_fut_g, has_fut = future_fit.fit_futures(pos, vel, head, valid, raw.timestamps, cur,
-                                                    families, av, priors, horizon=fut_horizon)
+                                                    families, av, priors, horizon=fut_horizon,
+                                                    degree=sizes.fut_degree)
     t_fut = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = map_fit.fit_map(raw.map, map_cache)
+    elements = map_fit.fit_map(raw.map, map_cache, degree=sizes.map_degree)
     t_map = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -239,7 +243,7 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     rec["agent_z"][:a] = tr.z[rows]
 
     # Map elements, scene frame, truncated by distance of the reference point.
-    mcps = geometry.to_frame(elements.cps, origin, theta)  # (M, 3, 4, 2)
+    mcps = geometry.to_frame(elements.cps, origin, theta)  # (M, 3, Q, 2)
     ref_pos, _ = geometry.element_reference_pose(mcps[:, 2])
     keep_m = select_map_elements(ref_pos, sizes.max_map_elements)
     m = len(keep_m)

@@ -18,7 +18,16 @@ float32 bases move its control points by up to ~1 cm; float64 results are reprod
 Only the loop over time steps is Python: births, transition matrices and noise covariances are computed
 for all (agent, step) pairs up front and each step is a handful of batched array operations.
 
-Dimension letters: A agents, T history steps (the last is the current step), P = 6 control points.
+Degree: 5 (P = 6, REFERENCE §1.2) by default; the tracker takes it from the priors' history
+covariances (``load_priors(..., hist_degree=d)``), so degree ablations run the same algorithm with
+P = d + 1 control points. Two constants of the reference are per control point and are generalised
+for other degrees (the default degree gives the reference values bit for bit): the birth prior mean
+is the same backward constant-velocity line for every degree (``c_k = -(d - k) (5 / d) v0``, i.e.
+``-(5 - k) v0`` at degree 5), and the process noise puts (0.3, 0.2, 0.1) m on the three newest
+control points and 0 on the older ones (``process_std``).
+
+Dimension letters: A agents, T history steps (the last is the current step), P = d + 1 control points
+(6 at the default degree 5).
 
 References: REFERENCE.md §2.5 and pitfall §12.23.
 """
@@ -31,7 +40,7 @@ from data_prep import noise
 from data_prep.priors import Priors
 from epd_jax import polynomials
 
-DEGREE = polynomials.HIST_DEGREE  # 5
+DEGREE = polynomials.HIST_DEGREE  # 5 (default; the priors' history covariances set the degree)
 HORIZON = polynomials.HIST_HORIZON  # 4.9 s
 NUM_CPS = DEGREE + 1
 
@@ -40,13 +49,44 @@ BIRTH_VEL_STD = 3.0
 BIRTH_VEL_STD_EGO = 0.5
 BIRTH_POS_STD = 0.1
 BIRTH_NUM_VEL = 5
+BIRTH_MEAN_SPAN = 5.0  # s: prior mean c_k = -(d - k) (5 / d) v0 = -(5 - k) v0 at degree 5
 # Prediction: regulariser (inverse of a 2e5 I motion prior) and process noise on the cps.
 PRED_REG = 5e-6
-PROCESS_STD = np.array([0.0, 0.0, 0.0, 0.3, 0.2, 0.1])
+PROCESS_STD = np.array([0.0, 0.0, 0.0, 0.3, 0.2, 0.1])  # degree 5; see ``process_std``
 # Update: velocity noise (non-ego isotropic; AV lon/lat rotated by its heading), final-step factor.
 VEL_STD = 3.0
 VEL_STD_EGO_LON, VEL_STD_EGO_LAT = 0.5, 0.1
 LAST_STEP_POS_DIVISOR = 9.0
+
+
+def process_std(degree: int = DEGREE) -> np.ndarray:
+    """(P,) process-noise standard deviations (m) on the control points, oldest -> newest.
+
+    ``PROCESS_STD`` at degree 5 (REFERENCE §2.5); for other degrees the same (0.3, 0.2, 0.1) on the
+    three newest control points (the part of the window the shift extrapolates) and 0 on the older
+    ones (degrees 1 and 2 keep the newest 2 / 3 of those values).
+    """
+    degree = _check_degree(degree)
+    if degree == DEGREE:
+        return PROCESS_STD.copy()
+    tail = PROCESS_STD[-3:]
+    p = degree + 1
+    return np.concatenate([np.zeros(max(p - 3, 0)), tail[max(3 - p, 0):]])
+
+
+def _check_degree(degree) -> int:
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+        raise ValueError(f"history degree must be an integer >= 1, got {degree!r}")
+    return int(degree)
+
+
+def _degree_of_cov(cov: np.ndarray) -> int:
+    """Degree of a (..., 2P, 2P) interleaved control-point covariance."""
+    n = cov.shape[-1]
+    if n % 2 or n < 4 or cov.shape[-2] != n:
+        raise ValueError(f"history prior covariance has shape {cov.shape}, expected (..., 2P, 2P) "
+                         "with P >= 2 control points")
+    return n // 2 - 1
 
 
 def _kron_i2_stack(m: np.ndarray) -> np.ndarray:
@@ -55,10 +95,10 @@ def _kron_i2_stack(m: np.ndarray) -> np.ndarray:
     return out.reshape(m.shape[:-2] + (2 * m.shape[-2], 2 * m.shape[-1]))
 
 
-def _bernstein_rows(tau: np.ndarray) -> np.ndarray:
-    """(..., K) tau values -> (..., K, P) degree-5 Bernstein rows (vectorised ``polynomials.basis``)."""
-    powers = tau[..., None] ** np.arange(NUM_CPS)
-    return powers @ polynomials.bernstein_matrix(DEGREE)
+def _bernstein_rows(tau: np.ndarray, degree: int = DEGREE) -> np.ndarray:
+    """(..., K) tau values -> (..., K, P) Bernstein rows (vectorised ``polynomials.basis``)."""
+    powers = tau[..., None] ** np.arange(degree + 1)
+    return powers @ polynomials.bernstein_matrix(degree)
 
 
 def _symmetrize(m: np.ndarray) -> np.ndarray:
@@ -123,18 +163,22 @@ def birth_states(position0, velocity0, is_ego, prior_cov):
       position0: (A, 2) first observed positions.
       velocity0: (A, 2) first observed velocities.
       is_ego: (A,) bool.
-      prior_cov: (A, 12, 12) Bernstein history priors.
+      prior_cov: (A, 2P, 2P) Bernstein history priors (their size sets the degree; 12 x 12 at 5).
 
     Returns:
-      (x (A, 12) interleaved cps, global; p (A, 12, 12)).
+      (x (A, 2P) interleaved cps, global; p (A, 2P, 2P)).
     """
     a = position0.shape[0]
-    k = np.arange(NUM_CPS)
-    mean = (-(DEGREE - k)[None, :, None] * velocity0[:, None, :]).reshape(a, 2 * NUM_CPS)
+    degree = _degree_of_cov(prior_cov)
+    num_cps = degree + 1
+    k = np.arange(num_cps)
+    # -(5 - k) v0 at degree 5 (5 / 5 = 1.0 exactly: the same bits); the same line for any degree.
+    mean = ((-(degree - k) * (BIRTH_MEAN_SPAN / degree))[None, :, None]
+            * velocity0[:, None, :]).reshape(a, 2 * num_cps)
     tau_v = np.linspace(0.0, HORIZON, BIRTH_NUM_VEL) / HORIZON
     h = polynomials.kron_i2(np.concatenate([
-        polynomials.basis(DEGREE, tau_v, deriv=1, horizon=HORIZON),
-        polynomials.basis(DEGREE, [1.0]),
+        polynomials.basis(degree, tau_v, deriv=1, horizon=HORIZON),
+        polynomials.basis(degree, [1.0]),
     ]))
     z = np.concatenate([np.tile(velocity0, (1, BIRTH_NUM_VEL)), np.zeros((a, 2))], axis=1)
     vel_var = np.where(is_ego, BIRTH_VEL_STD_EGO, BIRTH_VEL_STD) ** 2
@@ -142,10 +186,10 @@ def birth_states(position0, velocity0, is_ego, prior_cov):
                            np.full((a, 2), BIRTH_POS_STD ** 2)], axis=1)
     r = diag[:, :, None] * np.eye(2 * (BIRTH_NUM_VEL + 1))
     x, p = kalman_update(mean, prior_cov, h, z, r)
-    return x + np.tile(position0, (1, NUM_CPS)), p
+    return x + np.tile(position0, (1, num_cps)), p
 
 
-def _prediction_tables(valid, timestamps):
+def _prediction_tables(valid, timestamps, degree: int = DEGREE):
     """Which agents are predicted at which step, and their transition matrices.
 
     Returns:
@@ -162,28 +206,30 @@ def _prediction_tables(valid, timestamps):
     seen_before = prev >= 0
     pred = seen_before & valid
     pred[:, -1] = seen_before[:, -1]
-    f6 = np.broadcast_to(np.eye(NUM_CPS), (a, t, NUM_CPS, NUM_CPS)).copy()
-    f12 = np.broadcast_to(np.eye(2 * NUM_CPS), (a, t, 2 * NUM_CPS, 2 * NUM_CPS)).copy()
-    row0 = np.zeros((a, t, NUM_CPS))
+    num_cps = _check_degree(degree) + 1
+    f6 = np.broadcast_to(np.eye(num_cps), (a, t, num_cps, num_cps)).copy()
+    f12 = np.broadcast_to(np.eye(2 * num_cps), (a, t, 2 * num_cps, 2 * num_cps)).copy()
+    row0 = np.zeros((a, t, num_cps))
     ia, it = np.nonzero(pred)
     if ia.size:
         delta = np.clip(timestamps[it] - timestamps[prev[ia, it]], 0.0, HORIZON)
         # Few distinct (exact) Delta values occur (mostly one step); build F once per value.
         d_u, inverse = np.unique(delta, return_inverse=True)
-        u = np.linspace(0.0, 1.0, NUM_CPS)
-        b1 = _bernstein_rows(u[None, :] * (HORIZON - d_u[:, None]) / HORIZON)
-        b2 = _bernstein_rows((d_u[:, None] + u[None, :] * (HORIZON - d_u[:, None])) / HORIZON)
+        u = np.linspace(0.0, 1.0, num_cps)
+        b1 = _bernstein_rows(u[None, :] * (HORIZON - d_u[:, None]) / HORIZON, degree)
+        b2 = _bernstein_rows((d_u[:, None] + u[None, :] * (HORIZON - d_u[:, None])) / HORIZON,
+                             degree)
         b1t = np.swapaxes(b1, -1, -2)
-        # (B1^T B1 + 5e-6 I)^-1 B1^T B2 on the 6x6 level: both bases are kron I2, so F is too.
-        f_u = np.linalg.solve(b1t @ b1 + PRED_REG * np.eye(NUM_CPS), b1t @ b2)
+        # (B1^T B1 + 5e-6 I)^-1 B1^T B2 on the P x P level: both bases are kron I2, so F is too.
+        f_u = np.linalg.solve(b1t @ b1 + PRED_REG * np.eye(num_cps), b1t @ b2)
         f6[ia, it] = f_u[inverse]
         f12[ia, it] = _kron_i2_stack(f_u)[inverse]
-        row0[ia, it] = _bernstein_rows(d_u[:, None] / HORIZON)[:, 0][inverse]
+        row0[ia, it] = _bernstein_rows(d_u[:, None] / HORIZON, degree)[:, 0][inverse]
     return pred, f6, row0, f12
 
 
 def track_histories(position, velocity, heading, valid, timestamps, families, av_index: int,
-                    priors: Priors) -> np.ndarray:
+                    priors: Priors, degree: int | None = None) -> np.ndarray:
     """Runs the polynomial Kalman tracker over the history steps (REFERENCE §2.5).
 
     Args:
@@ -194,15 +240,17 @@ def track_histories(position, velocity, heading, valid, timestamps, families, av
       timestamps: (T,) seconds.
       families: (A,) prior family names (``data_prep.priors.families_of``).
       av_index: row of the AV (its pose defines the polar noise of the others at each step).
-      priors: ``load_priors`` output of the dataset.
+      priors: ``load_priors`` output of the dataset; the size of its history covariances sets the
+        degree (``load_priors(..., hist_degree=d)``).
+      degree: expected degree (None: the priors'); a mismatch with the priors is an error.
 
     Returns:
-      (A, 6, 2) float64 control points, global frame, oldest -> newest; the window ends at
-      ``timestamps[-1]`` for every agent.
+      (A, d + 1, 2) float64 control points ((A, 6, 2) at the default degree 5), global frame,
+      oldest -> newest; the window ends at ``timestamps[-1]`` for every agent.
 
     Raises:
-      ValueError: inconsistent shapes, an agent without valid steps, or the AV unobserved at a step
-        where another agent is observed.
+      ValueError: inconsistent shapes, an agent without valid steps, the AV unobserved at a step
+        where another agent is observed, or ``degree`` differing from the priors' degree.
     """
     position = np.asarray(position, np.float64)
     velocity = np.asarray(velocity, np.float64)
@@ -226,19 +274,26 @@ def track_histories(position, velocity, heading, valid, timestamps, families, av
     params = noise.family_noise_arrays(priors, families, "hist")
     is_ego = params["is_ego"]
     prior_cov = np.stack([priors[f].hist_cov for f in families])
+    prior_degree = _degree_of_cov(prior_cov)
+    if degree is not None and _check_degree(degree) != prior_degree:
+        raise ValueError(f"history degree {degree} asked, but the priors hold degree-{prior_degree} "
+                         f"history covariances; load them with load_priors(..., "
+                         f"hist_degree={degree})")
+    degree = prior_degree
+    num_cps = degree + 1
 
     # Births of every agent at once (the masks below keep them untouched until their first step).
     first = np.argmax(valid, axis=1)
     rows = np.arange(a)
     x, p = birth_states(position[rows, first], velocity[rows, first], is_ego, prior_cov)
-    cps = x.reshape(a, NUM_CPS, 2)
+    cps = x.reshape(a, num_cps, 2)
 
-    pred, f6, row0, f12 = _prediction_tables(valid, timestamps)
-    q = _kron_i2_stack(np.diag(PROCESS_STD ** 2))
+    pred, f6, row0, f12 = _prediction_tables(valid, timestamps, degree)
+    q = _kron_i2_stack(np.diag(process_std(degree) ** 2))
 
     # Observation model at the window end and its noise for every (agent, step).
     h = polynomials.kron_i2(np.concatenate([
-        polynomials.basis(DEGREE, [1.0]), polynomials.basis(DEGREE, [1.0], deriv=1, horizon=HORIZON)]))
+        polynomials.basis(degree, [1.0]), polynomials.basis(degree, [1.0], deriv=1, horizon=HORIZON)]))
     r_pos = noise.position_noise(position, position[av_index], heading[av_index], params)
     r_pos[:, -1] /= LAST_STEP_POS_DIVISOR
     r_vel = np.where(is_ego[:, None, None, None],
@@ -251,25 +306,25 @@ def track_histories(position, velocity, heading, valid, timestamps, families, av
     upd = pred & valid
     ht = np.ascontiguousarray(h.T)
     f12t = np.ascontiguousarray(np.swapaxes(f12, -1, -2))
-    x = x[:, :, None]  # (A, 12, 1) column; cps below are a (A, 6, 2) view of it
+    x = x[:, :, None]  # (A, 2P, 1) column; cps below are a (A, P, 2) view of it
 
     for step in range(1, t):
         if not pred[:, step].any():
             continue
         # Prediction: shift the window by Delta about the curve point x0 at tau = Delta / T; the
         # tables hold F = I, x0 = 0 and Q = 0 for agents not predicted, which leaves them unchanged.
-        cps = x.reshape(a, NUM_CPS, 2)
+        cps = x.reshape(a, num_cps, 2)
         x0 = row0[:, step, None, :] @ cps  # (A, 1, 2)
-        x = (f6[:, step] @ (cps - x0) + x0).reshape(a, 2 * NUM_CPS, 1)
+        x = (f6[:, step] @ (cps - x0) + x0).reshape(a, 2 * num_cps, 1)
         p = f12[:, step] @ (p + pred[:, step, None, None] * q) @ f12t[:, step]
         # Kalman update of the observed ones (the same algebra as ``kalman_update``, inlined: this
         # loop is the tracker's whole cost). Gains of agents not updated are zeroed.
         u = upd[:, step]
         if u.any():
-            hp = h @ p  # (A, 4, 12)
+            hp = h @ p  # (A, 4, 2P)
             s_mat = _symmetrize(hp @ ht + r[:, step])
-            k = np.swapaxes(np.linalg.inv(s_mat) @ hp * u[:, None, None], -1, -2)  # (A, 12, 4)
+            k = np.swapaxes(np.linalg.inv(s_mat) @ hp * u[:, None, None], -1, -2)  # (A, 2P, 4)
             x = x + k @ (z[:, step] - h @ x)
             p = _symmetrize(p - k @ hp)
-    cps = x.reshape(a, NUM_CPS, 2)
+    cps = x.reshape(a, num_cps, 2)
     return cps

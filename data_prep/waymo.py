@@ -414,29 +414,31 @@ LANE_SPLIT_MAX_DEPTH = 3  # <= 8 sub-elements per lane
 
 
 class LaneSplitCache:
-    """md5(lane polyline) -> list of (4, 2) sub-element control points, shared across scenarios."""
+    """(degree, md5(lane polyline)) -> list of (degree + 1, 2) sub-element control points, shared
+    across scenarios."""
 
     def __init__(self):
-        self._fits: dict[str, list[np.ndarray]] = {}
+        self._fits: dict[tuple[int, str], list[np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self._fits)
 
-    def fit(self, points: np.ndarray) -> list[np.ndarray]:
-        return self.fit_many([points])[0]
+    def fit(self, points: np.ndarray, degree: int = 3) -> list[np.ndarray]:
+        return self.fit_many([points], degree)[0]
 
-    def fit_many(self, polylines) -> list[list[np.ndarray]]:
+    def fit_many(self, polylines, degree: int = 3) -> list[list[np.ndarray]]:
         """``split_fit_lanes`` with the cache: only the misses are fitted (in one batch)."""
         pts = [np.ascontiguousarray(p, np.float64) for p in polylines]
-        keys = [hashlib.md5(p.tobytes()).hexdigest() for p in pts]
+        keys = [(int(degree), hashlib.md5(p.tobytes()).hexdigest()) for p in pts]
         miss = [i for i, k in enumerate(keys) if k not in self._fits]
-        for i, cps in zip(miss, split_fit_lanes([pts[i] for i in miss])):
+        for i, cps in zip(miss, split_fit_lanes([pts[i] for i in miss], degree=degree)):
             self._fits[keys[i]] = cps
         return [[c.copy() for c in self._fits[k]] for k in keys]
 
 
 def split_fit_lane(points: np.ndarray, depth: int = 0,
-                   fit: Callable[..., np.ndarray] | None = None) -> list[np.ndarray]:
+                   fit: Callable[..., np.ndarray] | None = None,
+                   degree: int = 3) -> list[np.ndarray]:
     """Recursive lane-centre fit of REFERENCE §2.8.
 
     Fits (cleaning + 12-point resampling + TLS); if an end control point is more than 0.1 m from
@@ -447,27 +449,28 @@ def split_fit_lane(points: np.ndarray, depth: int = 0,
       points: (K, 2) lane polyline, K >= 2.
       depth: recursion depth of this call.
       fit: the polyline fit (default ``map_fit.fit_line`` with 12 samples and TLS).
+      degree: curve degree of the default fit (3).
     Returns:
-      list of (4, 2) control points, in order along the lane (1 to 8 entries).
+      list of (degree + 1, 2) control points, in order along the lane (1 to 8 entries).
     """
     if fit is None:
         from data_prep.map_fit import fit_line
 
         def fit(p):
-            return fit_line(p, tls=True, clean=True)
+            return fit_line(p, tls=True, clean=True, degree=degree)
     points = np.asarray(points, np.float64)[:, :2]
     cps = fit(points)
     k = len(points)
     gap = max(np.hypot(*(points[0] - cps[0])), np.hypot(*(points[-1] - cps[-1])))
     if gap > LANE_SPLIT_TOL and k >= LANE_SPLIT_MIN_POINTS and depth < LANE_SPLIT_MAX_DEPTH:
         h = k // 2
-        return (split_fit_lane(points[:h + 1], depth + 1, fit)
-                + split_fit_lane(points[h:], depth + 1, fit))
+        return (split_fit_lane(points[:h + 1], depth + 1, fit, degree)
+                + split_fit_lane(points[h:], depth + 1, fit, degree))
     return [cps]
 
 
-def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None
-                    ) -> list[list[np.ndarray]]:
+def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None,
+                    degree: int = 3) -> list[list[np.ndarray]]:
     """``split_fit_lane`` for many lanes at once: every piece pending at one recursion depth, over
     all lanes, is fitted in a single batched ``map_fit.fit_lines`` call (the per-lane recursion
     spent ~1.3 ms per fit in Python overhead; the result is the same, piece for piece).
@@ -475,15 +478,16 @@ def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None
     Args:
       polylines: sequence of (K_l, 2+) lane polylines, K_l >= 2.
       fit_many: batched fit (default ``map_fit.fit_lines`` with 12 samples and TLS).
+      degree: curve degree of the default fit (3).
 
     Returns:
-      per lane, the list of (4, 2) sub-element control points in order along the lane.
+      per lane, the list of (degree + 1, 2) sub-element control points in order along the lane.
     """
     if fit_many is None:
         from data_prep.map_fit import fit_lines
 
         def fit_many(ps):
-            return fit_lines(ps, tls=True, clean=True)
+            return fit_lines(ps, tls=True, clean=True, degree=degree)
     # A piece is (lane, path, points, depth); ``path`` (0 = first half, 1 = second half at each
     # split) sorts the finished pieces of a lane into their order along it.
     pending = [(i, (), np.asarray(p, np.float64)[:, :2], 0) for i, p in enumerate(polylines)]
@@ -540,14 +544,14 @@ def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, e2
 
 
-def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None):
+def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None, degree: int = 3):
     """The homogenized map elements: split lane centres, then 2 elements per crosswalk.
 
     Lanes (>= 2 points) -> ``split_fit_lane`` sub-elements, type VEHICLE/BIKE, boundaries zero,
     boundary type 0, intersection flag 2. Crosswalks -> centre line = mean of the two long
     edges, fitted with 4 samples and no TLS; forward and reversed element stored interleaved
     (cw1, cw1 reversed, cw2, ...), boundary type 15 (CROSSWALK), type PEDESTRIAN; ids stay with
-    their rows.
+    their rows. ``degree``: curve degree (3; ``SceneSizes.map_degree``).
 
     Returns:
       ``map_fit.MapElements`` (global frame).
@@ -557,7 +561,8 @@ def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None):
     cents, ids, types, btype = [], [], [], []
     lanes = [lane for lane in raw_map.lanes if len(lane.centerline) >= 2]
     polylines = [lane.centerline for lane in lanes]
-    fitted = cache.fit_many(polylines) if cache is not None else split_fit_lanes(polylines)
+    fitted = (cache.fit_many(polylines, degree) if cache is not None
+              else split_fit_lanes(polylines, degree=degree))
     for lane, subs in zip(lanes, fitted):
         cents += subs
         ids += [lane.id] * len(subs)
@@ -569,13 +574,13 @@ def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None):
         else:
             e1, e2 = crosswalk_edges(cw.polygon)
         c = fit_line(0.5 * (np.asarray(e1)[:, :2] + np.asarray(e2)[:, :2]),
-                     NUM_CROSSWALK_SAMPLES, tls=False)
+                     NUM_CROSSWALK_SAMPLES, tls=False, degree=degree)
         cents += [c, c[::-1]]
         ids += [cw.id, cw.id]
         types += [PED_MAP_TYPE, PED_MAP_TYPE]
         btype += [CROSSWALK_BOUNDARY, CROSSWALK_BOUNDARY]
     m = len(cents)
-    cps = np.zeros((m, 3, 4, 2), np.float64)
+    cps = np.zeros((m, 3, degree + 1, 2), np.float64)
     if m:
         cps[:, 2] = np.stack(cents)
     return MapElements(cps=cps, ids=np.asarray(ids, np.int64), type=np.asarray(types, np.int32),
@@ -602,7 +607,7 @@ def sizes_for_layout(layout: str, base=None):
 def _lane_fit_rms(raw_map: RawMap, elements) -> float:
     """RMS (m) distance of every raw lane vertex to the nearest of its lane's fitted sub-curves."""
     from epd_jax import polynomials
-    grid = polynomials.basis(3, np.linspace(0.0, 1.0, 201))
+    grid = polynomials.basis(elements.cps.shape[-2] - 1, np.linspace(0.0, 1.0, 201))
     sq, count = 0.0, 0
     for lane in raw_map.lanes:
         rows = np.flatnonzero((elements.ids == lane.id) & (elements.type != PED_MAP_TYPE))
@@ -640,7 +645,7 @@ def build_womd_record(scene: RawScene, priors, sizes, cache: LaneSplitCache | No
                           signals=scene.map.signals))
     rec, stats = scene_mod.build_record(agents_only, priors, sizes)
     t0 = time.perf_counter()
-    elements = womd_map_elements(scene.map, cache)
+    elements = womd_map_elements(scene.map, cache, sizes.map_degree)
     t_map = time.perf_counter() - t0
     origin, theta = rec["global_origin"], float(rec["global_theta"])
     mcps = geometry.to_frame(elements.cps, origin, theta)
@@ -848,6 +853,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--executor", choices=("local", "ray"), default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (--executor ray)")
     p.add_argument("--no-progress", action="store_true")
+    from data_prep.__main__ import add_degree_args
+    add_degree_args(p)
     p.set_defaults(func=_run_cli)
 
 
@@ -856,6 +863,7 @@ def _run_cli(args) -> int:
 
     from data_prep import executor as executor_mod
     from data_prep import shards
+    from data_prep.__main__ import degree_kwargs
     from data_prep.priors import PriorsError, load_priors
     from epd_jax.schema import SceneSizes
 
@@ -866,7 +874,8 @@ def _run_cli(args) -> int:
         return 2
     try:
         files = _find_tfrecords(args.raw)
-        priors = load_priors(args.priors, "waymo")
+        priors = load_priors(args.priors, "waymo", hist_degree=args.hist_degree,
+                             fut_degree=args.fut_degree)
     except (FileNotFoundError, PriorsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -879,7 +888,8 @@ def _run_cli(args) -> int:
         print(f"error: no scenario records in {len(files)} file(s)", file=sys.stderr)
         return 1
     sizes = sizes_for_layout(args.layout, SceneSizes(max_agents=args.max_agents,
-                                                     max_map_elements=args.max_map_elements))
+                                                     max_map_elements=args.max_map_elements,
+                                                     **degree_kwargs(args)))
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None
     if not args.no_progress:
