@@ -1,5 +1,5 @@
 """The one-command demo: ``python -m experiments.demo [--out DIR] [--scenes N] [--steps N]
-[--model smoke|full] [--priors DIR] [--tiny]``.
+[--model smoke|small|full] [--priors DIR] [--tiny]``.
 
 Without downloading any dataset it runs the whole pipeline on a laptop-sized budget (default: about
 10-15 minutes of CPU on 2 cores by the per-stage measurements in the notes; ``--tiny``: the test
@@ -64,7 +64,8 @@ class DemoSettings:
       train_scenes / val_scenes: SUMO scenes per split.
       train_network / val_network: SUMO networks (``data_prep.sumo.network``) of the two splits.
       seed: SUMO seed of the training split (validation uses ``seed + 1``).
-      model: ``smoke`` (width 16) or ``full`` (the released architecture, width 128).
+      model: ``smoke`` (width 16), ``small`` (config ``S``, width 64) or ``full`` (the released
+        architecture, width 128).
       steps: training updates.
       batch_size: training batch.
       priors: a priors root (``<root>/argoverse2/<family>/...``) to use instead of estimating.
@@ -324,9 +325,10 @@ def stage_shards(s: DemoSettings, splits: dict[str, tuple[pathlib.Path, str]],
 # --------------------------------------------------------------------------------------------
 
 def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
-    """The demo's training config: ``smoke`` or ``base`` (``full``) of ``experiments.configs``
+    """The demo's training config: ``smoke``, ``S`` (``small``) or ``base`` (``full``) of
+    ``experiments.configs``
     with the demo's record caps, steps, batch, schedule and sampler (dotted overrides)."""
-    name = {"smoke": "smoke", "full": "base"}[s.model]
+    name = {"smoke": "smoke", "small": "S", "full": "base"}[s.model]
     steps_per_epoch = max(1, s.train_scenes // s.batch_size)
     return name, {
         "data.max_agents": s.max_agents, "data.max_map_elements": s.max_map_elements,
@@ -380,8 +382,9 @@ def settings_from_args(argv=None) -> DemoSettings:
     p.add_argument("--steps", type=int, default=None,
                    help=f"training updates (default {DemoSettings.steps} smoke, "
                         f"{FULL_DEFAULT_STEPS} full)")
-    p.add_argument("--model", choices=("smoke", "full"), default=None,
-                   help="smoke: width 16; full: the released architecture (width 128)")
+    p.add_argument("--model", choices=("smoke", "small", "full"), default=None,
+                   help="smoke: width 16; small: width 64 (config S); full: the released "
+                        "architecture (width 128)")
     p.add_argument("--priors", type=pathlib.Path, default=None,
                    help="priors root (<root>/argoverse2/<family>/...) instead of estimating them")
     p.add_argument("--workers", type=int, default=None,
