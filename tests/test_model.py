@@ -228,3 +228,20 @@ def test_edge_masks_and_loss_mask_hand_case():
     np.testing.assert_array_equal(e["pl2pl_mask"], np.zeros((2, 2), bool))  # 190 m apart
     # Feature of map element 0 seen from agent 1 (heading 0): 10 m behind, same heading.
     np.testing.assert_allclose(e["pl2a_feat"][1, 0], [10, -1, 0, 1, 0], atol=1e-6)
+
+
+def test_every_attention_form_agrees(model):
+    """Cached and uncached denoising at 20 samples (batched-matmul edge terms in both) equal each
+    other and the first 3 samples equal a 3-sample run (reassociated / broadcast-reduce forms)."""
+    from epd_jax import layers
+
+    rec = scene_record("S2")
+    x_t, t = _noise(7, s=20, seed=1)
+    assert 20 >= layers._BATCHED_DOT_MIN_SAMPLES and 3 < layers._BATCHED_DOT_MIN_SAMPLES
+    _, eps20, eps20_c = _run(model, _inputs(rec), x_t, t)
+    _, eps3, eps3_c = _run(model, _inputs(rec), x_t[:3], t[:3])
+    scale = float(np.max(np.abs(eps20)))
+    np.testing.assert_allclose(np.asarray(eps20_c), np.asarray(eps20), atol=1e-5 * scale, rtol=0)
+    for got in (eps3, eps3_c):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(eps20)[:3], atol=1e-5 * scale,
+                                   rtol=0)
