@@ -160,7 +160,9 @@ def test_overfits_two_scenes(setup):
     """Two scenes, 1000 steps (random t and eps every step, ~30 s on an idle 2-core CPU): the mean
     loss of the last 100 steps falls below 60 % of the zero-prediction loss (3.5) and of the first
     10 steps. Measured: 3.46 -> 1.75 at this width (REFERENCE §13's full model reaches 0.53 on A2
-    after 64 epochs); the 1/10 target is not reached in 1000 steps at any width tried (8, 32)."""
+    after 64 epochs); the 1/10 target is not reached in 1000 steps by any variant tried (mean of
+    the last 100 losses: width 8; width 32 with 8 / 32 bands 1.74 / 1.82, lr 1e-2 1.73, two denoiser
+    layers 1.79; width 64 1.72; all still falling slowly at step 1000)."""
     step, fresh, batch = setup
     state = fresh()
     key = jax.random.key(1)
