@@ -154,6 +154,27 @@ def test_cli_fut_degree_7_manifest(tmp_path, capsys):
     with pytest.raises(data.ManifestMismatchError, match="sizes.fut_degree"):
         data.check_manifest(m, Config(model=ModelConfig(fut_degree=7), data=SceneSizes()))
     data.check_manifest(m, Config(model=ModelConfig(fut_degree=7), data=sizes))
+    # ... and on to the model: a degree-7 record is a 14-d diffused variable, which the sample
+    # embedding of a model configured for degree 7 takes; the degree-6 model's refuses it.
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from epd_jax import features
+    from epd_jax.model import EPDiffuser
+    from experiments.configs.base import get_config
+
+    inputs = jax.tree.map(jnp.asarray, features.model_inputs(rec))
+    assert inputs["x0"].shape[-1] == 14
+    for degree, ok in ((7, True), (6, False)):
+        cfg = get_config("smoke", **{"model.fut_degree": degree}).model
+        # Abstract model (shapes only): eager initialisation would compile every init op.
+        den = nnx.eval_shape(lambda: EPDiffuser(cfg, nnx.Rngs(0))).denoiser
+        assert den.sample_embed.w1.shape[0] == 2 * degree
+        assert den.output_layer.lin2.kernel.shape[-1] == 2 * degree
+        if not ok:  # the input-size check fires before any computation
+            with pytest.raises(ValueError, match="expected 12 inputs"):
+                den.sample_embed.embed_dims(inputs["x0"][None])
     # A degree the prior files do not hold is refused before any work.
     rc = main(["av2", "--raw", str(raw), "--out", str(tmp_path / "o9"), "--priors",
                str(shared_path("data", "priors")), "--no-progress", "--fut-degree", "9"])
