@@ -44,13 +44,6 @@ def embed(num: int, dim: int, *, rngs: nnx.Rngs) -> nnx.Embed:
     return nnx.Embed(num, dim, embedding_init=EMBED_INIT, rngs=rngs)
 
 
-def _ln(x, scale, bias, eps: float):
-    """LayerNorm over the last axis with explicit scale/bias (for stacked per-dimension MLPs)."""
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps) * scale + bias
-
-
 def dropout(x, rate: float, key):
     """Inverted dropout; identity when ``key`` is None or ``rate`` is 0."""
     if key is None or rate <= 0.0:
@@ -124,7 +117,8 @@ def fourier_mlp_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps: float):
 
     MLP_d: Linear(2F+1 -> H) -> LayerNorm -> ReLU -> Linear(H -> H), weights stacked on a leading
     D axis. Dimensions run one at a time (``lax.scan``): only one dimension's (N, 2F+1) features
-    are alive (the memory peak of the dense edge tensors). The backward pass is written out and
+    are alive (the memory peak of the dense edge tensors); up to ``_FOURIER_VECTORISE_ROWS``
+    (row, dimension) pairs they run all at once instead. The backward pass is written out and
     recomputes each dimension's activations instead of storing them: it keeps no (D, N, H)
     residuals, and measured ~2x faster than autodiff of the forward scan on CPU.
 
