@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from data_prep import noise
-from data_prep.priors import Priors
+from data_prep.priors import Priors, degree_of_priors
 from epd_jax import polynomials
 
 DEGREE = polynomials.FUT_DEGREE  # 6 (default; the priors' future precisions set the degree)
@@ -127,15 +127,7 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
                          "model needs it")
 
     precision = np.stack([priors[f].fut_precision for f in families])
-    n = precision.shape[-1]
-    if n % 2 or n < 4 or precision.shape[-2] != n:
-        raise ValueError(f"future prior precision has shape {precision.shape}, expected "
-                         "(..., 2P, 2P) with P >= 2 coefficients")
-    prior_degree = n // 2 - 1
-    if degree is not None and int(degree) != prior_degree:
-        raise ValueError(f"future degree {degree} asked, but the priors hold degree-{prior_degree} "
-                         f"future precisions; load them with load_priors(..., fut_degree={degree})")
-    degree = prior_degree
+    degree = degree_of_priors(precision, degree, "future")
     num_coeffs = degree + 1
 
     params = noise.family_noise_arrays(priors, families, "fut")

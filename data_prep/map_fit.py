@@ -363,12 +363,6 @@ def fit_line(points: np.ndarray, num_samples: int = NUM_SAMPLES, tls: bool = Fal
 # Lanes and crosswalks
 # --------------------------------------------------------------------------------------------
 
-def _check_degree(degree) -> int:
-    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
-        raise ValueError(f"map degree must be an integer >= 1, got {degree!r}")
-    return int(degree)
-
-
 def fit_lanes(lanes, degree: int = MAP_DEGREE) -> np.ndarray:
     """[left, right, centreline] control points of lane segments, batched.
 
@@ -382,7 +376,7 @@ def fit_lanes(lanes, degree: int = MAP_DEGREE) -> np.ndarray:
     Returns:
       (L, 3, Q, 2) float64 ((L, 3, 4, 2) at degree 3), global frame.
     """
-    degree = _check_degree(degree)
+    degree = polynomials.check_degree(degree, "map degree")
     if len(lanes) == 0:
         return np.zeros((0, 3, degree + 1, 2))
     lines, tls, clean = [], [], []
@@ -416,7 +410,7 @@ def fit_crosswalks(crosswalks, degree: int = MAP_DEGREE) -> tuple[np.ndarray, np
       dir1 (C, 3, Q, 2) = [left, right, mean of both], dir2 (C, 3, Q, 2) = dir1 with reversed
       control points and left/right swapped (Q = 4 at degree 3).
     """
-    degree = _check_degree(degree)
+    degree = polynomials.check_degree(degree, "map degree")
     c = len(crosswalks)
     if c == 0:
         z = np.zeros((0, 3, degree + 1, 2))
@@ -469,7 +463,7 @@ class LaneFitCache:
 
     def fit_lanes(self, lanes, degree: int = MAP_DEGREE) -> np.ndarray:
         """Like module ``fit_lanes`` but fitting only the lanes not seen before (at ``degree``)."""
-        degree = _check_degree(degree)
+        degree = polynomials.check_degree(degree, "map degree")
         keys = [(degree, self.key(*lane)) for lane in lanes]
         missing = [i for i, k in enumerate(keys) if k not in self._fits]
         self.hits += len(keys) - len(missing)

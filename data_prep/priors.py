@@ -339,8 +339,8 @@ def load_priors(priors_dir: str | os.PathLike, dataset: str,
     Raises:
       PriorsError: a file is missing or malformed (the message names it and says how to get priors).
     """
-    hist_deg, fut_deg = _check_degree("hist_degree", hist_degree), _check_degree("fut_degree",
-                                                                                 fut_degree)
+    hist_deg = polynomials.check_degree(hist_degree, "hist_degree")
+    fut_deg = polynomials.check_degree(fut_degree, "fut_degree")
     root = pathlib.Path(priors_dir)
     if not (root / dataset).is_dir():
         raise PriorsError(f"prior folder {root / dataset} does not exist. {_HOW_TO_GET}")
@@ -372,7 +372,26 @@ def load_priors(priors_dir: str | os.PathLike, dataset: str,
                   sha256=digest.hexdigest(), hist_degree=hist_deg, fut_degree=fut_deg)
 
 
-def _check_degree(name: str, degree) -> int:
-    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {degree!r}")
-    return int(degree)
+def degree_of_priors(mats: np.ndarray, asked, kind: str) -> int:
+    """Polynomial degree of stacked (..., 2P, 2P) interleaved prior matrices, checked against an
+    asked degree.
+
+    Args:
+      mats: the per-agent history covariances or future precisions.
+      asked: the degree the caller expects, or None (take the priors').
+      kind: "history" (``hist_degree``) or "future" (``fut_degree``), for the messages.
+
+    Raises:
+      ValueError: a malformed shape, or ``asked`` differing from the priors' degree (the message
+        says how to load priors of that degree).
+    """
+    n = mats.shape[-1]
+    if n % 2 or n < 4 or mats.shape[-2] != n:
+        raise ValueError(f"{kind} prior matrices have shape {mats.shape}, expected (..., 2P, 2P) "
+                         "with P >= 2 control points")
+    degree = n // 2 - 1
+    if asked is not None and polynomials.check_degree(asked, f"{kind} degree") != degree:
+        key = {"history": "hist_degree", "future": "fut_degree"}[kind]
+        raise ValueError(f"{kind} degree {asked} asked, but the priors hold degree-{degree} "
+                         f"{kind} matrices; load them with load_priors(..., {key}={asked})")
+    return degree

@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from data_prep import noise
-from data_prep.priors import Priors
+from data_prep.priors import Priors, degree_of_priors
 from epd_jax import polynomials
 
 DEGREE = polynomials.HIST_DEGREE  # 5 (default; the priors' history covariances set the degree)
@@ -66,27 +66,12 @@ def process_std(degree: int = DEGREE) -> np.ndarray:
     three newest control points (the part of the window the shift extrapolates) and 0 on the older
     ones (degrees 1 and 2 keep the newest 2 / 3 of those values).
     """
-    degree = _check_degree(degree)
+    degree = polynomials.check_degree(degree, "history degree")
     if degree == DEGREE:
         return PROCESS_STD.copy()
     tail = PROCESS_STD[-3:]
     p = degree + 1
     return np.concatenate([np.zeros(max(p - 3, 0)), tail[max(3 - p, 0):]])
-
-
-def _check_degree(degree) -> int:
-    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
-        raise ValueError(f"history degree must be an integer >= 1, got {degree!r}")
-    return int(degree)
-
-
-def _degree_of_cov(cov: np.ndarray) -> int:
-    """Degree of a (..., 2P, 2P) interleaved control-point covariance."""
-    n = cov.shape[-1]
-    if n % 2 or n < 4 or cov.shape[-2] != n:
-        raise ValueError(f"history prior covariance has shape {cov.shape}, expected (..., 2P, 2P) "
-                         "with P >= 2 control points")
-    return n // 2 - 1
 
 
 def _kron_i2_stack(m: np.ndarray) -> np.ndarray:
@@ -169,7 +154,7 @@ def birth_states(position0, velocity0, is_ego, prior_cov):
       (x (A, 2P) interleaved cps, global; p (A, 2P, 2P)).
     """
     a = position0.shape[0]
-    degree = _degree_of_cov(prior_cov)
+    degree = degree_of_priors(prior_cov, None, "history")
     num_cps = degree + 1
     k = np.arange(num_cps)
     # -(5 - k) v0 at degree 5 (5 / 5 = 1.0 exactly: the same bits); the same line for any degree.
@@ -206,7 +191,7 @@ def _prediction_tables(valid, timestamps, degree: int = DEGREE):
     seen_before = prev >= 0
     pred = seen_before & valid
     pred[:, -1] = seen_before[:, -1]
-    num_cps = _check_degree(degree) + 1
+    num_cps = polynomials.check_degree(degree, "history degree") + 1
     f6 = np.broadcast_to(np.eye(num_cps), (a, t, num_cps, num_cps)).copy()
     f12 = np.broadcast_to(np.eye(2 * num_cps), (a, t, 2 * num_cps, 2 * num_cps)).copy()
     row0 = np.zeros((a, t, num_cps))
@@ -274,12 +259,7 @@ def track_histories(position, velocity, heading, valid, timestamps, families, av
     params = noise.family_noise_arrays(priors, families, "hist")
     is_ego = params["is_ego"]
     prior_cov = np.stack([priors[f].hist_cov for f in families])
-    prior_degree = _degree_of_cov(prior_cov)
-    if degree is not None and _check_degree(degree) != prior_degree:
-        raise ValueError(f"history degree {degree} asked, but the priors hold degree-{prior_degree} "
-                         f"history covariances; load them with load_priors(..., "
-                         f"hist_degree={degree})")
-    degree = prior_degree
+    degree = degree_of_priors(prior_cov, degree, "history")
     num_cps = degree + 1
 
     # Births of every agent at once (the masks below keep them untouched until their first step).

@@ -38,6 +38,13 @@ MAP_REFERENCE_TAU = 0.5
 _TAU_TOL = 1e-9
 
 
+def check_degree(degree, name: str = "degree") -> int:
+    """``degree`` as an int, or ValueError naming ``name`` unless it is an integer >= 1."""
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {degree!r}")
+    return int(degree)
+
+
 def bernstein_matrix(degree: int) -> np.ndarray:
     """Change of basis between monomials and Bernstein polynomials.
 
