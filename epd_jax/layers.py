@@ -199,32 +199,17 @@ def _masked_softmax(logits, m):
     return e / jnp.where(den > 0, den, jnp.ones_like(den))
 
 
-# From this many samples on, the per-edge contractions are batched matmuls again (equal speed at
-# 32 samples, and the GEMM form scales better beyond).
-_BATCHED_DOT_MIN_SAMPLES = 16
-
-
 def _edge_logits(q, kf):
     """Per-edge query-key products of the cached layout: q (S, N_dst, H, hd), kf (N_dst, H, N_src,
-    hd) -> (N_dst, H, S, N_src).
-
-    A broadcast multiply + reduce over hd, not a batched matmul: with few samples the N_dst H
-    batches are (S, hd) x (hd, N_src) products too small for a GEMM, and the fused elementwise
-    loop measured ~2x faster at 6 samples (equal at 32) on CPU; from
-    ``_BATCHED_DOT_MIN_SAMPLES`` samples on it is the batched matmul.
-    """
-    if q.shape[0] >= _BATCHED_DOT_MIN_SAMPLES:
-        return jnp.einsum("sihd,ihjd->ihsj", q, kf)
-    return jnp.sum(jnp.transpose(q, (1, 2, 0, 3))[:, :, :, None, :] * kf[:, :, None, :, :], axis=-1)
+    hd) -> (N_dst, H, S, N_src), one batched matmul over (N_dst, H). (A broadcast multiply-reduce
+    form measured 3x slower at 6 samples and 20x at 32: ``python -m experiments.bench_pieces``.)"""
+    return jnp.einsum("sihd,ihjd->ihsj", q, kf)
 
 
 def _edge_messages(alpha, vf):
     """Attention-weighted per-edge values: alpha (N_dst, H, S, N_src), vf (N_dst, H, N_src, hd) ->
-    (S, N_dst, H, hd) (the same broadcast-reduce form as ``_edge_logits``)."""
-    if alpha.shape[2] >= _BATCHED_DOT_MIN_SAMPLES:
-        return jnp.einsum("ihsj,ihjd->sihd", alpha, vf)
-    msg = jnp.sum(alpha[..., None] * vf[:, :, None, :, :], axis=-2)
-    return jnp.transpose(msg, (2, 0, 1, 3))
+    (S, N_dst, H, hd)."""
+    return jnp.einsum("ihsj,ihjd->sihd", alpha, vf)
 
 
 def _expand_to(x, ndim: int):

@@ -231,13 +231,10 @@ def test_edge_masks_and_loss_mask_hand_case():
 
 
 def test_every_attention_form_agrees(model):
-    """Cached and uncached denoising at 20 samples (batched-matmul edge terms in both) equal each
-    other and the first 3 samples equal a 3-sample run (reassociated / broadcast-reduce forms)."""
-    from epd_jax import layers
-
+    """Cached and uncached denoising at 20 samples (projected edges in both) equal each other and
+    the first 3 samples equal a 3-sample run (reassociated edge terms uncached)."""
     rec = scene_record("S2")
     x_t, t = _noise(7, s=20, seed=1)
-    assert 20 >= layers._BATCHED_DOT_MIN_SAMPLES and 3 < layers._BATCHED_DOT_MIN_SAMPLES
     _, eps20, eps20_c = _run(model, _inputs(rec), x_t, t)
     _, eps3, eps3_c = _run(model, _inputs(rec), x_t[:3], t[:3])
     scale = float(np.max(np.abs(eps20)))
