@@ -117,6 +117,31 @@ def x0_to_eps(sched: Schedule, x_t, t, x0):
         sched.sqrt_one_minus_alphas_cumprod, t, x_t)
 
 
+PREDICTIONS = ("eps", "v")
+
+
+def v_target(sched: Schedule, x0, t, eps):
+    """Velocity target ``v = sqrt(abar_t) eps - sqrt(1 - abar_t) x0`` (Salimans & Ho 2022)."""
+    return _at(sched.sqrt_alphas_cumprod, t, x0) * eps - _at(
+        sched.sqrt_one_minus_alphas_cumprod, t, x0) * x0
+
+
+def output_to_eps(sched: Schedule, x_t, t, out, prediction: str = "eps"):
+    """The network output read as the noise estimate the samplers step with.
+
+    ``"eps"`` (the original): the output is eps. ``"v"``: the output is v, and
+    ``eps = sqrt(1 - abar_t) x_t + sqrt(abar_t) v``; near t = T this takes the (almost) identity
+    x_t -> eps from the parametrisation, so an output error e moves the x0 estimate by e instead of
+    e / sqrt(abar_T) (37x at T = 1000).
+    """
+    if prediction == "eps":
+        return out
+    if prediction == "v":
+        return _at(sched.sqrt_one_minus_alphas_cumprod, t, x_t) * x_t + _at(
+            sched.sqrt_alphas_cumprod, t, x_t) * out
+    raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
+
+
 def ddim_timesteps(num_steps: int, num_train_timesteps: int = 1000) -> tuple[np.ndarray, np.ndarray]:
     """The reference's DDIM visits: t = T, T - T/K, ..., T/K, each stepping to t_prev = t - T/K.
 

@@ -132,12 +132,14 @@ def make_sample_fn(graphdef, cfg: Config, num_samples: int, ddim_steps: int, *,
                                     jnp.float32)
 
         def eps_fn(x, t):
-            return model.denoise_cached(cache, x, jnp.full(x.shape[:-1], t, jnp.int32))
+            out = model.denoise_cached(cache, x, jnp.full(x.shape[:-1], t, jnp.int32))
+            return diffusion.output_to_eps(sched, x, t, out, cfg.model.prediction)
 
         with jax.named_scope("ddim_loop"):
             res = diffusion.reverse_loop(sched, dcfg, eps_fn, x_T, ddim_steps,
                                          key=jax.random.fold_in(key, 1), trace=trace)
         x0, tr = res if trace else (res, None)
+        x0 = cfg.model.x0_scale * x0  # diffusion units -> metres (the trace stays in diffusion units)
         out = future_outputs(x0, inputs["agent_pos"], inputs["agent_heading"],
                              inputs.get("global_origin", jnp.zeros(2, jnp.float32)),
                              inputs.get("global_theta", jnp.zeros((), jnp.float32)), cfg)

@@ -65,7 +65,9 @@ def epoch_lr(epoch, tcfg: TrainConfig):
     """
     lr, w, f, floor = tcfg.lr, tcfg.warmup_epochs, tcfg.warmup_start_factor, tcfg.lr_floor
     e = jnp.asarray(epoch, jnp.float32)
-    warm = lr * (f + (1.0 - f) * e / max(w - 1, 1))
+    # Clamped at lr: the per-step variant reads fractional e in (W - 1, W), where the unclamped ramp
+    # would overshoot (1.45 lr just before e = 3 for W = 3); clamped, it interpolates the epoch values.
+    warm = lr * jnp.minimum(f + (1.0 - f) * e / max(w - 1, 1), 1.0)
     span = max(tcfg.epochs - w, 1)
     cos = floor + (lr - floor) * 0.5 * (1.0 + jnp.cos(jnp.pi * (e - w) / span))
     return jnp.where(e < w, warm, cos) if w > 0 else cos
@@ -139,7 +141,8 @@ def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusi
       t: optional (A,) int steps; default uniform per agent in [train_t_min, train_t_max].
 
     Returns:
-      dict: sq (A,) per-agent cumulative-noise squared error summed over X; mask (A,) float;
+      dict: sq (A,) per-agent cumulative squared error of the output (eps, or v with
+        ``model.prediction = "v"``) summed over X; mask (A,) float;
         x0_hat (A, X) one-step estimate.
     """
     dcfg = cfg.diffusion
@@ -150,13 +153,18 @@ def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusi
         t = jax.random.randint(k_t, (num_agents,), dcfg.train_t_min, dcfg.train_t_max + 1)
     t = jnp.broadcast_to(jnp.asarray(t, jnp.int32), (num_agents,))[None]  # (1, A)
     eps = jax.random.normal(k_eps, (1, num_agents, x_dim), x0.dtype)
-    x_t = diffusion.q_sample(sched, x0[None], t, eps)
+    scale = cfg.model.x0_scale  # diffusion units (ModelConfig.x0_scale; 1.0 = metres, the original)
+    x_t = diffusion.q_sample(sched, x0[None] / scale, t, eps)
     enc = model.encode(inputs, deterministic=deterministic, rngs=k_enc)
-    eps_hat = model.denoise(enc, x_t, t, deterministic=deterministic, rngs=k_den)
+    out = model.denoise(enc, x_t, t, deterministic=deterministic, rngs=k_den)
+    prediction = cfg.model.prediction
+    # The original regresses eps; with "v" the same cumulative MSE is taken on v (ModelConfig).
+    target = eps if prediction == "eps" else diffusion.v_target(sched, x0[None] / scale, t, eps)
+    eps_hat = diffusion.output_to_eps(sched, x_t, t, out, prediction)
     return {
-        "sq": cumulative_noise_sq(eps_hat, eps)[0],
+        "sq": cumulative_noise_sq(out, target)[0],
         "mask": inputs["loss_mask"].astype(x0.dtype),
-        "x0_hat": diffusion.eps_to_x0(sched, x_t, t, eps_hat)[0],
+        "x0_hat": scale * diffusion.eps_to_x0(sched, x_t, t, eps_hat)[0],
     }
 
 

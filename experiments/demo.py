@@ -117,6 +117,9 @@ TINY = dict(train_scenes=4, val_scenes=2, steps=3, batch_size=2, model="smoke", 
 # The released architecture costs ~12x the smoke model per step on CPU (6.1 vs 0.51 CPU-s at batch
 # 8, 32 agents, 96 map elements): its default step count keeps the run near the same budget.
 FULL_DEFAULT_STEPS = 60
+# Metres per diffusion unit for the demo's models: the RMS of the displacement vectors of SUMO
+# training scenes is 3.15 m (240 grid scenes, 32 agents; BENCHMARKS).
+DEMO_X0_SCALE = 3.0
 
 
 def _jsonable(v):
@@ -341,7 +344,17 @@ def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
         # A few checkpoints (each save costs ~1 s): the last step always saves.
         "train.checkpoint_every": max(1, s.steps // 4) if s.steps >= 8 else s.steps,
         "sample.num_samples": s.num_samples, "sample.ddim_steps": s.ddim_steps,
+        # The short-budget recipe of BENCHMARKS ("Why the short runs were dispersed"): unit-RMS
+        # diffusion units (3 m ~ the RMS of SUMO displacements), v-prediction, and EMA weights
+        # for sampling with a horizon of ~1/6 of the run (init weight 0.25 % at 600+ steps).
+        "model.x0_scale": DEMO_X0_SCALE, "model.prediction": "v",
+        "train.ema_decay": ema_decay_for(s.steps),
     }
+
+
+def ema_decay_for(steps: int) -> float:
+    """EMA decay ``1 - 6 / steps`` clipped to [0.9, 0.999] (0.99 at 600 steps, 0.998 at 3000)."""
+    return float(min(0.999, max(0.9, 1.0 - 6.0 / steps)))
 
 
 def model_config(s: DemoSettings):
@@ -541,6 +554,9 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
               f"- {tr['summary']}. This is a reduced budget (the paper trains the width-128 model "
               f"for 64 epochs on 200k scenes): expect a model that has learned the scale of "
               f"motion, not a competitive one.",
+              f"- Recipe (options of ours, README \"Training\"): v-prediction, diffusion units of "
+              f"{DEMO_X0_SCALE:g} m, EMA decay {ema_decay_for(s.steps):g} (EMA weights sampled); "
+              f"the loss below is the cumulative MSE of v.",
               f"- Training loss {tr['first_loss']:.4f} (first logged step) -> "
               f"{tr['last_loss']:.4f} (last)." if tr.get("first_loss") is not None else
               "- Training loss: not logged.",

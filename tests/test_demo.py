@@ -64,6 +64,11 @@ def test_settings_from_args():
     name, over = demo.config_overrides(d)
     assert name == "base" and over["train.max_steps"] == d.steps
     assert over["train.epochs"] * over["train.steps_per_epoch"] >= d.steps
+    # The short-budget recipe: v-prediction in ~unit-RMS units, EMA with a horizon of steps / 6.
+    cfg = demo.model_config(demo.settings_from_args([]))
+    assert (cfg.model.prediction, cfg.model.x0_scale) == ("v", 3.0)
+    assert cfg.train.ema_decay == 0.99 and demo.ema_decay_for(3000) == 0.998
+    assert demo.ema_decay_for(3) == 0.9 and demo.ema_decay_for(10**6) == 0.999
 
 
 def test_tiny_end_to_end(tmp_path):

@@ -107,6 +107,41 @@ def test_ddim_oracle_returns_x0(k):
     np.testing.assert_allclose(recovered, x0, atol=2e-3)
 
 
+def test_v_prediction_conversions_hand_case():
+    """v = sqrt(a) eps - sqrt(1 - a) x0 and eps = sqrt(1 - a) x_t + sqrt(a) v, by hand at t = 500
+    (abar = 0.33187 from the REFERENCE table) in float64."""
+    x0, eps, t = np.array([[2.0, -1.0]]), np.array([[0.5, 0.25]]), 500
+    sa, s1 = np.sqrt(0.33187), np.sqrt(1 - 0.33187)
+    v = diffusion.v_target(SCHED, jnp.asarray(x0), t, jnp.asarray(eps))
+    np.testing.assert_allclose(v, sa * eps - s1 * x0, rtol=1e-4)
+    x_t = sa * x0 + s1 * eps
+    back = diffusion.output_to_eps(SCHED, jnp.asarray(x_t), t, v, "v")
+    np.testing.assert_allclose(back, eps, rtol=1e-4, atol=1e-5)
+    assert diffusion.output_to_eps(SCHED, x_t, t, eps, "eps") is eps
+    with pytest.raises(ValueError, match="prediction"):
+        diffusion.output_to_eps(SCHED, x_t, t, eps, "x0")
+
+
+@pytest.mark.parametrize("k", [10, 5])
+def test_ddim_oracle_v_predictor_returns_x0(k):
+    """The exact v of the data, converted by ``output_to_eps``, drives DDIM to the same end point
+    as the exact eps predictor."""
+    key = jax.random.key(1)
+    x0 = 8.0 * jax.random.normal(key, (4, 6, 12))
+    x_T = jax.random.normal(jax.random.fold_in(key, 1), (4, 6, 12))
+    oracle = _oracle_eps(x0)
+
+    def v_fn(x, t):  # exact v for the current x_t: v = sqrt(a) eps - sqrt(1 - a) x0
+        return diffusion.v_target(SCHED, x0, t, oracle(x, t))
+
+    run = jax.jit(lambda x: diffusion.reverse_loop(
+        SCHED, DiffusionConfig(), lambda y, t: diffusion.output_to_eps(SCHED, y, t, v_fn(y, t), "v"),
+        x, k))
+    ref = jax.jit(lambda x: diffusion.reverse_loop(SCHED, DiffusionConfig(), oracle, x, k))
+    np.testing.assert_allclose(run(x_T), ref(x_T), atol=2e-3)
+    np.testing.assert_allclose(run(x_T), x0, atol=0.2)
+
+
 def test_ddim_step_matches_original_trace():
     o = np.load(shared_path("data", "parity", "oracle_S2.npz"))
     for k in (10, 5):

@@ -116,6 +116,19 @@ def test_output_frames(tiny):
     np.testing.assert_allclose(dh, 0.0, atol=1e-4)
 
 
+def test_x0_scale_scales_samples_back(tiny):
+    """``model.x0_scale = s``: the same weights and noise give s times the unit-scale futures (the
+    loop runs in diffusion units; only the output is converted to metres)."""
+    fn, p, batch, _ = tiny
+    gd = train.split_model(model_lib.EPDiffuser(TINY.model, nnx.Rngs(1)))[0]
+    one = fn(p, batch, jax.random.key(5))  # the fixture's compiled unit-scale sampler
+    three = sampler.make_sample_fn(gd, replace(TINY, **{"model.x0_scale": 3.0}), 3, 5)(
+        p, batch, jax.random.key(5))
+    np.testing.assert_allclose(three["x0"], 3.0 * np.asarray(one["x0"]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(three["traj_agent"], 3.0 * np.asarray(one["traj_agent"]),
+                               rtol=1e-5, atol=1e-4)
+
+
 def test_rejects_bad_step_count():
     model = model_lib.EPDiffuser(TINY.model, nnx.Rngs(1))
     gd, _, _ = train.split_model(model)

@@ -34,6 +34,12 @@ def test_step_granularity_interpolates():
     tcfg = TrainConfig(schedule_granularity="step")
     sched = train.make_lr_schedule(tcfg, steps_per_epoch=10)
     np.testing.assert_allclose(float(sched(5)), 5e-4 * (0.1 + 0.1 * 0.5), rtol=1e-5)
+    # Between the last warmup epoch and the first cosine epoch the LR stays at its peak; never above.
+    lrs = np.array([float(sched(c)) for c in range(0, 640)])
+    assert lrs.max() <= 5e-4 * (1 + 1e-6)
+    np.testing.assert_allclose(lrs[90:101], 5e-4, rtol=1e-5)
+    np.testing.assert_allclose(lrs[::10], [float(train.epoch_lr(e, tcfg)) for e in range(64)],
+                               rtol=1e-5)
     with pytest.raises(ValueError, match="granularity"):
         train.make_lr_schedule(TrainConfig(schedule_granularity="batch"), 10)
 
@@ -80,6 +86,54 @@ def test_scene_loss_terms_zero_predictor():
     assert t.min() >= 1 and t.max() <= 999 and len(np.unique(t)) > 900
     loss = float(train.reduce_loss(terms["sq"], terms["mask"], 12))
     np.testing.assert_allclose(loss, 3.5, rtol=0.03)
+
+
+class _RecordingZeroModel(_ZeroModel):
+    def denoise(self, enc, x_t, t, *, deterministic, rngs=None):
+        self.t, self.x_t = t, x_t
+        return jnp.zeros_like(x_t)
+
+
+def _zero_output_terms(cfg, x0, key):
+    """Training terms of a zero-output network on (A, X) x0, with what it saw: (terms, sqrt(abar_t),
+    sqrt(1 - abar_t), x_t), the last three (A, 1) / (A, X) float64 numpy."""
+    sched = diffusion.make_schedule(cfg.diffusion)
+    m = _RecordingZeroModel()
+    terms = train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((x0.shape[0],), bool)},
+                                   key, sched, cfg)
+    t = np.asarray(m.t)[0]
+    sa = np.asarray(sched.sqrt_alphas_cumprod, np.float64)[t][:, None]
+    s1a = np.asarray(sched.sqrt_one_minus_alphas_cumprod, np.float64)[t][:, None]
+    return terms, sa, s1a, np.asarray(m.x_t, np.float64)[0]
+
+
+@pytest.mark.parametrize("scale", [1.0, 4.0])
+def test_x0_scale_diffuses_scaled_displacements(scale):
+    """With ``model.x0_scale = s`` the network sees x_t = sqrt(abar) x0 / s + sqrt(1 - abar) eps and
+    the one-step estimate is back in metres: with eps_hat = 0, x0_hat = s x_t / sqrt(abar)."""
+    cfg = replace(Config(), **{"model.x0_scale": scale})
+    x0 = jnp.asarray(np.random.default_rng(0).normal(8.0, 5.0, (4000, 12)), jnp.float32)
+    terms, sa, s1a, x_t = _zero_output_terms(cfg, x0, jax.random.key(1))
+    eps = (x_t - sa * np.asarray(x0) / scale) / s1a  # must be standard normal
+    assert abs(eps.mean()) < 0.02 and abs(eps.std() - 1.0) < 0.02
+    np.testing.assert_allclose(terms["x0_hat"], scale * x_t / sa, rtol=1e-4, atol=1e-3)
+
+
+def test_v_prediction_loss_and_x0_hat():
+    """``model.prediction = "v"``: with a zero output the loss is the cumulative MSE of
+    v = sqrt(abar) eps - sqrt(1 - abar) x0 / s, and x0_hat = s sqrt(abar) x_t (zero v)."""
+    cfg = replace(Config(), **{"model.prediction": "v", "model.x0_scale": 2.0})
+    a = 3000
+    x0 = jnp.asarray(np.random.default_rng(2).normal(4.0, 3.0, (a, 12)), jnp.float32)
+    terms, sa, s1a, x_t = _zero_output_terms(cfg, x0, jax.random.key(3))
+    z0 = np.asarray(x0, np.float64) / 2.0
+    eps = (x_t - sa * z0) / s1a
+    v = (sa * eps - s1a * z0).reshape(a, 6, 2)
+    np.testing.assert_allclose(terms["sq"], (np.cumsum(v, axis=1) ** 2).sum((1, 2)), rtol=2e-3,
+                               atol=2e-3)
+    np.testing.assert_allclose(terms["x0_hat"], 2.0 * sa * x_t, rtol=1e-3, atol=2e-3)
+    with pytest.raises(ValueError, match="prediction"):
+        replace(Config(), **{"model.prediction": "x0"})
 
 
 def test_check_finite_names_step():

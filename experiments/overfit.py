@@ -1,0 +1,110 @@
+"""Can a small model memorise two scenes? ``python -m experiments.overfit [--steps 1000]
+[--set KEY=VALUE ...] [--variant KEY=VALUE,KEY=VALUE ...]``.
+
+The setting of ``tests/test_train.py::test_overfits_two_scenes`` (the two parity scenes of
+``../shared/data/parity``, width 32, 2 heads, 8 bands, 1 denoiser layer, no dropout, lr 3e-3, cosine
+over the steps), once per ``--variant`` (each a comma-separated list of dotted overrides, applied on top
+of ``--set``; none: the test's setting). For each it prints the mean training loss of the first 10 and
+the last 100 steps, then the loss of the final weights at fixed t on a grid of 27 steps over [1, 999]
+(32 noise draws each, dropout off): their mean is the uniform-t loss, and for ``model.prediction=v``
+also its eps-equivalent (eps_hat - eps = sqrt(abar_t) (v_hat - v), so that loss is abar_t times the
+v loss at each t), comparable with the 3.5 of predicting zero noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+from typing import Sequence
+
+import jax
+import numpy as np
+
+TEST_SETTING = {
+    "model.hidden": 32, "model.num_heads": 2, "model.num_freq_bands": 8,
+    "model.num_denoiser_layers": 1, "model.dropout": 0.0,
+    "train.lr": 3e-3, "train.warmup_epochs": 0, "train.steps_per_epoch": 1,
+}
+T_GRID = tuple(range(1, 1000, 37))
+# Noise draws per fixed t: 10 loss agents per draw, so 32 draws keep the per-t means within a few %.
+DRAWS = 32
+
+
+def two_scenes():
+    """The parity scenes S2 and S1 (truncated to 7 agents / 20 map elements) as one batch."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+    from _scenes import parity_record  # the tests' reader of ../shared/data/parity
+
+    from epd_jax import train
+    return train.batch_from_records([parity_record("S2"), parity_record("S1", 7, 20)],
+                                    monitor=False, frames=False)
+
+
+def run(overrides: dict, steps: int, batch) -> dict:
+    from flax import nnx
+
+    from epd_jax import diffusion, train
+    from epd_jax import model as model_lib
+    from epd_jax.config import Config, replace
+    from experiments.diagnose import per_t_table
+
+    cfg = replace(Config(), **{**TEST_SETTING, "train.epochs": steps, **overrides})
+    tx = train.make_optimizer(cfg.train, cfg.train.steps_per_epoch)
+    gd = train.split_model(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))[0]
+    step = train.make_train_step(gd, tx, cfg)
+    state = train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg)
+    dev = jax.device_put(batch)
+    key = jax.random.key(1)
+    t0 = time.perf_counter()
+    losses = []
+    for _ in range(steps):
+        state, m = step(state, dev, key)
+        losses.append(m["loss"])
+    losses = np.asarray(jax.device_get(losses))
+    seconds = time.perf_counter() - t0
+
+    rows = per_t_table(gd, (state.params, state.rest), cfg, batch, jax.random.key(100), T_GRID,
+                       draws=DRAWS)
+    per_t = [r["loss"] for r in rows]
+    ab = np.asarray(diffusion.make_schedule(cfg.diffusion).alphas_cumprod, np.float64)
+    weight = ab[list(T_GRID)] if cfg.model.prediction == "v" else np.ones(len(T_GRID))
+    eps_equiv = [w * v for w, v in zip(weight, per_t)]
+    return {"first10": float(losses[:10].mean()), "last100": float(losses[-100:].mean()),
+            "uniform_t": float(np.mean(per_t)), "uniform_t_eps": float(np.mean(eps_equiv)),
+            "per_t_eps": dict(zip(T_GRID, eps_equiv)), "seconds": seconds}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from experiments.train import _overrides  # the KEY=VALUE parser of the training CLI
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--variant", action="append", default=[], metavar="K=V,K=V")
+    args = p.parse_args(argv)
+    base = _overrides(args.set)
+    variants = args.variant or [""]
+    try:
+        batch = two_scenes()
+    except BaseException as e:  # the tests' reader skips (pytest's Skipped) when data is missing
+        if isinstance(e, (KeyboardInterrupt, SystemExit)):
+            raise
+        raise SystemExit(f"experiments.overfit needs the parity scenes of ../shared/data/parity "
+                         f"(and pytest, the [test] extra): {type(e).__name__}: {e}") from None
+    print("| variant | first 10 | last 100 | uniform-t loss | eps-equivalent | "
+          + " | ".join(f"t={t}" for t in T_GRID[::3]) + " | s |")
+    print("|---" * (6 + len(T_GRID[::3])) + "|")
+    for v in variants:
+        over = {**base, **_overrides([x for x in v.split(",") if x])}
+        r = run(over, args.steps, batch)
+        cells = " | ".join(f"{r['per_t_eps'][t]:.2f}" for t in T_GRID[::3])
+        print(f"| {v or 'test setting'} | {r['first10']:.3f} | {r['last100']:.3f} | "
+              f"{r['uniform_t']:.3f} | {r['uniform_t_eps']:.3f} | {cells} | {r['seconds']:.0f} |",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
