@@ -154,12 +154,13 @@ def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusi
     t = jnp.broadcast_to(jnp.asarray(t, jnp.int32), (num_agents,))[None]  # (1, A)
     eps = jax.random.normal(k_eps, (1, num_agents, x_dim), x0.dtype)
     scale = cfg.model.x0_scale  # diffusion units (ModelConfig.x0_scale; 1.0 = metres, the original)
-    x_t = diffusion.q_sample(sched, x0[None] / scale, t, eps)
+    z0 = x0[None] / scale
+    x_t = diffusion.q_sample(sched, z0, t, eps)
     enc = model.encode(inputs, deterministic=deterministic, rngs=k_enc)
     out = model.denoise(enc, x_t, t, deterministic=deterministic, rngs=k_den)
     prediction = cfg.model.prediction
     # The original regresses eps; with "v" the same cumulative MSE is taken on v (ModelConfig).
-    target = eps if prediction == "eps" else diffusion.v_target(sched, x0[None] / scale, t, eps)
+    target = eps if prediction == "eps" else diffusion.v_target(sched, z0, t, eps)
     eps_hat = diffusion.output_to_eps(sched, x_t, t, out, prediction)
     return {
         "sq": cumulative_noise_sq(out, target)[0],

@@ -1,8 +1,8 @@
 """The one-command demo: ``python -m experiments.demo [--out DIR] [--scenes N] [--steps N]
 [--model smoke|small|full] [--priors DIR] [--tiny]``.
 
-Without downloading any dataset it runs the whole pipeline on a laptop-sized budget (default: about
-10-15 minutes of CPU on 2 cores by the per-stage measurements in the notes; ``--tiny``: the test
+Without downloading any dataset it runs the whole pipeline on a laptop-sized budget (default:
+about 10 minutes on an idle 2-core machine, BENCHMARKS "The demo"; ``--tiny``: the test
 configuration, 2-3 CPU-minutes, nearly all of it XLA compiles):
 
   1. sumo-train / sumo-val  SUMO traffic simulations -> A2 scenario folders (``data_prep.sumo``);

@@ -33,34 +33,19 @@ T_GRID = (1, 10, 50, 100, 200, 400, 600, 800, 900, 950, 999, 1000)
 
 def load(args):
     """(graphdef, (params, rest), Config, description) from a params checkpoint or a training run."""
-    from flax import nnx
-
-    from epd_jax import checkpoint, train
-    from epd_jax import model as model_lib
     from experiments.eval import load_model
-    from experiments.sample import config_from_json
+    from experiments.sample import config_from_json, load_weights
 
     if args.checkpoint:
         lm = load_model(args.checkpoint)
         return lm.graphdef, lm.params, lm.config, lm.path
-    workdir = pathlib.Path(args.workdir)
-    cfg = config_from_json(workdir / "config.json")
-    tx = train.make_optimizer(cfg.train, 1)
-    abstract = jax.eval_shape(lambda: train.init_state(
-        model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg))
-    ck = checkpoint.Checkpointer(workdir / "checkpoints")
-    try:
-        step = args.step if args.step is not None else ck.latest_step()
-        if step is None:
-            raise SystemExit(f"{workdir}/checkpoints: no checkpoint")
-        state, _, _ = ck.restore(abstract, step=step)
-    finally:
-        ck.close()
-    if args.weights == "ema" and state.ema_params is None:
-        raise SystemExit(f"{workdir}: the run kept no EMA weights (train.ema_decay unset)")
-    params = state.ema_params if args.weights == "ema" else state.params
-    gd = train.split_model(nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0))))[0]
-    return gd, (params, state.rest), cfg, f"{workdir}/checkpoints/{step} ({args.weights})"
+    cfg = config_from_json(pathlib.Path(args.workdir) / "config.json")
+    gd, weights, where = load_weights(argparse.Namespace(params=None, workdir=args.workdir), cfg,
+                                      step=args.step, weights=args.weights)
+    if args.weights == "ema" and "(EMA)" not in where:
+        raise SystemExit(f"{args.workdir}: the run kept no EMA weights (train.ema_decay unset); "
+                         f"pass --weights raw")
+    return gd, weights, cfg, where
 
 
 def per_t_table(gd, weights, cfg, batch, key, t_grid=T_GRID, draws: int = 1) -> list[dict]:

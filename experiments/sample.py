@@ -46,8 +46,9 @@ def config_from_json(path: pathlib.Path) -> Config:
                   sample=SampleConfig(**d["sample"]), data=SceneSizes(**d["data"]))
 
 
-def load_weights(args, cfg: Config):
-    """(graphdef, (params, rest)) from --workdir or --params."""
+def load_weights(args, cfg: Config, step: int | None = None, weights: str = "ema"):
+    """(graphdef, (params, rest), where) from --workdir (checkpoint ``step``, default the latest;
+    the EMA weights when the run kept them, unless ``weights="raw"``) or --params."""
     abstract_model = nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
     gd, a_params, a_rest = train.split_model(abstract_model)
     if args.params:
@@ -56,10 +57,17 @@ def load_weights(args, cfg: Config):
     abstract_state = jax.eval_shape(lambda: train.init_state(
         model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg))
     ck = checkpoint.Checkpointer(pathlib.Path(args.workdir) / "checkpoints")
-    state, _, _ = ck.restore(abstract_state)
-    ck.close()
-    params = state.ema_params if state.ema_params is not None else state.params
-    return gd, (params, state.rest), f"{args.workdir}/checkpoints/{ck.latest_step()}"
+    try:
+        step = ck.latest_step() if step is None else step
+        if step is None:
+            raise SystemExit(f"{args.workdir}/checkpoints: no checkpoint to load")
+        state, _, _ = ck.restore(abstract_state, step=step)
+    finally:
+        ck.close()
+    use_ema = weights == "ema" and state.ema_params is not None
+    params = state.ema_params if use_ema else state.params
+    where = f"{args.workdir}/checkpoints/{step}" + (" (EMA)" if use_ema else "")
+    return gd, (params, state.rest), where
 
 
 def main(argv=None) -> int:
