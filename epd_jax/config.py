@@ -12,6 +12,9 @@ from typing import Any
 from epd_jax.schema import SceneSizes
 
 
+PREDICTIONS = ("eps", "v")  # meanings of the network output (ModelConfig.prediction)
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """EP-Diffuser network (REFERENCE §3-5, §8). Defaults = the released model (3,000,780 params)."""
@@ -40,21 +43,21 @@ class ModelConfig:
     seq_map_points: int = 10
     seq_embed_hidden: int | None = None
     # Units of the diffused variable: the network diffuses x0 / x0_scale and every sample is scaled
-    # back. 1.0 = the original (metres, no normalisation anywhere, REFERENCE §1.3). With metre-sized
-    # displacements (~10 m) and unit noise only t >~ 850 of the schedule teaches where agents go
-    # (sqrt(abar_t) * 10 m ~ 1); a scale near the data's RMS spreads that over the schedule
-    # (EDM's sigma_data). An option of ours; it lives here because it is part of what the trained
+    # back. 1.0 = the original (metres, no normalisation anywhere, REFERENCE §1.3). The schedule is
+    # designed for unit-variance data; a scale near the data's displacement RMS (3.1 m on SUMO)
+    # puts it there (EDM's sigma_data). An option of ours; it lives here because it is part of what the trained
     # weights mean (checkpoint metadata carries the model config).
     x0_scale: float = 1.0
     # What the network's output means: "eps" (the original) or "v" (v = sqrt(abar) eps -
     # sqrt(1 - abar) x0; trained on the cumulative MSE of v instead of eps). Ours, as an option: an
     # eps head must reproduce x_t -> eps almost exactly near t = T, where any error reaches the x0
-    # estimate divided by sqrt(abar_T) = 0.027 (BENCHMARKS, "A larger SUMO run").
+    # estimate divided by sqrt(abar_T) = 0.027 (BENCHMARKS, "Why the short runs were dispersed").
     prediction: str = "eps"
 
     def __post_init__(self):
-        if self.prediction not in ("eps", "v"):
-            raise ValueError(f"ModelConfig.prediction must be 'eps' or 'v', got {self.prediction!r}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"ModelConfig.prediction must be one of {PREDICTIONS}, got "
+                             f"{self.prediction!r}")
         if not (self.x0_scale > 0 and self.x0_scale < float("inf")):
             raise ValueError(f"ModelConfig.x0_scale must be a positive finite number of metres, "
                              f"got {self.x0_scale!r}")

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from epd_jax.config import DiffusionConfig
+from epd_jax.config import PREDICTIONS, DiffusionConfig
 
 SCHEDULES = ("scaled_linear", "paper_linear")
 
@@ -115,9 +115,6 @@ def x0_to_eps(sched: Schedule, x_t, t, x0):
     """Inverse of ``eps_to_x0``: ``eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)``."""
     return (x_t - _at(sched.sqrt_alphas_cumprod, t, x_t) * x0) / _at(
         sched.sqrt_one_minus_alphas_cumprod, t, x_t)
-
-
-PREDICTIONS = ("eps", "v")
 
 
 def v_target(sched: Schedule, x0, t, eps):
