@@ -206,10 +206,35 @@ def _edge_logits(q, kf):
     return jnp.einsum("sihd,ihjd->ihsj", q, kf)
 
 
-def _edge_messages(alpha, vf):
-    """Attention-weighted per-edge values: alpha (N_dst, H, S, N_src), vf (N_dst, H, N_src, hd) ->
-    (S, N_dst, H, hd)."""
-    return jnp.einsum("ihsj,ihjd->sihd", alpha, vf)
+def _edge_messages(weights, vf):
+    """Weighted per-edge values in the cached layout: weights (N_dst, H, S, N_src), vf (N_dst, H,
+    N_src, hd) -> (N_dst, H, S, hd), the dot's natural output order (no transposed output)."""
+    return jnp.einsum("ihsj,ihjd->ihsd", weights, vf)
+
+
+def _softmax_numerators(logits, mask):
+    """Deferred-normalisation softmax of the cached layout.
+
+    Args:
+      logits: (N_dst, H, S, N_src) scaled logits; mask: (N_dst, N_src) bool edges.
+
+    Returns:
+      e (N_dst, H, S, N_src) unnormalised weights and scale (N_dst, H, S, 1) such that
+      ``e * scale`` equals ``_masked_softmax(logits, mask)`` (rows without a source: scale 0).
+      Callers contract ``e`` with the values and scale the (much smaller) messages instead of
+      normalising every edge weight; the mask enters as an additive -1e30 (exp underflows to an
+      exact 0). Together with ``_edge_messages``' output order this measured 3-4x faster than
+      ``_masked_softmax`` + a transposed message einsum (``python -m experiments.bench_pieces``).
+    """
+    lg = logits + jnp.where(mask, 0.0, -1e30).astype(logits.dtype)[:, None, None, :]
+    e = jnp.exp(lg - jax.lax.stop_gradient(jnp.max(lg, axis=-1, keepdims=True)))
+    has_src = jnp.any(mask, axis=-1)[:, None, None, None].astype(logits.dtype)
+    return e, has_src / jnp.sum(e, axis=-1, keepdims=True)
+
+
+def _sample_major(msg):
+    """(N_dst, H, S, hd) -> (S, N_dst, H, hd)."""
+    return jnp.transpose(msg, (2, 0, 1, 3))
 
 
 def _expand_to(x, ndim: int):
@@ -493,9 +518,9 @@ class AttentionLayer(nnx.Module):
           (S, N_dst, D).
         """
         q, s, gx = self._dst_proj(self.norm_dst(x_dst), (self.to_q, self.to_s))
-        logits = _edge_logits(self._heads(q), kf) / math.sqrt(self.head_dim)
-        alpha = _masked_softmax(logits, mask[:, None, None, :])
-        return self._update_cached(x_dst, _edge_messages(alpha, vf), s, gx)
+        logits = _edge_logits(self._heads(q), kf) * (1.0 / math.sqrt(self.head_dim))
+        e, scale = _softmax_numerators(logits, mask)
+        return self._update_cached(x_dst, _sample_major(_edge_messages(e, vf) * scale), s, gx)
 
     def attend_self_cached(self, x_dst, kr_t, vr_t, mask):
         """``__call__`` (self attention, evaluation mode) from ``edge_major`` edge projections.
@@ -514,10 +539,14 @@ class AttentionLayer(nnx.Module):
         q, k, v, s, gx = self._dst_proj(self.prenorm_src(x_dst),
                                         (self.to_q, self.to_k, self.to_v, self.to_s))
         q, k, v = self._heads(q), self._heads(k), self._heads(v)
-        logits = (jnp.einsum("sihd,sjhd->ihsj", q, k)
-                  + _edge_logits(q, kr_t)) / math.sqrt(self.head_dim)
-        alpha = _masked_softmax(logits, mask[:, None, None, :])
-        msg = jnp.einsum("ihsj,sjhd->sihd", alpha, v) + _edge_messages(alpha, vr_t)
+        # Token terms batch over (sample, head), edge terms over (destination, head); each einsum
+        # keeps its dot's natural output order and the (small) transposes are explicit.
+        tok = jnp.transpose(jnp.einsum("sihd,sjhd->shij", q, k), (2, 1, 0, 3))
+        logits = (tok + _edge_logits(q, kr_t)) * (1.0 / math.sqrt(self.head_dim))
+        e, scale = _softmax_numerators(logits, mask)
+        msg_tok = jnp.einsum("shij,sjhd->sihd", jnp.transpose(e, (2, 1, 0, 3)), v)
+        msg = (msg_tok * _sample_major(scale)
+               + _sample_major(_edge_messages(e, vr_t) * scale))
         return self._update_cached(x_dst, msg, s, gx)
 
     def _dst_proj(self, xd, linears):

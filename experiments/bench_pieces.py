@@ -8,7 +8,9 @@
   (the pl2pl edges of one scene padded to 160 map elements);
 * an attention layer with one sample (training / encoder) through the reassociated edge terms
   (``attend_edges``) vs projecting every edge (``project_edges`` + ``attend``), forward + backward;
-* the cached per-edge contractions at 6 and 32 samples: broadcast-reduce vs batched matmul.
+* the cached per-edge contractions at 6 and 32 samples: broadcast-reduce vs batched matmul with
+  normalised weights vs the sampler's form (``layers._softmax_numerators``: normalisation deferred
+  to the messages, each dot in its natural output order).
 
 Prints medians (ms) and the 2048^2 fp32 matmul rate measured at the start.
 """
@@ -107,14 +109,20 @@ def main(argv=None) -> None:
             al = layers._masked_softmax(lg, mask[:, None, None, :])
             return jnp.transpose(jnp.sum(al[..., None] * kf[:, :, None], axis=-2), (2, 0, 1, 3))
 
-        def gemm(q, kf):
+        def gemm(q, kf):  # normalised weights, messages einsum'd straight into (S, i, h, d)
             al = layers._masked_softmax(jnp.einsum("sihd,ihjd->ihsj", q, kf),
                                         mask[:, None, None, :])
             return jnp.einsum("ihsj,ihjd->sihd", al, kf)
 
-        for name, f in (("broadcast-reduce", bcast), ("batched matmul", gemm)):
+        def deferred(q, kf):  # the sampler's form: unnormalised weights, natural dot order
+            e, scale = layers._softmax_numerators(layers._edge_logits(q, kf), mask)
+            return layers._sample_major(layers._edge_messages(e, kf) * scale)
+
+        for name, f in (("broadcast-reduce", bcast), ("batched matmul", gemm),
+                        ("deferred softmax", deferred)):
             print(f"cached pl2a logits + softmax + messages, {s:2d} samples: {name:18s} "
                   f"{_median_ms(f, (q, kf), r):7.2f} ms")
+
 
 if __name__ == "__main__":
     main()

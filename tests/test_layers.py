@@ -129,9 +129,13 @@ def test_attention_matches_sparse_reference(bipartite):
         full = mod(xd, rr, mk, x_src=xs if bipartite else None)
         k, v = mod.project_src(xs)
         kr, vr = mod.project_edges(rr)
-        return full, mod.attend(xd, k, v, kr, vr, mk)
+        if bipartite:  # the sampler's fast paths (deferred softmax normalisation, cached layout)
+            fast = mod.attend_fused(xd, *mod.fuse_shared_src(k, v, kr, vr), mk)
+        else:
+            fast = mod.attend_self_cached(xd, mod.edge_major(kr), mod.edge_major(vr), mk)
+        return full, mod.attend(xd, k, v, kr, vr, mk), fast
 
-    got, again = run(m, jnp.asarray(x_dst), src_in, jnp.asarray(r), jnp.asarray(mask))
+    got, again, fast = run(m, jnp.asarray(x_dst), src_in, jnp.asarray(r), jnp.asarray(mask))
     got = np.asarray(got)
     assert np.all(np.isfinite(got))
     edges = [(j, i) for i in range(nd) for j in range(ns) if mask[i, j]]
@@ -139,8 +143,30 @@ def test_attention_matches_sparse_reference(bipartite):
         src = x_src if bipartite else x_dst[s]
         ref = np_attention(m, x_dst[s].astype(np.float64), src.astype(np.float64), r, edges)
         np.testing.assert_allclose(got[s], ref, atol=2e-4, rtol=1e-4)
-    # Cached form (precomputed projections) gives the same result.
+    # Cached form (precomputed projections) and the sampler's fast path give the same result,
+    # including the destination without sources.
     np.testing.assert_allclose(np.asarray(again), got, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fast), got, atol=1e-5)
+
+
+def test_softmax_numerators_match_masked_softmax():
+    """e * scale == _masked_softmax, with an all-masked row (weights exactly 0) and large logits."""
+    from epd_jax.layers import _masked_softmax, _softmax_numerators
+
+    rng = np.random.default_rng(3)
+    logits = (rng.normal(size=(4, 2, 3, 6)) * 30).astype(np.float32)  # (dst, head, sample, src)
+    mask = rng.random((4, 6)) < 0.5
+    mask[1] = False
+    mask[2] = True
+    e, scale = _softmax_numerators(jnp.asarray(logits), jnp.asarray(mask))
+    want = np.asarray(_masked_softmax(jnp.asarray(logits), jnp.asarray(mask)[:, None, None, :]))
+    got = np.asarray(e * scale)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    assert np.all(got[1] == 0) and np.all(got[~np.broadcast_to(mask[:, None, None, :], got.shape)] == 0)
+    # Independent check: numpy softmax of the valid entries of one row.
+    row = logits[0, 1, 2][mask[0]].astype(np.float64)
+    np.testing.assert_allclose(got[0, 1, 2][mask[0]], np.exp(row - row.max()) / np.exp(row - row.max()).sum(),
+                               rtol=1e-5)
 
 
 def test_attention_dropout_and_gradients_finite():
