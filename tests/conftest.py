@@ -5,8 +5,20 @@ from __future__ import annotations
 import os
 import pathlib
 
-import jax
-import pytest
+# Compile time, not run time, dominates most of this suite (small shapes, few calls per compile).
+# LLVM's backend optimisation level 1 cuts XLA:CPU compile times by a third (the smoke model's
+# train step: 24 s -> 16 s) at the default level's run time (metric scoring: 13.7 s both; level 0
+# compiles in 11 s but runs the metric tests 5-10x slower). Values are unaffected: three train steps
+# and a sampler call of the smoke model gave bitwise identical arrays at levels 1 and 2 (XLA:CPU
+# enables no fast-math reassociation; the matmuls are library calls). Timings are benchmarks, never
+# asserted. Set before jax is imported; subprocess tests inherit it; an explicit level in
+# XLA_FLAGS is kept.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=1").strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
