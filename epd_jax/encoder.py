@@ -75,7 +75,10 @@ class Encoder(nnx.Module):
         """
         edges = features.edge_features(inputs, self.cfg)
         x_pl = self.map_tokens_pre_attn(inputs)
-        r_pl2pl = self.r_pl2pl_emb(edges["pl2pl_feat"])
+        # Map-map and agent-agent features are square: their symmetric dimensions run on the
+        # unordered pairs only (FourierEmbedding.embed_dims_pairwise, ~20 % fewer FLOPs).
+        sym = features.SYMMETRIC_EDGE_DIMS
+        r_pl2pl = self.r_pl2pl_emb.pairwise(edges["pl2pl_feat"], sym)
         keys = [None] * len(self.pl2pl_layers)
         if key is not None:
             keys = list(jax.random.split(key, len(self.pl2pl_layers)))
@@ -86,6 +89,6 @@ class Encoder(nnx.Module):
             agent_cond=self.agent_condition(inputs),
             r_pl2a=self.r_pl2a_emb(edges["pl2a_feat"]),
             pl2a_mask=edges["pl2a_mask"],
-            r_a2a=self.r_a2a_emb(edges["a2a_feat"]),
+            r_a2a=self.r_a2a_emb.pairwise(edges["a2a_feat"], sym),
             a2a_mask=edges["a2a_mask"],
         )

@@ -285,6 +285,11 @@ def _within(pos_dst, pos_src, radius: float):
     return d[..., 0] ** 2 + d[..., 1] ** 2 < radius * radius
 
 
+# Dimensions of the relative-pose features that do not change when destination and source swap:
+# |d| and cos dpsi (sin dpsi changes sign; phi is measured from the destination's heading).
+SYMMETRIC_EDGE_DIMS = (0, 3)
+
+
 def relative_features(pos_dst, head_dst, pos_src, head_src):
     """``geometry.relative_pose_features`` with the reference's answer for coincident nodes.
 

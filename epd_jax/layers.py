@@ -21,6 +21,7 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 xavier_uniform = jax.nn.initializers.xavier_uniform
@@ -147,6 +148,40 @@ def fourier_mlp_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps: float):
     init = jnp.zeros((x.shape[0], w2.shape[-1]), x.dtype)
     total, _ = jax.lax.scan(one_dim, init, (xd, freqs, w1, b1, ln_s, ln_b, w2, b2))
     return total
+
+
+@functools.lru_cache(maxsize=None)
+def _pair_index(n: int):
+    """Unordered pairs of an (n, n) grid: rows, cols of ``np.triu_indices(n)`` (diagonal included)
+    and the (n, n) int32 position of pair (min(i, j), max(i, j)) in that enumeration."""
+    rows, cols = np.triu_indices(n)
+    pos = np.empty((n, n), np.int32)
+    pos[rows, cols] = np.arange(rows.size, dtype=np.int32)
+    pos[cols, rows] = np.arange(rows.size, dtype=np.int32)
+    return rows, cols, pos
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def mirror_pairs(y_pairs, n: int):
+    """(n (n + 1) / 2, H) values of the unordered pairs i <= j (``np.triu_indices`` order) ->
+    (n, n, H) with [i, j] = [j, i] = the pair's value (a gather XLA fuses into its consumer)."""
+    pos = _pair_index(n)[2]
+    return jnp.take(y_pairs, jnp.asarray(pos.reshape(-1)), axis=0).reshape((n, n, -1))
+
+
+def _mirror_pairs_fwd(y_pairs, n):
+    return mirror_pairs(y_pairs, n), None
+
+
+def _mirror_pairs_bwd(n, _, g):
+    # Pair (i, j), i < j, is read at [i, j] and [j, i], the diagonal once: the cotangent is a gather
+    # of g + g^T (halved on the diagonal), not the scatter-add autodiff would emit.
+    rows, cols, _ = _pair_index(n)
+    half = jnp.asarray(np.where(rows == cols, 0.5, 1.0), g.dtype)[:, None]
+    return ((g + jnp.swapaxes(g, 0, 1))[rows, cols] * half,)
+
+
+mirror_pairs.defvjp(_mirror_pairs_fwd, _mirror_pairs_bwd)
 
 
 def _fourier_mlp_sum_fwd(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps):
@@ -296,10 +331,51 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
         if x.shape[-1] != self.input_dim:
             raise ValueError(f"FourierEmbedding: expected {self.input_dim} inputs, got {x.shape}")
         lead = x.shape[:-1]
-        total = fourier_mlp_sum(x.reshape((-1, self.input_dim)), self.freqs[...], self.w1[...],
-                                self.b1[...], self.ln_scale[...], self.ln_bias[...], self.w2[...],
-                                self.b2[...], self.eps)
+        total = fourier_mlp_sum(x.reshape((-1, self.input_dim)), *self._stacked(), self.eps)
         return total.reshape(lead + (total.shape[-1],))
+
+    def _stacked(self, dims=None):
+        """(freqs, w1, b1, ln_scale, ln_bias, w2, b2), optionally of the given dimensions only."""
+        ps = (self.freqs[...], self.w1[...], self.b1[...], self.ln_scale[...], self.ln_bias[...],
+              self.w2[...], self.b2[...])
+        return ps if dims is None else tuple(p[np.asarray(dims)] for p in ps)
+
+    def embed_dims_pairwise(self, x, symmetric_dims: Sequence[int]):
+        """``embed_dims`` of square pairwise inputs whose ``symmetric_dims`` do not change when the
+        two ends swap (x[i, j, d] = x[j, i, d]): those dimensions' MLPs run on the n (n + 1) / 2
+        unordered pairs only and are mirrored (``mirror_pairs``), the rest on all n^2 pairs.
+
+        For the relative-pose edges (|d| and cos dpsi are symmetric, ``features.SYMMETRIC_EDGE_DIMS``)
+        this is 2 of 5 dimensions at half the rows: ~20 % fewer FLOPs in the map-map and
+        agent-agent edge embeddings. Equal to ``embed_dims`` up to float rounding: [j, i] uses the
+        features computed at [i, j] (|d| is bitwise symmetric, cos dpsi to the rounding of wrap).
+
+        Args:
+          x: (n, n, D); symmetric_dims: dimension indices.
+
+        Returns:
+          (n, n, H).
+        """
+        n = x.shape[0]
+        if x.shape != (n, n, self.input_dim):
+            raise ValueError(f"FourierEmbedding.embed_dims_pairwise: expected ({n}, {n}, "
+                             f"{self.input_dim}) pairwise inputs, got {x.shape}")
+        sym = sorted(set(int(d) for d in symmetric_dims))
+        rest = [d for d in range(self.input_dim) if d not in sym]
+        if not sym:
+            return self.embed_dims(x)
+        rows, cols, _ = _pair_index(n)
+        pairs = x[rows, cols][:, np.asarray(sym)]  # (n (n + 1) / 2, len(sym))
+        total = mirror_pairs(fourier_mlp_sum(pairs, *self._stacked(sym), self.eps), n)
+        if rest:
+            flat = x.reshape((n * n, self.input_dim))[:, np.asarray(rest)]
+            total = total + fourier_mlp_sum(flat, *self._stacked(rest), self.eps).reshape(
+                (n, n, -1))
+        return total
+
+    def pairwise(self, x, symmetric_dims: Sequence[int]):
+        """``self(x)`` (no categorical inputs) through ``embed_dims_pairwise``: (n, n, D) -> (n, n, H)."""
+        return self.head(self.embed_dims_pairwise(x, symmetric_dims))
 
 
 

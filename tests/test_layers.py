@@ -275,3 +275,48 @@ def test_fourier_mlp_sum_handwritten_backward_matches_autodiff():
         scale = float(jnp.max(jnp.abs(b)))
         assert scale > 0, name
         np.testing.assert_allclose(a, b, rtol=0, atol=2e-4 * scale, err_msg=name)
+
+
+def test_pairwise_embedding_matches_dense_with_gradients():
+    """embed_dims_pairwise (symmetric dims on the unordered pairs, mirrored) equals embed_dims on
+    symmetric inputs, forward and parameter gradients under vmap; wrong shapes are refused."""
+    from epd_jax.layers import mirror_pairs
+
+    m = _perturb(FourierEmbedding(5, 16, 4, EPS, rngs=nnx.Rngs(0)), 5)
+    gd, st = nnx.split(m)
+    rng = np.random.default_rng(0)
+    n = 7
+    a = rng.normal(0, 2.0, (2, n, n, 5)).astype(np.float32)  # 2 "scenes"
+    a[..., 0] = a[..., 0] + np.swapaxes(a[..., 0], 1, 2)  # dims 0 and 3 symmetric, others not
+    a[..., 3] = np.cos(a[..., 3] + np.swapaxes(a[..., 3], 1, 2))
+    x = jnp.asarray(a)
+    ct = jnp.asarray(rng.normal(size=(2, n, n, 16)), jnp.float32)
+
+    def loss(pairwise):
+        def f(s, xs):
+            mod = nnx.merge(gd, s)
+            out = mod.embed_dims_pairwise(xs, (3, 0)) if pairwise else mod.embed_dims(xs)
+            return out
+        return lambda s: jnp.sum(jax.vmap(lambda xs: f(s, xs))(x) * ct), \
+            jax.vmap(lambda xs: f(st, xs))(x)
+
+    (l_pair, y_pair), (l_dense, y_dense) = loss(True), loss(False)
+    np.testing.assert_allclose(np.asarray(y_pair), np.asarray(y_dense), rtol=1e-5, atol=1e-5)
+    g_pair = jax.jit(jax.grad(l_pair))(st)
+    g_dense = jax.jit(jax.grad(l_dense))(st)
+    for gp, gdn in zip(jax.tree.leaves(g_pair), jax.tree.leaves(g_dense)):
+        scale = float(np.max(np.abs(np.asarray(gdn)))) + 1e-12
+        assert float(np.max(np.abs(np.asarray(gp) - np.asarray(gdn)))) <= 1e-4 * scale
+    # mirror_pairs by hand: (n(n+1)/2, H) unordered-pair values -> symmetric grid; its custom
+    # backward equals autodiff of the plain gather.
+    yp = jnp.asarray(rng.normal(size=(6, 2)), jnp.float32)  # n = 3: (0,0),(0,1),(0,2),(1,1),(1,2),(2,2)
+    grid = np.asarray(mirror_pairs(yp, 3))
+    np.testing.assert_array_equal(grid[2, 1], np.asarray(yp)[4])
+    np.testing.assert_array_equal(grid[1, 2], np.asarray(yp)[4])
+    np.testing.assert_array_equal(grid[1, 1], np.asarray(yp)[3])
+    pos = jnp.asarray([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+    w = jnp.asarray(rng.normal(size=(3, 3, 2)), jnp.float32)
+    np.testing.assert_allclose(jax.grad(lambda y: jnp.sum(mirror_pairs(y, 3) * w))(yp),
+                               jax.grad(lambda y: jnp.sum(y[pos] * w))(yp), rtol=1e-6)
+    with pytest.raises(ValueError, match="pairwise inputs"):
+        m.embed_dims_pairwise(jnp.zeros((3, 4, 5)), (0,))
