@@ -66,12 +66,13 @@ def main(argv=None) -> int:
         t = jnp.full((args.samples, 50), 500, jnp.int32)
         fn = jax.jit(lambda s, c, x, t: nnx.merge(gd, s).denoiser.call_cached(c, x, t))
         fargs = (st, cache, x, t)
-    for _ in range(3):  # compile and warm up outside the trace
-        jax.block_until_ready(fn(*fargs))
+    compiled = fn.lower(*fargs).compile()  # the executable traced below and whose HLO names ops
+    for _ in range(3):  # warm up outside the trace
+        jax.block_until_ready(compiled(*fargs))
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
             for _ in range(args.calls):
-                jax.block_until_ready(fn(*fargs))
+                jax.block_until_ready(compiled(*fargs))
         files = glob.glob(f"{d}/**/*perfetto_trace.json.gz", recursive=True)
         if not files:
             raise SystemExit(f"profile_step: no perfetto trace written under {d}")
@@ -87,7 +88,7 @@ def main(argv=None) -> int:
             continue
         per_op[name] += e["dur"] / 1e3 / args.calls  # ms per call
         count[name] += 1
-    table = _op_table(fn.lower(*fargs).compile().as_text())
+    table = _op_table(compiled.as_text())
     by_source = collections.Counter()
     for name, ms in per_op.items():
         src = table.get(name, ("", "(runtime: " + name + ")"))[1]
