@@ -117,6 +117,8 @@ class TrainConfig:
     adam_eps: float = 1e-8
     schedule_granularity: str = "epoch"  # "epoch" (original) | "step"
     ema_decay: float | None = None  # None: no EMA (the original)
+    # (t, eps) draws per agent sharing one encoder pass (1: the original; train.scene_loss_terms)
+    noise_draws: int = 1
     seed: int = 2024
     log_every: int = 50
     eval_every: int | None = None  # steps; None: once per epoch

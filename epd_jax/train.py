@@ -138,23 +138,35 @@ def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusi
       sched: the schedule.
       cfg: full config.
       deterministic: dropout off (validation).
-      t: optional (A,) int steps; default uniform per agent in [train_t_min, train_t_max].
+      t: optional int steps, a scalar or (A,) (the same for every draw); default uniform per agent
+        and draw in [train_t_min, train_t_max].
+
+    With ``train.noise_draws = K > 1`` every agent gets K independent (t, eps) draws that share
+    ONE encoder pass (the denoiser's leading sample axis); ``sq`` is then the per-agent mean over
+    the draws, so the loss keeps its meaning and its expectation (K = 1 is the original, bit for
+    bit). The encoder (the dense edge embeddings) is most of a step's cost, so K draws give K
+    times the denoising terms per scene at a small fraction of K times the cost.
 
     Returns:
       dict: sq (A,) per-agent cumulative squared error of the output (eps, or v with
-        ``model.prediction = "v"``) summed over X; mask (A,) float;
-        x0_hat (A, X) one-step estimate.
+        ``model.prediction = "v"``) summed over X (mean over the K draws); mask (A,) float;
+        x0_hat (A, X) one-step estimate (of the first draw).
     """
     dcfg = cfg.diffusion
     x0 = inputs["x0"]
     num_agents, x_dim = x0.shape
+    draws = int(cfg.train.noise_draws)
+    if draws < 1:
+        raise ValueError(f"train.noise_draws must be >= 1, got {draws}")
     k_t, k_eps, k_enc, k_den = jax.random.split(key, 4)
     if t is None:
-        t = jax.random.randint(k_t, (num_agents,), dcfg.train_t_min, dcfg.train_t_max + 1)
-    t = jnp.broadcast_to(jnp.asarray(t, jnp.int32), (num_agents,))[None]  # (1, A)
-    eps = jax.random.normal(k_eps, (1, num_agents, x_dim), x0.dtype)
+        t = jax.random.randint(k_t, (draws * num_agents,), dcfg.train_t_min,
+                               dcfg.train_t_max + 1)
+    t = jnp.asarray(t, jnp.int32)
+    t = jnp.broadcast_to(t.reshape(-1, num_agents) if t.ndim else t, (draws, num_agents))  # (K, A)
+    eps = jax.random.normal(k_eps, (draws, num_agents, x_dim), x0.dtype)
     scale = cfg.model.x0_scale  # diffusion units (ModelConfig.x0_scale; 1.0 = metres, the original)
-    z0 = x0[None] / scale
+    z0 = jnp.broadcast_to(x0[None] / scale, (draws,) + x0.shape)
     x_t = diffusion.q_sample(sched, z0, t, eps)
     enc = model.encode(inputs, deterministic=deterministic, rngs=k_enc)
     out = model.denoise(enc, x_t, t, deterministic=deterministic, rngs=k_den)
@@ -163,7 +175,7 @@ def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusi
     target = eps if prediction == "eps" else diffusion.v_target(sched, z0, t, eps)
     eps_hat = diffusion.output_to_eps(sched, x_t, t, out, prediction)
     return {
-        "sq": cumulative_noise_sq(out, target)[0],
+        "sq": jnp.mean(cumulative_noise_sq(out, target), axis=0),
         "mask": inputs["loss_mask"].astype(x0.dtype),
         "x0_hat": scale * diffusion.eps_to_x0(sched, x_t, t, eps_hat)[0],
     }

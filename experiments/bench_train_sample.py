@@ -1,6 +1,7 @@
 """Benchmark the sampler and the train step of the production model on the current machine.
 
     python -m experiments.bench_train_sample [--reps 5] [--skip-train] [--skip-sampler] [--json OUT]
+        [--micro-batch 4] [--set KEY=VALUE ...]
 
 * Sampler latency for one scene of 50 agents and 150 map elements (the paper's benchmark size,
   parity scene S1): 6 samples x 5 DDIM steps and 32 x 10; the encoder (encode + prepare) is timed
@@ -32,7 +33,7 @@ from flax import nnx
 
 from epd_jax import model as model_lib
 from epd_jax import sampler, train
-from epd_jax.config import Config
+from epd_jax.config import Config, replace
 from epd_jax.schema import SceneSizes, empty_record
 
 
@@ -155,12 +156,17 @@ def main(argv=None) -> int:
     p.add_argument("--skip-sampler", action="store_true")
     p.add_argument("--json", default=None)
     p.add_argument("--micro-batch", type=int, default=4, help="train step gradient chunk (scenes)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override on the released config, e.g. train.noise_draws=8")
     args = p.parse_args(argv)
     import flax
     import optax
 
-    cfg = Config()
-    out = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+    from experiments.train import _overrides  # the KEY=VALUE parser of the training CLI
+
+    overrides = _overrides(args.set)
+    cfg = replace(Config(), **overrides)
+    out = {"overrides": {k: repr(v) for k, v in overrides.items()}, "machine": {"platform": platform.platform(), "processor": platform.processor(),
                        "cpu_count": os.cpu_count(), "device": str(jax.devices()[0]),
                        "jax": jax.__version__, "flax": flax.__version__, "optax": optax.__version__,
                        "load_avg_start": os.getloadavg()}}

@@ -2,8 +2,9 @@
 [--set KEY=VALUE ...] [--variant KEY=VALUE,KEY=VALUE ...]``.
 
 The setting of ``tests/test_train.py::test_overfits_two_scenes`` (the two parity scenes of
-``../shared/data/parity``, width 32, 2 heads, 8 bands, 1 denoiser layer, no dropout, lr 3e-3, cosine
-over the steps), once per ``--variant`` (each a comma-separated list of dotted overrides, applied on top
+``../shared/data/parity``, width 64, 2 heads, 4 bands, 1 denoiser layer, no dropout, 64 (t, eps)
+draws per agent per step sharing one encoder pass, AdamW lr 5e-3 with b2 0.99, cosine over the
+steps), once per ``--variant`` (each a comma-separated list of dotted overrides, applied on top
 of ``--set``; none: the test's setting). For each it prints the mean training loss of the first 10 and
 the last 100 steps, then the loss of the final weights at fixed t on a grid of 27 steps over [1, 999]
 (32 noise draws each, dropout off): their mean is the uniform-t loss, and for ``model.prediction=v``
@@ -23,9 +24,10 @@ import jax
 import numpy as np
 
 TEST_SETTING = {
-    "model.hidden": 32, "model.num_heads": 2, "model.num_freq_bands": 8,
+    "model.hidden": 64, "model.num_heads": 2, "model.num_freq_bands": 4,
     "model.num_denoiser_layers": 1, "model.dropout": 0.0,
-    "train.lr": 3e-3, "train.warmup_epochs": 0, "train.steps_per_epoch": 1,
+    "train.lr": 5e-3, "train.b2": 0.99, "train.noise_draws": 64,
+    "train.warmup_epochs": 0, "train.steps_per_epoch": 1,
 }
 T_GRID = tuple(range(1, 1000, 37))
 # Noise draws per fixed t: 10 loss agents per draw, so 32 draws keep the per-t means within a few %.
@@ -42,7 +44,9 @@ def two_scenes():
                                     monitor=False, frames=False)
 
 
-def run(overrides: dict, steps: int, batch) -> dict:
+def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
+    """Trains from init seed ``seed`` (``nnx.Rngs(seed)``, step keys from ``key(seed + 1)``; 0 is
+    the test's) and evaluates the final weights (see the module docstring)."""
     from flax import nnx
 
     from epd_jax import diffusion, train
@@ -52,11 +56,11 @@ def run(overrides: dict, steps: int, batch) -> dict:
 
     cfg = replace(Config(), **{**TEST_SETTING, "train.epochs": steps, **overrides})
     tx = train.make_optimizer(cfg.train, cfg.train.steps_per_epoch)
-    gd = train.split_model(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))[0]
+    gd = train.split_model(model_lib.EPDiffuser(cfg.model, nnx.Rngs(seed)))[0]
     step = train.make_train_step(gd, tx, cfg)
-    state = train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg)
+    state = train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(seed)), tx, cfg)
     dev = jax.device_put(batch)
-    key = jax.random.key(1)
+    key = jax.random.key(seed + 1)
     t0 = time.perf_counter()
     losses = []
     for _ in range(steps):
@@ -83,6 +87,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--variant", action="append", default=[], metavar="K=V,K=V")
+    p.add_argument("--seed", type=int, action="append", default=[],
+                   help="init seed (repeatable; default 0, the test's): one row per seed and variant")
     args = p.parse_args(argv)
     base = _overrides(args.set)
     variants = args.variant or [""]
@@ -93,16 +99,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         raise SystemExit(f"experiments.overfit needs the parity scenes of ../shared/data/parity "
                          f"(and pytest, the [test] extra): {type(e).__name__}: {e}") from None
-    print("| variant | first 10 | last 100 | uniform-t loss | eps-equivalent | "
+    seeds = args.seed or [0]
+    print("| variant | seed | first 10 | last 100 | uniform-t loss | eps-equivalent | "
           + " | ".join(f"t={t}" for t in T_GRID[::3]) + " | s |")
-    print("|---" * (6 + len(T_GRID[::3])) + "|")
+    print("|---" * (7 + len(T_GRID[::3])) + "|")
     for v in variants:
         over = {**base, **_overrides([x for x in v.split(",") if x])}
-        r = run(over, args.steps, batch)
-        cells = " | ".join(f"{r['per_t_eps'][t]:.2f}" for t in T_GRID[::3])
-        print(f"| {v or 'test setting'} | {r['first10']:.3f} | {r['last100']:.3f} | "
-              f"{r['uniform_t']:.3f} | {r['uniform_t_eps']:.3f} | {cells} | {r['seconds']:.0f} |",
-              flush=True)
+        for seed in seeds:
+            r = run(over, args.steps, batch, seed)
+            cells = " | ".join(f"{r['per_t_eps'][t]:.2f}" for t in T_GRID[::3])
+            print(f"| {v or 'test setting'} | {seed} | {r['first10']:.3f} | {r['last100']:.3f} | "
+                  f"{r['uniform_t']:.3f} | {r['uniform_t_eps']:.3f} | {cells} | "
+                  f"{r['seconds']:.0f} |", flush=True)
     return 0
 
 

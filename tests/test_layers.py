@@ -248,18 +248,22 @@ def _autodiff_fourier_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2):
     return out
 
 
-def test_fourier_mlp_sum_handwritten_backward_matches_autodiff():
+@pytest.mark.parametrize("rows", [37, 2800])
+def test_fourier_mlp_sum_handwritten_backward_matches_autodiff(rows):
     """The custom VJP (recomputing each dimension) against autodiff of a plain reference, for every
-    argument (inputs included), under vmap as in training."""
-    from epd_jax.layers import fourier_mlp_sum
+    argument (inputs included), under vmap as in training; 37 rows take the all-dimensions-at-once
+    forward, 2800 x 3 the per-dimension scan."""
+    from epd_jax.layers import _FOURIER_VECTORISE_ROWS, fourier_mlp_sum
+
+    assert 37 * 3 <= _FOURIER_VECTORISE_ROWS < 2800 * 3
 
     m = _perturb(FourierEmbedding(3, 16, 4, EPS, rngs=nnx.Rngs(0)), 11)
     params = [jnp.asarray(getattr(m, k)[...]) for k in
               ("freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")]
     params[0] = params[0] * 40.0  # frequencies of a trained model, not the N(0, 0.02) init
     rng = np.random.default_rng(3)
-    x = jnp.asarray(rng.normal(0, 2.0, (2, 37, 3)), jnp.float32)  # 2 "scenes" of 37 rows
-    ct = jnp.asarray(rng.normal(0, 1.0, (2, 37, 16)), jnp.float32)
+    x = jnp.asarray(rng.normal(0, 2.0, (2, rows, 3)), jnp.float32)  # 2 "scenes"
+    ct = jnp.asarray(rng.normal(0, 1.0, (2, rows, 16)), jnp.float32)
 
     def loss(f):
         return lambda x, *p: jnp.sum(jax.vmap(lambda xs: f(xs, *p))(x) * ct)

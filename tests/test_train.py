@@ -14,6 +14,7 @@ from flax import nnx
 from epd_jax import checkpoint, diffusion, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, TrainConfig, replace
+from experiments.overfit import TEST_SETTING
 
 
 # ---------------------------------------------------------------------------------------------
@@ -119,6 +120,60 @@ def test_x0_scale_diffuses_scaled_displacements(scale):
     np.testing.assert_allclose(terms["x0_hat"], scale * x_t / sa, rtol=1e-4, atol=1e-3)
 
 
+def test_noise_draws_share_the_encoder_and_average_the_loss():
+    """``train.noise_draws = K``: the denoiser gets (K, A) steps and (K, A, X) samples drawn
+    independently per draw and agent, the encoder runs once, and sq is the mean over draws of each
+    draw's cumulative squared error (checked in float64 from what the network saw)."""
+    k, a = 5, 400
+    cfg = replace(Config(), **{"train.noise_draws": k})
+    sched = diffusion.make_schedule(cfg.diffusion)
+    x0 = jnp.asarray(np.random.default_rng(4).normal(2.0, 3.0, (a, 12)), jnp.float32)
+
+    class Counting(_RecordingZeroModel):
+        encodes = 0
+
+        def encode(self, inputs, *, deterministic, rngs=None):
+            Counting.encodes += 1
+            return None
+
+    m = Counting()
+    terms = train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((a,), bool)},
+                                   jax.random.key(5), sched, cfg)
+    assert Counting.encodes == 1 and m.t.shape == (k, a) and m.x_t.shape == (k, a, 12)
+    t = np.asarray(m.t)
+    assert t.min() >= 1 and t.max() <= 999
+    assert np.mean(t[0] == t[1]) < 0.01  # independent draws, not one t per agent repeated
+    sa = np.asarray(sched.sqrt_alphas_cumprod, np.float64)[t][..., None]
+    s1a = np.asarray(sched.sqrt_one_minus_alphas_cumprod, np.float64)[t][..., None]
+    eps = (np.asarray(m.x_t, np.float64) - sa * np.asarray(x0, np.float64)) / s1a
+    assert abs(eps.std() - 1.0) < 0.02 and abs(np.corrcoef(eps[0].ravel(), eps[1].ravel())[0, 1]) < 0.1
+    per_draw = (np.cumsum(eps.reshape(k, a, 6, 2), axis=2) ** 2).sum((2, 3))  # (K, A)
+    np.testing.assert_allclose(terms["sq"], per_draw.mean(0), rtol=2e-3, atol=2e-3)
+    assert terms["x0_hat"].shape == (a, 12)
+
+
+def test_one_noise_draw_is_the_original_draw():
+    """K = 1 keeps the original's draws: t = randint(split(key, 4)[0], (A,), 1, 1000) and
+    eps = normal(split(key, 4)[1], (1, A, X))."""
+    a = 50
+    cfg = Config()
+    assert cfg.train.noise_draws == 1
+    sched = diffusion.make_schedule(cfg.diffusion)
+    x0 = jnp.asarray(np.random.default_rng(6).normal(0.0, 2.0, (a, 12)), jnp.float32)
+    key = jax.random.key(8)
+    m = _RecordingZeroModel()
+    train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((a,), bool)}, key, sched, cfg)
+    k_t, k_eps, _, _ = jax.random.split(key, 4)
+    t = jax.random.randint(k_t, (a,), 1, 1000)
+    np.testing.assert_array_equal(np.asarray(m.t), np.asarray(t)[None])
+    eps = jax.random.normal(k_eps, (1, a, 12))
+    np.testing.assert_array_equal(np.asarray(m.x_t), np.asarray(diffusion.q_sample(
+        sched, x0[None], t[None], eps)))
+    with pytest.raises(ValueError, match="noise_draws"):
+        train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((a,), bool)}, key, sched,
+                               replace(cfg, **{"train.noise_draws": 0}))
+
+
 def test_v_prediction_loss_and_x0_hat():
     """``model.prediction = "v"``: with a zero output the loss is the cumulative MSE of
     v = sqrt(abar) eps - sqrt(1 - abar) x0 / s, and x0_hat = s sqrt(abar) x_t (zero v)."""
@@ -161,11 +216,9 @@ def test_one_step_monitor_hand_case():
 # The jitted update on a tiny network (one compile for the whole module)
 # ---------------------------------------------------------------------------------------------
 
-TINY = replace(Config(), **{
-    "model.hidden": 32, "model.num_heads": 2, "model.num_freq_bands": 8,
-    "model.num_denoiser_layers": 1, "model.dropout": 0.0,
-    "train.lr": 3e-3, "train.warmup_epochs": 0, "train.epochs": 1000,
-    "train.steps_per_epoch": 1})
+# The overfit setting of experiments.overfit (width 64, 4 bands, one denoiser layer, 64 noise draws
+# per agent and step, lr 5e-3, b2 0.99, cosine over 1000 steps), shared by this module's tests.
+TINY = replace(Config(), **{**TEST_SETTING, "train.epochs": 1000})
 
 
 @pytest.fixture(scope="module")
@@ -204,19 +257,22 @@ def test_update_step_runs(setup):
     assert all(np.isfinite(float(metrics[k])) for k in ("loss", "l2_grads", "l2_params",
                                                         "l2_updates"))
     assert float(metrics["loss_agents"]) == 10.0  # 3 + 7 fully observed, current agents
-    np.testing.assert_allclose(float(metrics["lr"]), 3e-3, rtol=1e-4)
+    np.testing.assert_allclose(float(metrics["lr"]), 5e-3, rtol=1e-4)
     moved = [np.abs(np.asarray(a) - b).max() for a, b in zip(jax.tree.leaves(new.params),
                                                              jax.tree.leaves(p0))]
     assert max(moved) > 0
 
 
 def test_overfits_two_scenes(setup):
-    """Two scenes, 1000 steps (random t and eps every step, ~30 s on an idle 2-core CPU): the mean
-    loss of the last 100 steps falls below 60 % of the zero-prediction loss (3.5) and of the first
-    10 steps. Measured: 3.46 -> 1.75 at this width (REFERENCE §13's full model reaches 0.53 on A2
-    after 64 epochs); the 1/10 target is not reached in 1000 steps by any variant tried (mean of
-    the last 100 losses: width 8; width 32 with 8 / 32 bands 1.74 / 1.82, lr 1e-2 1.73, two denoiser
-    layers 1.79; width 64 1.72; all still falling slowly at step 1000)."""
+    """The issue's target: two scenes, 1000 steps (random t and eps every step), and the mean
+    training loss of the last 100 steps falls below a tenth of the zero-prediction loss (3.5).
+
+    What makes it reachable is the gradient noise, not the width: at one (t, eps) draw per agent
+    (10 loss agents) every width, band count, depth and lr tried plateaued at 1.7; 64 draws per
+    agent per step sharing one encoder pass (``train.noise_draws``) reach 0.27 / 0.28 / 0.31 for
+    init seeds 0 / 1 / 2 (``python -m experiments.overfit``; BENCHMARKS "Overfitting two
+    scenes"). The loss at t = 1 stays near 2 (x_t would have to be resolved to 0.01 of its
+    noise), so this mean cannot go much lower in 1000 steps."""
     step, fresh, batch = setup
     state = fresh()
     key = jax.random.key(1)
@@ -226,7 +282,8 @@ def test_overfits_two_scenes(setup):
         losses.append(m["loss"])
     losses = np.asarray(jax.device_get(losses))
     first, tail = float(losses[:10].mean()), float(losses[-100:].mean())
-    assert tail < 0.6 * 3.5 and tail < 0.6 * first, (first, tail)
+    assert first > 3.0, first  # starts at (or above) the zero-prediction loss
+    assert tail < 0.1 * 3.5, (first, tail)
 
 
 def test_resume_matches_uninterrupted(setup, tmp_path):
@@ -248,6 +305,9 @@ def test_resume_matches_uninterrupted(setup, tmp_path):
     with checkpoint.Checkpointer(tmp_path / "ck") as ck:
         state, cursor, _ = ck.restore(abstract)
     assert int(state.step) == 3 and cursor["offset"] == 6
+    # Restored arrays are committed to the device, the fixture's fresh ones are not: a different
+    # jit cache key and a second ~20 s compile of the same step. The values go through unchanged.
+    state = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), state)
     for _ in range(3):
         state, _ = step(state, batch, key)
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ref)):
@@ -261,11 +321,13 @@ def test_micro_batch_accumulation_matches_full_batch(setup):
     import optax
 
     _, fresh, batch = setup
-    gd, _, _ = train.split_model(model_lib.EPDiffuser(TINY.model, nnx.Rngs(0)))
+    # Narrower than TINY (two compiles here) but with several noise draws per agent.
+    cfg = replace(TINY, **{"model.hidden": 32, "model.num_freq_bands": 2, "train.noise_draws": 3})
+    gd, _, _ = train.split_model(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
     tx = optax.sgd(1.0)
-    full = train.make_train_step(gd, tx, TINY)
-    chunked = train.make_train_step(gd, tx, TINY, micro_batch=1)
-    init = lambda: train.init_state(model_lib.EPDiffuser(TINY.model, nnx.Rngs(0)), tx, TINY)
+    full = train.make_train_step(gd, tx, cfg)
+    chunked = train.make_train_step(gd, tx, cfg, micro_batch=1)
+    init = lambda: train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg)
     p0 = jax.tree.map(np.asarray, init().params)
     key = jax.random.key(11)
     a, ma = full(init(), batch, key)
