@@ -8,8 +8,10 @@
   on its own, the DDIM loop is the difference.
 * Train step at batch 32 with the production config (scene S1 padded to 64 agents / 160 map
   elements, 32 copies): step time, scenes/s.
-* Compile times (lower + compile), XLA memory analysis, peak RSS, XLA cost-analysis FLOPs divided by
-  the measured time, compared with the measured 2048 x 2048 fp32 matmul rate.
+* Compile times (lower + compile), XLA memory analysis, peak RSS; for the sampler the XLA
+  cost-analysis FLOPs of encode + prepare and of one DDIM step compiled without loops
+  (``loop_free_flops``), encode + K steps over the measured time, as a fraction of the measured
+  2048 x 2048 fp32 matmul rate.
 
 Medians of ``--reps`` timed runs after one warm-up call. Random weights (timing does not depend on
 them). (Written as ``bench_model.py`` by the train-sample helper; renamed because another helper's
@@ -93,6 +95,37 @@ def parity_scene_record(sizes: SceneSizes):
     return src, rec
 
 
+def loop_free_flops(enc_fn, gd, params, rest, batch, samples: int) -> tuple[float, float]:
+    """XLA cost-analysis FLOPs of (encode + prepare, one cached DDIM step at ``samples``) for
+    ``batch``, each compiled (not run) WITHOUT loops: XLA counts a loop body once, so the sampler's
+    ``lax.scan`` over steps and the Fourier MLPs' scan over input dimensions would be undercounted.
+    The Fourier MLPs are traced with their all-dimensions-at-once form (same matmuls, same FLOPs).
+    The DDIM update's few elementwise ops per step are not included."""
+    from epd_jax import layers
+
+    def flops(compiled):
+        ca = compiled.cost_analysis()
+        return float((ca[0] if isinstance(ca, (list, tuple)) else ca)["flops"])
+
+    saved = layers._FOURIER_VECTORISE_ROWS
+    layers._FOURIER_VECTORISE_ROWS = 1 << 62  # read at trace time; fresh lambdas retrace
+    try:
+        enc = flops(jax.jit(lambda p, b: enc_fn(p, b)).lower(params, batch).compile())
+        cache = jax.eval_shape(enc_fn, params, batch)
+        nb, na, nx = batch["x0"].shape
+        x = jax.ShapeDtypeStruct((nb, samples, na, nx), jnp.float32)
+        t = jax.ShapeDtypeStruct((nb, samples, na), jnp.int32)
+
+        def step(p, c, x, t):
+            m = nnx.merge(gd, p, rest)
+            return jax.vmap(m.denoise_cached)(c, x, t)
+
+        stp = flops(jax.jit(step).lower(params, cache, x, t).compile())
+    finally:
+        layers._FOURIER_VECTORISE_ROWS = saved
+    return enc, stp
+
+
 def bench_sampler(cfg, reps, out):
     src, _ = parity_scene_record(cfg.data)
     model = model_lib.EPDiffuser(cfg.model, nnx.Rngs(0))
@@ -114,13 +147,18 @@ def bench_sampler(cfg, reps, out):
         fn = sampler.make_sample_fn(gd, cfg, s, k)
         c, info = _compile(fn, (params, rest), batch, key)
         t, ts = _median_time(lambda: c((params, rest), batch, key), reps)
-        flops = info.get("flops")
+        enc_flops, step_flops = loop_free_flops(enc_fn, gd, params, rest, batch, s)
+        total = enc_flops + k * step_flops
+        info["flops_as_compiled"] = info.pop("flops")  # loops counted once: not the work done
         out[f"sample_S{s}_K{k}"] = {
             "median_ms": 1e3 * t, "runs_ms": [1e3 * x for x in ts],
             "ddim_loop_ms": 1e3 * (t - t_enc), **info,
-            "gflops_per_s": (flops / t / 1e9) if isinstance(flops, float) else None}
+            "gflop_encode_prepare": enc_flops / 1e9, "gflop_per_step": step_flops / 1e9,
+            "gflop_total": total / 1e9, "gflops_per_s": total / t / 1e9}
         print(f"sample S={s} K={k}: {1e3 * t:.1f} ms (encoder {1e3 * t_enc:.1f} ms, loop "
-              f"{1e3 * (t - t_enc):.1f} ms), compile {info['compile_s']:.1f} s", flush=True)
+              f"{1e3 * (t - t_enc):.1f} ms), compile {info['compile_s']:.1f} s; "
+              f"{total / 1e9:.1f} GFLOP (encode + prepare {enc_flops / 1e9:.2f}, step "
+              f"{step_flops / 1e9:.2f}) = {total / t / 1e9:.0f} GFLOP/s", flush=True)
 
 
 def bench_train(cfg, reps, out, micro_batch):
@@ -141,10 +179,11 @@ def bench_train(cfg, reps, out, micro_batch):
         return m["loss"]
 
     t, ts = _median_time(run, reps)
-    flops = info.get("flops")
+    # The step's loops (micro-batch chunks, the Fourier MLPs' backward over dimensions) are each
+    # counted once by XLA's cost analysis, so no FLOP rate is derived from it.
+    info["flops_as_compiled"] = info.pop("flops")
     out[f"train_step_B{bs}_micro{micro_batch}"] = {
-        "median_s": t, "runs_s": ts, "scenes_per_s": bs / t, **info,
-        "gflops_per_s": (flops / t / 1e9) if isinstance(flops, float) else None}
+        "median_s": t, "runs_s": ts, "scenes_per_s": bs / t, **info}
     print(f"train step B={bs}: {t:.2f} s ({bs / t:.1f} scenes/s), compile {info['compile_s']:.1f} s",
           flush=True)
 
