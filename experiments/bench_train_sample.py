@@ -34,7 +34,7 @@ import numpy as np
 from flax import nnx
 
 from epd_jax import model as model_lib
-from epd_jax import sampler, train
+from epd_jax import layers, sampler, train
 from epd_jax.config import Config, replace
 from epd_jax.schema import SceneSizes, empty_record
 
@@ -56,6 +56,13 @@ def matmul_rate(reps):
     return 2 * 2048 ** 3 / t
 
 
+def compiled_flops(compiled) -> float:
+    """XLA cost-analysis FLOPs of a compiled executable (NaN when the backend gives none)."""
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    return float(ca.get("flops", float("nan")))
+
+
 def _compile(fn, *args):
     t0 = time.perf_counter()
     lowered = fn.lower(*args)
@@ -71,9 +78,7 @@ def _compile(fn, *args):
     except Exception as e:  # memory analysis is backend dependent
         info["memory_bytes"] = f"unavailable: {e}"
     try:
-        ca = compiled.cost_analysis()
-        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-        info["flops"] = float(ca.get("flops", float("nan")))
+        info["flops"] = compiled_flops(compiled)
     except Exception as e:
         info["flops"] = f"unavailable: {e}"
     return compiled, info
@@ -95,22 +100,27 @@ def parity_scene_record(sizes: SceneSizes):
     return src, rec
 
 
-def loop_free_flops(enc_fn, gd, params, rest, batch, samples: int) -> tuple[float, float]:
+def encode_prepare_fn(gd, rest):
+    """``(params, batch) -> DenoiserCache`` of every scene: encode + prepare, vmapped (not jitted)."""
+    def enc_fn(p, b):
+        def one(inp):
+            m = nnx.merge(gd, p, rest)
+            return m.prepare(m.encode(inp, deterministic=True))
+        return jax.vmap(one)(b)
+    return enc_fn
+
+
+def loop_free_flops(gd, params, rest, batch, samples: int) -> tuple[float, float]:
     """XLA cost-analysis FLOPs of (encode + prepare, one cached DDIM step at ``samples``) for
     ``batch``, each compiled (not run) WITHOUT loops: XLA counts a loop body once, so the sampler's
     ``lax.scan`` over steps and the Fourier MLPs' scan over input dimensions would be undercounted.
     The Fourier MLPs are traced with their all-dimensions-at-once form (same matmuls, same FLOPs).
     The DDIM update's few elementwise ops per step are not included."""
-    from epd_jax import layers
-
-    def flops(compiled):
-        ca = compiled.cost_analysis()
-        return float((ca[0] if isinstance(ca, (list, tuple)) else ca)["flops"])
-
+    enc_fn = encode_prepare_fn(gd, rest)
     saved = layers._FOURIER_VECTORISE_ROWS
     layers._FOURIER_VECTORISE_ROWS = 1 << 62  # read at trace time; fresh lambdas retrace
     try:
-        enc = flops(jax.jit(lambda p, b: enc_fn(p, b)).lower(params, batch).compile())
+        enc = compiled_flops(jax.jit(lambda p, b: enc_fn(p, b)).lower(params, batch).compile())
         cache = jax.eval_shape(enc_fn, params, batch)
         nb, na, nx = batch["x0"].shape
         x = jax.ShapeDtypeStruct((nb, samples, na, nx), jnp.float32)
@@ -120,7 +130,7 @@ def loop_free_flops(enc_fn, gd, params, rest, batch, samples: int) -> tuple[floa
             m = nnx.merge(gd, p, rest)
             return jax.vmap(m.denoise_cached)(c, x, t)
 
-        stp = flops(jax.jit(step).lower(params, cache, x, t).compile())
+        stp = compiled_flops(jax.jit(step).lower(params, cache, x, t).compile())
     finally:
         layers._FOURIER_VECTORISE_ROWS = saved
     return enc, stp
@@ -133,12 +143,7 @@ def bench_sampler(cfg, reps, out):
     batch = jax.device_put(train.batch_from_records([src], monitor=False, frames=True))
     key = jax.random.key(0)
 
-    def enc_fn(p, b):
-        def one(inp):
-            m = nnx.merge(gd, p, rest)
-            return m.prepare(m.encode(inp, deterministic=True))
-        return jax.vmap(one)(b)
-
+    enc_fn = encode_prepare_fn(gd, rest)
     enc_c, enc_info = _compile(jax.jit(enc_fn), params, batch)
     t_enc, _ = _median_time(lambda: enc_c(params, batch), reps)
     out["encoder"] = {"median_ms": 1e3 * t_enc, **enc_info}
@@ -147,7 +152,7 @@ def bench_sampler(cfg, reps, out):
         fn = sampler.make_sample_fn(gd, cfg, s, k)
         c, info = _compile(fn, (params, rest), batch, key)
         t, ts = _median_time(lambda: c((params, rest), batch, key), reps)
-        enc_flops, step_flops = loop_free_flops(enc_fn, gd, params, rest, batch, s)
+        enc_flops, step_flops = loop_free_flops(gd, params, rest, batch, s)
         total = enc_flops + k * step_flops
         info["flops_as_compiled"] = info.pop("flops")  # loops counted once: not the work done
         out[f"sample_S{s}_K{k}"] = {

@@ -8,7 +8,8 @@ from flax import nnx
 from epd_jax import layers, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
-from experiments.bench_train_sample import loop_free_flops
+from experiments.bench_train_sample import (compiled_flops, encode_prepare_fn,
+                                            loop_free_flops)
 
 
 def test_loop_free_flops_counts_every_dimension_and_scales_with_samples(monkeypatch):
@@ -18,19 +19,13 @@ def test_loop_free_flops_counts_every_dimension_and_scales_with_samples(monkeypa
     batch = jax.device_put(train.batch_from_records([parity_record("S2")], monitor=False,
                                                     frames=False))
 
-    def enc_fn(p, b):
-        def one(inp):
-            m = nnx.merge(gd, p, rest)
-            return m.prepare(m.encode(inp, deterministic=True))
-        return jax.vmap(one)(b)
-
+    enc_fn = encode_prepare_fn(gd, rest)
     # Force the per-dimension scan everywhere: XLA's count of the plain compile then sees one
     # dimension of every Fourier MLP only.
     monkeypatch.setattr(layers, "_FOURIER_VECTORISE_ROWS", 0)
-    ca = jax.jit(lambda p, b: enc_fn(p, b)).lower(params, batch).compile().cost_analysis()
-    as_compiled = float((ca[0] if isinstance(ca, (list, tuple)) else ca)["flops"])
-    enc1, step1 = loop_free_flops(enc_fn, gd, params, rest, batch, 1)
-    _, step2 = loop_free_flops(enc_fn, gd, params, rest, batch, 2)
+    as_compiled = compiled_flops(jax.jit(lambda p, b: enc_fn(p, b)).lower(params, batch).compile())
+    enc1, step1 = loop_free_flops(gd, params, rest, batch, 1)
+    _, step2 = loop_free_flops(gd, params, rest, batch, 2)
     assert layers._FOURIER_VECTORISE_ROWS == 0  # restored
     # 6-, 10- and 5-dimensional embeddings counted once each in the scan: far fewer FLOPs.
     assert enc1 > 2.0 * as_compiled, (enc1, as_compiled)
