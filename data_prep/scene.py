@@ -209,7 +209,8 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
                                                     degree=sizes.fut_degree)
     t_fut = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = map_fit.fit_map(raw.map, map_cache, degree=sizes.map_degree)
+    elements = map_fit.fit_map(raw.map, map_cache, degree=sizes.map_degree,
+                               where=raw.scenario_id)
     t_map = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -24,13 +24,12 @@ Dimension letters: N tracks, T steps, K polyline points.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 
-from data_prep import tfrecord
+from data_prep import map_fit, tfrecord
 from data_prep.raw import Crosswalk, LaneSegment, RawDataError, RawMap, RawScene, RawTracks
 from data_prep.womd_proto import Scenario
 
@@ -408,109 +407,6 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
 # 4. Map elements of the homogenized model input (REFERENCE §2.8)
 # ----------------------------------------------------------------------------------------------
 
-LANE_SPLIT_TOL = 0.1  # metres between raw end points and end control points before splitting
-LANE_SPLIT_MIN_POINTS = 8
-LANE_SPLIT_MAX_DEPTH = 3  # <= 8 sub-elements per lane
-
-
-class LaneSplitCache:
-    """(degree, md5(lane polyline)) -> list of (degree + 1, 2) sub-element control points, shared
-    across scenarios."""
-
-    def __init__(self):
-        self._fits: dict[tuple[int, str], list[np.ndarray]] = {}
-
-    def __len__(self) -> int:
-        return len(self._fits)
-
-    def fit(self, points: np.ndarray, degree: int = 3) -> list[np.ndarray]:
-        return self.fit_many([points], degree)[0]
-
-    def fit_many(self, polylines, degree: int = 3) -> list[list[np.ndarray]]:
-        """``split_fit_lanes`` with the cache: only the misses are fitted (in one batch)."""
-        pts = [np.ascontiguousarray(p, np.float64) for p in polylines]
-        keys = [(int(degree), hashlib.md5(p.tobytes()).hexdigest()) for p in pts]
-        miss = [i for i, k in enumerate(keys) if k not in self._fits]
-        for i, cps in zip(miss, split_fit_lanes([pts[i] for i in miss], degree=degree)):
-            self._fits[keys[i]] = cps
-        return [[c.copy() for c in self._fits[k]] for k in keys]
-
-
-def split_fit_lane(points: np.ndarray, depth: int = 0,
-                   fit: Callable[..., np.ndarray] | None = None,
-                   degree: int = 3) -> list[np.ndarray]:
-    """Recursive lane-centre fit of REFERENCE §2.8.
-
-    Fits (cleaning + 12-point resampling + TLS); if an end control point is more than 0.1 m from
-    the matching raw end point and the polyline has >= 8 points, splits it into halves sharing the
-    middle point (first floor(K/2)+1 points, last K-floor(K/2) points) and recurses, to depth 3.
-
-    Args:
-      points: (K, 2) lane polyline, K >= 2.
-      depth: recursion depth of this call.
-      fit: the polyline fit (default ``map_fit.fit_line`` with 12 samples and TLS).
-      degree: curve degree of the default fit (3).
-    Returns:
-      list of (degree + 1, 2) control points, in order along the lane (1 to 8 entries).
-    """
-    if fit is None:
-        from data_prep.map_fit import fit_line
-
-        def fit(p):
-            return fit_line(p, tls=True, clean=True, degree=degree)
-    points = np.asarray(points, np.float64)[:, :2]
-    cps = fit(points)
-    k = len(points)
-    gap = max(np.hypot(*(points[0] - cps[0])), np.hypot(*(points[-1] - cps[-1])))
-    if gap > LANE_SPLIT_TOL and k >= LANE_SPLIT_MIN_POINTS and depth < LANE_SPLIT_MAX_DEPTH:
-        h = k // 2
-        return (split_fit_lane(points[:h + 1], depth + 1, fit, degree)
-                + split_fit_lane(points[h:], depth + 1, fit, degree))
-    return [cps]
-
-
-def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None,
-                    degree: int = 3) -> list[list[np.ndarray]]:
-    """``split_fit_lane`` for many lanes at once: every piece pending at one recursion depth, over
-    all lanes, is fitted in a single batched ``map_fit.fit_lines`` call (the per-lane recursion
-    spent ~1.3 ms per fit in Python overhead; the result is the same, piece for piece).
-
-    Args:
-      polylines: sequence of (K_l, 2+) lane polylines, K_l >= 2.
-      fit_many: batched fit (default ``map_fit.fit_lines`` with 12 samples and TLS).
-      degree: curve degree of the default fit (3).
-
-    Returns:
-      per lane, the list of (degree + 1, 2) sub-element control points in order along the lane.
-    """
-    if fit_many is None:
-        from data_prep.map_fit import fit_lines
-
-        def fit_many(ps):
-            return fit_lines(ps, tls=True, clean=True, degree=degree)
-    # A piece is (lane, path, points, depth); ``path`` (0 = first half, 1 = second half at each
-    # split) sorts the finished pieces of a lane into their order along it.
-    pending = [(i, (), np.asarray(p, np.float64)[:, :2], 0) for i, p in enumerate(polylines)]
-    done = []
-    while pending:
-        fits = fit_many([pts for _, _, pts, _ in pending])
-        nxt = []
-        for (lane, path, pts, depth), cps in zip(pending, fits):
-            k = len(pts)
-            gap = max(np.hypot(*(pts[0] - cps[0])), np.hypot(*(pts[-1] - cps[-1])))
-            if gap > LANE_SPLIT_TOL and k >= LANE_SPLIT_MIN_POINTS and depth < LANE_SPLIT_MAX_DEPTH:
-                h = k // 2
-                nxt += [(lane, path + (0,), pts[:h + 1], depth + 1),
-                        (lane, path + (1,), pts[h:], depth + 1)]
-            else:
-                done.append((lane, path, np.asarray(cps)))
-        pending = nxt
-    out: list[list[np.ndarray]] = [[] for _ in polylines]
-    for lane, _, cps in sorted(done, key=lambda d: (d[0], d[1])):
-        out[lane].append(cps)
-    return out
-
-
 def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two long opposite sides of a crosswalk polygon, oriented the same way (REFERENCE §2.8).
 
@@ -544,25 +440,36 @@ def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, e2
 
 
-def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None, degree: int = 3):
+def womd_map_elements(raw_map: RawMap, cache: map_fit.LaneSplitCache | None = None,
+                      degree: int = 3, where: str = "map"):
     """The homogenized map elements: split lane centres, then 2 elements per crosswalk.
 
     Lanes (>= 2 points) -> ``split_fit_lane`` sub-elements, type VEHICLE/BIKE, boundaries zero,
     boundary type 0, intersection flag 2. Crosswalks -> centre line = mean of the two long
     edges, fitted with 4 samples and no TLS; forward and reversed element stored interleaved
     (cw1, cw1 reversed, cw2, ...), boundary type 15 (CROSSWALK), type PEDESTRIAN; ids stay with
-    their rows. ``degree``: curve degree (3; ``SceneSizes.map_degree``).
+    their rows. ``degree``: curve degree (3; ``SceneSizes.map_degree``). Lanes are fitted in the
+    global frame, as in the original (the TLS refinement depends on the frame's orientation).
 
     Returns:
       ``map_fit.MapElements`` (global frame).
+
+    Raises:
+      RawDataError: non-finite coordinates, naming ``where`` (the scenario) and the element.
     """
-    from data_prep.map_fit import NUM_CROSSWALK_SAMPLES, MapElements, fit_line
 
     cents, ids, types, btype = [], [], [], []
     lanes = [lane for lane in raw_map.lanes if len(lane.centerline) >= 2]
+    for lane in lanes:
+        if not np.all(np.isfinite(np.asarray(lane.centerline, np.float64)[:, :2])):
+            raise RawDataError(f"{where}: lane {lane.id}: non-finite coordinates")
+    for cw in raw_map.crosswalks:
+        parts = [p for p in (cw.edge1, cw.edge2, cw.polygon) if p is not None]
+        if not all(np.all(np.isfinite(np.asarray(p, np.float64))) for p in parts):
+            raise RawDataError(f"{where}: crosswalk {cw.id}: non-finite coordinates")
     polylines = [lane.centerline for lane in lanes]
     fitted = (cache.fit_many(polylines, degree) if cache is not None
-              else split_fit_lanes(polylines, degree=degree))
+              else map_fit.split_fit_lanes(polylines, degree=degree))
     for lane, subs in zip(lanes, fitted):
         cents += subs
         ids += [lane.id] * len(subs)
@@ -573,8 +480,8 @@ def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None, degr
             e1, e2 = cw.edge1, cw.edge2
         else:
             e1, e2 = crosswalk_edges(cw.polygon)
-        c = fit_line(0.5 * (np.asarray(e1)[:, :2] + np.asarray(e2)[:, :2]),
-                     NUM_CROSSWALK_SAMPLES, tls=False, degree=degree)
+        c = map_fit.fit_line(0.5 * (np.asarray(e1)[:, :2] + np.asarray(e2)[:, :2]),
+                             map_fit.NUM_CROSSWALK_SAMPLES, tls=False, degree=degree)
         cents += [c, c[::-1]]
         ids += [cw.id, cw.id]
         types += [PED_MAP_TYPE, PED_MAP_TYPE]
@@ -583,9 +490,10 @@ def womd_map_elements(raw_map: RawMap, cache: LaneSplitCache | None = None, degr
     cps = np.zeros((m, 3, degree + 1, 2), np.float64)
     if m:
         cps[:, 2] = np.stack(cents)
-    return MapElements(cps=cps, ids=np.asarray(ids, np.int64), type=np.asarray(types, np.int32),
-                       boundary_type=np.repeat(np.asarray(btype, np.int32)[:, None], 2, axis=1),
-                       is_intersection=np.full(m, 2, np.int32))
+    return map_fit.MapElements(
+        cps=cps, ids=np.asarray(ids, np.int64), type=np.asarray(types, np.int32),
+        boundary_type=np.repeat(np.asarray(btype, np.int32)[:, None], 2, axis=1),
+        is_intersection=np.full(m, 2, np.int32))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -620,7 +528,7 @@ def _lane_fit_rms(raw_map: RawMap, elements) -> float:
     return float(np.sqrt(sq / max(count, 1)))
 
 
-def build_womd_record(scene: RawScene, priors, sizes, cache: LaneSplitCache | None = None):
+def build_womd_record(scene: RawScene, priors, sizes, cache: map_fit.LaneSplitCache | None = None):
     """Fits a homogenized (or native-layout) scene into a padded scene record.
 
     Agents go through ``data_prep.scene.build_record`` (tracker, future fit, scene frame,
@@ -645,7 +553,7 @@ def build_womd_record(scene: RawScene, priors, sizes, cache: LaneSplitCache | No
                           signals=scene.map.signals))
     rec, stats = scene_mod.build_record(agents_only, priors, sizes)
     t0 = time.perf_counter()
-    elements = womd_map_elements(scene.map, cache, sizes.map_degree)
+    elements = womd_map_elements(scene.map, cache, sizes.map_degree, where=scene.scenario_id)
     t_map = time.perf_counter() - t0
     origin, theta = rec["global_origin"], float(rec["global_theta"])
     mcps = geometry.to_frame(elements.cps, origin, theta)
@@ -671,7 +579,7 @@ def build_womd_record(scene: RawScene, priors, sizes, cache: LaneSplitCache | No
 
 
 def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogenized",
-                 cache: LaneSplitCache | None = None, skipped: list | None = None
+                 cache: map_fit.LaneSplitCache | None = None, skipped: list | None = None
                  ) -> Iterator[tuple[dict, dict]]:
     """Reads, decodes, homogenizes and fits every scenario of one TFRecord file (batch mode).
 
@@ -687,7 +595,7 @@ def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogeni
 
     path = os.fspath(path)
     skipped = skipped if skipped is not None else []
-    cache = cache if cache is not None else LaneSplitCache()
+    cache = cache if cache is not None else map_fit.LaneSplitCache()
     bad: list[tfrecord.BadRecord] = []
     it = read_scenarios(path, skip_bad=True, bad=bad)
     while True:
@@ -722,7 +630,7 @@ def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogeni
 # component is the scenario id. A WOMD input is "<tfrecord path>#<record index>@<byte offset>/<id>",
 # found by an indexing pass that parses only the scenario id of every record.
 
-_WORKER_CACHE = LaneSplitCache()  # per worker process; fits are deterministic, so only speed
+_WORKER_CACHE = map_fit.LaneSplitCache()  # per worker process; fits are deterministic, so only speed
 _WORKER_CACHE_MAX = 200_000
 
 

@@ -100,19 +100,12 @@ def test_map_matches_original(built, fixture, raw):
     np.testing.assert_array_equal(rec["map_is_intersection"][:m], fixture["mapel_is_intersection"])
     assert np.all(rec["map_type"][m:] == -1) and np.all(rec["map_cps"][m:] == 0)
     # Element reference poses (centreline at tau = 0.5) against the original's load-time
-    # transform (float32). Centrelines fitted without TLS agree exactly; TLS-refined ones are
-    # re-timed along the lane (see test_map_fit), so their reference point slides along the
-    # original's curve (up to ~2.3 m here) but stays on it.
-    tls = np.array([len(la.left) > 6 or len(la.right) > 6 for la in raw.map.lanes] + [False] * 12)
+    # transform (float32): every element, TLS-refined centrelines included, agrees to float32
+    # rounding (the map fit reproduces the original's TLS, test_map_fit).
     pos, head = geometry.element_reference_pose(rec["map_cps"][:m, 2].astype(np.float64))
     d = np.hypot(*(pos - fixture["tb_reference_pos"]).T)
     dh = np.abs(geometry.wrap_angle(head - fixture["tb_reference_heading"]))
-    assert d[~tls].max() < 1e-4 and dh[~tls].max() < 1e-5
-    fine = polynomials.basis(3, np.linspace(0, 1, 4001))
-    for i in np.flatnonzero(tls):
-        curve = fine @ fixture["mapel_cps_f64"][i, 2]
-        assert np.min(np.hypot(*(curve - pos[i]).T)) < 0.05, i
-    assert dh[tls].max() < 0.1
+    assert d.max() < 1e-4 and dh.max() < 1e-5, (d.max(), dh.max())
 
 
 def test_map_features_in_scene_frame(built, fixture):
@@ -176,11 +169,20 @@ def test_truncation_keeps_focal_av_scored_then_nearest(raw, priors):
     # The focal agent is still the scene origin.
     np.testing.assert_allclose(rec["agent_x"][int(rec["focal_index"]), 49, :3], 0, atol=1e-5)
     # Map: the 20 elements whose reference point is nearest the focal agent, in original order.
+    # The two directions of a crosswalk share their reference point (up to rounding), so a tie at
+    # the cut may go either way: selected rows are full rows in order, none farther than any
+    # unselected one (1e-6 m).
     full, _ = scene.build_record(raw, priors, SceneSizes())
     pos, _ = geometry.element_reference_pose(full["map_cps"][:83, 2].astype(np.float64))
-    near = np.sort(np.argsort(np.hypot(*pos.T))[:20])
-    np.testing.assert_array_equal(rec["map_ids"][:20], full["map_ids"][near])
-    np.testing.assert_array_equal(rec["map_cps"][:20], full["map_cps"][near])
+    dist = np.hypot(*pos.T)
+    rows = [int(np.flatnonzero((full["map_cps"][:83] == c).all(axis=(1, 2, 3))
+                               & (full["map_ids"][:83] == i))[0])
+            for c, i in zip(rec["map_cps"][:20], rec["map_ids"][:20])]
+    assert rows == sorted(set(rows)) and len(rows) == 20
+    others = np.setdiff1d(np.arange(83), rows)
+    assert dist[rows].max() <= dist[others].min() + 1e-6
+    near = np.sort(np.argsort(dist)[:20])
+    assert np.abs(np.sort(dist[rows]) - np.sort(dist[near])).max() < 1e-6
     assert stats["map_elements_truncated"] == 63 and int(rec["num_map_elements_total"]) == 83
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_path
-from data_prep import waymo
+from data_prep import map_fit, waymo
 from data_prep.raw import RawDataError
 
 FILES = {"one": "motion_data_one_scenario.tfrecord", "input": "womd_scenario_input.tfrecord"}
@@ -276,7 +276,7 @@ def test_split_fit_lane_recursion_rule():
         return cps
 
     pts = np.stack([np.arange(40.0), np.zeros(40)], axis=1)
-    pieces = waymo.split_fit_lane(pts, fit=fit)
+    pieces = map_fit.split_fit_lane(pts, fit=fit)
     assert calls[:3] == [40, 21, 11]
     # Leaves: 11->(6,6), 11->(6,6), 11->(6,6), 10 (no split) = 7 pieces.
     assert len(pieces) == 7
@@ -284,10 +284,10 @@ def test_split_fit_lane_recursion_rule():
     assert pieces[-1][-1][0] == pytest.approx(39.0)
     # Depth limit: a fit that never reaches the ends stops at 8 pieces.
     pts = np.stack([np.arange(200.0), np.zeros(200)], axis=1)
-    pieces = waymo.split_fit_lane(pts, fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)
+    pieces = map_fit.split_fit_lane(pts, fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)
     assert len(pieces) == 8
     # Short polylines (< 8 points) are never split.
-    assert len(waymo.split_fit_lane(pts[:7], fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)) == 1
+    assert len(map_fit.split_fit_lane(pts[:7], fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)) == 1
 
 
 def test_womd_map_elements_real(homogenized):
@@ -347,7 +347,7 @@ def womd_priors():
 
 @pytest.fixture(scope="module")
 def lane_cache():
-    return waymo.LaneSplitCache()
+    return map_fit.LaneSplitCache()
 
 
 def test_build_womd_record(homogenized, womd_priors, lane_cache):
@@ -449,13 +449,36 @@ def test_batched_lane_splitting_equals_recursive(shared):
     msg = msg[-1] if isinstance(msg, tuple) else msg
     raw, _ = W.decode_scenario(msg, path=str(path), record=0)
     lines = [l.centerline for l in raw.map.lanes if len(l.centerline) >= 2]
-    batched = W.split_fit_lanes(lines)
+    batched = map_fit.split_fit_lanes(lines)
     assert sum(len(b) for b in batched) > len(lines)  # some lanes were split
     for line, subs in zip(lines, batched):
-        ref = W.split_fit_lane(line)
+        ref = map_fit.split_fit_lane(line)
         assert len(ref) == len(subs)
         for a, b in zip(ref, subs):
             np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_womd_lanes_use_the_originals_tls_fit(shared):
+    """WOMD lane centres go through the same fit as A2 boundaries: cleaning, 12 samples and the
+    original's TLS refinement (REFERENCE §2.8), in the global frame."""
+    path = shared("data", "real", "womd", "scenario_proto", "motion_data_one_scenario.tfrecord")
+    _, msg = next(iter(waymo.read_scenarios(path)))
+    raw, _ = waymo.decode_scenario(msg, path=str(path), record=0)
+    elements = waymo.womd_map_elements(raw.map)
+    lanes = [la for la in raw.map.lanes if len(la.centerline) >= 2]
+    checked = moved = 0
+    for lane in lanes:
+        rows = np.flatnonzero((elements.ids == lane.id) & (elements.type != waymo.PED_MAP_TYPE))
+        if len(rows) != 1:  # split lanes are covered by the batched/recursive test
+            continue
+        pts = np.asarray(lane.centerline, np.float64)[:, :2]
+        x = map_fit.resample(map_fit.clean_polyline(pts), map_fit.NUM_SAMPLES)
+        uniform = map_fit.fit_line(pts)
+        expected = map_fit.tls_refine(x[None], uniform[None]).cps[0]
+        np.testing.assert_allclose(elements.cps[rows[0], 2], expected, atol=1e-12)
+        checked += 1
+        moved += np.abs(expected - uniform).max() > 1e-6
+    assert checked > 20 and moved > checked // 2, (checked, moved)
 
 
 def test_native_layout_future_fit_covers_the_8s_future(shared):
