@@ -19,15 +19,20 @@ round-trips through the target's own tree structure.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import pathlib
 from typing import Any, Mapping
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import nnx
+
+from epd_jax.config import Config, ConfigError, ModelConfig
 
 __all__ = ["Checkpointer", "save_params", "restore_params", "tree_to_nested", "nested_to_tree",
-           "CheckpointError"]
+           "CheckpointError", "LoadedModel", "load_model", "export_model"]
 
 
 class CheckpointError(RuntimeError):
@@ -191,3 +196,151 @@ def read_params_meta(path: str | pathlib.Path) -> dict:
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
         out = ckpt.restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
     return dict(out["meta"] or {})
+
+
+# ----------------------------------------------------------------------------------------------
+# Models: one way to export and one way to load (every command uses these)
+# ----------------------------------------------------------------------------------------------
+
+WEIGHTS = ("ema", "raw")
+
+
+@dataclasses.dataclass
+class LoadedModel:
+    """A restored model with everything it was trained with.
+
+    Attributes:
+      graphdef: the ``EPDiffuser`` graph definition (``nnx.split``).
+      params: nnx.State of its ``nnx.Param`` variables (host arrays).
+      rest: nnx.State of its other variables (empty for EP-Diffuser).
+      config: the WHOLE ``Config`` saved with the weights (model, diffusion, train, eval, data).
+      source: what was loaded, for reports (path, step, EMA or raw).
+      step: training step of the weights (None when unknown, e.g. imported weights).
+      weights: "ema", "raw", or "export" (a weights-only checkpoint: whatever was exported).
+    """
+
+    graphdef: Any
+    params: Any
+    rest: Any
+    config: Config
+    source: str
+    step: int | None = None
+    weights: str = "export"
+
+    @property
+    def variables(self) -> tuple[Any, Any]:
+        """``(params, rest)``: the first argument of the compiled sampler."""
+        return self.params, self.rest
+
+
+def _abstract_model(cfg: Config):
+    from epd_jax import model as model_lib
+    from epd_jax import train
+
+    abstract = nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
+    return train.split_model(abstract)
+
+
+def export_model(path: str | pathlib.Path, params, cfg: Config,
+                 meta: Mapping[str, Any] | None = None) -> pathlib.Path:
+    """Weights-only checkpoint that carries the whole config (``load_model`` reads it back).
+
+    Args:
+      path: output folder (must not exist; Orbax writes a temporary folder and renames it).
+      params: nnx.State of the parameters (device or host).
+      cfg: the run's Config.
+      meta: extra JSON metadata (step, source, ...).
+    """
+    with jax.transfer_guard("allow"):
+        host = jax.device_get(params)
+    # model_config repeats config["model"] for readers that need only the network's shape.
+    save_params(path, host, meta={**dict(meta or {}), "config": cfg.to_dict(),
+                                  "model_config": cfg.to_dict()["model"]})
+    return pathlib.Path(path)
+
+
+def _config_of_export(path: pathlib.Path, meta: Mapping[str, Any]) -> tuple[Config, str]:
+    if isinstance(meta.get("config"), Mapping):
+        return Config.from_dict(meta["config"], f"{path}/meta config"), ""
+    mc = meta.get("model_config")
+    if isinstance(mc, Mapping):  # weights without a run (imported torch weights, old exports)
+        try:
+            model_cfg = ModelConfig(**dict(mc))
+        except TypeError as e:
+            raise CheckpointError(f"{path}: model_config: {e}") from e
+        return Config(model=model_cfg), " (model config only: diffusion/eval settings are defaults)"
+    raise CheckpointError(f"{path}: checkpoint metadata has neither 'config' nor 'model_config', so "
+                          f"the model is unknown (metadata keys: {sorted(meta)})")
+
+
+def _load_export(path: pathlib.Path) -> LoadedModel:
+    meta = read_params_meta(path)
+    try:
+        cfg, note = _config_of_export(path, meta)
+    except ConfigError as e:
+        raise CheckpointError(str(e)) from e
+    graphdef, a_params, rest = _abstract_model(cfg)
+    params = restore_params(path, a_params)
+    step = meta.get("step")
+    return LoadedModel(graphdef, params, rest, cfg, f"{path}{note}",
+                       int(step) if step is not None else None, "export")
+
+
+def _load_train_state(workdir: pathlib.Path, weights: str, step: int | None) -> LoadedModel:
+    from epd_jax import model as model_lib
+    from epd_jax import train
+
+    cfg_path = workdir / "config.json"
+    if not cfg_path.is_file():
+        raise CheckpointError(f"{workdir}: has checkpoints/ but no config.json")
+    try:
+        cfg = Config.from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
+    except (json.JSONDecodeError, ConfigError) as e:
+        raise CheckpointError(f"{cfg_path}: {e}") from e
+    graphdef, _, _ = _abstract_model(cfg)
+    tx = train.make_optimizer(cfg.train, 1)  # the optimizer state's structure, not its schedule
+    abstract = jax.eval_shape(lambda: train.init_state(
+        model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg))
+    with Checkpointer(workdir / "checkpoints") as ck:
+        if ck.latest_step() is None:
+            raise CheckpointError(f"{workdir}/checkpoints: no complete checkpoint")
+        with jax.transfer_guard("allow"):
+            state, _, _ = ck.restore(abstract, step=step)
+    use_ema = weights == "ema" and state.ema_params is not None
+    params = state.ema_params if use_ema else state.params
+    got = int(np.asarray(state.step))
+    kind = "EMA" if use_ema else ("raw; the run kept no EMA" if weights == "ema" else "raw")
+    return LoadedModel(graphdef, params, state.rest, cfg,
+                       f"{workdir}/checkpoints/{got} ({kind})", got, "ema" if use_ema else "raw")
+
+
+def load_model(path: str | pathlib.Path, weights: str = "ema", step: int | None = None
+               ) -> LoadedModel:
+    """Loads a model with its whole config, from any of the three places weights live.
+
+    * a weights-only checkpoint (``export_model`` / ``save_params`` folder with ``params/``);
+    * a training workdir with ``checkpoints/`` and ``config.json``: the train state at ``step``
+      (default the latest); ``weights="ema"`` takes the EMA weights when the run kept them (the
+      raw ones otherwise, and ``source`` says so), ``"raw"`` the raw parameters;
+    * a workdir with only ``export/step_<N>`` folders: the newest export (or ``step``'s).
+
+    Raises:
+      CheckpointError: naming the path and what is missing or inconsistent.
+    """
+    if weights not in WEIGHTS:
+        raise CheckpointError(f"weights must be one of {WEIGHTS}, got {weights!r}")
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: not a params checkpoint or training run (no such folder)")
+    if (path / "params").is_dir():
+        return _load_export(path)
+    if (path / "checkpoints").is_dir() and any((path / "checkpoints").iterdir()):
+        return _load_train_state(path, weights, step)
+    exports = sorted((path / "export").glob("step_*")) if (path / "export").is_dir() else []
+    if step is not None:
+        exports = [e for e in exports if e.name == f"step_{int(step):08d}"]
+    if exports:
+        return _load_export(exports[-1])
+    at = f" at step {step}" if step is not None else ""
+    raise CheckpointError(f"{path}: not a params checkpoint (no params/) nor a training run (no "
+                          f"checkpoints/ or export/step_<N>{at})")

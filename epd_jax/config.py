@@ -1,13 +1,15 @@
-"""Frozen configuration dataclasses: model, diffusion, training, sampling, data.
+"""Frozen configuration dataclasses: model, diffusion, training, evaluation, data.
 
 Every shape constant comes from one ``Config``; the shard manifest is checked against ``Config.data``.
 Named variants live in ``experiments/configs``; ``replace`` derives small test configs.
+``Config.to_dict`` / ``Config.from_dict`` are what checkpoints and exports store and read back.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
-from typing import Any
+from typing import Any, Iterable, Mapping
 
 from epd_jax.schema import SceneSizes
 
@@ -94,7 +96,6 @@ class DiffusionConfig:
     schedule: str = "scaled_linear"  # "scaled_linear" (code) | "paper_linear" (paper table)
     train_t_min: int = 1
     train_t_max: int = 999  # inclusive
-    ddim_steps: int = 10
     eta: float = 0.0
     sampler: str = "ddim"  # "ddim" | "ddpm"
 
@@ -126,24 +127,114 @@ class TrainConfig:
     keep_checkpoints: int = 3
 
 
+WOSAC_CONFIGS = ("2024", "2025")  # realism metric configurations (epd_jax.metrics.config)
+BASELINE_NAMES = ("cv", "replay", "noise")  # epd_jax.baselines: constant velocity, log, log + noise
+
+
 @dataclasses.dataclass(frozen=True)
-class SampleConfig:
+class EvalConfig:
+    """Sampling and scoring settings of evaluation, sweeps, ablations and the demo (REFERENCE §9).
+
+    Attributes:
+      num_samples: S futures per scene (WOSAC scores 32).
+      ddim_steps: K reverse steps (a divisor of ``num_train_timesteps``).
+      postprocess: REFERENCE §9.2 post-processing of the model's samples.
+      wosac_config: realism metric configuration, "2024" (the paper's) or "2025".
+      subset: "all", "R20P", "C500" or an id-list file.
+      baselines: reference predictors scored beside the model (names of ``BASELINE_NAMES``).
+      batch_size: scenes per sampler call.
+      seed: sampler / noise-baseline / R20P seed.
+      plots: scenes drawn (the first ones).
+    """
+
     num_samples: int = 32
     ddim_steps: int = 10
     postprocess: bool = True
+    wosac_config: str = "2024"
+    subset: str = "all"
+    baselines: tuple[str, ...] = BASELINE_NAMES
+    batch_size: int = 8
+    seed: int = 0
+    plots: int = 2
+
+    def __post_init__(self):
+        if isinstance(self.baselines, str):  # "--set eval.baselines=cv,replay"
+            object.__setattr__(self, "baselines",
+                               tuple(b.strip() for b in self.baselines.split(",") if b.strip()))
+        else:
+            object.__setattr__(self, "baselines", tuple(self.baselines))
+        unknown = sorted(set(self.baselines) - set(BASELINE_NAMES))
+        if unknown:
+            raise ValueError(f"EvalConfig.baselines: unknown {unknown}; choose from "
+                             f"{list(BASELINE_NAMES)}")
+        if str(self.wosac_config) not in WOSAC_CONFIGS:
+            raise ValueError(f"EvalConfig.wosac_config must be one of {WOSAC_CONFIGS}, got "
+                             f"{self.wosac_config!r}")
+        object.__setattr__(self, "wosac_config", str(self.wosac_config))
+        if self.num_samples < 1 or self.ddim_steps < 1 or self.batch_size < 1:
+            raise ValueError("EvalConfig: num_samples, ddim_steps and batch_size must be >= 1")
+
+
+class ConfigError(ValueError):
+    """A config dict does not match the config classes (unknown or mistyped field, named)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
+    """Everything a run is: the model, the diffusion process, training, evaluation and the scene
+    sizes. Saved with every checkpoint and export (``to_dict``) and read back whole
+    (``from_dict``), so a loaded model is sampled and scored with the settings it was trained with.
+    """
+
     name: str = "base"
     model: ModelConfig = ModelConfig()
     diffusion: DiffusionConfig = DiffusionConfig()
     train: TrainConfig = TrainConfig()
-    sample: SampleConfig = SampleConfig()
+    eval: EvalConfig = EvalConfig()
     data: SceneSizes = SceneSizes()
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Nested plain dict (JSON-able: tuples become lists)."""
+        return json_safe(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], where: str = "config") -> "Config":
+        """Inverse of ``to_dict``. Missing fields take their defaults; an unknown field anywhere is
+        refused with a ``ConfigError`` naming it and ``where`` (the file it came from)."""
+        return _from_dict(cls, d, where)
+
+
+def json_safe(obj):
+    """Tuples -> lists, recursively (what JSON gives back)."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def _from_dict(cls, d, where: str):
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{where}: expected a mapping for {cls.__name__}, got "
+                          f"{type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown {cls.__name__} field(s) {unknown} (known: "
+                          f"{sorted(fields)})")
+    kwargs = {}
+    for name, value in d.items():
+        default = fields[name].default
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _from_dict(type(default), value, f"{where}: {name}")
+        elif isinstance(default, tuple) and isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from e
 
 
 def replace(cfg, **changes):
@@ -157,5 +248,36 @@ def replace(cfg, **changes):
         else:
             flat[key] = value
     for head, sub in nested.items():
+        if not hasattr(cfg, head) or not dataclasses.is_dataclass(getattr(cfg, head)):
+            raise ConfigError(f"unknown config section {head!r} in override {head}.{next(iter(sub))}")
         flat[head] = replace(getattr(cfg, head), **sub)
-    return dataclasses.replace(cfg, **flat)
+    known = {f.name for f in dataclasses.fields(cfg)}
+    unknown = sorted(set(flat) - known)
+    if unknown:
+        raise ConfigError(f"unknown {type(cfg).__name__} field(s) {unknown}")
+    try:
+        return dataclasses.replace(cfg, **flat)
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(str(e)) from e
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``["train.lr=1e-3", "model.representation=sequence"]`` -> dotted-key overrides for ``replace``.
+
+    Values are Python literals when they parse as one (numbers, None, True, tuples), else strings.
+
+    Raises:
+      ConfigError: an item without ``=``.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k.strip()] = v
+    return out

@@ -205,3 +205,21 @@ def _finish(fig, path):
         fig.savefig(path)
         plt.close(fig)
     return fig
+
+
+def plot_predictions(record: Mapping[str, Any], predictions: Mapping[str, Mapping[str, Any]],
+                     folder) -> None:
+    """Scene and focal-agent kinematics figures of one scene's predictions (the model's if it is
+    among them, else the first predictor's), as ``<id>_<predictor>_{scene,kinematics}.png``."""
+    import pathlib
+
+    name = "model" if "model" in predictions else next(iter(predictions))
+    fut = predictions[name]
+    sid = record["scenario_id"]
+    folder = pathlib.Path(folder)
+    plot_scene(record, fut["global_xy"], path=folder / f"{sid}_{name}_scene.png",
+               title=f"{sid}: {name}")
+    focal = int(record["focal_index"])
+    plot_kinematics(record, fut["global_xy"], fut["global_heading"], focal,
+                    path=folder / f"{sid}_{name}_kinematics.png",
+                    title=f"{sid}: {name}, focal agent {record['agent_ids'][focal]}")

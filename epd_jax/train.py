@@ -186,7 +186,7 @@ def reduce_loss(sq, mask, x_dim: int):
     return jnp.sum(sq * mask) / (x_dim * jnp.maximum(jnp.sum(mask), 1.0))
 
 
-def _batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic, t=None,
+def batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic, t=None,
                    keys=None):
     """Per-scene terms vmapped over the batch; scene b uses ``split(key, B)[b]`` (or ``keys[b]``)."""
     if keys is None:
@@ -240,7 +240,7 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config,
 
     def grads_full(state, batch, key):
         def loss_fn(params):
-            terms = _batched_terms(graphdef, params, state.rest, batch, key, sched, cfg, False)
+            terms = batched_terms(graphdef, params, state.rest, batch, key, sched, cfg, False)
             return reduce_loss(terms["sq"], terms["mask"], x_dim), terms["mask"]
 
         (loss, mask), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -259,7 +259,7 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config,
                               {"batch": batch, "keys": keys})
 
         def chunk_loss(params, ch):
-            terms = _batched_terms(graphdef, params, state.rest, ch["batch"], None, sched, cfg,
+            terms = batched_terms(graphdef, params, state.rest, ch["batch"], None, sched, cfg,
                                    False, keys=ch["keys"])
             return jnp.sum(terms["sq"] * terms["mask"]) / denom
 
@@ -326,11 +326,11 @@ def make_eval_step(graphdef, cfg: Config) -> Callable:
     t_max = cfg.diffusion.num_train_timesteps
 
     def evaluate(params, rest, batch, key):
-        terms = _batched_terms(graphdef, params, rest, batch, key, sched, cfg, True)
+        terms = batched_terms(graphdef, params, rest, batch, key, sched, cfg, True)
         out = {"sq_sum": jnp.sum(terms["sq"] * terms["mask"]),
                "elements": x_dim * jnp.sum(terms["mask"])}
         if "fut_target" in batch:
-            mon = _batched_terms(graphdef, params, rest, batch, jax.random.fold_in(key, 1), sched,
+            mon = batched_terms(graphdef, params, rest, batch, jax.random.fold_in(key, 1), sched,
                                  cfg, True, t=t_max)
             out.update(one_step_monitor(mon["x0_hat"], batch, cfg))
         return out

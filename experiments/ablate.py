@@ -23,8 +23,8 @@ A variant may name its own shards (a degree change needs shards prepared with th
 manifest is checked against the variant's model config and a mismatch is an error naming the
 fields). Everything else (seed, step budget, batch size, evaluation scenes, S, K, WOSAC config) is
 shared. Per variant, in ``out/variants/<name>/``: ``config.json``, ``metrics.jsonl`` (train loss),
-``params/`` (a ``checkpoint.save_params`` checkpoint usable by ``experiments.eval`` and
-``experiments.sweep``), ``eval.json`` and ``result.json``. A variant with a ``result.json`` is
+``checkpoints/``, ``params/`` (the exported weights with the whole config, usable by
+``experiments.eval`` and ``experiments.sweep``), ``eval.json`` and ``result.json``. A variant with a ``result.json`` is
 finished and not redone (resumable: rerun the same command after an interruption; an unfinished
 variant restarts from scratch). ``out/comparison.{md,json,png}`` compare all variants: realism meta
 and its three parts, minADE (WOSAC and conventional), coverage, parameters, train time (compile
@@ -34,19 +34,15 @@ excluded and reported apart), sampling time per scene.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import pathlib
 import shutil
 import sys
-import time
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from experiments import eval as ev
-from experiments import sweep as sw
 
 COLUMNS = (
     ("realism_meta_metric", "Realism meta", 4), ("kinematic_metrics", "Kinematic", 4),
@@ -119,7 +115,7 @@ def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
     overrides = {**spec.get("set", {}), **variant.get("set", {})}
     try:
         cfg = get_config(spec.get("config", "base"), **overrides)
-    except (TypeError, ValueError, KeyError) as e:
+    except (TypeError, ValueError, KeyError) as e:  # ConfigError is a ValueError
         raise AblationError(f"{spec['_path']}: variant {variant['name']!r}: bad override ({e})") \
             from e
     seed = int(spec.get("seed", cfg.train.seed))
@@ -130,77 +126,12 @@ def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
 # One variant
 # --------------------------------------------------------------------------------------------
 
-def train_variant(cfg, shards: str, workdir: pathlib.Path, progress: bool) -> dict:
-    """Trains from scratch for the budget in ``cfg.train`` (max_steps or epochs).
-
-    Returns:
-      dict: params, rest, graphdef, steps, train_s (compile excluded), first_step_s (compile and
-      first update), final_loss (mean of the last 10 logged losses), num_params.
-    """
-    import jax
-    from flax import nnx
-
-    from epd_jax import data, train
-    from epd_jax import model as model_lib
-
-    ds = data.ShardDataset(shards, cfg)  # checks the manifest (degrees, sizes) against cfg
-    bs = cfg.train.batch_size
-    steps_per_epoch = cfg.train.steps_per_epoch or ds.num_scenes // bs
-    if steps_per_epoch < 1:
-        raise AblationError(f"{shards}: {ds.num_scenes} scenes < batch size {bs}")
-    total = cfg.train.epochs * steps_per_epoch
-    if cfg.train.max_steps is not None:
-        total = min(total, cfg.train.max_steps)
-    tx = train.make_optimizer(cfg.train, steps_per_epoch)
-    abstract = nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(cfg.train.seed)))
-    gd, _, _ = train.split_model(abstract)
-    state = jax.jit(lambda: train.init_state(
-        model_lib.EPDiffuser(cfg.model, nnx.Rngs(cfg.train.seed)), tx, cfg))()
-    update = train.make_train_step(gd, tx, cfg)
-    base_key = jax.random.key(cfg.train.seed)
-    rep, pts = cfg.model.representation, cfg.model.seq_map_points
-    log = (workdir / "metrics.jsonl").open("w")
-    losses, first_step_s, t_train = [], math.nan, 0.0
-    batches = ds.batches(bs, seed=cfg.train.seed)
-    try:
-        for step in range(total):
-            b = next(batches)
-            n = next(iter(b.arrays.values())).shape[0]
-            recs = [{k: v[i] for k, v in b.arrays.items()} for i in range(n)]
-            host = train.batch_from_records(recs, monitor=False, frames=False,
-                                            representation=rep, seq_map_points=pts)
-            dev = jax.device_put(host)
-            t0 = time.perf_counter()
-            state, m = update(state, dev, base_key)
-            loss = float(jax.device_get(m["loss"]))  # blocks: the step is done
-            dt = time.perf_counter() - t0
-            if step == 0:
-                first_step_s = dt
-            else:
-                t_train += dt
-            train.check_finite({"loss": loss, "step": step})
-            losses.append(loss)
-            if step % cfg.train.log_every == 0 or step == total - 1:
-                log.write(json.dumps({"step": step, "loss": loss}) + "\n")
-                log.flush()
-            if progress and (step % max(1, total // 10) == 0 or step == total - 1):
-                print(f"  step {step + 1}/{total}: loss {loss:.4f}", file=sys.stderr)
-    finally:
-        log.close()
-    # Updates after the first (compiled) one, scaled to the full budget.
-    per_step = t_train / max(total - 1, 1)
-    return {"params": state.params, "rest": state.rest, "graphdef": gd, "steps": total,
-            "train_s": t_train, "train_s_per_step": per_step, "first_step_s": first_step_s,
-            "final_loss": float(np.mean(losses[-10:])),
-            "num_params": model_lib.count_params(abstract)}
-
-
 def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: bool) -> dict:
-    """Trains, checkpoints and evaluates one variant; writes and returns its result."""
-    import jax
-
-    from epd_jax import checkpoint, data
-    from epd_jax.config import Config
+    """Trains (``epd_jax.loop``), exports and evaluates (``epd_jax.evaluate``) one variant; writes
+    and returns its result."""
+    from epd_jax import checkpoint, data, loop
+    from epd_jax import evaluate as ev_lib
+    from epd_jax.config import replace
     from epd_jax.schema import SceneSizes
 
     name = variant["name"]
@@ -212,48 +143,54 @@ def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: b
     eval_shards = variant.get("eval_shards") or spec["eval_shards"]
     sizes = SceneSizes.from_dict(data.read_manifest(train_shards)["sizes"])
     cfg = variant_config(spec, variant, sizes)
-    (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     if progress:
         print(f"[{name}] training ({cfg.model.representation}, {train_shards})", file=sys.stderr)
-    tr = train_variant(cfg, train_shards, workdir, progress)
-    params_dir = workdir / "params"
-    checkpoint.save_params(params_dir, jax.device_get(tr["params"]),
-                           meta={"model_config": dataclasses.asdict(cfg.model),
-                                 "variant": name, "steps": tr["steps"]})
+    tr = loop.train_and_evaluate(cfg, train_shards, None, workdir, export_to=workdir / "params",
+                                 progress=False, log=_logger(progress, name))
     e = dict(spec.get("eval", {}))
-    samples, k = int(e.get("samples", 32)), int(e.get("ddim_steps", 10))
-    model = ev.LoadedModel(tr["graphdef"], (tr["params"], tr["rest"]),
-                           Config(model=cfg.model, diffusion=cfg.diffusion), str(params_dir))
+    eval_fields = {"num_samples": int(e.get("samples", 32)),
+                   "ddim_steps": int(e.get("ddim_steps", 10)), "subset": e.get("subset", "all"),
+                   "batch_size": int(e.get("batch_size", 8)),
+                   "wosac_config": str(e.get("config", "2024")),
+                   "postprocess": bool(e.get("postprocess", True)),
+                   "seed": int(spec.get("seed", 0))}
+    model = checkpoint.load_model(tr.export)
+    ecfg = replace(model.config, **{f"eval.{k}": v for k, v in eval_fields.items()}).eval
     if progress:
-        print(f"[{name}] evaluating ({eval_shards}, S={samples}, K={k})", file=sys.stderr)
-    scenes = sw.SceneSet(eval_shards, cfg.model, subset=e.get("subset", "all"),
-                         batch_size=int(e.get("batch_size", 8)), config=e.get("config", "2024"),
-                         samples=samples, seed=int(spec.get("seed", 0)))
-    res = sw.run_k(model, scenes, k, samples=samples, seed=int(spec.get("seed", 0)),
-                   config=e.get("config", "2024"), postprocess=bool(e.get("postprocess", True)))
+        print(f"[{name}] evaluating ({eval_shards}, S={ecfg.num_samples}, K={ecfg.ddim_steps})",
+              file=sys.stderr)
+    res = ev_lib.timed_pass(model, ev_lib.SceneSet(eval_shards, ecfg, cfg.model), ecfg)
     with (workdir / "eval_rows.jsonl").open("w") as f:
         for r in res["rows"]:
             f.write(json.dumps(r, sort_keys=True) + "\n")
-    metrics = {f: res["predictors"][ev.MODEL].get(f, {"mean": math.nan, "std": math.nan})
+    metrics = {f: res["predictors"][ev_lib.MODEL].get(f, {"mean": math.nan, "std": math.nan})
                for f, _, _ in COLUMNS}
     result = {
         "name": name, "representation": cfg.model.representation,
         "degrees": {"hist": cfg.model.hist_degree, "fut": cfg.model.fut_degree,
                     "map": cfg.model.map_degree},
         "overrides": variant.get("set", {}), "train_shards": train_shards,
-        "eval_shards": eval_shards, "num_params": tr["num_params"], "steps": tr["steps"],
-        "train_s": tr["train_s"], "train_s_per_step": tr["train_s_per_step"],
-        "first_step_s": tr["first_step_s"], "final_loss": tr["final_loss"],
+        "eval_shards": eval_shards, "num_params": tr.num_params, "steps": tr.steps,
+        "train_s": tr.train_s, "train_s_per_step": tr.train_s_per_step,
+        "first_step_s": tr.first_step_s, "final_loss": tr.final_loss,
+        "weights": model.source,
         "sample_s_per_scene": res["sample_s_per_scene"], "compile_sampler_s": res["compile_s"],
         "compiles_during_timing": res["compiles_during_timing"],
-        "num_eval_scenes": res["num_scenes"], "samples": samples, "ddim_steps": k,
-        "metrics": metrics,
+        "num_eval_scenes": res["num_scenes"], "samples": ecfg.num_samples,
+        "ddim_steps": ecfg.ddim_steps, "metrics": metrics,
     }
     (workdir / "eval.json").write_text(json.dumps(
         {k2: v for k2, v in res.items() if k2 != "rows"}, indent=2, sort_keys=True))
     # result.json last: its presence marks the variant finished.
     (workdir / "result.json").write_text(json.dumps(result, indent=2, sort_keys=True))
     return result
+
+
+def _logger(progress: bool, name: str):
+    def log(msg: str) -> None:
+        if progress:
+            print(f"  [{name}] {msg}", file=sys.stderr)
+    return log
 
 
 # --------------------------------------------------------------------------------------------
@@ -350,6 +287,10 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from epd_jax import data
+    from epd_jax.checkpoint import CheckpointError
+    from epd_jax.config import ConfigError
+    from epd_jax.evaluate import EvalError
+    from epd_jax.loop import TrainError
 
     ap = argparse.ArgumentParser(prog="python -m experiments.ablate",
                                  description=__doc__.split("\n\n")[0])
@@ -360,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     try:
         summary = ablate(args.spec, only, progress=not args.quiet)
-    except (AblationError, sw.SweepError, ev.EvalError, FileNotFoundError,
+    except (AblationError, EvalError, CheckpointError, ConfigError, TrainError, FileNotFoundError,
             data.ManifestMismatchError, data.ShardFormatError) as e:
         print(f"ablate: {e}", file=sys.stderr)
         return 2

@@ -86,8 +86,7 @@ def _compile(fn, *args):
 
 def parity_scene_record(sizes: SceneSizes):
     """Parity scene S1 (50 agents, 150 map elements): (unpadded record, record padded to sizes)."""
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-    from _scenes import parity_record  # test helper, reads shared/data/parity
+    from epd_jax.parity import parity_record
 
     src = parity_record("S1")
     rec = empty_record(sizes)
@@ -206,7 +205,7 @@ def main(argv=None) -> int:
     import flax
     import optax
 
-    from experiments.train import _overrides  # the KEY=VALUE parser of the training CLI
+    from epd_jax.config import parse_overrides as _overrides
 
     overrides = _overrides(args.set)
     cfg = replace(Config(), **overrides)

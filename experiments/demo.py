@@ -13,8 +13,8 @@ configuration, 2-3 CPU-minutes, nearly all of it XLA compiles):
                             (``data_prep.priors_estimate``), or ``--priors DIR`` as given.
   4. shards                 every split prepared into shards with the ``python -m data_prep av2``
                             code (``data_prep.__main__.run_av2``: shards, executor, scene builder).
-  5. train                  ``experiments.train`` (reduced size and steps, printed).
-  6. eval                   32 DDIM futures per scene, scored with ``experiments.eval.evaluate``
+  5. train                  ``epd_jax.loop.train_and_evaluate`` (reduced size and steps, printed).
+  6. eval                   32 DDIM futures per scene, scored with ``epd_jax.evaluate.evaluate``
                             against the constant-velocity and logged-replay baselines, on the SUMO
                             validation scenes, the sensor-log scenes and the real A2 scenario.
   7. report                 ``report.md`` (+ the eval helper's PNG plots) under ``--out``.
@@ -343,7 +343,7 @@ def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
         "train.eval_every": max(1, s.steps // 4),
         # A few checkpoints (each save costs ~1 s): the last step always saves.
         "train.checkpoint_every": max(1, s.steps // 4) if s.steps >= 8 else s.steps,
-        "sample.num_samples": s.num_samples, "sample.ddim_steps": s.ddim_steps,
+        "eval.num_samples": s.num_samples, "eval.ddim_steps": s.ddim_steps,
         # The short-budget recipe of BENCHMARKS ("Why the short runs were dispersed"): unit-RMS
         # diffusion units (3 m ~ the RMS of SUMO displacements), v-prediction, and EMA weights
         # for sampling with a horizon of ~1/6 of the run (init weight 0.25 % at 600+ steps).
@@ -362,23 +362,6 @@ def model_config(s: DemoSettings):
 
     name, overrides = config_overrides(s)
     return get_config(name, **overrides)
-
-
-def _missing(call: str, helper: str, err: Exception | None = None) -> DemoError:
-    why = f" ({type(err).__name__}: {err})" if err is not None else ""
-    return DemoError(f"missing piece: {call} (helper {helper!r}) is not in the tree{why}")
-
-
-def _import(module: str, attr: str, helper: str):
-    import importlib
-
-    try:
-        mod = importlib.import_module(module)
-    except ImportError as e:
-        raise _missing(f"{module}.{attr}", helper, e) from e
-    if not hasattr(mod, attr):
-        raise _missing(f"{module}.{attr}", helper)
-    return getattr(mod, attr)
 
 
 # --------------------------------------------------------------------------------------------
@@ -424,89 +407,53 @@ def settings_from_args(argv=None) -> DemoSettings:
 
 def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib.Path
                 ) -> tuple[dict, Callable]:
-    """``experiments.train.main`` on the demo shards (resumes from its own checkpoints)."""
+    """``epd_jax.loop.train_and_evaluate`` on the demo shards (resumes from its own checkpoints)."""
     base, overrides = config_overrides(s)
     key = {"model": s.model, "config": overrides, "val": s.val_during_training}
 
     def run(folder: pathlib.Path) -> dict:
-        import jax
-
-        train_main = _import("experiments.train", "main", "train-sample")
-        from epd_jax import model as model_lib
-        from flax import nnx
+        from epd_jax import loop
 
         cfg = model_config(s)
-        argv = ["--shards", str(train_shards), "--workdir", str(folder), "--config", base,
-                "--resume"] + ([] if s.progress else ["--no-progress"])
-        if s.val_during_training:  # the tiny run skips it: one compile less
-            argv += ["--val-shards", str(val_shards)]
-        for k, v in overrides.items():
-            argv += ["--set", f"{k}={v!r}"]
-        try:
-            rc = train_main(argv)
-        finally:
-            # experiments.train disallows implicit transfers process-wide; the later stages of
-            # this process move host data on purpose.
-            jax.config.update("jax_transfer_guard", "allow")
-        if rc != 0:
-            raise DemoError(f"train: experiments.train.main({argv}) returned {rc}")
-        metrics = [json.loads(l) for l in (folder / "metrics.jsonl").read_text().splitlines()]
+        # The tiny run skips validation during training: one compile less.
+        res = loop.train_and_evaluate(cfg, train_shards,
+                                      val_shards if s.val_during_training else None, folder,
+                                      resume=True, progress=s.progress)
+        metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
         losses = [m for m in metrics if "loss" in m]
         vals = [m for m in metrics if "val_loss" in m]
-        n_params = model_lib.count_params(
-            nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0))))
-        info = {"workdir": str(folder), "config": base, "params": n_params, "steps": s.steps,
-                "batch_size": s.batch_size, "first_loss": losses[0]["loss"] if losses else None,
+        info = {"workdir": str(folder), "export": str(res.export), "config": base,
+                "params": res.num_params, "steps": s.steps, "batch_size": s.batch_size,
+                "first_loss": losses[0]["loss"] if losses else None,
                 "last_loss": losses[-1]["loss"] if losses else None,
                 "last_val": vals[-1] if vals else None,
-                "summary": f"{base} model ({n_params:,} parameters, width {cfg.model.hidden}), "
-                           f"{s.steps} steps of batch {s.batch_size}"}
+                "summary": f"{base} model ({res.num_params:,} parameters, width "
+                           f"{cfg.model.hidden}), {s.steps} steps of batch {s.batch_size}"}
         return info
 
     return key, run
 
 
-
-
-def export_params(workdir: pathlib.Path, dest: pathlib.Path) -> dict:
-    """Latest train-state checkpoint of ``workdir`` -> a ``checkpoint.save_params`` folder with the
-    ``model_config`` metadata ``experiments.eval.load_model`` reads.
-
-    The weights come from ``experiments.sample.load_weights`` (EMA weights when the run kept them),
-    the config from the run's ``config.json``.
-    """
-    import dataclasses as dc
-
-    from epd_jax import checkpoint
-
-    config_from_json = _import("experiments.sample", "config_from_json", "train-sample")
-    load_weights = _import("experiments.sample", "load_weights", "train-sample")
-    cfg = config_from_json(workdir / "config.json")
-    args = argparse.Namespace(params=None, workdir=str(workdir))
-    _, (params, _rest), where = load_weights(args, cfg)
-    if dest.exists():
-        shutil.rmtree(dest)
-    checkpoint.save_params(dest, params, meta={"model_config": dc.asdict(cfg.model),
-                                               "config": cfg.to_dict(), "source": where})
-    return {"params": str(dest), "from": where}
-
-
-def stage_eval(s: DemoSettings, workdir: pathlib.Path, shard_dirs: dict[str, pathlib.Path]
+def stage_eval(s: DemoSettings, export: pathlib.Path, shard_dirs: dict[str, pathlib.Path]
                ) -> tuple[dict, Callable]:
-    """``experiments.eval.evaluate`` of the trained model and the constant-velocity and
-    logged-replay baselines on every evaluation split (S DDIM samples per scene)."""
+    """``epd_jax.evaluate.evaluate`` of the trained model (its exported weights and settings) and
+    the constant-velocity and logged-replay baselines on every evaluation split."""
     key = {"num_samples": s.num_samples, "ddim_steps": s.ddim_steps, "splits": sorted(shard_dirs)}
 
     def run(folder: pathlib.Path) -> dict:
-        evaluate = _import("experiments.eval", "evaluate", "eval")
-        exported = export_params(workdir, folder / "params")
-        info: dict[str, Any] = {"params": exported}
+        from epd_jax import checkpoint, plots
+        from epd_jax import evaluate as ev_lib
+        from epd_jax.config import replace
+
+        model = checkpoint.load_model(export)
+        ecfg = replace(model.config.eval, baselines=("cv", "replay"),
+                       batch_size=s.eval_batch_size, seed=s.seed, plots=s.plots)
+        info: dict[str, Any] = {"params": {"params": str(export), "from": model.source}}
         for name, shards_dir in shard_dirs.items():
             t0 = time.perf_counter()
-            summary = evaluate(shards_dir, exported["params"], samples=s.num_samples,
-                               ddim_steps=s.ddim_steps, baselines=("cv", "replay"),
-                               out=folder / name, batch_size=s.eval_batch_size, seed=s.seed,
-                               plots=s.plots, progress=s.progress)
+            summary = ev_lib.evaluate(shards_dir, model, ecfg, out=folder / name,
+                                      progress=s.progress, plot=plots.plot_predictions)
+            (folder / name / "report.md").write_text(ev_lib.markdown(summary))
             summary.pop("rows", None)
             info[name] = {"dir": str(folder / name), "num_scenes": summary["num_scenes"],
                           "predictors": summary["predictors"],
@@ -659,7 +606,7 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
     r.stage("train", *stage_train(s, pathlib.Path(sh["train"]["dir"]),
                                   pathlib.Path(sh["sumo-val"]["dir"])), needs=("shards",))
     eval_dirs = {n: pathlib.Path(sh[n]["dir"]) for n in eval_splits}
-    r.stage("eval", *stage_eval(s, pathlib.Path(r.results["train"].info["workdir"]), eval_dirs),
+    r.stage("eval", *stage_eval(s, pathlib.Path(r.results["train"].info["export"]), eval_dirs),
             needs=("shards", "train"))
     r.stage("report", *stage_report(s, r), needs=tuple(r.results))
     log(f"demo: finished in {time.perf_counter() - t_start:.1f} s; report: "

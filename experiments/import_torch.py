@@ -11,14 +11,13 @@ checkpoint (``.ckpt``/``.pt``; needs torch). The model is the released configura
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 
 from flax import nnx
 
 from epd_jax import checkpoint, interop
-from epd_jax.config import ModelConfig
+from epd_jax.config import Config, ModelConfig
 from epd_jax.model import EPDiffuser, count_params
 
 
@@ -32,9 +31,10 @@ def import_state_dict(state_dict_path: str | pathlib.Path, out: str | pathlib.Pa
     # Abstract construction (no random init): every parameter is overwritten by the import.
     model = nnx.eval_shape(lambda: EPDiffuser(cfg, nnx.Rngs(0)))
     interop.load_torch_state_dict(model, sd, where=str(state_dict_path))
-    checkpoint.save_params(out, nnx.state(model, nnx.Param), meta={
-        "source": str(pathlib.Path(state_dict_path).absolute()), "format": "torch_state_dict",
-        "model_config": dataclasses.asdict(cfg), "num_params": count_params(model)})
+    # The original's run: its model with every other setting at the original's defaults.
+    checkpoint.export_model(out, nnx.state(model, nnx.Param), Config(name="original", model=cfg),
+                            meta={"source": str(pathlib.Path(state_dict_path).absolute()),
+                                  "format": "torch_state_dict", "num_params": count_params(model)})
     return model
 
 

@@ -15,7 +15,6 @@ v loss at each t), comparable with the 3.5 of predicting zero noise.
 from __future__ import annotations
 
 import argparse
-import pathlib
 import sys
 import time
 from typing import Sequence
@@ -36,10 +35,8 @@ DRAWS = 32
 
 def two_scenes():
     """The parity scenes S2 and S1 (truncated to 7 agents / 20 map elements) as one batch."""
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-    from _scenes import parity_record  # the tests' reader of ../shared/data/parity
-
     from epd_jax import train
+    from epd_jax.parity import parity_record
     return train.batch_from_records([parity_record("S2"), parity_record("S1", 7, 20)],
                                     monitor=False, frames=False)
 
@@ -52,7 +49,7 @@ def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
     from epd_jax import diffusion, train
     from epd_jax import model as model_lib
     from epd_jax.config import Config, replace
-    from experiments.diagnose import per_t_table
+    from epd_jax.diagnostics import per_t_table
 
     cfg = replace(Config(), **{**TEST_SETTING, "train.epochs": steps, **overrides})
     tx = train.make_optimizer(cfg.train, cfg.train.steps_per_epoch)
@@ -81,7 +78,7 @@ def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from experiments.train import _overrides  # the KEY=VALUE parser of the training CLI
+    from epd_jax.config import parse_overrides as _overrides
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=1000)
@@ -94,11 +91,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     variants = args.variant or [""]
     try:
         batch = two_scenes()
-    except BaseException as e:  # the tests' reader skips (pytest's Skipped) when data is missing
-        if isinstance(e, (KeyboardInterrupt, SystemExit)):
-            raise
-        raise SystemExit(f"experiments.overfit needs the parity scenes of ../shared/data/parity "
-                         f"(and pytest, the [test] extra): {type(e).__name__}: {e}") from None
+    except FileNotFoundError as e:
+        print(f"overfit: {e}", file=sys.stderr)
+        return 2
     seeds = args.seed or [0]
     print("| variant | seed | first 10 | last 100 | uniform-t loss | eps-equivalent | "
           + " | ".join(f"t={t}" for t in T_GRID[::3]) + " | s |")

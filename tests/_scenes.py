@@ -1,34 +1,14 @@
 """Scene records for the train/sampler/checkpoint tests, built from the parity scenes S1/S2
-(REFERENCE fixtures in shared/data/parity): the npz keys mapped onto the schema's field names."""
+(REFERENCE fixtures in shared/data/parity) by ``epd_jax.parity.parity_record``; the folder comes
+from ``conftest.shared_path``, which fails (not skips) in CI when the shared data is missing."""
 
 from __future__ import annotations
 
-import numpy as np
 from conftest import shared_path
+
+from epd_jax import parity
 
 
 def parity_record(name: str, max_agents: int | None = None, max_map: int | None = None) -> dict:
-    """The parity scene ``name`` ("S1"/"S2") as a scene record, optionally truncated.
-
-    Only the fixed-size fields the model, loss and sampler read are filled (plus frames)."""
-    z = np.load(shared_path("data", "parity", f"scene_{name}.npz"))
-    a = z["agent_x"].shape[0] if max_agents is None else max_agents
-    m = z["map_mapel_cps"].shape[0] if max_map is None else max_map
-    rot = z["global_R"]
-    return {
-        "agent_valid": np.ones(a, bool),
-        "agent_type": z["agent_object_type"][:a].astype(np.int32),
-        "agent_category": z["agent_track_category"][:a].astype(np.int32),
-        "agent_x": z["agent_x"][:a].astype(np.float32),
-        "agent_y": z["agent_y"][:a].astype(np.float32),
-        "agent_x_mask": z["agent_timestep_x_mask"][:a].astype(bool),
-        "agent_y_mask": z["agent_timestep_y_mask"][:a].astype(bool),
-        "agent_time_window": z["agent_time_window"][:a].astype(np.float32),
-        "agent_cps_hist": z["agent_cps_mean"][:a].astype(np.float32),
-        "agent_cps_fut": z["agent_cps_mean_fut"][:a].astype(np.float32),
-        "map_valid": np.ones(m, bool),
-        "map_cps": z["map_mapel_cps"][:m].astype(np.float32),
-        "map_type": z["map_mapel_type"][:m].astype(np.int32),
-        "global_origin": z["global_origin"].astype(np.float64),
-        "global_theta": np.float64(np.arctan2(rot[1, 0], rot[0, 0])),
-    }
+    """The parity scene ``name`` ("S1"/"S2") as a scene record, optionally truncated."""
+    return parity.parity_record(name, max_agents, max_map, folder=shared_path("data", "parity"))

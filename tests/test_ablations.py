@@ -12,7 +12,7 @@ import numpy as np
 from flax import nnx
 from test_eval import shard_dir  # noqa: F401  (module fixture: 3 real A2 scenes)
 
-from epd_jax import checkpoint
+from epd_jax import checkpoint, timing
 from epd_jax import sampler as sampler_mod
 from epd_jax.config import ModelConfig
 from epd_jax.model import EPDiffuser, count_params
@@ -25,7 +25,7 @@ TINY = dict(hidden=16, num_heads=2, num_freq_bands=4, num_encoder_layers=0,
 
 def test_compile_counter_can_fail():
     f = jax.jit(lambda x: x * 3.0 + 1.0)
-    with sweep.count_backend_compiles() as n:
+    with timing.count_backend_compiles() as n:
         f(np.float32(2.0)).block_until_ready()
         first = n[0]
         f(np.float32(5.0)).block_until_ready()

@@ -31,7 +31,7 @@ def _zero_output_model(scale):
 
 def test_per_t_table_closed_form():
     from epd_jax import diffusion
-    from experiments.diagnose import per_t_table
+    from epd_jax.diagnostics import per_t_table
     from experiments.overfit import two_scenes
 
     shared_path("data", "parity", "scene_S2.npz")
@@ -48,7 +48,7 @@ def test_per_t_table_closed_form():
 
 def test_ddim_table_closed_form():
     from epd_jax import diffusion, train
-    from experiments.diagnose import ddim_table
+    from epd_jax.diagnostics import ddim_table
 
     shared_path("data", "parity", "scene_S2.npz")
     gd, w, cfg = _zero_output_model(3.0)

@@ -22,7 +22,7 @@ _VARIANTS = {
         "model.num_denoiser_layers": 1,
         "train.batch_size": 4, "train.epochs": 2, "train.warmup_epochs": 1, "train.max_steps": 20,
         "train.log_every": 5, "train.checkpoint_every": 10, "train.keep_checkpoints": 2,
-        "sample.num_samples": 4, "sample.ddim_steps": 5,
+        "eval.num_samples": 4, "eval.ddim_steps": 5,
     },
 }
 

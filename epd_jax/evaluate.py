@@ -1,0 +1,459 @@
+"""The evaluation driver: records -> sampled futures -> post-processing -> scores (REFERENCE §9).
+
+One path from scene records to scored futures, used by ``experiments.sample``, ``eval``, ``sweep``,
+``ablate`` and the demo:
+
+* ``ModelSampler``: ONE compiled sampler per (batch size, S, K); a batch of records is padded to
+  the batch size by repeating its last record (one padding policy: every compiled call sees the
+  same shapes, and padded rows are real scenes, so nothing degenerate runs); batch i of a pass uses
+  the key ``fold_in(key(seed), i)``, so the same scenes, batch size, seed, S and K give the same
+  futures in every command.
+* ``futures_of``: the one post-processing path (``epd_jax.postprocess``) and the one float64 host
+  step from the scene frame to the global frame (city coordinates reach ~1e4 m).
+* ``score_futures``: WOSAC realism (``epd_jax.metrics.score_scenario``) plus the registered
+  displacement metrics (``epd_jax.metrics.get_metric``: min_ade, min_fde, coverage).
+* ``evaluate``: the driver over a shard directory, with the baselines beside the model.
+
+Dimension names: S samples, A agents, T future steps (60), N scenes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+
+import jax
+import numpy as np
+
+from epd_jax import baselines as baselines_mod
+from epd_jax import data, features, geometry, sampler, timing, train
+from epd_jax import metric_scene as ms
+from epd_jax import subsets as subsets_mod
+from epd_jax.checkpoint import LoadedModel
+from epd_jax.config import Config, EvalConfig, ModelConfig
+from epd_jax.metrics import get_metric, score_scenario
+from epd_jax.postprocess import PostprocessConfig, postprocess
+
+MODEL = "model"
+BASELINES = {"cv": "constant_velocity", "replay": "logged_replay", "noise": "logged_with_noise"}
+DISPLACEMENT_METRICS = ("min_ade", "min_fde", "coverage")  # registry names (metrics.registry)
+
+
+class EvalError(RuntimeError):
+    """Bad evaluation input (checkpoint, shards, subset, options); the message names it."""
+
+
+# --------------------------------------------------------------------------------------------
+# Shards against the model
+# --------------------------------------------------------------------------------------------
+
+def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -> None:
+    """Shards must be prepared with the model's degrees and step counts (``data.check_manifest``
+    restricted to the model: evaluation shards may use other padding sizes)."""
+    data.check_manifest(dataset.manifest, Config(model=model_cfg, data=dataset.sizes),
+                        str(dataset.manifest_path))
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling and post-processing
+# --------------------------------------------------------------------------------------------
+
+def postprocess_config(model_cfg: ModelConfig, enabled: bool) -> PostprocessConfig:
+    """REFERENCE §9.2; Seq-Diffuser samples have no control points: finite-difference headings."""
+    source = "finite_difference" if model_cfg.representation == "sequence" else "derivative"
+    return PostprocessConfig(enabled=enabled, heading_source=source)
+
+
+def futures_of(out: Mapping[str, np.ndarray], b: int, record: Mapping[str, Any],
+               model_cfg: ModelConfig, pp: PostprocessConfig) -> dict[str, Any]:
+    """Post-processed global futures of scene ``b`` of a (host) sampler output.
+
+    Returns:
+      dict: global_xy (S, A, T, 2) float64, global_heading (S, A, T) float64,
+      stationary_fraction (float).
+    """
+    tb = features.target_builder(record)
+    cps = out["cps"][b] if model_cfg.representation == "polynomial" else None
+    fut = postprocess(out["traj_agent"][b], cps, tb["agent_origin"], tb["agent_theta"],
+                      np.zeros(2, np.float32), np.float32(0.0), pp)
+    scene_xy = np.asarray(fut.scene_xy, np.float64)
+    theta = float(record["global_theta"])
+    gxy = geometry.from_frame(scene_xy, np.asarray(record["global_origin"], np.float64), theta)
+    gh = geometry.wrap_angle(np.asarray(fut.global_heading, np.float64) + theta)
+    return {"global_xy": gxy, "global_heading": gh,
+            "stationary_fraction": float(np.mean(np.asarray(fut.stationary)))}
+
+
+def chunks(records: Iterable[Mapping[str, Any]], size: int) -> Iterator[list]:
+    """Consecutive lists of ``size`` records (the last may be shorter)."""
+    chunk: list = []
+    for rec in records:
+        chunk.append(rec)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+class ModelSampler:
+    """One compiled sampler for fixed (batch size, S, K) and the model's own settings.
+
+    Args:
+      model: a ``checkpoint.LoadedModel`` (its whole config drives the sampler).
+      num_samples, ddim_steps: S and K.
+      batch_size: scenes per call.
+      seed: batch i uses ``fold_in(key(seed), i)``.
+      postprocess: REFERENCE §9.2 post-processing in ``futures``.
+    """
+
+    def __init__(self, model: LoadedModel, num_samples: int, ddim_steps: int, batch_size: int,
+                 seed: int = 0, postprocess: bool = True):
+        self.model = model
+        self.num_samples, self.ddim_steps = int(num_samples), int(ddim_steps)
+        self.batch_size = int(batch_size)
+        try:
+            self.jitted = jax.jit(sampler.make_sample_fn(model.graphdef, model.config,
+                                                         self.num_samples, self.ddim_steps,
+                                                         jit=False))
+        except ValueError as e:  # e.g. K not a divisor of the schedule length
+            raise EvalError(f"sampler (S={num_samples}, K={ddim_steps}): {e}") from e
+        self.pp = postprocess_config(model.config.model, postprocess)
+        self.key = jax.random.key(seed)
+        self.variables = jax.device_put(model.variables)
+        self.fn: Callable = self.jitted
+
+    def host_batch(self, records: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+        """Model inputs of ``records`` padded to the batch size by repeating the last record."""
+        if not 0 < len(records) <= self.batch_size:
+            raise ValueError(f"{len(records)} records for a batch of {self.batch_size}")
+        recs = list(records) + [records[-1]] * (self.batch_size - len(records))
+        mc = self.model.config.model
+        return train.batch_from_records(recs, monitor=False, representation=mc.representation,
+                                        seq_map_points=mc.seq_map_points)
+
+    def batch_key(self, index: int):
+        return jax.random.fold_in(self.key, index)
+
+    def compile(self, batch: Mapping[str, np.ndarray]) -> float:
+        """Compiles ahead of time for ``batch``'s shapes (later calls run only that executable);
+        returns the compile seconds."""
+        t0 = time.perf_counter()
+        self.fn = self.jitted.lower(self.variables, jax.device_put(batch),
+                                    self.batch_key(0)).compile()
+        return time.perf_counter() - t0
+
+    def sample(self, batch: Mapping[str, Any], index: int) -> dict[str, Any]:
+        """Device outputs of the sampler for batch number ``index`` (not blocked on)."""
+        return self.fn(self.variables, batch, self.batch_key(index))
+
+    def futures(self, records: Sequence[Mapping[str, Any]], host_out: Mapping[str, np.ndarray]
+                ) -> list[dict[str, Any]]:
+        mc = self.model.config.model
+        return [futures_of(host_out, b, rec, mc, self.pp) for b, rec in enumerate(records)]
+
+    def __call__(self, records: Sequence[Mapping[str, Any]], index: int
+                 ) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
+        """(host sampler outputs of the real rows, post-processed futures) of batch ``index``."""
+        out = jax.device_get(self.sample(jax.device_put(self.host_batch(records)), index))
+        n = len(records)
+        raw = {k: np.asarray(v)[:n] for k, v in out.items() if not isinstance(v, dict)}
+        return raw, self.futures(records, out)
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring
+# --------------------------------------------------------------------------------------------
+
+def prepare_scene(record: Mapping[str, Any]):
+    """(padded MetricScene, StepConfig, max_eval) of a record; padding keeps recompiles rare."""
+    scene = ms.metric_scene_from_record(record)
+    scene = ms.pad_scene(scene, n_agents=ms.bucket(len(record["agent_ids"])))
+    n_eval = int(np.sum(scene.eval_mask))
+    return scene, ms.steps_for_record(record), max(16, ms.bucket(n_eval))
+
+
+def displacement_metrics(scene, rollouts, steps) -> dict[str, float]:
+    """The registered displacement metrics (REFERENCE §9.6), each the mean over its valid entries:
+    minADE / minFDE over the future steps per evaluated agent with a valid future (min over
+    samples), and coverage."""
+    out: dict[str, float] = {}
+    for name in DISPLACEMENT_METRICS:
+        res = get_metric(name)(scene, rollouts, current_index=steps.current_index)
+        value, valid = np.asarray(res.value, np.float64), np.asarray(res.valid, bool)
+        valid = np.broadcast_to(valid, value.shape)
+        out[name] = float(value[valid].mean()) if valid.any() else math.nan
+    out["num_evaluated"] = int(np.sum(np.asarray(scene.eval_mask)))
+    return out
+
+
+def score_futures(record, futures: Mapping[str, np.ndarray], wosac_config: str,
+                  prepared=None) -> dict[str, Any]:
+    """All report fields of one scene and predictor (WOSAC fields + displacement metrics)."""
+    scene, steps, max_eval = prepared or prepare_scene(record)
+    rollouts = ms.rollouts_from_futures(record, futures["global_xy"], futures["global_heading"],
+                                        scene=scene)
+    out = score_scenario(scene, rollouts, wosac_config, steps, max_eval)
+    out.update(displacement_metrics(scene, rollouts, steps))
+    if "stationary_fraction" in futures:
+        out["stationary_fraction"] = futures["stationary_fraction"]
+    return out
+
+
+def baseline_futures(name: str, record, num_samples: int, seed: int = 0) -> dict:
+    """Futures of a reference predictor (``BASELINES`` key)."""
+    fn = baselines_mod.BASELINES[BASELINES[name]]
+    if name == "noise":
+        return fn(record, num_samples, seed=seed)
+    return fn(record, num_samples)
+
+
+def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
+    """predictor -> field -> {mean, std, n} over scenes (population std; NaNs skipped)."""
+    by: dict[str, dict[str, list[float]]] = {}
+    for r in rows:
+        d = by.setdefault(r["predictor"], {})
+        for k, v in r.items():
+            if k in ("predictor", "scenario_id") or isinstance(v, bool) \
+                    or not isinstance(v, (int, float)):
+                continue
+            d.setdefault(k, []).append(float(v))
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for pred, fields in by.items():
+        out[pred] = {}
+        for k, vals in fields.items():
+            a = np.asarray(vals, np.float64)
+            a = a[np.isfinite(a)]
+            out[pred][k] = {"mean": float(a.mean()) if a.size else math.nan,
+                            "std": float(a.std()) if a.size else math.nan, "n": int(a.size)}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Scene selection and the driver
+# --------------------------------------------------------------------------------------------
+
+def progress_bar(it, total, enabled: bool, desc: str):
+    if not enabled:
+        return it
+    from tqdm import tqdm
+    return tqdm(it, total=total, desc=desc, unit="scene", file=sys.stderr)
+
+
+def select_scenes(shards, ecfg: EvalConfig, progress: bool = False
+                  ) -> tuple[list[str], int, dict[str, dict]]:
+    """(scenario ids, number of listed ids missing, cached constant-velocity rows) of
+    ``ecfg.subset``. C500 scores constant velocity with ``ecfg.num_samples`` copies first (the
+    cached rows equal the main pass's exactly)."""
+    avail = data.ShardDataset(shards).scenario_ids
+    cv_cache: dict[str, dict] = {}
+    if ecfg.subset.upper() == "C500":
+        ds = data.ShardDataset(shards)
+        scores = {}
+        for rec in progress_bar(ds.records(), ds.num_scenes, progress, "C500: constant velocity"):
+            res = score_futures(rec, baseline_futures("cv", rec, ecfg.num_samples),
+                                ecfg.wosac_config)
+            cv_cache[rec["scenario_id"]] = res
+            scores[rec["scenario_id"]] = res["realism_meta_metric"]
+        return subsets_mod.c500(scores, 500), 0, cv_cache
+    try:
+        ids, missing = subsets_mod.resolve(ecfg.subset, avail, ecfg.seed)
+    except (FileNotFoundError, ValueError) as e:
+        raise EvalError(f"subset {ecfg.subset}: {e}") from e
+    return ids, missing, cv_cache
+
+
+def open_scenes(shards, ecfg: EvalConfig, model_cfg: ModelConfig | None = None,
+                progress: bool = False) -> tuple[data.ShardDataset, int, dict[str, dict]]:
+    """The selected scenes of a shard directory, checked against the model when there is one."""
+    ids, missing, cv_cache = select_scenes(shards, ecfg, progress)
+    ds = data.ShardDataset(shards, subset=ids, missing_ok=True)
+    if model_cfg is not None:
+        check_shards_for_model(ds, model_cfg)
+    return ds, missing, cv_cache
+
+
+def evaluate(shards, model: LoadedModel | None, ecfg: EvalConfig, *,
+             out: str | pathlib.Path | None = None, progress: bool = True,
+             plot: Callable[[Mapping, Mapping, pathlib.Path], None] | None = None,
+             checkpoint_name: str | None = None) -> dict:
+    """Samples, post-processes and scores every selected scene; the baselines beside the model.
+
+    Args:
+      shards: shard directory (A2 or homogenized WOMD).
+      model: the model, or None for baselines only.
+      ecfg: samples, steps, post-processing, WOSAC config, subset, baselines, batch size, seed,
+        plots.
+      out: output folder (``per_scenario.jsonl`` and ``summary.json``; None: nothing written).
+      progress: tqdm bar on stderr.
+      plot: ``plot(record, predictions, folder)`` for the first ``ecfg.plots`` scenes.
+      checkpoint_name: how the report names the model (default its ``source``).
+
+    Returns:
+      dict with the run settings, num_scenes, predictors -> field -> {mean, std, n}, rows.
+    """
+    t_start = time.perf_counter()
+    if model is None and not ecfg.baselines:
+        raise EvalError("nothing to evaluate: no model and no baselines")
+    ds, missing, cv_cache = open_scenes(shards, ecfg, model.config.model if model else None,
+                                        progress)
+    batch_size = max(1, min(ecfg.batch_size, ds.num_scenes))  # larger: only repeated scenes
+    msampler = None
+    if model is not None:
+        msampler = ModelSampler(model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed,
+                                ecfg.postprocess)
+    out_dir = pathlib.Path(out) if out is not None else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    jsonl = open(out_dir / "per_scenario.jsonl", "w") if out_dir is not None else None
+    n_plotted = 0
+    bar = progress_bar(None, ds.num_scenes, progress, "eval") if progress else None
+    try:
+        for index, recs in enumerate(chunks(ds.records(), batch_size)):
+            model_futs = msampler(recs, index)[1] if msampler is not None else [None] * len(recs)
+            for rec, mfut in zip(recs, model_futs):
+                sid = rec["scenario_id"]
+                prepared = prepare_scene(rec)
+                preds: dict[str, dict] = {} if mfut is None else {MODEL: mfut}
+                for b in ecfg.baselines:
+                    preds[BASELINES[b]] = baseline_futures(b, rec, ecfg.num_samples, ecfg.seed)
+                for name, fut in preds.items():
+                    if name == BASELINES["cv"] and sid in cv_cache:
+                        res = dict(cv_cache[sid])  # deterministic: identical samples
+                    else:
+                        res = score_futures(rec, fut, ecfg.wosac_config, prepared)
+                    row = {"scenario_id": sid, "predictor": name, **res}
+                    rows.append(row)
+                    if jsonl is not None:
+                        jsonl.write(json.dumps(row, sort_keys=True) + "\n")
+                if plot is not None and out_dir is not None and n_plotted < ecfg.plots:
+                    plot(rec, preds, out_dir / "plots")
+                    n_plotted += 1
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        if jsonl is not None:
+            jsonl.close()
+    summary = {
+        "run": {"shards": str(shards),
+                "checkpoint": (checkpoint_name or model.source) if model is not None else "none",
+                "subset": ecfg.subset, "subset_missing": int(missing),
+                "samples": ecfg.num_samples, "ddim_steps": ecfg.ddim_steps,
+                "config": ecfg.wosac_config, "postprocess": ecfg.postprocess,
+                "baselines": list(ecfg.baselines), "seed": ecfg.seed, "batch_size": batch_size,
+                "wall_seconds": time.perf_counter() - t_start},
+        "num_scenes": len({r["scenario_id"] for r in rows}),
+        "predictors": summarize(rows),
+    }
+    if out_dir is not None:
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    summary["rows"] = rows
+    return summary
+
+
+# --------------------------------------------------------------------------------------------
+# Timed passes over a fixed scene set (sweeps and ablations)
+# --------------------------------------------------------------------------------------------
+
+class SceneSet:
+    """Selected scenes, their metric scenes and host batches (padded as ``ModelSampler`` pads),
+    built once and shared by every K of a sweep."""
+
+    def __init__(self, shards, ecfg: EvalConfig, model_cfg: ModelConfig):
+        ds, self.missing, _ = open_scenes(shards, ecfg, model_cfg)
+        self.records = list(ds.records())
+        if not self.records:
+            raise EvalError(f"{shards}: no scenes selected (subset {ecfg.subset!r})")
+        self.batch_size = max(1, min(ecfg.batch_size, len(self.records)))
+        self.prepared = [prepare_scene(r) for r in self.records]
+        self.chunks = list(chunks(self.records, self.batch_size))
+
+
+def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
+    """Compile once, time the sampling, then post-process and score every scene (the model only).
+
+    The sampler is compiled ahead of time (reported apart), one untimed warm-up call runs, and the
+    timed loop calls only that executable over device-resident batches, blocking on each result;
+    compiles inside the timed region are counted (0: the timing excludes compilation).
+
+    Returns:
+      dict: ddim_steps, compile_s, warmup_s, sample_s_total, sample_s_per_scene,
+      compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
+    """
+    msampler = ModelSampler(model, ecfg.num_samples, ecfg.ddim_steps, scenes.batch_size,
+                            ecfg.seed, ecfg.postprocess)
+    host = [msampler.host_batch(c) for c in scenes.chunks]
+    compile_s = msampler.compile(host[0])
+    dev = [jax.device_put(b) for b in host]
+    t0 = time.perf_counter()
+    jax.block_until_ready(msampler.sample(dev[0], 0))  # warm-up (allocations, first run)
+    warmup_s = time.perf_counter() - t0
+    # Keys derived before the timed region (an eager fold_in compiles on first use).
+    keys = jax.block_until_ready([msampler.batch_key(i) for i in range(len(dev))])
+    outs, total = [], 0.0
+    with timing.count_backend_compiles() as compiles:
+        for b, kb in zip(dev, keys):
+            t0 = time.perf_counter()
+            outs.append(jax.block_until_ready(msampler.fn(msampler.variables, b, kb)))
+            total += time.perf_counter() - t0
+        n_compiles = compiles[0]
+    rows, j = [], 0
+    for recs, out in zip(scenes.chunks, outs):
+        for rec, fut in zip(recs, msampler.futures(recs, jax.device_get(out))):
+            res = score_futures(rec, fut, ecfg.wosac_config, scenes.prepared[j])
+            rows.append({"scenario_id": rec["scenario_id"], "predictor": MODEL, **res})
+            j += 1
+    n = len(scenes.records)
+    return {"ddim_steps": ecfg.ddim_steps, "compile_s": compile_s, "warmup_s": warmup_s,
+            "sample_s_total": total, "sample_s_per_scene": total / n,
+            "compiles_during_timing": n_compiles, "num_scenes": n,
+            "predictors": summarize(rows), "rows": rows}
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------
+
+# Columns of the report table: (field, header, digits).
+TABLE = (
+    ("realism_meta_metric", "Realism meta", 3), ("kinematic_metrics", "Kinematic", 3),
+    ("interactive_metrics", "Interactive", 3), ("map_based_metrics", "Map", 3),
+    ("min_average_displacement_error", "minADE (WOSAC, m)", 3), ("min_ade", "minADE (m)", 3),
+    ("min_fde", "minFDE (m)", 3), ("coverage", "Coverage (m)", 3),
+)
+
+
+def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
+    """The paper's results-table layout: one row per predictor, mean ± std over scenes."""
+    preds = summary["predictors"]
+    order = [p for p in (MODEL, *BASELINES.values()) if p in preds]
+    lines = [f"# {title}", ""]
+    info = summary["run"]
+    model = (f"{info['ddim_steps']} DDIM steps, post-processing "
+             f"{'on' if info['postprocess'] else 'off'}, checkpoint `{info['checkpoint']}`"
+             if info["checkpoint"] != "none" else "baselines only")
+    lines.append(f"Shards `{info['shards']}`, subset `{info['subset']}` ({summary['num_scenes']} "
+                 f"scenes), WOSAC config {info['config']}, {info['samples']} samples, {model}.")
+    if info.get("subset_missing"):
+        lines.append(f"{info['subset_missing']} ids of the subset list are not in the shards.")
+    lines += ["", "| Method | " + " | ".join(h for _, h, _ in TABLE) + " |",
+              "|---" * (len(TABLE) + 1) + "|"]
+    for p in order:
+        cells = []
+        for field, _, dig in TABLE:
+            s = preds[p].get(field)
+            cells.append("–" if s is None or not np.isfinite(s["mean"])
+                         else f"{s['mean']:.{dig}f} ± {s['std']:.{dig}f}")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    lines += ["", "minADE (WOSAC): scene-level min over samples of the mean ADE over evaluated "
+              "agents, history steps in the denominator (REFERENCE §9.5). minADE / minFDE: future "
+              "steps only, per-agent min over samples. Coverage: mean pairwise distance of the "
+              "samples' final positions (REFERENCE §9.6).", ""]
+    return "\n".join(lines)

@@ -1,0 +1,309 @@
+"""The training loop: ``train_and_evaluate(cfg, train_data, val_data, workdir)``.
+
+The one loop that ``experiments.train``, ``experiments.ablate`` and ``experiments.demo`` call.
+Sections follow big_vision's ``train.py``: config checks -> mesh -> data -> model + optimizer
+(``eval_shape`` first, then a placed init) -> update and evaluation steps -> resume -> loop ->
+export.
+
+Resume order (explicit): (1) the workdir's own checkpoints when ``resume`` is set (state, RNG and
+data cursor: an exact continuation); (2) ``init_from``, a weights-only checkpoint (optimizer and
+cursor start fresh); (3) scratch. A workdir that already holds checkpoints without ``resume`` is
+refused rather than overwritten.
+
+Outputs in the workdir: ``config.json`` (the whole ``Config``), ``metrics.jsonl`` (one JSON object
+per logged step and per evaluation), ``checkpoints/<step>/`` (``epd_jax.checkpoint``) and
+``export/step_<N>/`` (the weights the sampler should use, EMA when kept, with the whole config:
+``checkpoint.load_model`` reads it).
+
+Every host -> device transfer inside the loop is explicit (``jax.transfer_guard("disallow")`` around
+the loop only, so callers keep their own setting).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from typing import Any, Callable
+
+import jax
+import numpy as np
+from flax import nnx
+
+from epd_jax import checkpoint, data, train
+from epd_jax import model as model_lib
+from epd_jax.config import Config
+
+
+class TrainError(RuntimeError):
+    """Bad training input (data too small, batch not divisible, workdir conflict); names it."""
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """What ``train_and_evaluate`` leaves behind.
+
+    Attributes:
+      state: the final ``train.TrainState`` (on the devices).
+      graphdef: the model's graph definition.
+      config: the run's Config.
+      steps: updates applied in total (including resumed ones).
+      steps_run: updates applied by this call.
+      export: the exported weights folder (None if ``export=False``).
+      losses: training loss of every update this call ran (host floats).
+      first_step_s: wall time of the first update of this call (compile included).
+      train_s: wall time of the other updates of this call (compile excluded).
+      num_params: parameter count.
+      last_val: the last validation result (None without validation).
+    """
+
+    state: Any
+    graphdef: Any
+    config: Config
+    steps: int
+    steps_run: int
+    export: pathlib.Path | None
+    losses: list[float]
+    first_step_s: float
+    train_s: float
+    num_params: int
+    last_val: dict | None = None
+
+    @property
+    def final_loss(self) -> float:
+        """Mean of the last 10 training losses (NaN if none ran)."""
+        return float(np.mean(self.losses[-10:])) if self.losses else math.nan
+
+    @property
+    def train_s_per_step(self) -> float:
+        return self.train_s / max(self.steps_run - 1, 1)
+
+
+def steps_for(cfg: Config, num_scenes: int, where: str) -> tuple[int, int]:
+    """(steps per epoch, total steps) of ``cfg.train`` on a dataset of ``num_scenes`` scenes."""
+    bs = cfg.train.batch_size
+    steps_per_epoch = cfg.train.steps_per_epoch or num_scenes // bs
+    if steps_per_epoch < 1:
+        raise TrainError(f"{where}: {num_scenes} scenes < batch size {bs}")
+    total = cfg.train.epochs * steps_per_epoch
+    if cfg.train.max_steps is not None:
+        total = min(total, cfg.train.max_steps)
+    return steps_per_epoch, total
+
+
+def host_batch(arrays, model_cfg, monitor: bool = False) -> dict[str, np.ndarray]:
+    """Data-loader arrays (stacked schema fields) -> numpy model-input batch (host)."""
+    n = next(iter(arrays.values())).shape[0]
+    records = [{k: v[i] for k, v in arrays.items()} for i in range(n)]
+    return train.batch_from_records(records, monitor=monitor, frames=False,
+                                    representation=model_cfg.representation,
+                                    seq_map_points=model_cfg.seq_map_points)
+
+
+def validate(eval_step, state, dataset: data.ShardDataset, cfg: Config, mesh, key,
+             max_batches: int | None = None) -> dict[str, float]:
+    """Validation loss and the one-step minADE/minFDE monitor over a shard directory."""
+    tot: dict[str, float] = {}
+    for i, b in enumerate(dataset.batches(cfg.train.batch_size, seed=0, drop_last=False,
+                                          num_epochs=1)):
+        if max_batches is not None and i >= max_batches:
+            break
+        dev = train.shard_batch(host_batch(b.arrays, cfg.model, monitor=True), mesh)
+        out = jax.device_get(eval_step(state.params, state.rest, dev, key))
+        for k, v in out.items():
+            tot[k] = tot.get(k, 0.0) + float(v)
+    res = {"val_loss": tot.get("sq_sum", 0.0) / max(tot.get("elements", 0.0), 1.0)}
+    if tot.get("focal", 0.0) > 0:
+        res["val_minADE_1"] = tot["ade_sum"] / tot["focal"]
+        res["val_minFDE_1"] = tot["fde_sum"] / tot["focal"]
+    return res
+
+
+def _open_dataset(src, cfg: Config) -> data.ShardDataset:
+    return src if isinstance(src, data.ShardDataset) else data.ShardDataset(src, cfg)
+
+
+def train_and_evaluate(cfg: Config, train_data, val_data=None,
+                       workdir: str | pathlib.Path | None = None, *, resume: bool = False,
+                       init_from: str | pathlib.Path | None = None,
+                       micro_batch: int | None = None, val_batches: int | None = None,
+                       export: bool = True, export_to: str | pathlib.Path | None = None,
+                       progress: bool = True, log: Callable[[str], None] = print) -> TrainResult:
+    """Trains ``cfg`` on ``train_data`` (a shard directory or ``data.ShardDataset``).
+
+    Args:
+      cfg: the whole run config (``cfg.train``: budget, optimizer, logging, checkpoints).
+      train_data: training shards (the manifest is checked against ``cfg``).
+      val_data: validation shards, evaluated every ``cfg.train.eval_every`` steps (default once
+        per epoch), or None.
+      workdir: run directory (config, metrics, checkpoints, export); required.
+      resume: continue from the workdir's latest checkpoint (exact: state, RNG, data cursor).
+      init_from: weights to start from (``checkpoint.load_model`` path), when not resuming.
+      micro_batch: scenes per gradient chunk (``lax.scan`` accumulation; bounds memory).
+      val_batches: limit validation batches.
+      export: export the weights at the end (``export_weights``).
+      export_to: where (default ``workdir/export/step_<N>``).
+      progress: a tqdm bar (else one log line per ``cfg.train.log_every`` steps).
+      log: where status lines go.
+
+    Returns:
+      TrainResult.
+    """
+    if workdir is None:
+        raise TrainError("train_and_evaluate needs a workdir")
+    workdir = pathlib.Path(workdir)
+
+    # --- mesh ---
+    mesh = train.make_mesh()
+    n_dev = mesh.shape[train.DATA_AXIS]
+    if cfg.train.batch_size % n_dev:
+        raise TrainError(f"batch_size {cfg.train.batch_size} is not divisible by {n_dev} devices")
+
+    # --- data ---
+    dataset = _open_dataset(train_data, cfg)
+    steps_per_epoch, total_steps = steps_for(cfg, dataset.num_scenes, str(dataset.path))
+    val = _open_dataset(val_data, cfg) if val_data is not None else None
+
+    # --- model + optimizer: eval_shape first, then a placed init ---
+    tx = train.make_optimizer(cfg.train, steps_per_epoch)
+    abstract_model = nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
+    num_params = model_lib.count_params(abstract_model)
+    gd, _, _ = train.split_model(abstract_model)
+
+    def init():
+        return train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(cfg.train.seed)), tx, cfg)
+
+    rep = train.replicated(mesh)
+    abstract_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+                                  jax.eval_shape(init))
+    update = train.make_train_step(gd, tx, cfg, micro_batch=micro_batch)
+    eval_step = train.make_eval_step(gd, cfg) if val is not None else None
+
+    # --- resume (order: own workdir with resume, then init_from, then scratch) ---
+    ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=cfg.train.keep_checkpoints)
+    cursor = None
+    try:
+        if ckpt.latest_step() is not None and not resume:
+            raise TrainError(f"{workdir}: has checkpoints (latest step {ckpt.latest_step()}); "
+                             "resume to continue or choose another workdir")
+        if resume and ckpt.latest_step() is not None:
+            state, cur, _ = ckpt.restore(abstract_state)
+            cursor = data.Cursor.from_dict(cur)
+            log(f"resumed from {ckpt.directory}/{ckpt.latest_step()} (cursor {cur})")
+        else:
+            state = jax.jit(init, out_shardings=rep)()
+            if init_from is not None:
+                loaded = checkpoint.load_model(init_from)
+                want = [(tuple(x.shape), np.dtype(x.dtype))
+                        for x in jax.tree.leaves(abstract_state.params)]
+                got = [(tuple(np.shape(x)), np.asarray(x).dtype)
+                       for x in jax.tree.leaves(loaded.params)]
+                if (jax.tree.structure(abstract_state.params) != jax.tree.structure(loaded.params)
+                        or want != got):
+                    raise TrainError(f"init_from {loaded.source}: its model "
+                                     f"({loaded.config.model}) does not match this run's "
+                                     f"({cfg.model})")
+                params = jax.device_put(loaded.params, rep)
+                state = state.replace(params=params)
+                if cfg.train.ema_decay is not None:
+                    state = state.replace(ema_params=params)
+                log(f"initialised weights from {loaded.source}")
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        base_key = jax.device_put(jax.random.key(cfg.train.seed), rep)
+        with jax.transfer_guard("disallow"):
+            result = _loop(cfg, state, update, eval_step, dataset, val, mesh, base_key, ckpt,
+                           cursor, total_steps, steps_per_epoch, workdir, val_batches, progress,
+                           log)
+    finally:
+        ckpt.close()
+    state, step, losses, first_s, train_s, last_val = result
+    out = None
+    if export:
+        out = export_weights(workdir, state, cfg, step, export_to)
+        log(f"weights for sampling/evaluation: {out}")
+    start = step - len(losses)
+    return TrainResult(state=state, graphdef=gd, config=cfg, steps=step, steps_run=step - start,
+                       export=out, losses=losses, first_step_s=first_s, train_s=train_s,
+                       num_params=num_params, last_val=last_val)
+
+
+def _loop(cfg, state, update, eval_step, dataset, val, mesh, base_key, ckpt, cursor, total_steps,
+          steps_per_epoch, workdir, val_batches, progress, log):
+    start = int(jax.device_get(state.step))
+    eval_every = cfg.train.eval_every or steps_per_epoch
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=total_steps, initial=start, desc="train", dynamic_ncols=True)
+    losses: list[float] = []
+    first_s, t_first_done, last_val = math.nan, None, None
+    t0 = time.perf_counter()
+    batches = dataset.batches(cfg.train.batch_size, seed=cfg.train.seed, cursor=cursor)
+    step = start
+    pending = None  # metrics (on device) of the previous step: fetched after launching the next
+
+    def report(metrics, force=False):
+        m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        train.check_finite(m)
+        s = int(m["step"])
+        losses.append(m["loss"])
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{m['loss']:.4f}")
+        if force or s % cfg.train.log_every == 0:
+            m["step"] = s
+            m["wall_s"] = time.perf_counter() - t0
+            metrics_log.write(json.dumps(m) + "\n")
+            metrics_log.flush()
+            if bar is None:
+                log(f"step {s + 1}/{total_steps}: loss {m['loss']:.4f}")
+
+    metrics_log = (workdir / "metrics.jsonl").open("a")
+    try:
+        while step < total_steps:
+            b = next(batches)
+            dev = train.shard_batch(host_batch(b.arrays, cfg.model), mesh)
+            state, metrics = update(state, dev, base_key)
+            step += 1
+            if step == start + 1:  # the first update of this call: compile + run, timed apart
+                jax.block_until_ready(metrics)
+                first_s = time.perf_counter() - t0
+                t_first_done = time.perf_counter()
+            if pending is not None:
+                report(pending)
+            pending = metrics
+            if step % cfg.train.checkpoint_every == 0 or step == total_steps:
+                ckpt.save(step, state, cursor=b.cursor,
+                          meta={"config": cfg.name, "seed": cfg.train.seed, "time": time.time()})
+            if val is not None and step % eval_every == 0:
+                last_val = validate(eval_step, state, val, cfg, mesh, base_key, val_batches)
+                metrics_log.write(json.dumps({"step": step, **last_val}) + "\n")
+                metrics_log.flush()
+                log(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in last_val.items()))
+        if pending is not None:
+            report(pending, force=True)
+        jax.block_until_ready(state)
+        train_s = time.perf_counter() - t_first_done if t_first_done is not None else 0.0
+    finally:
+        if bar is not None:
+            bar.close()
+        metrics_log.close()
+    return state, step, losses, first_s, train_s, last_val
+
+
+def export_weights(workdir: pathlib.Path, state, cfg: Config, step: int,
+                   out: str | pathlib.Path | None = None) -> pathlib.Path:
+    """Writes the weights the sampler should use (EMA when kept, else the parameters) with the
+    whole config as ``out`` (default ``workdir/export/step_<N>``; ``checkpoint.load_model``
+    reads it)."""
+    out = pathlib.Path(out) if out is not None else (
+        pathlib.Path(workdir) / "export" / f"step_{step:08d}")
+    if out.exists():  # a rerun that trained no further steps
+        return out
+    ema = state.ema_params is not None
+    params = state.ema_params if ema else state.params
+    return checkpoint.export_model(out, params, cfg, meta={
+        "step": int(step), "weights": "ema" if ema else "raw", "source": str(workdir)})

@@ -1,0 +1,110 @@
+"""The run-level logic as a user meets it: a model trained with non-default diffusion settings is
+sampled, evaluated and swept with THOSE settings (not the defaults); sample, eval and sweep give
+the same futures for the same checkpoint, scenes, seed, S and K; the training loop gives the same
+parameters whether ``experiments.train`` or ``experiments.ablate`` calls it. On the three-scene
+shard set of tests/test_eval.py."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+from test_eval import shard_dir  # noqa: F401  (module fixture: 3 real A2 scenes)
+
+from epd_jax import checkpoint
+from epd_jax import evaluate as ev_lib
+from epd_jax import sampler as sampler_mod
+from experiments import ablate, sample, sweep
+from experiments import eval as ev
+from experiments import train as train_cli
+
+TINY = {"model.hidden": 16, "model.num_heads": 2, "model.num_freq_bands": 4,
+        "model.num_encoder_layers": 0, "model.num_denoiser_layers": 1,
+        "train.batch_size": 2, "train.max_steps": 2, "train.log_every": 1}
+# Non-default settings outside ModelConfig that change what the sampler does.
+DIFFUSION = {"diffusion.beta_end": 0.025, "diffusion.eta": 0.5}
+S, K = 4, 2
+
+
+def _sets(d):
+    return [x for k, v in d.items() for x in ("--set", f"{k}={v!r}")]
+
+
+@pytest.fixture(scope="module")
+def run_dir(shard_dir, tmp_path_factory):  # noqa: F811
+    work = tmp_path_factory.mktemp("run") / "work"
+    rc = train_cli.main(["--shards", str(shard_dir), "--workdir", str(work), "--config", "smoke",
+                         "--no-progress", *_sets({**TINY, **DIFFUSION, "train.seed": 7})])
+    assert rc == 0
+    return work
+
+
+def _record_sampler_configs(monkeypatch):
+    seen = []
+    real = sampler_mod.make_sample_fn
+
+    def recording(graphdef, cfg, num_samples, ddim_steps, **kw):
+        seen.append((cfg.diffusion, num_samples, ddim_steps))
+        return real(graphdef, cfg, num_samples, ddim_steps, **kw)
+
+    monkeypatch.setattr(sampler_mod, "make_sample_fn", recording)
+    return seen
+
+
+def _record_futures(monkeypatch):
+    got: dict[str, list] = {}
+    real = ev_lib.score_futures
+
+    def recording(record, futures, *a, **kw):
+        if "stationary_fraction" in futures:  # the model's (baselines have none)
+            got.setdefault(record["scenario_id"], []).append(np.array(futures["global_xy"]))
+        return real(record, futures, *a, **kw)
+
+    monkeypatch.setattr(ev_lib, "score_futures", recording)
+    return got
+
+
+def test_commands_use_the_saved_diffusion_settings_and_agree(run_dir, shard_dir, tmp_path,
+                                                             monkeypatch):  # noqa: F811
+    trained = checkpoint.load_model(run_dir).config.diffusion
+    assert trained.beta_end == 0.025 and trained.eta == 0.5
+    seen = _record_sampler_configs(monkeypatch)
+    futures = _record_futures(monkeypatch)
+    common = ["--samples", str(S), "--batch-size", "2", "--seed", "3"]
+
+    assert sample.main(["--shards", str(shard_dir), "--checkpoint", str(run_dir), "--out",
+                        str(tmp_path / "s.npz"), "--num-samples", str(S), "--ddim-steps", str(K),
+                        "--batch-size", "2", "--seed", "3"]) == 0
+    assert ev.main(["--checkpoint", str(run_dir), "--shards", str(shard_dir), "--ddim-steps",
+                    str(K), "--baselines", "", "--plots", "0", "--out", str(tmp_path / "e"),
+                    "--no-progress", *common]) == 0
+    assert sweep.main(["--checkpoint", str(run_dir), "--shards", str(shard_dir), "--ddim-steps",
+                       str(K), "--out", str(tmp_path / "w"), "--quiet", *common]) == 0
+    # Every command built its sampler with the trained diffusion settings (not the defaults).
+    assert len(seen) == 3 and all(d == trained and (s, k) == (S, K) for d, s, k in seen)
+    # The same futures: sample's npz, and what eval and sweep scored, scene by scene.
+    z = np.load(tmp_path / "s.npz")
+    assert list(z["scenario_id"]) == ["s0", "s1", "s2"]
+    for i, sid in enumerate(z["scenario_id"]):
+        from_eval, from_sweep = futures[sid]
+        np.testing.assert_array_equal(from_eval, z["global_xy"][i])
+        np.testing.assert_array_equal(from_sweep, z["global_xy"][i])
+    meta = json.loads(str(z["meta_json"]))
+    assert meta["eta"] == 0.5 and "checkpoints" in meta["weights"]
+
+
+def test_train_and_ablate_run_the_same_loop(run_dir, shard_dir, tmp_path):  # noqa: F811
+    spec = {"out": "res", "train_shards": str(shard_dir), "eval_shards": str(shard_dir),
+            "config": "smoke", "seed": 7, "set": {**TINY, **DIFFUSION},
+            "eval": {"samples": S, "ddim_steps": K, "batch_size": 3},
+            "variants": [{"name": "v"}]}
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    ablate.ablate(path, progress=False)
+    ours = checkpoint.load_model(tmp_path / "res" / "variants" / "v" / "params")
+    theirs = checkpoint.load_model(run_dir, weights="raw")
+    assert ours.config == theirs.config
+    for a, b in zip(jax.tree.leaves(ours.params), jax.tree.leaves(theirs.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
