@@ -25,17 +25,12 @@ import numpy as np
 from data_prep import argoverse2, future_fit, map_fit, priors as priors_mod, tracking
 from data_prep.raw import RawDataError, RawScene
 from epd_jax import geometry, polynomials
+from epd_jax.metrics.types import A2_BOXES
 from epd_jax.schema import AGENT_TYPES, SceneSizes, empty_record
 
 SCORED_CATEGORY = 2
-# REFERENCE §9.3 boxes (length, width, height) by A2 type (the WOSAC conversion's sizes).
-_BOX = {
-    "vehicle": (4.8, 2.0, 1.0), "bus": (12.0, 2.5, 2.5), "pedestrian": (0.6, 0.6, 1.7),
-    "motorcyclist": (2.0, 0.6, 1.7), "cyclist": (2.0, 0.6, 1.7), "unknown": (0.5, 0.5, 1.0),
-    "static": (0.5, 0.5, 1.0), "background": (0.5, 0.5, 1.0), "construction": (0.5, 0.5, 1.0),
-    "riderless_bicycle": (0.5, 0.5, 1.0),
-}
-TYPE_BOX_SIZES = np.array([_BOX[name] for name in AGENT_TYPES], np.float64)  # (10, 3)
+# REFERENCE §9.3 boxes (length, width, height) by A2 type: the one table, metrics.A2_BOXES.
+TYPE_BOX_SIZES = np.array([A2_BOXES[name][1:] for name in AGENT_TYPES], np.float64)  # (10, 3)
 
 
 # --------------------------------------------------------------------------------------------

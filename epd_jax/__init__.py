@@ -9,7 +9,7 @@ the rest is imported by module:
   * ``epd_jax.model`` (+ ``features``, ``layers``, ``encoder``, ``denoiser``): the network.
   * ``epd_jax.diffusion`` / ``train`` / ``sampler`` / ``checkpoint``: schedule and DDIM, the jitted
     train step, the single jitted sampler (``sampler.make_sample_fn``), Orbax checkpoints.
-  * ``epd_jax.postprocess`` / ``baselines`` / ``metrics`` / ``metric_scene`` / ``subsets`` /
+  * ``epd_jax.postprocess`` / ``baselines`` / ``metrics`` (``metrics.scene``) / ``subsets`` /
     ``plots``: evaluation.
   * ``epd_jax.interop``: import of the original PyTorch weights.
 """

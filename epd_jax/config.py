@@ -64,26 +64,25 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.x0_scale must be a positive finite number of metres, "
                              f"got {self.x0_scale!r}")
 
+    # Sizes depend on the representation: ``epd_jax.representation`` decides them (imported here,
+    # not at the top, because it imports the feature code that imports this module).
     @property
     def x_dim(self) -> int:
-        """Size of the diffused variable per agent (12 for degree 6)."""
-        if self.representation == "sequence":
-            return 2 * self.fut_steps
-        return 2 * self.fut_degree
+        """Size of the diffused variable per agent (12 polynomial at degree 6, 120 sequence)."""
+        from epd_jax import representation
+        return representation.of(self).x_dim
 
     @property
     def hist_input_dim(self) -> int:
         """Size of the history input per agent (10 polynomial, 98 sequence)."""
-        if self.representation == "sequence":
-            return 2 * (self.hist_steps - 1)
-        return 2 * self.hist_degree
+        from epd_jax import representation
+        return representation.of(self).hist_input_dim
 
     @property
     def map_input_dim(self) -> int:
         """Size of the map input per element (6 polynomial, 18 sequence)."""
-        if self.representation == "sequence":
-            return 2 * (self.seq_map_points - 1)
-        return 2 * self.map_degree
+        from epd_jax import representation
+        return representation.of(self).map_input_dim
 
 
 @dataclasses.dataclass(frozen=True)

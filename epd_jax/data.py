@@ -353,12 +353,27 @@ def check_manifest(manifest: Mapping[str, Any], config, where: str = MANIFEST_NA
             problems.append(f"sizes.{key} is {sizes.get(key)!r} in the manifest but {want!r} "
                             f"in Config.data")
     model = getattr(config, "model", None)
-    for key in ("hist_degree", "fut_degree", "map_degree", "hist_steps", "fut_steps"):
-        if model is not None and hasattr(model, key) and sizes.get(key) != getattr(model, key):
-            problems.append(f"sizes.{key} is {sizes.get(key)!r} in the manifest but "
-                            f"{getattr(model, key)!r} in Config.model")
+    if model is not None:
+        problems += model_mismatches(sizes, model)
     if problems:
         raise ManifestMismatchError(f"{where}: does not match the config: " + "; ".join(problems))
+
+
+def model_mismatches(sizes: Mapping[str, Any], model, shorter_future_ok: bool = False
+                     ) -> list[str]:
+    """Where manifest sizes and a ``ModelConfig`` disagree (degrees and step counts).
+
+    ``shorter_future_ok``: scoring shards may log fewer future steps than the model predicts
+    (homogenized WOMD: 41 of the 60; the first 41 predicted steps are scored), never more."""
+    out = []
+    for key in ("hist_degree", "fut_degree", "map_degree", "hist_steps", "fut_steps"):
+        have, want = sizes.get(key), getattr(model, key, None)
+        if want is None or have == want:
+            continue
+        if key == "fut_steps" and shorter_future_ok and isinstance(have, int) and have < want:
+            continue
+        out.append(f"sizes.{key} is {have!r} in the manifest but {want!r} in Config.model")
+    return out
 
 
 # --------------------------------------------------------------------------------------------

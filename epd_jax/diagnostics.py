@@ -1,5 +1,5 @@
-"""Diagnostics of a trained denoiser (``experiments.diagnose``, the overfit check): the loss and the
-one-step x0 error per diffusion step t, and what the DDIM sampler does step by step."""
+"""Diagnostics of a trained denoiser (``experiments.tools.diagnose``, the overfit check): the loss
+and the one-step x0 error per diffusion step t, and what the DDIM sampler does step by step."""
 
 from __future__ import annotations
 

@@ -30,8 +30,8 @@ import jax
 import numpy as np
 
 from epd_jax import baselines as baselines_mod
-from epd_jax import data, features, geometry, sampler, timing, train
-from epd_jax import metric_scene as ms
+from epd_jax import data, features, geometry, representation, sampler, schema, timing, train
+from epd_jax.metrics import scene as ms
 from epd_jax import subsets as subsets_mod
 from epd_jax.checkpoint import LoadedModel
 from epd_jax.config import Config, EvalConfig, ModelConfig
@@ -52,10 +52,21 @@ class EvalError(RuntimeError):
 # --------------------------------------------------------------------------------------------
 
 def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -> None:
-    """Shards must be prepared with the model's degrees and step counts (``data.check_manifest``
-    restricted to the model: evaluation shards may use other padding sizes)."""
-    data.check_manifest(dataset.manifest, Config(model=model_cfg, data=dataset.sizes),
-                        str(dataset.manifest_path))
+    """Shards to sample and score must match the model's schema, degrees and history steps; their
+    padding sizes may differ, and they may log fewer future steps than the model predicts
+    (homogenized WOMD: the first 41 of the 60 predicted steps are scored).
+
+    Raises:
+      data.ManifestMismatchError: naming the manifest and every field.
+    """
+    m = dataset.manifest
+    problems = [] if m.get("schema_version") == schema.SCHEMA_VERSION else [
+        f"schema_version is {m.get('schema_version')!r} in the manifest but "
+        f"{schema.SCHEMA_VERSION} in epd_jax.schema"]
+    problems += data.model_mismatches(m["sizes"], model_cfg, shorter_future_ok=True)
+    if problems:
+        raise data.ManifestMismatchError(f"{dataset.manifest_path}: does not match the model: "
+                                         + "; ".join(problems))
 
 
 # --------------------------------------------------------------------------------------------
@@ -63,9 +74,10 @@ def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -
 # --------------------------------------------------------------------------------------------
 
 def postprocess_config(model_cfg: ModelConfig, enabled: bool) -> PostprocessConfig:
-    """REFERENCE §9.2; Seq-Diffuser samples have no control points: finite-difference headings."""
-    source = "finite_difference" if model_cfg.representation == "sequence" else "derivative"
-    return PostprocessConfig(enabled=enabled, heading_source=source)
+    """REFERENCE §9.2, with the headings of the representation (Seq-Diffuser samples have no
+    control points: finite differences)."""
+    return PostprocessConfig(enabled=enabled,
+                             heading_source=representation.of(model_cfg).heading_source)
 
 
 def futures_of(out: Mapping[str, np.ndarray], b: int, record: Mapping[str, Any],
@@ -77,7 +89,7 @@ def futures_of(out: Mapping[str, np.ndarray], b: int, record: Mapping[str, Any],
       stationary_fraction (float).
     """
     tb = features.target_builder(record)
-    cps = out["cps"][b] if model_cfg.representation == "polynomial" else None
+    cps = out["cps"][b] if representation.of(model_cfg).has_control_points else None
     fut = postprocess(out["traj_agent"][b], cps, tb["agent_origin"], tb["agent_theta"],
                       np.zeros(2, np.float32), np.float32(0.0), pp)
     scene_xy = np.asarray(fut.scene_xy, np.float64)

@@ -116,11 +116,15 @@ def model_inputs(record: Mapping[str, Any], representation: str = "polynomial", 
         x0 (A, 2*(PF-1)): differences of the agent-frame future cps (the diffused variable);
         loss_mask (A,) bool = current-observed and observed at every future step and valid.
     """
-    if representation == "sequence":
-        return sequence_inputs(record, seq_map_points)
-    if representation != "polynomial":
-        raise ValueError(f"features.model_inputs: unknown representation {representation!r} "
-                         "(expected 'polynomial' or 'sequence')")
+    # The representation object chooses (imported here: it imports this module).
+    from epd_jax import representation as rep
+
+    return rep.of(ModelConfig(representation=representation,
+                              seq_map_points=seq_map_points)).inputs(record)
+
+
+def polynomial_inputs(record: Mapping[str, Any]) -> dict:
+    """``model_inputs`` of the polynomial representation (its docstring lists the keys)."""
     xp = array_namespace(record["agent_x"])
     tb = target_builder(record)
     valid = record["agent_valid"].astype(bool)

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from epd_jax import representation
+
 xavier_uniform = jax.nn.initializers.xavier_uniform
 zeros = jax.nn.initializers.zeros
 EMBED_INIT = jax.nn.initializers.normal(stddev=0.02)
@@ -237,7 +239,8 @@ def _masked_softmax(logits, m):
 def _edge_logits(q, kf):
     """Per-edge query-key products of the cached layout: q (S, N_dst, H, hd), kf (N_dst, H, N_src,
     hd) -> (N_dst, H, S, N_src), one batched matmul over (N_dst, H). (A broadcast multiply-reduce
-    form measured 3x slower at 6 samples and 20x at 32: ``python -m experiments.bench_pieces``.)"""
+    form measured 3x slower at 6 samples and 20x at 32:
+    ``python -m experiments.tools.bench_pieces``.)"""
     return jnp.einsum("sihd,ihjd->ihsj", q, kf)
 
 
@@ -259,7 +262,8 @@ def _softmax_numerators(logits, mask):
       Callers contract ``e`` with the values and scale the (much smaller) messages instead of
       normalising every edge weight; the mask enters as an additive -1e30 (exp underflows to an
       exact 0). Together with ``_edge_messages``' output order this measured 3-4x faster than
-      ``_masked_softmax`` + a transposed message einsum (``python -m experiments.bench_pieces``).
+      ``_masked_softmax`` + a transposed message einsum
+      (``python -m experiments.tools.bench_pieces``).
     """
     lg = logits + jnp.where(mask, 0.0, -1e30).astype(logits.dtype)[:, None, None, :]
     e = jnp.exp(lg - jax.lax.stop_gradient(jnp.max(lg, axis=-1, keepdims=True)))
@@ -414,14 +418,11 @@ def input_embedding(input_dim: int, cfg, *, rngs: nnx.Rngs):
     with first hidden width ``cfg.seq_embed_hidden`` (default ``cfg.hidden``). Relative-pose edge
     embeddings are not built here: they stay Fourier in both representations.
     """
-    if cfg.representation == "polynomial":
+    if representation.of(cfg).embedding == "fourier":
         return FourierEmbedding(input_dim, cfg.hidden, cfg.num_freq_bands, cfg.layer_norm_eps,
                                 rngs=rngs)
-    if cfg.representation == "sequence":
-        return SequenceEmbedding(input_dim, cfg.hidden, cfg.layer_norm_eps,
-                                 first_hidden=cfg.seq_embed_hidden, rngs=rngs)
-    raise ValueError(f"ModelConfig.representation {cfg.representation!r}: expected 'polynomial' "
-                     "or 'sequence'")
+    return SequenceEmbedding(input_dim, cfg.hidden, cfg.layer_norm_eps,
+                             first_hidden=cfg.seq_embed_hidden, rngs=rngs)
 
 
 def project_edges_shared(layers: Sequence["AttentionLayer"], r):

@@ -23,11 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from epd_jax import diffusion, geometry, polynomials
+from epd_jax import diffusion, geometry, representation
 from epd_jax.config import Config
-
-SEQUENCE_DT = 0.1  # s, step of the sequence representation's trajectory grid
-
 
 def _params_of(state_or_params, use_ema: bool):
     """(params, rest) from a TrainState (EMA weights when present and wanted) or a params State."""
@@ -56,22 +53,8 @@ def future_outputs(x0, agent_pos, agent_heading, global_origin, global_theta, cf
       (REFERENCE §11): no ``cps``; trajectories are the cumulative sums of the per-step
       displacements, velocities / headings finite differences over 0.1 s steps.
     """
-    mcfg = cfg.model
-    if mcfg.representation == "sequence":
-        # --- Seq-Diffuser (REFERENCE §11; ablations helper): x0 = per-step displacements ---
-        cps = None
-        traj_a = jnp.cumsum(polynomials.unflatten_interleaved(x0), axis=-2)  # (..., A, T, 2)
-        prev = jnp.concatenate([jnp.zeros_like(traj_a[..., :1, :]), traj_a[..., :-1, :]], axis=-2)
-        vel_a = (traj_a - prev) / SEQUENCE_DT  # finite differences, p_0 = 0
-    elif mcfg.representation == "polynomial":
-        cps = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0))
-        pos_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree), x0.dtype)
-        vel_b = jnp.asarray(polynomials.future_basis(mcfg.fut_steps, mcfg.fut_degree, deriv=1,
-                                                     horizon=polynomials.FUT_HORIZON), x0.dtype)
-        traj_a = polynomials.evaluate(cps, pos_b)
-        vel_a = polynomials.evaluate(cps, vel_b)
-    else:
-        raise ValueError(f"sampler: unknown representation {mcfg.representation!r}")
+    dec = representation.of(cfg.model).decode(x0)
+    cps, traj_a, vel_a = dec["cps"], dec["traj"], dec["vel"]
     head_a = jnp.arctan2(vel_a[..., 1], vel_a[..., 0])
     # Explicit broadcasting (rank promotion is an error in this project): (A,) -> (..., A, 1).
     lead = (1,) * (x0.ndim - 2)

@@ -24,8 +24,9 @@ import optax
 from flax import nnx
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from epd_jax import diffusion, features, geometry, polynomials
-from epd_jax.config import Config, TrainConfig
+from epd_jax import diffusion, features, polynomials
+from epd_jax.representation import of as representation_of
+from epd_jax.config import Config, ModelConfig, TrainConfig
 
 DATA_AXIS = "data"
 FOCAL_CATEGORY = 3  # schema.TRACK_CATEGORIES index of FOCAL_TRACK
@@ -349,15 +350,7 @@ def one_step_monitor(x0_hat, batch, cfg: Config):
       dict of ade_sum, fde_sum and focal count (scalars).
     """
     tf = batch["fut_target"].shape[-2]
-    if cfg.model.representation == "sequence":  # Seq-Diffuser: positions = cumsum of displacements
-        traj = jnp.cumsum(polynomials.unflatten_interleaved(x0_hat), axis=-2)[..., :tf, :]
-    elif cfg.model.representation == "polynomial":
-        ctrl = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0_hat))
-        basis = jnp.asarray(polynomials.future_basis(cfg.model.fut_steps, cfg.model.fut_degree),
-                            jnp.float32)[:tf]
-        traj = polynomials.evaluate(ctrl, basis)  # (B, A, TF, 2)
-    else:
-        raise ValueError(f"one_step_monitor: unknown representation {cfg.model.representation!r}")
+    traj = representation_of(cfg.model).decode(x0_hat)["traj"][..., :tf, :]  # (B, A, TF, 2)
     m = batch["fut_mask"].astype(jnp.float32)
     err = jnp.linalg.norm(traj - batch["fut_target"], axis=-1)
     n_valid = jnp.sum(m, axis=-1)
@@ -397,9 +390,11 @@ def batch_from_records(records: Sequence[Mapping[str, Any]], monitor: bool = Tru
     Returns:
       dict of (B, ...) arrays; float64 inputs are cast to float32.
     """
+    rep = representation_of(ModelConfig(representation=representation,
+                                        seq_map_points=seq_map_points))
     rows = []
     for rec in records:
-        row = dict(features.model_inputs(rec, representation, seq_map_points=seq_map_points))
+        row = dict(rep.inputs(rec))
         if monitor:
             tb = features.target_builder(rec)
             row["fut_target"] = tb["target"][..., :2]

@@ -97,7 +97,8 @@ def evaluate(shards, checkpoint=None, *, out=None, progress: bool = True, weight
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data, evaluate as ev_lib, metric_scene
+    from epd_jax import data, evaluate as ev_lib
+    from epd_jax.metrics import scene as metric_scene
     from epd_jax.checkpoint import CheckpointError
     from epd_jax.config import ConfigError
 

@@ -7,7 +7,7 @@ The npz holds ``object_id`` (N,) int64 and ``x``, ``y``, ``z``, ``heading`` floa
 F = 80 (native WOMD: current step 10) or 41 (``--layout homogenized``: EP-Diffuser's 49 / 41 / 91
 protocol), and optionally ``scenario_id`` (a string; required when the file holds several
 scenarios). The metric scene is built from the Scenario proto itself
-(``epd_jax.metric_scene.metric_scene_from_womd``), the rollouts are validated and matched by
+(``epd_jax.metrics.scene.metric_scene_from_womd``), the rollouts are validated and matched by
 object id (WOSAC.md §7), and the result is printed / written as JSON with the WOSAC field names:
 
     {"scenario_id": ..., "config": "2024", "layout": "native", "metrics": {<field>: value, ...}}
@@ -26,7 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
-from epd_jax import metric_scene as ms
+from epd_jax.metrics import scene as ms
 from epd_jax.metrics import (MetricSceneError, StepConfig, SubmissionError,
                              rollouts_from_joint_scenes, score_scenario)
 

@@ -149,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data, evaluate as ev_lib, metric_scene
+    from epd_jax import data, evaluate as ev_lib
+    from epd_jax.metrics import scene as metric_scene
     from epd_jax.checkpoint import CheckpointError
     from epd_jax.config import ConfigError, parse_overrides
 

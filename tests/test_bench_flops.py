@@ -1,4 +1,5 @@
-"""experiments.bench_train_sample.loop_free_flops: FLOP counts that do not undercount loops."""
+"""experiments.tools.bench_train_sample.loop_free_flops: FLOP counts that do not undercount
+loops."""
 
 import jax
 import numpy as np
@@ -8,8 +9,8 @@ from flax import nnx
 from epd_jax import layers, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
-from experiments.bench_train_sample import (compiled_flops, encode_prepare_fn,
-                                            loop_free_flops)
+from experiments.tools.bench_train_sample import (compiled_flops, encode_prepare_fn,
+                                                  loop_free_flops)
 
 
 def test_loop_free_flops_counts_every_dimension_and_scales_with_samples(monkeypatch):

@@ -1,4 +1,4 @@
-"""experiments.diagnose against closed forms: a denoiser whose output layer is zeroed predicts
+"""experiments.tools.diagnose against closed forms: a denoiser whose output layer is zeroed predicts
 eps_hat = 0, so its one-step x0 estimate is x_t / sqrt(abar_t) (RMS error s sqrt((1 - abar) / abar)
 metres for s metres per unit) and its loss is E|cumsum eps|^2 / X = 3.5; DDIM with eps_hat = 0
 scales x_t by sqrt(abar_prev / abar_t) per step, so the x0 estimate stays x_T / sqrt(abar_T)."""
@@ -17,7 +17,7 @@ def _zero_output_model(scale):
     from epd_jax import model as model_lib
     from epd_jax import train
     from epd_jax.config import Config, replace
-    from experiments.overfit import TEST_SETTING
+    from experiments.tools.overfit import TEST_SETTING
 
     over = {k: v for k, v in TEST_SETTING.items() if k.startswith("model.")}
     cfg = replace(Config(), **{**over, "model.x0_scale": scale})
@@ -32,7 +32,7 @@ def _zero_output_model(scale):
 def test_per_t_table_closed_form():
     from epd_jax import diffusion
     from epd_jax.diagnostics import per_t_table
-    from experiments.overfit import two_scenes
+    from experiments.tools.overfit import two_scenes
 
     shared_path("data", "parity", "scene_S2.npz")
     gd, w, cfg = _zero_output_model(2.0)

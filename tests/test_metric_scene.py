@@ -10,7 +10,8 @@ import pytest
 from conftest import shared_path
 from matplotlib.path import Path as MplPath
 
-from epd_jax import baselines, metric_scene as ms
+from epd_jax import baselines
+from epd_jax.metrics import scene as ms
 from epd_jax.metrics import StepConfig, SubmissionError, score_scenario
 from epd_jax.schema import SceneSizes
 

@@ -207,7 +207,7 @@ def test_no_retrace_on_second_call(synth):
 def test_real_womd_replay_beats_constant_velocity():
     from conftest import shared_path
     from data_prep import waymo
-    from epd_jax.metrics.womd import metric_scene_from_scenario
+    from epd_jax.metrics.scene import metric_scene_from_scenario
     path = sorted(glob.glob(str(shared_path("data", "real", "womd", "scenario_proto")) + "/*.tfrecord"))[0]
     _, msg = next(waymo.read_scenarios(path))
     scene = metric_scene_from_scenario(msg, ST)

@@ -15,7 +15,7 @@ import pytest
 from conftest import REPO, shared_path
 from data_prep.__main__ import main
 from epd_jax import data
-from experiments.bench_prep import copy_scenario_as
+from experiments.tools.bench_prep import copy_scenario_as
 from test_shards import FAKE, assert_records_equal, make_raw
 
 TESTS = pathlib.Path(__file__).resolve().parent

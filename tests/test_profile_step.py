@@ -1,6 +1,7 @@
-"""experiments.profile_step's HLO parsing (hand case): op names map to output shapes and sources."""
+"""experiments.tools.profile_step's HLO parsing (hand case): op names map to output shapes and
+sources."""
 
-from experiments.profile_step import _op_table
+from experiments.tools.profile_step import _op_table
 
 HLO = '''
 ENTRY %main.5 (q.1: f32[32,50,8,16]) -> f32[32,50,8,16] {

@@ -108,3 +108,28 @@ def test_train_and_ablate_run_the_same_loop(run_dir, shard_dir, tmp_path):  # no
     assert ours.config == theirs.config
     for a, b in zip(jax.tree.leaves(ours.params), jax.tree.leaves(theirs.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_scoring_shards_may_log_a_shorter_future_but_not_other_degrees():
+    """Homogenized WOMD shards (41 logged future steps) are sampled and scored by a 60-step model;
+    other degrees or a longer future are refused, naming the manifest and the field."""
+    import types
+
+    from epd_jax import data
+    from epd_jax.config import ModelConfig
+    from epd_jax.schema import SCHEMA_VERSION, SceneSizes
+
+    def shards(**sizes):
+        return types.SimpleNamespace(manifest={"schema_version": SCHEMA_VERSION, "sizes": {
+            **SceneSizes().to_dict(), **sizes}}, manifest_path="womd/manifest.json")
+
+    ev_lib.check_shards_for_model(shards(fut_steps=41, max_agents=256), ModelConfig())
+    with pytest.raises(data.ManifestMismatchError,
+                       match=r"womd/manifest.json: .*sizes.fut_degree is 5 in the manifest but 6"):
+        ev_lib.check_shards_for_model(shards(fut_steps=41, fut_degree=5), ModelConfig())
+    with pytest.raises(data.ManifestMismatchError, match="sizes.fut_steps is 80 in the manifest"):
+        ev_lib.check_shards_for_model(shards(fut_steps=80), ModelConfig())
+    # Training shards must match exactly.
+    with pytest.raises(data.ManifestMismatchError, match="sizes.fut_steps is 41"):
+        from epd_jax.config import Config
+        data.check_manifest(shards(fut_steps=41).manifest, Config(data=SceneSizes(fut_steps=41)))

@@ -14,7 +14,7 @@ from flax import nnx
 from epd_jax import checkpoint, diffusion, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, TrainConfig, replace
-from experiments.overfit import TEST_SETTING
+from experiments.tools.overfit import TEST_SETTING
 
 
 # ---------------------------------------------------------------------------------------------
@@ -216,8 +216,9 @@ def test_one_step_monitor_hand_case():
 # The jitted update on a tiny network (one compile for the whole module)
 # ---------------------------------------------------------------------------------------------
 
-# The overfit setting of experiments.overfit (width 64, 4 bands, one denoiser layer, 64 noise draws
-# per agent and step, lr 5e-3, b2 0.99, cosine over 1000 steps), shared by this module's tests.
+# The overfit setting of experiments.tools.overfit (width 64, 4 bands, one denoiser layer, 64 noise
+# draws per agent and step, lr 5e-3, b2 0.99, cosine over 1000 steps), shared by this module's
+# tests.
 TINY = replace(Config(), **{**TEST_SETTING, "train.epochs": 1000})
 
 
@@ -270,7 +271,7 @@ def test_overfits_two_scenes(setup):
     What makes it reachable is the gradient noise, not the width: at one (t, eps) draw per agent
     (10 loss agents) every width, band count, depth and lr tried plateaued at 1.7; 64 draws per
     agent per step sharing one encoder pass (``train.noise_draws``) reach 0.27 / 0.28 / 0.31 for
-    init seeds 0 / 1 / 2 (``python -m experiments.overfit``; BENCHMARKS "Overfitting two
+    init seeds 0 / 1 / 2 (``python -m experiments.tools.overfit``; BENCHMARKS "Overfitting two
     scenes"). The loss at t = 1 stays near 2 (x_t would have to be resolved to 0.01 of its
     noise), so this mean cannot go much lower in 1000 steps."""
     step, fresh, batch = setup

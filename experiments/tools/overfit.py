@@ -1,4 +1,4 @@
-"""Can a small model memorise two scenes? ``python -m experiments.overfit [--steps 1000]
+"""Can a small model memorise two scenes? ``python -m experiments.tools.overfit [--steps 1000]
 [--set KEY=VALUE ...] [--variant KEY=VALUE,KEY=VALUE ...]``.
 
 The setting of ``tests/test_train.py::test_overfits_two_scenes`` (the two parity scenes of

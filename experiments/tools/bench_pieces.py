@@ -1,7 +1,7 @@
 """Times the model's hot pieces under ``jax.jit`` against their plain alternatives, in one process
 (so the ratios hold on a noisy machine):
 
-    python -m experiments.bench_pieces [--repeats 9]
+    python -m experiments.tools.bench_pieces [--repeats 9]
 
 * the per-dimension Fourier MLPs of one edge embedding (``layers.fourier_mlp_sum``, hand-written
   backward) vs autodiff of a plain-jnp version, forward and forward + backward, at 25,600 rows
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 
 import jax
 import jax.numpy as jnp
@@ -27,17 +26,7 @@ import numpy as np
 from flax import nnx
 
 from epd_jax import layers
-
-
-def _median_ms(fn, args, repeats: int) -> float:
-    f = jax.jit(fn)
-    jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
+from epd_jax.timing import matmul_gflops, median_time
 
 
 def plain_fourier_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps=1e-5):
@@ -59,9 +48,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=9)
     args = ap.parse_args(argv)
     r, rng = args.repeats, np.random.default_rng(0)
-    a = jnp.ones((2048, 2048), jnp.float32)
-    print(f"2048^2 fp32 matmul: {2 * 2048 ** 3 / _median_ms(lambda m: m @ m, (a,), r) / 1e6:.1f} "
-          "GFLOP/s")
+    print(f"2048^2 fp32 matmul: {matmul_gflops(2048, r):.1f} GFLOP/s")
 
     fe = layers.FourierEmbedding(5, 128, 64, 1e-5, rngs=nnx.Rngs(0))
     p = [jnp.asarray(getattr(fe, k)[...]) for k in
@@ -70,10 +57,11 @@ def main(argv=None) -> None:
     ct = jnp.asarray(rng.normal(0, 1, (25600, 128)), jnp.float32)
     ours = lambda x, *p: layers.fourier_mlp_sum(x, *p, 1e-5)  # noqa: E731
     for name, f in (("fourier_mlp_sum (custom VJP)", ours), ("plain jnp + autodiff", plain_fourier_sum)):
-        fwd = _median_ms(f, (x, *p), r)
-        grad = jax.grad(lambda p, x: jnp.sum(f(x, *p) * ct))
+        jf = jax.jit(f)
+        fwd = 1e3 * median_time(lambda: jf(x, *p), r)[0]
+        grad = jax.jit(jax.grad(lambda p, x: jnp.sum(f(x, *p) * ct)))
         print(f"edge Fourier MLPs, 25,600 x 5: {name:30s} fwd {fwd:7.1f} ms   "
-              f"fwd+bwd {_median_ms(grad, (p, x), r):7.1f} ms")
+              f"fwd+bwd {1e3 * median_time(lambda: grad(p, x), r)[0]:7.1f} ms")
 
     for bip, nd, ns in ((False, 160, 160), (True, 64, 160)):
         m = layers.AttentionLayer(128, 8, 0.1, 4, 1e-5, bipartite=bip, rngs=nnx.Rngs(0))
@@ -94,10 +82,11 @@ def main(argv=None) -> None:
             return jnp.sum(y ** 2)
 
         for reassociate in (True, False):
-            g = jax.grad(lambda st, xd, rr, ra=reassociate: loss(st, xd, rr, ra), argnums=(0, 2))
+            g = jax.jit(jax.grad(lambda st, xd, rr, ra=reassociate: loss(st, xd, rr, ra),
+                                 argnums=(0, 2)))
             print(f"attention {nd}x{ns}, 1 sample, fwd+bwd: "
                   f"{'reassociated edge terms' if reassociate else 'projected edges':24s} "
-                  f"{_median_ms(g, (st, xd, rr), r):7.1f} ms")
+                  f"{1e3 * median_time(lambda: g(st, xd, rr), r)[0]:7.1f} ms")
 
     mask = jnp.asarray(rng.random((50, 150)) < 0.9)
     for s in (6, 32):
@@ -120,8 +109,9 @@ def main(argv=None) -> None:
 
         for name, f in (("broadcast-reduce", bcast), ("batched matmul", gemm),
                         ("deferred softmax", deferred)):
+            jf = jax.jit(f)
             print(f"cached pl2a logits + softmax + messages, {s:2d} samples: {name:18s} "
-                  f"{_median_ms(f, (q, kf), r):7.2f} ms")
+                  f"{1e3 * median_time(lambda: jf(q, kf), r)[0]:7.2f} ms")
 
 
 if __name__ == "__main__":

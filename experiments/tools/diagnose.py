@@ -1,4 +1,4 @@
-"""Where a trained denoiser goes wrong: ``python -m experiments.diagnose --shards DIR
+"""Where a trained denoiser goes wrong: ``python -m experiments.tools.diagnose --shards DIR
 (--checkpoint PARAMS | --workdir RUN [--step N] [--weights raw|ema]) [--scenes 16] [--samples 8]
 [--ddim-steps 10]``.
 

@@ -1,7 +1,7 @@
 """Prep throughput: scenes/s per worker and where the time goes (read / tracking / future fit /
 map fit / rest of the record / shard writing), on the real A2 scenario repeated under new ids.
 
-  .venv/bin/python -m experiments.bench_prep --scenes 24 --runs 5
+  .venv/bin/python -m experiments.tools.bench_prep --scenes 24 --runs 5
 
 Each run prepares ``--scenes`` copies through ``data_prep.shards.build_dataset`` (the CLI's code
 path) with ``--workers`` workers (default 1: the per-worker rate) and times the whole run; phase
@@ -17,7 +17,7 @@ checkout's ``data_prep`` and once with the one in TREE (another checkout, e.g. a
 of the previous commit), each round in a fresh subprocess, and reports the medians of both:
 
   git worktree add /tmp/before HEAD~1
-  .venv/bin/python -m experiments.bench_prep --scenes 24 --runs 5 --against /tmp/before
+  .venv/bin/python -m experiments.tools.bench_prep --scenes 24 --runs 5 --against /tmp/before
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import tempfile
 import time
 from typing import Callable
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]  # experiments/tools/ -> the repository root
 REAL = REPO.parent / "shared" / "data" / "real" / "argoverse2" / "motion_forecasting"
 PRIORS = REPO.parent / "shared" / "data" / "priors"
 

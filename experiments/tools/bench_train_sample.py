@@ -1,7 +1,7 @@
 """Benchmark the sampler and the train step of the production model on the current machine.
 
-    python -m experiments.bench_train_sample [--reps 5] [--skip-train] [--skip-sampler] [--json OUT]
-        [--micro-batch 4] [--set KEY=VALUE ...]
+    python -m experiments.tools.bench_train_sample [--reps 5] [--skip-train] [--skip-sampler]
+        [--json OUT] [--micro-batch 4] [--set KEY=VALUE ...]
 
 * Sampler latency for one scene of 50 agents and 150 map elements (the paper's benchmark size,
   parity scene S1): 6 samples x 5 DDIM steps and 32 x 10; the encoder (encode + prepare) is timed
@@ -37,23 +37,7 @@ from epd_jax import model as model_lib
 from epd_jax import layers, sampler, train
 from epd_jax.config import Config, replace
 from epd_jax.schema import SceneSizes, empty_record
-
-
-def _median_time(fn, reps):
-    jax.block_until_ready(fn())  # warm-up
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), [float(t) for t in ts]
-
-
-def matmul_rate(reps):
-    a = jax.random.normal(jax.random.key(0), (2048, 2048), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    t, _ = _median_time(lambda: f(a), reps)
-    return 2 * 2048 ** 3 / t
+from epd_jax.timing import matmul_gflops, median_time
 
 
 def compiled_flops(compiled) -> float:
@@ -144,13 +128,13 @@ def bench_sampler(cfg, reps, out):
 
     enc_fn = encode_prepare_fn(gd, rest)
     enc_c, enc_info = _compile(jax.jit(enc_fn), params, batch)
-    t_enc, _ = _median_time(lambda: enc_c(params, batch), reps)
+    t_enc, _ = median_time(lambda: enc_c(params, batch), reps)
     out["encoder"] = {"median_ms": 1e3 * t_enc, **enc_info}
     print(f"encoder: {1e3 * t_enc:.1f} ms, compile {enc_info['compile_s']:.1f} s", flush=True)
     for s, k in ((6, 5), (32, 10)):
         fn = sampler.make_sample_fn(gd, cfg, s, k)
         c, info = _compile(fn, (params, rest), batch, key)
-        t, ts = _median_time(lambda: c((params, rest), batch, key), reps)
+        t, ts = median_time(lambda: c((params, rest), batch, key), reps)
         enc_flops, step_flops = loop_free_flops(gd, params, rest, batch, s)
         total = enc_flops + k * step_flops
         info["flops_as_compiled"] = info.pop("flops")  # loops counted once: not the work done
@@ -182,7 +166,7 @@ def bench_train(cfg, reps, out, micro_batch):
         holder["s"], m = c(holder["s"], batch, key)
         return m["loss"]
 
-    t, ts = _median_time(run, reps)
+    t, ts = median_time(run, reps)
     # The step's loops (micro-batch chunks, the Fourier MLPs' backward over dimensions) are each
     # counted once by XLA's cost analysis, so no FLOP rate is derived from it.
     info["flops_as_compiled"] = info.pop("flops")
@@ -213,9 +197,9 @@ def main(argv=None) -> int:
                        "cpu_count": os.cpu_count(), "device": str(jax.devices()[0]),
                        "jax": jax.__version__, "flax": flax.__version__, "optax": optax.__version__,
                        "load_avg_start": os.getloadavg()}}
-    rate = matmul_rate(args.reps)
-    out["matmul_2048_fp32_gflops"] = rate / 1e9
-    print(f"2048^2 fp32 matmul: {rate / 1e9:.1f} GFLOP/s", flush=True)
+    gflops = matmul_gflops(2048, args.reps)
+    out["matmul_2048_fp32_gflops"] = gflops
+    print(f"2048^2 fp32 matmul: {gflops:.1f} GFLOP/s", flush=True)
     if not args.skip_sampler:
         bench_sampler(cfg, args.reps, out)
     if not args.skip_train:

@@ -8,7 +8,7 @@ Scenes:
   * real_womd (if ../shared is present): the real WOMD test scenario, constant-velocity rollouts.
 
 Run on one core (the target is <= 2 s per WOMD scenario after compilation):
-  taskset -c 0 .venv/bin/python experiments/bench_metrics.py [--runs 5] [--json out.json]
+  taskset -c 0 .venv/bin/python -m experiments.tools.bench_metrics [--runs 5] [--json out.json]
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import json
 import os
 import pathlib
 import platform
-import statistics
 import time
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
@@ -30,6 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from epd_jax.metrics import StepConfig, a2_road_edges, make_metric_scene, make_scorer, synthetic  # noqa: E402
+from epd_jax.timing import median_time  # noqa: E402
 
 R = 32
 
@@ -63,12 +63,12 @@ def a2_like():
 
 
 def real_womd():
-    paths = sorted(glob.glob(str(pathlib.Path(__file__).resolve().parents[2]
+    paths = sorted(glob.glob(str(pathlib.Path(__file__).resolve().parents[3]
                                  / "shared/data/real/womd/scenario_proto/*.tfrecord")))
     if not paths:
         return None
     from data_prep import waymo
-    from epd_jax.metrics.womd import metric_scene_from_scenario
+    from epd_jax.metrics.scene import metric_scene_from_scenario
     _, msg = next(waymo.read_scenarios(paths[0]))
     return "real_womd", StepConfig.womd(), metric_scene_from_scenario(msg, StepConfig.womd())
 
@@ -84,13 +84,15 @@ def bench(name, st, sc, cfg, runs):
     mem = compiled.memory_analysis()
     temp_mb = getattr(mem, "temp_size_in_bytes", 0) / 2**20 if mem is not None else float("nan")
     jax.block_until_ready(compiled(scene, rolls))
-    times = []
-    for i in range(runs):
-        r = rolls + jnp.float32(0.01 * i)                   # new inputs each run
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(scene, r))
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
+    inputs = jax.block_until_ready([rolls + jnp.float32(0.01 * i) for i in range(runs)])
+    outs = []
+
+    def score_next():                                       # new inputs each run
+        outs.append(compiled(scene, inputs[len(outs)]))
+        return outs[-1]
+
+    med, _ = median_time(score_next, runs, warmup=0)
+    out = outs[-1]
     res = dict(scene=name, config=cfg, agents=int(np.sum(np.asarray(sc.sim_mask))), evaluated=n_eval,
                steps=f"{st.current_index}/{st.n_sim}/{st.n_total}",
                road_edge=list(np.shape(sc.road_edge)), compile_s=round(t_compile, 2),

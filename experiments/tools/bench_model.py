@@ -1,7 +1,7 @@
 """Times the encoder and one denoiser call of the released model at the paper's benchmark shape
 (50 agents, 150 map elements, 6 samples; REFERENCE §13) under jit, on the default JAX device.
 
-    python -m experiments.bench_model [--repeats 7] [--agents 50] [--map 150] [--samples 6]
+    python -m experiments.tools.bench_model [--repeats 7] [--agents 50] [--map 150] [--samples 6]
 
 Prints compile times and the median / min wall time of each call (block_until_ready).
 """
@@ -9,7 +9,6 @@ Prints compile times and the median / min wall time of each call (block_until_re
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
@@ -19,6 +18,7 @@ from flax import nnx
 
 from epd_jax.config import ModelConfig
 from epd_jax.model import EPDiffuser
+from epd_jax.timing import median_time
 
 
 def synthetic_inputs(a: int, m: int, seed: int = 0) -> dict:
@@ -37,15 +37,6 @@ def synthetic_inputs(a: int, m: int, seed: int = 0) -> dict:
         "map_valid": np.ones(m, bool), "map_type": rng.integers(0, 4, m).astype(np.int32),
         "map_input": rng.normal(0, 3, (m, 6)).astype(f32),
     }
-
-
-def _time(fn, repeats: int):
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        out.append(time.perf_counter() - t0)
-    return out
 
 
 def main(argv=None) -> None:
@@ -93,8 +84,8 @@ def main(argv=None) -> None:
                      ("denoise", lambda: denoise(state, enc, x_t, t)),
                      ("prepare", lambda: prepare(state, enc)),
                      ("denoise_cached", lambda: denoise_cached(state, cache, x_t, t))):
-        ts = _time(fn, args.repeats)
-        print(f"{name:15s} median {1e3 * statistics.median(ts):8.2f} ms   "
+        med, ts = median_time(fn, args.repeats, warmup=0)  # warmed up by the first calls above
+        print(f"{name:15s} median {1e3 * med:8.2f} ms   "
               f"min {1e3 * min(ts):8.2f} ms   (n={len(ts)})")
 
 

@@ -1,11 +1,12 @@
 """Where the time of one compiled piece goes, op by op, from a ``jax.profiler`` trace.
 
-    python -m experiments.profile_step [--what step|encode] [--samples 32] [--calls 5] [--top 30]
+    python -m experiments.tools.profile_step [--what step|encode] [--samples 32] [--calls 5]
+        [--top 30]
 
 Compiles one cached DDIM step (``denoise_cached``, S samples) or the encoder of the released model
-on a dense synthetic scene of 50 agents / 150 map elements (``experiments.bench_model``), traces
-``--calls`` calls and prints, per call: the summed time of every executed XLA op (thunk) by the
-operation it came from (``op_name`` metadata of the optimised HLO: e.g. ``dot_general`` for the
+on a dense synthetic scene of 50 agents / 150 map elements (``experiments.tools.bench_model``),
+traces ``--calls`` calls and prints, per call: the summed time of every executed XLA op (thunk) by
+the operation it came from (``op_name`` metadata of the optimised HLO: e.g. ``dot_general`` for the
 matmuls, ``while/body/...`` for ops inside a ``lax.scan``), then the ``--top`` single ops with
 their output shapes. XLA:CPU runs one op at a time here, so the op times add up to the call's wall
 time (up to dispatch); use it to find what to optimise, and ``bench_train_sample`` for timings.
@@ -28,7 +29,7 @@ from flax import nnx
 
 from epd_jax.config import ModelConfig
 from epd_jax.model import EPDiffuser
-from experiments.bench_model import synthetic_inputs
+from experiments.tools.bench_model import synthetic_inputs
 
 # Trace events that are not XLA ops: runtime bookkeeping and the Python frames of this script.
 _NOT_OPS = ("ThunkExecutor", "SlinkyThreadPool", "ParseArguments", "Pjit", "PjRt", "Execute")

@@ -27,7 +27,7 @@ Three sources (REFERENCE §9.3-§9.4, WOSAC.md §2-§4, §12):
   invalid steps are 0, not "as stored" (the record does not keep them; the metric masks those
   steps). Steps ``StepConfig.womd_homogenized()`` (49 / 41 / 91).
 * ``metric_scene_from_womd`` on a WOMD ``Scenario`` message (``data_prep.waymo``): the metrics
-  package's own builder (``metrics.womd``) plus the native-layout evaluated-agent check.
+  builder ``metric_scene_from_scenario`` plus the native-layout evaluated-agent check.
 
 ``rollouts_from_futures`` turns global futures on the record's agent rows into ``(R, N, F, 4)``
 rollouts on the metric scene's rows, matched **by object id**, never by position.
@@ -44,8 +44,9 @@ from typing import Any, Mapping
 import numpy as np
 
 from epd_jax import geometry
-from epd_jax.metrics import (A2_BOXES, MetricScene, MetricSceneError, StepConfig, SubmissionError,
-                             a2_road_edges, make_metric_scene)
+from epd_jax.metrics.config import StepConfig
+from epd_jax.metrics.types import (A2_BOXES, MetricScene, MetricSceneError, SubmissionError,
+                                   a2_road_edges, make_metric_scene)
 from epd_jax.schema import AGENT_TYPES
 
 SCORED_CATEGORY = 2
@@ -260,11 +261,65 @@ def _record_signals(record, n_steps: int):
 # WOMD Scenario proto -> MetricScene
 # --------------------------------------------------------------------------------------------
 
+SURFACE_STREET = 2
+
+
+def metric_scene_from_scenario(msg, steps: StepConfig = StepConfig.womd(), *,
+                               n_agents: int | None = None, where: str = "scenario") -> MetricScene:
+    """Builds the MetricScene of a WOMD scenario.
+
+    Args:
+      msg: a ``Scenario`` message (91 steps).
+      steps: ``StepConfig.womd()`` (native) or ``StepConfig.womd_homogenized()`` (c = 49); in the
+        latter evaluated agents not valid at step 49 are dropped (they cannot be sim agents).
+      n_agents: pad the agent axis.
+      where: name used in error messages.
+
+    Returns:
+      MetricScene (numpy).
+    """
+    n = len(msg.tracks)
+    t = len(msg.tracks[0].states) if n else 0
+    if t != steps.n_total:
+        raise MetricSceneError(f"{where}: {t} steps per track, expected {steps.n_total}")
+    st = np.zeros((n, t, 8), np.float32)
+    valid = np.zeros((n, t), bool)
+    for i, tr in enumerate(msg.tracks):
+        for k, s in enumerate(tr.states):
+            st[i, k] = (s.center_x, s.center_y, s.center_z, s.heading, s.length, s.width, s.height, 0)
+            valid[i, k] = s.valid
+    c = steps.current_index
+    eval_mask = np.zeros(n, bool)
+    eval_mask[msg.sdc_track_index] = True
+    for ttp in msg.tracks_to_predict:
+        eval_mask[ttp.track_index] = True
+    eval_mask &= valid[:, c]
+    edges, lanes, lane_ids = [], [], []
+    for f in msg.map_features:
+        kind = f.WhichOneof("feature_data")
+        if kind == "road_edge":
+            edges.append(np.asarray([(p.x, p.y, p.z) for p in f.road_edge.polyline],
+                                    np.float32).reshape(-1, 3))
+        elif kind == "lane" and f.lane.type == SURFACE_STREET:
+            lanes.append(np.asarray([(p.x, p.y) for p in f.lane.polyline], np.float32).reshape(-1, 2))
+            lane_ids.append(f.id)
+    signals = [{ls.lane: (ls.state, ls.stop_point.x, ls.stop_point.y) for ls in dms.lane_states}
+               for dms in msg.dynamic_map_states]
+    if signals and len(signals) != t:
+        raise MetricSceneError(f"{where}: {len(signals)} dynamic map states, expected {t}")
+    return make_metric_scene(
+        xyzh=st[..., :4], valid=valid, box=st[:, c, 4:7],
+        object_type=np.array([tr.object_type for tr in msg.tracks], np.int32),
+        object_id=np.array([tr.id for tr in msg.tracks], np.int32), eval_mask=eval_mask,
+        current_index=c, road_edges=edges, lanes=lanes, lane_ids=lane_ids,
+        signals=signals or None, n_agents=n_agents)
+
+
 def metric_scene_from_womd(msg, steps: StepConfig = StepConfig.womd(), *,
                            where: str = "scenario") -> MetricScene:
     """The WOSAC metric scene of a WOMD ``Scenario`` message.
 
-    ``epd_jax.metrics.womd.metric_scene_from_scenario`` (the ``metrics.types`` recipe: all tracks,
+    ``metric_scene_from_scenario`` (the ``metrics.types`` recipe: all tracks,
     states as stored, per-step stop points, surface lanes) plus one check: with the native layout
     every evaluated track (SDC + tracks_to_predict) must be valid at the current step (WOSAC
     requires evaluated agents to be simulated; the metrics module would drop them silently). With
@@ -279,8 +334,6 @@ def metric_scene_from_womd(msg, steps: StepConfig = StepConfig.womd(), *,
     Returns:
       MetricScene (numpy) with one row per track in proto order.
     """
-    from epd_jax.metrics.womd import metric_scene_from_scenario
-
     c = steps.current_index
     if steps == StepConfig.womd():
         rows = {int(msg.sdc_track_index)} | {int(r.track_index) for r in msg.tracks_to_predict}

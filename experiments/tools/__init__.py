@@ -1,0 +1,1 @@
+"""Benchmarks and diagnostics (not user commands): python -m experiments.tools.<name>."""
