@@ -16,8 +16,12 @@ import importlib.util
 import pathlib
 import sys
 
-_PLUGINS = {"priors": "data_prep.priors_estimate", "waymo": "data_prep.waymo",
-            "sumo": "data_prep.sumo", "av2-sensor": "data_prep.av2_sensor"}
+_PLUGINS = {
+    "priors": "data_prep.priors_estimate",
+    "waymo": "data_prep.waymo",
+    "sumo": "data_prep.sumo",
+    "av2-sensor": "data_prep.av2_sensor",
+}
 _DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
 _SHARED_PRIORS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "priors"
 
@@ -27,12 +31,23 @@ def add_degree_args(p: argparse.ArgumentParser) -> None:
     polynomial degrees of the tracker, the future fit and the map fit. They go into ``SceneSizes``
     (hence the manifest's ``sizes`` and ``degrees``) and choose the prior entries read."""
     g = p.add_argument_group("polynomial degrees (ablations; the model config must match them)")
-    g.add_argument("--hist-degree", type=_degree, default=5, metavar="D",
-                   help="history tracker degree; reads entry D of the 5 s priors (default: 5)")
-    g.add_argument("--fut-degree", type=_degree, default=6, metavar="D",
-                   help="future fit degree; reads entry D of the 6 s priors (default: 6)")
-    g.add_argument("--map-degree", type=_degree, default=3, metavar="D",
-                   help="map element degree (default: 3)")
+    g.add_argument(
+        "--hist-degree",
+        type=_degree,
+        default=5,
+        metavar="D",
+        help="history tracker degree; reads entry D of the 5 s priors (default: 5)",
+    )
+    g.add_argument(
+        "--fut-degree",
+        type=_degree,
+        default=6,
+        metavar="D",
+        help="future fit degree; reads entry D of the 6 s priors (default: 6)",
+    )
+    g.add_argument(
+        "--map-degree", type=_degree, default=3, metavar="D", help="map element degree (default: 3)"
+    )
 
 
 def _degree(text: str) -> int:
@@ -47,37 +62,68 @@ def _degree(text: str) -> int:
 
 def degree_kwargs(args: argparse.Namespace) -> dict[str, int]:
     """The ``SceneSizes`` degree fields given on the command line."""
-    return {"hist_degree": args.hist_degree, "fut_degree": args.fut_degree,
-            "map_degree": args.map_degree}
+    return {
+        "hist_degree": args.hist_degree,
+        "fut_degree": args.fut_degree,
+        "map_degree": args.map_degree,
+    }
 
 
 def add_av2_cli(subparsers) -> None:
     p = subparsers.add_parser(
-        "av2", help="Argoverse 2 motion-forecasting scenarios -> shards",
+        "av2",
+        help="Argoverse 2 motion-forecasting scenarios -> shards",
         description="Prepare Argoverse 2 scenario folders (<id>/scenario_<id>.parquet + map JSON) "
-                    "into Arrow shards with a manifest. Reruns resume: complete shards are kept.")
-    p.add_argument("--raw", required=True, type=pathlib.Path,
-                   help="folder of scenario folders (or of <split>/ or <split>/raw/ folders)")
+        "into Arrow shards with a manifest. Reruns resume: complete shards are kept.",
+    )
+    p.add_argument(
+        "--raw",
+        required=True,
+        type=pathlib.Path,
+        help="folder of scenario folders (or of <split>/ or <split>/raw/ folders)",
+    )
     p.add_argument("--out", required=True, type=pathlib.Path, help="output shard folder")
-    p.add_argument("--priors", type=pathlib.Path, default=None,
-                   help="priors root holding argoverse2/<family>/<family>_<k>s.json")
-    p.add_argument("--split", choices=("train", "val", "test"), default="train",
-                   help="test: no future (no future fit)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all CPUs;"
-                   " 1 = in this process)")
+    p.add_argument(
+        "--priors",
+        type=pathlib.Path,
+        default=None,
+        help="priors root holding argoverse2/<family>/<family>_<k>s.json",
+    )
+    p.add_argument(
+        "--split",
+        choices=("train", "val", "test"),
+        default="train",
+        help="test: no future (no future fit)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default: all CPUs; 1 = in this process)",
+    )
     p.add_argument("--limit", type=int, default=None, help="first N scenarios (sorted by id)")
     p.add_argument("--max-agents", type=int, default=64)
     p.add_argument("--max-map-elements", type=int, default=160)
     p.add_argument("--shard-size", type=int, default=1000, help="scenarios per shard")
     p.add_argument("--strict", action="store_true", help="stop at the first failing scenario")
-    p.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none",
-                   help="Arrow IPC buffer compression (none: memory-mapped zero-copy reads)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="delete shards of another run in --out instead of refusing")
+    p.add_argument(
+        "--compression",
+        choices=("none", "zstd", "lz4"),
+        default="none",
+        help="Arrow IPC buffer compression (none: memory-mapped zero-copy reads)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete shards of another run in --out instead of refusing",
+    )
     p.add_argument("--executor", choices=("local", "ray"), default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (--executor ray)")
-    p.add_argument("--prepare", default=_DEFAULT_PREPARE,
-                   help="module:function making (record, stats) from a folder (default: %(default)s)")
+    p.add_argument(
+        "--prepare",
+        default=_DEFAULT_PREPARE,
+        help="module:function making (record, stats) from a folder (default: %(default)s)",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_degree_args(p)
     p.set_defaults(func=run_av2)
@@ -101,13 +147,17 @@ def find_scenario_folders(raw: pathlib.Path, split: str) -> list[pathlib.Path]:
 
 
 def _no_priors_message() -> str:
-    shared = (f"the published EP-Diffuser priors are in {_SHARED_PRIORS}"
-              if _SHARED_PRIORS.is_dir() else
-              "the published EP-Diffuser priors ship as <priors>/argoverse2/<family>/"
-              "<family>_<k>s.json (see REFERENCE.md §2.3)")
-    return ("error: --priors DIR is required (trajectory priors for tracking and the future fit). "
-            f"Either point it at existing priors ({shared}), or estimate them from your data: "
-            "python -m data_prep priors --raw RAW --out PRIORS/argoverse2")
+    shared = (
+        f"the published EP-Diffuser priors are in {_SHARED_PRIORS}"
+        if _SHARED_PRIORS.is_dir()
+        else "the published EP-Diffuser priors ship as <priors>/argoverse2/<family>/"
+        "<family>_<k>s.json (see REFERENCE.md §2.3)"
+    )
+    return (
+        "error: --priors DIR is required (trajectory priors for tracking and the future fit). "
+        f"Either point it at existing priors ({shared}), or estimate them from your data: "
+        "python -m data_prep priors --raw RAW --out PRIORS/argoverse2"
+    )
 
 
 def run_av2(args: argparse.Namespace) -> int:
@@ -121,20 +171,27 @@ def run_av2(args: argparse.Namespace) -> int:
 
     try:
         folders = find_scenario_folders(args.raw, args.split)
-        priors = load_priors(args.priors, "argoverse2", hist_degree=args.hist_degree,
-                             fut_degree=args.fut_degree)
+        priors = load_priors(
+            args.priors, "argoverse2", hist_degree=args.hist_degree, fut_degree=args.fut_degree
+        )
     except (FileNotFoundError, PriorsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.limit is not None:
-        folders = folders[:args.limit]
-    sizes = SceneSizes(max_agents=args.max_agents, max_map_elements=args.max_map_elements,
-                       hist_steps=50, fut_steps=60, **degree_kwargs(args))
+        folders = folders[: args.limit]
+    sizes = SceneSizes(
+        max_agents=args.max_agents,
+        max_map_elements=args.max_map_elements,
+        hist_steps=50,
+        fut_steps=60,
+        **degree_kwargs(args),
+    )
     compression = None if args.compression == "none" else args.compression
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
+
         bar = tqdm(total=len(folders), unit="scene", desc=f"av2 {args.split}", file=sys.stderr)
     skipped = [0]
 
@@ -148,10 +205,22 @@ def run_av2(args: argparse.Namespace) -> int:
     source = {"raw": str(args.raw.resolve()), "limit": args.limit}
     try:
         summary = shards.build_dataset(
-            [str(f) for f in folders], args.out, sizes=sizes, dataset="argoverse2",
-            split=args.split, priors=priors, priors_identity=priors.identity(),
-            prepare=args.prepare, executor=ex, shard_size=args.shard_size, strict=args.strict,
-            compression=compression, overwrite=args.overwrite, source=source, progress=progress)
+            [str(f) for f in folders],
+            args.out,
+            sizes=sizes,
+            dataset="argoverse2",
+            split=args.split,
+            priors=priors,
+            priors_identity=priors.identity(),
+            prepare=args.prepare,
+            executor=ex,
+            shard_size=args.shard_size,
+            strict=args.strict,
+            compression=compression,
+            overwrite=args.overwrite,
+            source=source,
+            progress=progress,
+        )
     except (shards.PrepError, executor_mod.ExecutorError) as e:
         if bar is not None:
             bar.close()
@@ -160,15 +229,19 @@ def run_av2(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
-        print("interrupted: complete shards are kept; rerun the same command to resume",
-              file=sys.stderr)
+        print(
+            "interrupted: complete shards are kept; rerun the same command to resume",
+            file=sys.stderr,
+        )
         return 130
     if bar is not None:
         bar.close()
     m = summary.manifest
-    print(f"av2 {args.split}: {m['num_scenes']} scenes in {m['num_shards']} shards -> {args.out} "
-          f"({len(summary.resumed)} shards kept from an earlier run, {m['num_skipped']} scenarios "
-          f"skipped)")
+    print(
+        f"av2 {args.split}: {m['num_scenes']} scenes in {m['num_shards']} shards -> {args.out} "
+        f"({len(summary.resumed)} shards kept from an earlier run, {m['num_skipped']} scenarios "
+        f"skipped)"
+    )
     for s in m["skipped"][:10]:
         print(f"  skipped {s['scenario_id']}: {s['reason']}")
     if m["num_skipped"] > 10:

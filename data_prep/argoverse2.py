@@ -29,15 +29,28 @@ from epd_jax.schema import AGENT_TYPES, BOUNDARY_TYPES, MAP_TYPES
 
 # The A2 scenario parquet schema, column order and dtypes as in the real files (what the SUMO and
 # sensor-log converters write).
-A2_PARQUET_SCHEMA = pa.schema([
-    ("observed", pa.bool_()), ("track_id", pa.string()), ("object_type", pa.string()),
-    ("object_category", pa.int64()), ("timestep", pa.int64()), ("position_x", pa.float64()),
-    ("position_y", pa.float64()), ("heading", pa.float64()), ("velocity_x", pa.float64()),
-    ("velocity_y", pa.float64()), ("scenario_id", pa.string()), ("start_timestamp", pa.float64()),
-    ("end_timestamp", pa.float64()), ("num_timestamps", pa.int64()),
-    ("focal_track_id", pa.string()), ("city", pa.string()), ("map_id", pa.uint64()),
-    ("slice_id", pa.string()),
-])
+A2_PARQUET_SCHEMA = pa.schema(
+    [
+        ("observed", pa.bool_()),
+        ("track_id", pa.string()),
+        ("object_type", pa.string()),
+        ("object_category", pa.int64()),
+        ("timestep", pa.int64()),
+        ("position_x", pa.float64()),
+        ("position_y", pa.float64()),
+        ("heading", pa.float64()),
+        ("velocity_x", pa.float64()),
+        ("velocity_y", pa.float64()),
+        ("scenario_id", pa.string()),
+        ("start_timestamp", pa.float64()),
+        ("end_timestamp", pa.float64()),
+        ("num_timestamps", pa.int64()),
+        ("focal_track_id", pa.string()),
+        ("city", pa.string()),
+        ("map_id", pa.uint64()),
+        ("slice_id", pa.string()),
+    ]
+)
 
 CURRENT_INDEX = 49
 NUM_CENTERLINE_POINTS = 10  # av2 NUM_CENTERLINE_INTERP_PTS
@@ -105,6 +118,7 @@ def read_scenario_folder(folder) -> RawScene:
 # Tracks
 # --------------------------------------------------------------------------------------------
 
+
 def _read_table(path: pathlib.Path) -> pa.Table:
     try:
         return pq.read_table(path, columns=list(_COLUMNS))
@@ -146,8 +160,10 @@ def read_scenario_parquet(path) -> RawScene:
     table = _read_table(path)
     for name, (pred, what) in _COLUMNS.items():
         if not pred(table.schema.field(name).type):
-            raise RawDataError(f"{path}: column {name!r} has dtype {table.schema.field(name).type}, "
-                               f"expected {what}")
+            raise RawDataError(
+                f"{path}: column {name!r} has dtype {table.schema.field(name).type}, "
+                f"expected {what}"
+            )
     if table.num_rows == 0:
         raise RawDataError(f"{path}: no rows")
     try:
@@ -181,8 +197,10 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     for name, arr in (("position", pos), ("velocity", vel), ("heading", head[:, None])):
         bad = ~np.all(np.isfinite(arr), axis=-1)
         if bad.any():
-            raise RawDataError(f"{int(bad.sum())} row(s) with non-finite {name} "
-                               f"(first at row {int(np.argmax(bad))})")
+            raise RawDataError(
+                f"{int(bad.sum())} row(s) with non-finite {name} "
+                f"(first at row {int(np.argmax(bad))})"
+            )
 
     # Agents: tracks with >= 1 observed history row, in order of first appearance in the history.
     hist_rows = np.flatnonzero((step <= CURRENT_INDEX) & observed)
@@ -225,8 +243,9 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
         raise RawDataError(f"focal track {focal_id!r} has no history rows")
     focal_index = ids.index(focal_id)
     if not valid[focal_index, CURRENT_INDEX]:
-        raise RawDataError(f"focal track {focal_id!r} is not observed at the current step "
-                           f"{CURRENT_INDEX}")
+        raise RawDataError(
+            f"focal track {focal_id!r} is not observed at the current step {CURRENT_INDEX}"
+        )
     if AV_ID not in ids:
         raise RawDataError(f"no {AV_ID!r} track in the history")
 
@@ -235,19 +254,38 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     # same so the tracker and future fit see the original's exact times.
     seconds = np.linspace(start_ns, end_ns, num_t) / 1e9
     timestamps = seconds - seconds[0]
-    tracks = RawTracks(ids=ids, object_type=object_type, category=category, position=position,
-                       heading=heading, velocity=velocity, valid=valid,
-                       size=np.full((n, 3), np.nan), z=np.zeros((n, num_t)))
-    return RawScene(scenario_id=str(scenario_id), dataset="argoverse2", timestamps=timestamps,
-                    current_index=CURRENT_INDEX, tracks=tracks, av_index=ids.index(AV_ID),
-                    focal_index=focal_index, map=RawMap(lanes=[], crosswalks=[]),
-                    source={"dataset": "argoverse2", "scenario_file": str(path),
-                            "num_tracks_in_file": len(all_ids)})
+    tracks = RawTracks(
+        ids=ids,
+        object_type=object_type,
+        category=category,
+        position=position,
+        heading=heading,
+        velocity=velocity,
+        valid=valid,
+        size=np.full((n, 3), np.nan),
+        z=np.zeros((n, num_t)),
+    )
+    return RawScene(
+        scenario_id=str(scenario_id),
+        dataset="argoverse2",
+        timestamps=timestamps,
+        current_index=CURRENT_INDEX,
+        tracks=tracks,
+        av_index=ids.index(AV_ID),
+        focal_index=focal_index,
+        map=RawMap(lanes=[], crosswalks=[]),
+        source={
+            "dataset": "argoverse2",
+            "scenario_file": str(path),
+            "num_tracks_in_file": len(all_ids),
+        },
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Map
 # --------------------------------------------------------------------------------------------
+
 
 def interp_arc(num: int, points: np.ndarray) -> np.ndarray:
     """Resamples a polyline to ``num`` points equally spaced in chordal arc length (av2 semantics).
@@ -274,8 +312,9 @@ def interp_arc(num: int, points: np.ndarray) -> np.ndarray:
     return out
 
 
-def lane_centerline(left_xyz: np.ndarray, right_xyz: np.ndarray,
-                    num: int = NUM_CENTERLINE_POINTS) -> np.ndarray:
+def lane_centerline(
+    left_xyz: np.ndarray, right_xyz: np.ndarray, num: int = NUM_CENTERLINE_POINTS
+) -> np.ndarray:
     """av2's ``compute_midpoint_line``: mean of both boundaries resampled to ``num`` points.
 
     Args:
@@ -337,15 +376,26 @@ def read_map_json(path) -> RawMap:
             raise RawDataError(f"{where}: missing or invalid attribute ({e!r})") from e
         left = _polyline(ls, "left_lane_boundary", where)
         right = _polyline(ls, "right_lane_boundary", where)
-        lanes.append(LaneSegment(
-            id=lane_id, lane_type=lane_type, centerline=lane_centerline(left, right),
-            left=left[:, :2], right=right[:, :2], left_mark=left_mark, right_mark=right_mark,
-            is_intersection=2 if inter is None else (0 if inter else 1),
-            extra={"left_z": left[:, 2], "right_z": right[:, 2],
-                   "predecessors": list(ls.get("predecessors") or []),
-                   "successors": list(ls.get("successors") or []),
-                   "left_neighbor_id": ls.get("left_neighbor_id"),
-                   "right_neighbor_id": ls.get("right_neighbor_id")}))
+        lanes.append(
+            LaneSegment(
+                id=lane_id,
+                lane_type=lane_type,
+                centerline=lane_centerline(left, right),
+                left=left[:, :2],
+                right=right[:, :2],
+                left_mark=left_mark,
+                right_mark=right_mark,
+                is_intersection=2 if inter is None else (0 if inter else 1),
+                extra={
+                    "left_z": left[:, 2],
+                    "right_z": right[:, 2],
+                    "predecessors": list(ls.get("predecessors") or []),
+                    "successors": list(ls.get("successors") or []),
+                    "left_neighbor_id": ls.get("left_neighbor_id"),
+                    "right_neighbor_id": ls.get("right_neighbor_id"),
+                },
+            )
+        )
 
     crosswalks, features = [], []
     for key, pc_ in data["pedestrian_crossings"].items():

@@ -79,8 +79,8 @@ import pyarrow.feather as feather
 import pyarrow.parquet as pq
 
 from data_prep import argoverse2
-from data_prep.raw import RawDataError
 from data_prep.argoverse2 import A2_PARQUET_SCHEMA
+from data_prep.raw import RawDataError
 
 NUM_STEPS = 110
 CURRENT_INDEX = argoverse2.CURRENT_INDEX  # 49
@@ -92,33 +92,70 @@ FOCAL_MIN_MOTION = 5.0
 SCORED_RADIUS = 30.0
 EGO_CATEGORY = "EGO_VEHICLE"
 
-_VEHICLE = ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BOX_TRUCK", "TRUCK", "TRUCK_CAB",
-            "VEHICULAR_TRAILER", "RAILED_VEHICLE")
+_VEHICLE = (
+    "REGULAR_VEHICLE",
+    "LARGE_VEHICLE",
+    "BOX_TRUCK",
+    "TRUCK",
+    "TRUCK_CAB",
+    "VEHICULAR_TRAILER",
+    "RAILED_VEHICLE",
+)
 # Sensor category -> A2 object_type; tuples are (if parked, if moving).
 SENSOR_TO_A2: dict[str, str | tuple[str, str]] = {
     **{c: "vehicle" for c in _VEHICLE},
     **{c: "bus" for c in ("BUS", "SCHOOL_BUS", "ARTICULATED_BUS")},
     **{c: "pedestrian" for c in ("PEDESTRIAN", "OFFICIAL_SIGNALER", "WHEELCHAIR")},
-    "BICYCLIST": "cyclist", "WHEELED_RIDER": "cyclist", "MOTORCYCLIST": "motorcyclist",
-    "BICYCLE": ("riderless_bicycle", "unknown"), "MOTORCYCLE": ("riderless_bicycle", "unknown"),
-    "WHEELED_DEVICE": ("static", "unknown"), "STROLLER": ("static", "unknown"),
-    **{c: "static" for c in ("BOLLARD", "CONSTRUCTION_CONE", "CONSTRUCTION_BARREL", "SIGN",
-                             "STOP_SIGN")},
-    **{c: "construction" for c in ("MESSAGE_BOARD_TRAILER", "TRAFFIC_LIGHT_TRAILER",
-                                   "MOBILE_PEDESTRIAN_CROSSING_SIGN")},
-    "DOG": "unknown", "ANIMAL": "unknown",
+    "BICYCLIST": "cyclist",
+    "WHEELED_RIDER": "cyclist",
+    "MOTORCYCLIST": "motorcyclist",
+    "BICYCLE": ("riderless_bicycle", "unknown"),
+    "MOTORCYCLE": ("riderless_bicycle", "unknown"),
+    "WHEELED_DEVICE": ("static", "unknown"),
+    "STROLLER": ("static", "unknown"),
+    **{
+        c: "static"
+        for c in ("BOLLARD", "CONSTRUCTION_CONE", "CONSTRUCTION_BARREL", "SIGN", "STOP_SIGN")
+    },
+    **{
+        c: "construction"
+        for c in (
+            "MESSAGE_BOARD_TRAILER",
+            "TRAFFIC_LIGHT_TRAILER",
+            "MOBILE_PEDESTRIAN_CROSSING_SIGN",
+        )
+    },
+    "DOG": "unknown",
+    "ANIMAL": "unknown",
 }
 DYNAMIC_TYPES = ("vehicle", "bus", "pedestrian", "cyclist", "motorcyclist")
 FOCAL_TYPES = ("vehicle", "bus")
 # Map-file city codes -> A2 ``city`` values.
-CITY_NAMES = {"PIT": "pittsburgh", "MIA": "miami", "ATX": "austin", "WDC": "washington-dc",
-              "PAO": "palo-alto", "DTW": "dearborn"}
+CITY_NAMES = {
+    "PIT": "pittsburgh",
+    "MIA": "miami",
+    "ATX": "austin",
+    "WDC": "washington-dc",
+    "PAO": "palo-alto",
+    "DTW": "dearborn",
+}
 _MAP_NAME = re.compile(
-    r"log_map_archive_(?P<log>.+?)____(?P<city>[A-Z]+)_city_(?P<map_id>\d+)\.json$")
+    r"log_map_archive_(?P<log>.+?)____(?P<city>[A-Z]+)_city_(?P<map_id>\d+)\.json$"
+)
 
 A2_SCHEMA = A2_PARQUET_SCHEMA
-_ANNOTATION_COLUMNS = ("timestamp_ns", "track_uuid", "category", "qw", "qx", "qy", "qz", "tx_m",
-                       "ty_m", "tz_m")
+_ANNOTATION_COLUMNS = (
+    "timestamp_ns",
+    "track_uuid",
+    "category",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "tx_m",
+    "ty_m",
+    "tz_m",
+)
 _POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 
 
@@ -129,6 +166,7 @@ class NoFocalError(RawDataError):
 # --------------------------------------------------------------------------------------------
 # Reading a log
 # --------------------------------------------------------------------------------------------
+
 
 @dataclasses.dataclass
 class SensorLog:
@@ -167,11 +205,14 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def _yaw(rot: np.ndarray) -> np.ndarray:
@@ -192,8 +233,11 @@ def _read_feather(path: pathlib.Path, columns) -> dict[str, np.ndarray]:
         col = table.column(c)
         if col.null_count:
             raise RawDataError(f"{path}: column {c!r} has {col.null_count} null value(s)")
-        out[c] = col.to_numpy() if c not in ("track_uuid", "category") else np.array(
-            col.to_pylist(), dtype=object)
+        out[c] = (
+            col.to_numpy()
+            if c not in ("track_uuid", "category")
+            else np.array(col.to_pylist(), dtype=object)
+        )
     for c in columns:
         if out[c].dtype.kind == "f" and not np.all(np.isfinite(out[c])):
             raise RawDataError(f"{path}: column {c!r} has non-finite values")
@@ -209,8 +253,11 @@ def find_log_files(log_dir) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
     log_dir = pathlib.Path(log_dir)
     if not log_dir.is_dir():
         raise RawDataError(f"{log_dir}: not a directory")
-    ann = [p for p in (log_dir / "annotations.feather", log_dir / "annotations_with_ego.feather")
-           if p.is_file()]
+    ann = [
+        p
+        for p in (log_dir / "annotations.feather", log_dir / "annotations_with_ego.feather")
+        if p.is_file()
+    ]
     if not ann:
         raise RawDataError(f"{log_dir}: no annotations.feather or annotations_with_ego.feather")
     poses = log_dir / "city_SE3_egovehicle.feather"
@@ -218,8 +265,9 @@ def find_log_files(log_dir) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
         raise RawDataError(f"{log_dir}: missing city_SE3_egovehicle.feather")
     maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
     if len(maps) != 1:
-        raise RawDataError(f"{log_dir / 'map'}: expected one log_map_archive_*.json, "
-                           f"found {len(maps)}")
+        raise RawDataError(
+            f"{log_dir / 'map'}: expected one log_map_archive_*.json, found {len(maps)}"
+        )
     return ann[0], poses, maps[0]
 
 
@@ -239,8 +287,9 @@ def _bracket(times: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return i, w
 
 
-def finite_difference_velocity(position: np.ndarray, valid: np.ndarray,
-                               dt: float = DT_NS / 1e9) -> np.ndarray:
+def finite_difference_velocity(
+    position: np.ndarray, valid: np.ndarray, dt: float = DT_NS / 1e9
+) -> np.ndarray:
     """Backward differences where the previous step is valid, else forward, else zero.
 
     Args:
@@ -273,9 +322,11 @@ def read_log(log_dir) -> SensorLog:
     log_dir = pathlib.Path(log_dir)
     m = _MAP_NAME.search(map_path.name)
     if m is None or m["city"] not in CITY_NAMES:
-        raise RawDataError(f"{map_path}: map file name does not match "
-                           f"log_map_archive_<log>____<CITY>_city_<n>.json with a known city code "
-                           f"{sorted(CITY_NAMES)}")
+        raise RawDataError(
+            f"{map_path}: map file name does not match "
+            f"log_map_archive_<log>____<CITY>_city_<n>.json with a known city code "
+            f"{sorted(CITY_NAMES)}"
+        )
     ann = _read_feather(ann_path, _ANNOTATION_COLUMNS)
     pose = _read_feather(pose_path, _POSE_COLUMNS)
 
@@ -283,8 +334,10 @@ def read_log(log_dir) -> SensorLog:
     ann = {k: v[keep] for k, v in ann.items()}
     unknown = sorted(set(ann["category"].tolist()) - set(SENSOR_TO_A2))
     if unknown:
-        raise RawDataError(f"{ann_path}: category(ies) {unknown} not in the sensor -> A2 type "
-                           f"table (data_prep.av2_sensor.SENSOR_TO_A2)")
+        raise RawDataError(
+            f"{ann_path}: category(ies) {unknown} not in the sensor -> A2 type "
+            f"table (data_prep.av2_sensor.SENSOR_TO_A2)"
+        )
 
     p_order = np.argsort(pose["timestamp_ns"], kind="stable")
     pose = {k: v[p_order] for k, v in pose.items()}
@@ -300,8 +353,10 @@ def read_log(log_dir) -> SensorLog:
     pose_of_sweep = np.searchsorted(p_ts, sweeps)
     bad = (pose_of_sweep >= p_ts.size) | (p_ts[np.minimum(pose_of_sweep, p_ts.size - 1)] != sweeps)
     if bad.any():
-        raise RawDataError(f"{pose_path}: no ego pose at {int(bad.sum())} annotation timestamp(s), "
-                           f"e.g. {int(sweeps[bad][0])}")
+        raise RawDataError(
+            f"{pose_path}: no ego pose at {int(bad.sum())} annotation timestamp(s), "
+            f"e.g. {int(sweeps[bad][0])}"
+        )
 
     # Boxes -> city frame at their own sweep time.
     row_sweep = np.searchsorted(sweeps, ann["timestamp_ns"].astype(np.int64))
@@ -312,8 +367,9 @@ def read_log(log_dir) -> SensorLog:
     r_box = quat_to_matrix(np.stack([ann[c] for c in ("qw", "qx", "qy", "qz")], -1))
     city_yaw = _yaw(r_ego @ r_box)
 
-    uuids, first_row, row_track = np.unique(ann["track_uuid"], return_index=True,
-                                            return_inverse=True)
+    uuids, first_row, row_track = np.unique(
+        ann["track_uuid"], return_index=True, return_inverse=True
+    )
     order = np.argsort(first_row, kind="stable")  # first-appearance order
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
@@ -324,8 +380,9 @@ def read_log(log_dir) -> SensorLog:
     for i in range(n):
         cats = set(ann["category"][row_track == i].tolist())
         if len(cats) != 1:
-            raise RawDataError(f"{ann_path}: track {uuids[i]} has several categories "
-                               f"{sorted(cats)}")
+            raise RawDataError(
+                f"{ann_path}: track {uuids[i]} has several categories {sorted(cats)}"
+            )
 
     sv = np.zeros((n, s), bool)
     if np.any(np.bincount(row_track * s + row_sweep, minlength=n * s) > 1):
@@ -362,17 +419,28 @@ def read_log(log_dir) -> SensorLog:
 
     dts = np.diff(sweeps) / 1e9
     return SensorLog(
-        log_id=log_dir.name, city=CITY_NAMES[m["city"]], map_id=int(m["map_id"]),
-        map_path=map_path, grid_ns=grid, uuids=uuids, categories=categories, position=position,
-        heading=heading, valid=valid, velocity=finite_difference_velocity(position, valid),
-        av_position=av_xy, av_heading=av_heading,
+        log_id=log_dir.name,
+        city=CITY_NAMES[m["city"]],
+        map_id=int(m["map_id"]),
+        map_path=map_path,
+        grid_ns=grid,
+        uuids=uuids,
+        categories=categories,
+        position=position,
+        heading=heading,
+        valid=valid,
+        velocity=finite_difference_velocity(position, valid),
+        av_position=av_xy,
+        av_heading=av_heading,
         av_velocity=finite_difference_velocity(av_xy, av_valid),
-        sweep_dt=(float(dts.min()), float(dts.max())))
+        sweep_dt=(float(dts.min()), float(dts.max())),
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Windows -> A2 tables
 # --------------------------------------------------------------------------------------------
+
 
 def window_starts(num_grid_steps: int, stride: int = DEFAULT_STRIDE) -> list[int]:
     """Start indices of the 110-step windows of a log with ``num_grid_steps`` grid steps."""
@@ -398,8 +466,9 @@ def object_types(categories, position: np.ndarray, valid: np.ndarray) -> list[st
     return out
 
 
-def assign_categories(types, position: np.ndarray, valid: np.ndarray, av_position: np.ndarray,
-                      ids) -> tuple[np.ndarray, int]:
+def assign_categories(
+    types, position: np.ndarray, valid: np.ndarray, av_position: np.ndarray, ids
+) -> tuple[np.ndarray, int]:
     """A2 object categories of the non-AV tracks of one window (module rules).
 
     Args:
@@ -416,12 +485,14 @@ def assign_categories(types, position: np.ndarray, valid: np.ndarray, av_positio
     motion = np.max(np.hypot(*np.moveaxis(position - position[:, :1], -1, 0)), axis=1)
     cand = np.flatnonzero(full & np.isin(types, FOCAL_TYPES) & (motion >= FOCAL_MIN_MOTION))
     if cand.size == 0:
-        raise NoFocalError(f"no {'/'.join(FOCAL_TYPES)} track valid at all {valid.shape[1]} steps "
-                           f"moves >= {FOCAL_MIN_MOTION} m")
+        raise NoFocalError(
+            f"no {'/'.join(FOCAL_TYPES)} track valid at all {valid.shape[1]} steps "
+            f"moves >= {FOCAL_MIN_MOTION} m"
+        )
     dist = np.hypot(*(position[cand, CURRENT_INDEX] - av_position[CURRENT_INDEX]).T)
     focal = int(cand[np.lexsort((np.array([ids[c] for c in cand]), dist))[0]])
     cat = np.zeros(len(types), np.int64)
-    cat[valid[:, :CURRENT_INDEX + 1].all(axis=1)] = 1
+    cat[valid[:, : CURRENT_INDEX + 1].all(axis=1)] = 1
     near = np.hypot(*(position[:, CURRENT_INDEX] - av_position[CURRENT_INDEX]).T) <= SCORED_RADIUS
     cat[full & near & np.isin(types, DYNAMIC_TYPES)] = 2
     cat[focal] = 3
@@ -451,8 +522,12 @@ def window_table(log: SensorLog, start: int) -> tuple[pa.Table, dict]:
     rows = np.flatnonzero(valid.any(axis=1))
     # First appearance within the window, then log order.
     rows = rows[np.argsort(np.argmax(valid[rows], axis=1), kind="stable")]
-    pos, head, vel, valid = (log.position[rows, sl], log.heading[rows, sl], log.velocity[rows, sl],
-                             valid[rows])
+    pos, head, vel, valid = (
+        log.position[rows, sl],
+        log.heading[rows, sl],
+        log.velocity[rows, sl],
+        valid[rows],
+    )
     ids = [str(r) for r in rows]  # numeric strings: the uuid's rank in the log
     cats = [log.categories[r] for r in rows]
     types = object_types(cats, pos, valid)
@@ -477,19 +552,29 @@ def window_table(log: SensorLog, start: int) -> tuple[pa.Table, dict]:
     num_rows = len(cols["track_id"])
     start_ns = float(log.grid_ns[start])
     cols["observed"] = cols["timestep"] <= CURRENT_INDEX
-    const = {"scenario_id": sid, "start_timestamp": start_ns,
-             "end_timestamp": start_ns + (NUM_STEPS - 1) * DT_NS, "num_timestamps": NUM_STEPS,
-             "focal_track_id": ids[focal], "city": log.city, "map_id": log.map_id,
-             "slice_id": log.log_id}
+    const = {
+        "scenario_id": sid,
+        "start_timestamp": start_ns,
+        "end_timestamp": start_ns + (NUM_STEPS - 1) * DT_NS,
+        "num_timestamps": NUM_STEPS,
+        "focal_track_id": ids[focal],
+        "city": log.city,
+        "map_id": log.map_id,
+        "slice_id": log.log_id,
+    }
     arrays = []
     for field in A2_SCHEMA:
         value = cols[field.name] if field.name in cols else [const[field.name]] * num_rows
         arrays.append(pa.array(value, type=field.type))
     table = pa.Table.from_arrays(arrays, schema=A2_SCHEMA)
     info = {
-        "scenario_id": sid, "log_id": log.log_id, "window_start": int(start),
-        "start_timestamp_ns": int(log.grid_ns[start]), "focal_track_id": ids[focal],
-        "focal_uuid": log.uuids[rows[focal]], "num_tracks": n + 1,
+        "scenario_id": sid,
+        "log_id": log.log_id,
+        "window_start": int(start),
+        "start_timestamp_ns": int(log.grid_ns[start]),
+        "focal_track_id": ids[focal],
+        "focal_uuid": log.uuids[rows[focal]],
+        "num_tracks": n + 1,
         "types": {t: types.count(t) for t in sorted(set(types))},
         "categories": {str(c): int(np.sum(category == c)) for c in range(4)},
         "track_uuids": {ids[k]: log.uuids[r] for k, r in enumerate(rows)},
@@ -501,6 +586,7 @@ def window_table(log: SensorLog, start: int) -> tuple[pa.Table, dict]:
 # --------------------------------------------------------------------------------------------
 # Map
 # --------------------------------------------------------------------------------------------
+
 
 def _xy(points) -> np.ndarray:
     return np.array([[p["x"], p["y"]] for p in points], np.float64).reshape(-1, 2)
@@ -523,8 +609,11 @@ def crop_map(map_json: dict, centres: np.ndarray, radius: float, where: str = "m
       RawDataError: a section is missing, or no lane segment is left.
     """
     centres = np.asarray(centres, np.float64).reshape(-1, 2)
-    sections = {"lane_segments": ("left_lane_boundary", "right_lane_boundary"),
-                "pedestrian_crossings": ("edge1", "edge2"), "drivable_areas": ("area_boundary",)}
+    sections = {
+        "lane_segments": ("left_lane_boundary", "right_lane_boundary"),
+        "pedestrian_crossings": ("edge1", "edge2"),
+        "drivable_areas": ("area_boundary",),
+    }
     out = {}
     for name, keys in sections.items():
         if not isinstance(map_json.get(name), dict):
@@ -555,6 +644,7 @@ def crop_map(map_json: dict, centres: np.ndarray, radius: float, where: str = "m
 # Writing scenario folders
 # --------------------------------------------------------------------------------------------
 
+
 def scenario_files(folder: pathlib.Path, sid: str) -> tuple[pathlib.Path, pathlib.Path]:
     return folder / f"scenario_{sid}.parquet", folder / f"log_map_archive_{sid}.json"
 
@@ -564,8 +654,9 @@ def is_complete(folder: pathlib.Path, sid: str) -> bool:
     return all(p.is_file() for p in scenario_files(folder, sid))
 
 
-def write_scenario(out_dir: pathlib.Path, table: pa.Table, map_json: dict, info: dict
-                   ) -> pathlib.Path:
+def write_scenario(
+    out_dir: pathlib.Path, table: pa.Table, map_json: dict, info: dict
+) -> pathlib.Path:
     """Writes ``out_dir/<id>/`` (parquet, map JSON, ``sensor_source_<id>.json``) atomically: into a
     hidden temporary folder first, renamed when complete."""
     sid = info["scenario_id"]
@@ -598,9 +689,14 @@ class ConvertSummary:
         return sorted(self.written + self.kept)
 
 
-def convert_log(log_dir, out_dir, stride: int = DEFAULT_STRIDE,
-                map_radius: float = DEFAULT_MAP_RADIUS, overwrite: bool = False,
-                summary: ConvertSummary | None = None) -> ConvertSummary:
+def convert_log(
+    log_dir,
+    out_dir,
+    stride: int = DEFAULT_STRIDE,
+    map_radius: float = DEFAULT_MAP_RADIUS,
+    overwrite: bool = False,
+    summary: ConvertSummary | None = None,
+) -> ConvertSummary:
     """Converts every window of one sensor log into A2 scenario folders under ``out_dir``.
 
     Complete folders of an earlier run are kept (unless ``overwrite``), so reruns resume. Windows
@@ -629,7 +725,7 @@ def convert_log(log_dir, out_dir, stride: int = DEFAULT_STRIDE,
         except NoFocalError as e:
             summary.skipped.append({"scenario_id": sid, "reason": str(e)})
             continue
-        av_path = log.av_position[s:s + NUM_STEPS]
+        av_path = log.av_position[s : s + NUM_STEPS]
         map_json = crop_map(full_map, av_path, map_radius, where=str(log.map_path))
         info["map_source"] = log.map_path.name
         info["map_radius_m"] = map_radius
@@ -644,16 +740,24 @@ def find_logs(logs_dir) -> list[pathlib.Path]:
         raise RawDataError(f"{logs_dir}: not a directory")
     if (logs_dir / "city_SE3_egovehicle.feather").is_file():
         return [logs_dir]
-    logs = sorted(p for p in logs_dir.iterdir()
-                  if p.is_dir() and (p / "city_SE3_egovehicle.feather").is_file())
+    logs = sorted(
+        p
+        for p in logs_dir.iterdir()
+        if p.is_dir() and (p / "city_SE3_egovehicle.feather").is_file()
+    )
     if not logs:
         raise RawDataError(f"{logs_dir}: no sensor-log folders (with city_SE3_egovehicle.feather)")
     return logs
 
 
-def convert_logs(logs_dir, out_dir, stride: int = DEFAULT_STRIDE,
-                 map_radius: float = DEFAULT_MAP_RADIUS, overwrite: bool = False,
-                 limit: int | None = None) -> ConvertSummary:
+def convert_logs(
+    logs_dir,
+    out_dir,
+    stride: int = DEFAULT_STRIDE,
+    map_radius: float = DEFAULT_MAP_RADIUS,
+    overwrite: bool = False,
+    limit: int | None = None,
+) -> ConvertSummary:
     """``convert_log`` for every log of ``logs_dir`` (first ``limit`` logs, sorted by id)."""
     summary = ConvertSummary()
     for log_dir in find_logs(logs_dir)[:limit]:
@@ -665,20 +769,32 @@ def convert_logs(logs_dir, out_dir, stride: int = DEFAULT_STRIDE,
 # CLI
 # --------------------------------------------------------------------------------------------
 
+
 def add_cli(subparsers) -> None:
     p = subparsers.add_parser(
-        "av2-sensor", help="Argoverse 2 sensor-dataset logs -> A2 scenario folders",
+        "av2-sensor",
+        help="Argoverse 2 sensor-dataset logs -> A2 scenario folders",
         description="Convert AV2 sensor logs (annotations*.feather, city_SE3_egovehicle.feather, "
-                    "map/) into 110-step Argoverse 2 motion-forecasting scenario folders on the "
-                    "0.1 s grid (rules: data_prep/av2_sensor.py). Prepare them afterwards with "
-                    "`python -m data_prep av2 --raw OUT ...`.")
-    p.add_argument("--logs", required=True, type=pathlib.Path,
-                   help="a sensor-log folder or a folder of them")
+        "map/) into 110-step Argoverse 2 motion-forecasting scenario folders on the "
+        "0.1 s grid (rules: data_prep/av2_sensor.py). Prepare them afterwards with "
+        "`python -m data_prep av2 --raw OUT ...`.",
+    )
+    p.add_argument(
+        "--logs", required=True, type=pathlib.Path, help="a sensor-log folder or a folder of them"
+    )
     p.add_argument("--out", required=True, type=pathlib.Path, help="output folder of scenarios")
-    p.add_argument("--stride", type=int, default=DEFAULT_STRIDE,
-                   help="grid steps (0.1 s) between window starts (default %(default)s)")
-    p.add_argument("--map-radius", type=float, default=DEFAULT_MAP_RADIUS,
-                   help="keep map elements within this many metres of the AV path (%(default)s)")
+    p.add_argument(
+        "--stride",
+        type=int,
+        default=DEFAULT_STRIDE,
+        help="grid steps (0.1 s) between window starts (default %(default)s)",
+    )
+    p.add_argument(
+        "--map-radius",
+        type=float,
+        default=DEFAULT_MAP_RADIUS,
+        help="keep map elements within this many metres of the AV path (%(default)s)",
+    )
     p.add_argument("--limit", type=int, default=None, help="first N logs (sorted by id)")
     p.add_argument("--overwrite", action="store_true", help="rewrite complete scenario folders")
     p.set_defaults(func=_run_cli)
@@ -689,15 +805,18 @@ def _run_cli(args: argparse.Namespace) -> int:
         print(f"error: --stride must be >= 1, got {args.stride}", file=sys.stderr)
         return 2
     try:
-        s = convert_logs(args.logs, args.out, args.stride, args.map_radius, args.overwrite,
-                         args.limit)
+        s = convert_logs(
+            args.logs, args.out, args.stride, args.map_radius, args.overwrite, args.limit
+        )
     except RawDataError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     for log_id, (lo, hi) in s.sweep_dt.items():
         print(f"  {log_id}: sweep dt {lo:.4f}-{hi:.4f} s resampled to the 0.1 s grid")
-    print(f"av2-sensor: {len(s.written)} scenarios written, {len(s.kept)} kept from an earlier "
-          f"run, {len(s.skipped)} windows skipped -> {args.out}")
+    print(
+        f"av2-sensor: {len(s.written)} scenarios written, {len(s.kept)} kept from an earlier "
+        f"run, {len(s.skipped)} windows skipped -> {args.out}"
+    )
     for sk in s.skipped:
         print(f"  skipped {sk['scenario_id']}: {sk['reason']}")
     if not s.folders:

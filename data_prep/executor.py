@@ -22,8 +22,13 @@ from typing import Any, Callable, Iterator, Sequence
 
 # One BLAS/OpenMP thread per worker: the workers are the parallelism, and single-threaded BLAS
 # keeps the floating-point results independent of the machine's core count.
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+_THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
 
 
 class ExecutorError(RuntimeError):
@@ -65,16 +70,17 @@ class LocalExecutor:
             return
         ctx = multiprocessing.get_context("spawn")  # fork is unsafe once JAX/threads exist
         with _single_threaded_children():  # workers start on submit and copy the environment
-            pool = cf.ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)),
-                                          mp_context=ctx)
+            pool = cf.ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)), mp_context=ctx)
             futures = [pool.submit(fn, t) for t in tasks]
         try:
             for fut in cf.as_completed(futures):
                 try:
                     yield fut.result()
                 except cf.process.BrokenProcessPool as e:
-                    raise ExecutorError(f"a worker process died ({e}); out of memory? Completed "
-                                        f"shards are kept: rerun to resume") from e
+                    raise ExecutorError(
+                        f"a worker process died ({e}); out of memory? Completed "
+                        f"shards are kept: rerun to resume"
+                    ) from e
         except BaseException:
             _terminate(pool)
             raise
@@ -107,8 +113,9 @@ class RayExecutor:
         try:
             import ray  # noqa: F401
         except ImportError as e:
-            raise ExecutorError("--executor ray needs Ray: pip install 'epd-jax[ray]' "
-                                "(or pip install ray)") from e
+            raise ExecutorError(
+                "--executor ray needs Ray: pip install 'epd-jax[ray]' (or pip install ray)"
+            ) from e
         self.address = address
         self.num_cpus = num_cpus
 
@@ -126,8 +133,9 @@ class RayExecutor:
                 kwargs["num_cpus"] = self.num_cpus
                 # Local workers import this package (and test helpers) from the driver's path.
                 path = os.pathsep.join(p for p in sys.path if p)
-                kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": path,
-                                                      **{k: "1" for k in _THREAD_VARS}}}
+                kwargs["runtime_env"] = {
+                    "env_vars": {"PYTHONPATH": path, **{k: "1" for k in _THREAD_VARS}}
+                }
             with _single_threaded_children():
                 ray.init(**kwargs)
             started = True
@@ -142,8 +150,10 @@ class RayExecutor:
                 except ray.exceptions.RayTaskError:
                     raise  # the task's own exception (also an instance of the original type)
                 except ray.exceptions.RayError as e:
-                    raise ExecutorError(f"a Ray task failed outside the prep code ({e}); "
-                                        f"completed shards are kept: rerun to resume") from e
+                    raise ExecutorError(
+                        f"a Ray task failed outside the prep code ({e}); "
+                        f"completed shards are kept: rerun to resume"
+                    ) from e
                 yield result
         except BaseException:
             for ref in pending:
@@ -154,8 +164,7 @@ class RayExecutor:
                 ray.shutdown()
 
 
-def make_executor(kind: str = "local", workers: int | None = None,
-                  address: str | None = None):
+def make_executor(kind: str = "local", workers: int | None = None, address: str | None = None):
     """``"local"`` -> ``LocalExecutor(workers)``; ``"ray"`` -> ``RayExecutor(address, workers)``."""
     if kind == "local":
         if address:

@@ -65,9 +65,19 @@ def _sample_weights(pos_cov, vel_cov, valid, is_ego):
     return w_pos, w_vel
 
 
-def fit_futures(position, velocity, heading, valid, timestamps, current_index: int, families,
-                av_index: int, priors: Priors, horizon: float = HORIZON,
-                degree: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def fit_futures(
+    position,
+    velocity,
+    heading,
+    valid,
+    timestamps,
+    current_index: int,
+    families,
+    av_index: int,
+    priors: Priors,
+    horizon: float = HORIZON,
+    degree: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Fits Bernstein futures (degree 6 by default) to the observed steps ``current_index..T-1``.
 
     Args:
@@ -102,10 +112,13 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
     families = np.asarray(families).astype(str).reshape(-1)
     av_index, cur = int(av_index), int(current_index)
     a, t = valid.shape
-    for name, got, want in (("position", position.shape, (a, t, 2)),
-                            ("velocity", velocity.shape, (a, t, 2)),
-                            ("heading", heading.shape, (a, t)), ("timestamps", timestamps.shape, (t,)),
-                            ("families", families.shape, (a,))):
+    for name, got, want in (
+        ("position", position.shape, (a, t, 2)),
+        ("velocity", velocity.shape, (a, t, 2)),
+        ("heading", heading.shape, (a, t)),
+        ("timestamps", timestamps.shape, (t,)),
+        ("families", families.shape, (a,)),
+    ):
         if got != want:
             raise ValueError(f"{name} has shape {got}, expected {want} (valid is {valid.shape})")
     if not 0 <= cur < t:
@@ -122,9 +135,11 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
     has_fit = vf.any(axis=1)
     missing = np.nonzero(vf.any(axis=0) & ~vf[av_index])[0]
     if missing.size:
-        raise ValueError(f"the AV (row {av_index}) is not observed at future steps "
-                         f"{(missing + cur).tolist()} where other agents are; the polar noise "
-                         "model needs it")
+        raise ValueError(
+            f"the AV (row {av_index}) is not observed at future steps "
+            f"{(missing + cur).tolist()} where other agents are; the polar noise "
+            "model needs it"
+        )
 
     precision = np.stack([priors[f].fut_precision for f in families])
     degree = degree_of_priors(precision, degree, "future")
@@ -133,9 +148,11 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
     params = noise.family_noise_arrays(priors, families, "fut")
     is_ego = params["is_ego"]
     pos_cov = noise.position_noise(pos, pos[av_index], hd[av_index], params)
-    vel_cov = np.where(is_ego[:, None, None, None],
-                       noise.heading_aligned_cov(hd, VEL_STD_EGO_LON ** 2, VEL_STD_EGO_LAT ** 2),
-                       VEL_STD ** 2 * np.eye(2))
+    vel_cov = np.where(
+        is_ego[:, None, None, None],
+        noise.heading_aligned_cov(hd, VEL_STD_EGO_LON**2, VEL_STD_EGO_LAT**2),
+        VEL_STD**2 * np.eye(2),
+    )
     w_pos, w_vel = _sample_weights(pos_cov, vel_cov, vf, is_ego)
 
     first = np.argmax(vf, axis=1)
@@ -150,7 +167,7 @@ def fit_futures(position, velocity, heading, valid, timestamps, current_index: i
     rows = np.concatenate([phi, dphi])  # (2F, P)
     w = np.concatenate([w_pos, w_vel], axis=1)  # (A, 2F, 2, 2)
     y = np.concatenate([target, vel * vf[..., None]], axis=1)  # (A, 2F, 2)
-    outer = (rows[:, :, None] * rows[:, None, :]).reshape(rows.shape[0], num_coeffs ** 2)
+    outer = (rows[:, :, None] * rows[:, None, :]).reshape(rows.shape[0], num_coeffs**2)
     gram = (np.swapaxes(w.reshape(a, -1, 4), 1, 2) @ outer).reshape(a, 2, 2, num_coeffs, num_coeffs)
     gram = gram.transpose(0, 3, 1, 4, 2).reshape(a, 2 * num_coeffs, 2 * num_coeffs)
     rhs = (rows.T @ (w @ y[..., None])[..., 0]).reshape(a, 2 * num_coeffs)

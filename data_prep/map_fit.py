@@ -63,6 +63,7 @@ INTERSECTION_NONE = 2
 # Single polyline
 # --------------------------------------------------------------------------------------------
 
+
 def clean_polyline(points: np.ndarray) -> np.ndarray:
     """Drops near-duplicate and backward points, as the original does (REFERENCE §2.7 step 1).
 
@@ -141,7 +142,7 @@ def bernstein(t: np.ndarray, degree: int = MAP_DEGREE, deriv: int = 0) -> np.nda
     if deriv == 0:
         k = np.arange(degree + 1)
         coef = np.array([comb(degree, i) for i in k], np.float64)
-        return coef * t ** k * (1.0 - t) ** (degree - k)
+        return coef * t**k * (1.0 - t) ** (degree - k)
     if deriv != 1:
         raise ValueError(f"deriv must be 0 or 1, got {deriv}")
     low = bernstein(t[..., 0], degree - 1)
@@ -171,6 +172,7 @@ def _ridge_cps(b: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Total-least-squares refinement (REFERENCE §2.7 step 4), with the original's deviations
 # --------------------------------------------------------------------------------------------
+
 
 def tls_error(t: np.ndarray, pts: np.ndarray, degree: int = MAP_DEGREE) -> np.ndarray:
     """Orthogonal-complement error ``E(tau) = ||(I - Q Q^T) X||_F^2`` (m^2), Q from a QR of B(tau).
@@ -336,8 +338,13 @@ class TLSResult:
     trace: dict | None = None
 
 
-def tls_refine(pts: np.ndarray, cps0: np.ndarray, degree: int = MAP_DEGREE,
-               max_iter: int = TLS_MAX_ITER, trace: bool = False) -> TLSResult:
+def tls_refine(
+    pts: np.ndarray,
+    cps0: np.ndarray,
+    degree: int = MAP_DEGREE,
+    max_iter: int = TLS_MAX_ITER,
+    trace: bool = False,
+) -> TLSResult:
     """The original's total-least-squares refinement of Bernstein fits, batched over polylines.
 
     After Borges & Pastva (2002), with the original's deviations reproduced (REFERENCE §2.7 4):
@@ -408,27 +415,48 @@ def tls_refine(pts: np.ndarray, cps0: np.ndarray, degree: int = MAP_DEGREE,
         active[idx] = ~stop
         if trace:
             for k, row in enumerate(idx):
-                iters[row].append(dict(
-                    t_in=ti[k], err_in=err[k], resid=resid[k], G=g[k],
-                    step_raw=np.concatenate([[0.0], step_raw[k], [0.0]]), limit=limit[k],
-                    limited=limited[k], step=np.concatenate([[0.0], step[k], [0.0]]),
-                    t_trial=t_trial[k], err_trial=err_trial[k], line_search=search[k],
-                    ls_alpha=alphas[k], ls_trace=traces[k], t_out=t_out[k], err_out=err_out[k],
-                    rel_change=rel[k]))
+                iters[row].append(
+                    dict(
+                        t_in=ti[k],
+                        err_in=err[k],
+                        resid=resid[k],
+                        G=g[k],
+                        step_raw=np.concatenate([[0.0], step_raw[k], [0.0]]),
+                        limit=limit[k],
+                        limited=limited[k],
+                        step=np.concatenate([[0.0], step[k], [0.0]]),
+                        t_trial=t_trial[k],
+                        err_trial=err_trial[k],
+                        line_search=search[k],
+                        ls_alpha=alphas[k],
+                        ls_trace=traces[k],
+                        t_out=t_out[k],
+                        err_out=err_out[k],
+                        rel_change=rel[k],
+                    )
+                )
     cps = np.array(cps0, np.float64, copy=True)
     t_final = np.where(refined[:, None], t, _unit_grid(n))
     if refined.any():
         cps[refined] = _ridge_cps(bernstein(t_final[refined], degree), pts[refined])
     tr = None
     if trace:
-        tr = dict(grid_idx=grid_idx, t_search=t_search, t_start=t_start, err_start=err_start,
-                  iters=iters)
-    return TLSResult(t=t_final, cps=cps, refined=refined, n_iter=n_iter, converged=converged,
-                     trace=tr)
+        tr = dict(
+            grid_idx=grid_idx, t_search=t_search, t_start=t_start, err_start=err_start, iters=iters
+        )
+    return TLSResult(
+        t=t_final, cps=cps, refined=refined, n_iter=n_iter, converged=converged, trace=tr
+    )
 
 
-def fit_lines(polylines, num_samples: int = NUM_SAMPLES, tls=False, clean=True,
-              degree: int = MAP_DEGREE, names=None) -> np.ndarray:
+def fit_lines(
+    polylines,
+    num_samples: int = NUM_SAMPLES,
+    tls=False,
+    clean=True,
+    degree: int = MAP_DEGREE,
+    names=None,
+) -> np.ndarray:
     """Batched ``fit_line`` over L polylines (same ``num_samples``).
 
     Args:
@@ -453,8 +481,11 @@ def fit_lines(polylines, num_samples: int = NUM_SAMPLES, tls=False, clean=True,
         line = np.asarray(line, np.float64)[:, :2]
         if len(line) < 2 or not np.all(np.isfinite(line)):
             name = names[i] if names is not None else f"polyline {i}"
-            problem = (f"{len(line)} point(s), a fit needs >= 2" if len(line) < 2
-                       else "non-finite coordinates")
+            problem = (
+                f"{len(line)} point(s), a fit needs >= 2"
+                if len(line) < 2
+                else "non-finite coordinates"
+            )
             raise RawDataError(f"{name}: {problem}")
         if clean[i] and len(line) != 2:
             line = clean_polyline(line)
@@ -466,8 +497,13 @@ def fit_lines(polylines, num_samples: int = NUM_SAMPLES, tls=False, clean=True,
     return cps
 
 
-def fit_line(points: np.ndarray, num_samples: int = NUM_SAMPLES, tls: bool = False,
-             clean: bool = True, degree: int = MAP_DEGREE) -> np.ndarray:
+def fit_line(
+    points: np.ndarray,
+    num_samples: int = NUM_SAMPLES,
+    tls: bool = False,
+    clean: bool = True,
+    degree: int = MAP_DEGREE,
+) -> np.ndarray:
     """Fits a polyline with a Bernstein curve (REFERENCE §2.7 ``fit_line``).
 
     Steps: cleaning (unless ``clean`` is False or the polyline has exactly 2 points), resampling to
@@ -490,6 +526,7 @@ def fit_line(points: np.ndarray, num_samples: int = NUM_SAMPLES, tls: bool = Fal
 # --------------------------------------------------------------------------------------------
 # Lanes and crosswalks
 # --------------------------------------------------------------------------------------------
+
 
 def fit_lanes(lanes, degree: int = MAP_DEGREE, names=None) -> np.ndarray:
     """[left, right, centreline] control points of lane segments, batched.
@@ -516,20 +553,25 @@ def fit_lanes(lanes, degree: int = MAP_DEGREE, names=None) -> np.ndarray:
         clean += [True, True, False]
     line_names = None
     if names is not None:
-        line_names = [f"{n} {part}" for n in names
-                      for part in ("left boundary", "right boundary", "centreline")]
+        line_names = [
+            f"{n} {part}"
+            for n in names
+            for part in ("left boundary", "right boundary", "centreline")
+        ]
     cps = fit_lines(lines, NUM_SAMPLES, np.array(tls), np.array(clean), degree, line_names)
     return cps.reshape(len(lanes), 3, degree + 1, 2)
 
 
-def fit_lane(left: np.ndarray, right: np.ndarray, centerline: np.ndarray,
-             degree: int = MAP_DEGREE) -> np.ndarray:
+def fit_lane(
+    left: np.ndarray, right: np.ndarray, centerline: np.ndarray, degree: int = MAP_DEGREE
+) -> np.ndarray:
     """(3, Q, 2) [left, right, centreline] control points of one lane segment (see ``fit_lanes``)."""
     return fit_lanes([(left, right, centerline)], degree)[0]
 
 
-def fit_crosswalks(crosswalks, degree: int = MAP_DEGREE,
-                   names=None) -> tuple[np.ndarray, np.ndarray]:
+def fit_crosswalks(
+    crosswalks, degree: int = MAP_DEGREE, names=None
+) -> tuple[np.ndarray, np.ndarray]:
     """The two map elements of each crosswalk (both walking directions), batched.
 
     Each edge is fitted with 4 samples and no TLS. Direction = mean of the edge starts -> mean of the
@@ -569,8 +611,9 @@ def fit_crosswalks(crosswalks, degree: int = MAP_DEGREE,
     return dir1, dir2
 
 
-def fit_crosswalk(edge1: np.ndarray, edge2: np.ndarray,
-                  degree: int = MAP_DEGREE) -> tuple[np.ndarray, np.ndarray]:
+def fit_crosswalk(
+    edge1: np.ndarray, edge2: np.ndarray, degree: int = MAP_DEGREE
+) -> tuple[np.ndarray, np.ndarray]:
     """(3, Q, 2) dir1 and dir2 elements of one crosswalk (see ``fit_crosswalks``)."""
     d1, d2 = fit_crosswalks([(edge1, edge2)], degree)
     return d1[0], d2[0]
@@ -605,8 +648,11 @@ class LaneFitCache:
         missing = [i for i, k in enumerate(keys) if k not in self._fits]
         self.hits += len(keys) - len(missing)
         if missing:
-            fits = fit_lanes([lanes[i] for i in missing], degree,
-                             None if names is None else [names[i] for i in missing])
+            fits = fit_lanes(
+                [lanes[i] for i in missing],
+                degree,
+                None if names is None else [names[i] for i in missing],
+            )
             for i, f in zip(missing, fits):
                 self._fits[keys[i]] = f
         return np.array([self._fits[k] for k in keys]).reshape(len(keys), 3, degree + 1, 2)
@@ -644,9 +690,12 @@ class LaneSplitCache:
         return [[c.copy() for c in self._fits[k]] for k in keys]
 
 
-def split_fit_lane(points: np.ndarray, depth: int = 0,
-                   fit: Callable[..., np.ndarray] | None = None,
-                   degree: int = 3) -> list[np.ndarray]:
+def split_fit_lane(
+    points: np.ndarray,
+    depth: int = 0,
+    fit: Callable[..., np.ndarray] | None = None,
+    degree: int = 3,
+) -> list[np.ndarray]:
     """Recursive lane-centre fit of REFERENCE §2.8.
 
     Fits (cleaning + 12-point resampling + TLS); if an end control point is more than 0.1 m from
@@ -662,21 +711,25 @@ def split_fit_lane(points: np.ndarray, depth: int = 0,
       list of (degree + 1, 2) control points, in order along the lane (1 to 8 entries).
     """
     if fit is None:
+
         def fit(p):
             return fit_line(p, tls=True, clean=True, degree=degree)
+
     points = np.asarray(points, np.float64)[:, :2]
     cps = fit(points)
     k = len(points)
     gap = max(np.hypot(*(points[0] - cps[0])), np.hypot(*(points[-1] - cps[-1])))
     if gap > LANE_SPLIT_TOL and k >= LANE_SPLIT_MIN_POINTS and depth < LANE_SPLIT_MAX_DEPTH:
         h = k // 2
-        return (split_fit_lane(points[:h + 1], depth + 1, fit, degree)
-                + split_fit_lane(points[h:], depth + 1, fit, degree))
+        return split_fit_lane(points[: h + 1], depth + 1, fit, degree) + split_fit_lane(
+            points[h:], depth + 1, fit, degree
+        )
     return [cps]
 
 
-def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None,
-                    degree: int = 3) -> list[list[np.ndarray]]:
+def split_fit_lanes(
+    polylines, fit_many: Callable[..., np.ndarray] | None = None, degree: int = 3
+) -> list[list[np.ndarray]]:
     """``split_fit_lane`` for many lanes at once: every piece pending at one recursion depth, over
     all lanes, is fitted in a single batched ``fit_lines`` call (the per-lane recursion
     spent ~1.3 ms per fit in Python overhead; the result is the same, piece for piece).
@@ -690,8 +743,10 @@ def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None
       per lane, the list of (degree + 1, 2) sub-element control points in order along the lane.
     """
     if fit_many is None:
+
         def fit_many(ps):
             return fit_lines(ps, tls=True, clean=True, degree=degree)
+
     # A piece is (lane, path, points, depth); ``path`` (0 = first half, 1 = second half at each
     # split) sorts the finished pieces of a lane into their order along it.
     pending = [(i, (), np.asarray(p, np.float64)[:, :2], 0) for i, p in enumerate(polylines)]
@@ -704,8 +759,10 @@ def split_fit_lanes(polylines, fit_many: Callable[..., np.ndarray] | None = None
             gap = max(np.hypot(*(pts[0] - cps[0])), np.hypot(*(pts[-1] - cps[-1])))
             if gap > LANE_SPLIT_TOL and k >= LANE_SPLIT_MIN_POINTS and depth < LANE_SPLIT_MAX_DEPTH:
                 h = k // 2
-                nxt += [(lane, path + (0,), pts[:h + 1], depth + 1),
-                        (lane, path + (1,), pts[h:], depth + 1)]
+                nxt += [
+                    (lane, path + (0,), pts[: h + 1], depth + 1),
+                    (lane, path + (1,), pts[h:], depth + 1),
+                ]
             else:
                 done.append((lane, path, np.asarray(cps)))
         pending = nxt
@@ -738,8 +795,9 @@ class MapElements:
         return len(self.ids)
 
 
-def fit_map(raw_map: RawMap, cache: LaneFitCache | None = None,
-            degree: int = MAP_DEGREE, where: str = "map") -> MapElements:
+def fit_map(
+    raw_map: RawMap, cache: LaneFitCache | None = None, degree: int = MAP_DEGREE, where: str = "map"
+) -> MapElements:
     """Fits every lane segment and crosswalk of an A2 map (element order of REFERENCE §2.7).
 
     Lanes are fitted in the global frame, as in the original (the TLS refinement depends on the
@@ -764,10 +822,16 @@ def fit_map(raw_map: RawMap, cache: LaneFitCache | None = None,
             raise RawDataError(f"{where}: lane {lane.id}: A2 map fitting needs both boundaries")
     lanes = [(lane.left, lane.right, lane.centerline) for lane in raw_map.lanes]
     names = [f"{where}: lane {lane.id}" for lane in raw_map.lanes]
-    lane_cps = (cache.fit_lanes(lanes, degree, names) if cache is not None
-                else fit_lanes(lanes, degree, names))
-    dir1, dir2 = fit_crosswalks([(cw.edge1, cw.edge2) for cw in raw_map.crosswalks], degree,
-                                [f"{where}: crosswalk {cw.id}" for cw in raw_map.crosswalks])
+    lane_cps = (
+        cache.fit_lanes(lanes, degree, names)
+        if cache is not None
+        else fit_lanes(lanes, degree, names)
+    )
+    dir1, dir2 = fit_crosswalks(
+        [(cw.edge1, cw.edge2) for cw in raw_map.crosswalks],
+        degree,
+        [f"{where}: crosswalk {cw.id}" for cw in raw_map.crosswalks],
+    )
     dir1 = dir1.astype(np.float32).astype(np.float64)
     dir2 = dir2.astype(np.float32).astype(np.float64)
     n_c = len(raw_map.crosswalks)
@@ -775,8 +839,12 @@ def fit_map(raw_map: RawMap, cache: LaneFitCache | None = None,
     cw_ids = [cw.id for cw in raw_map.crosswalks]
     ids = np.array([lane.id for lane in raw_map.lanes] + cw_ids + cw_ids, np.int64)
     mtype = np.array([lane.lane_type for lane in raw_map.lanes] + [PEDESTRIAN] * 2 * n_c, np.int32)
-    btype = np.array([(lane.left_mark, lane.right_mark) for lane in raw_map.lanes]
-                     + [(CROSSWALK_MARK, CROSSWALK_MARK)] * 2 * n_c, np.int32).reshape(-1, 2)
-    inter = np.array([lane.is_intersection for lane in raw_map.lanes]
-                     + [INTERSECTION_NONE] * 2 * n_c, np.int32)
+    btype = np.array(
+        [(lane.left_mark, lane.right_mark) for lane in raw_map.lanes]
+        + [(CROSSWALK_MARK, CROSSWALK_MARK)] * 2 * n_c,
+        np.int32,
+    ).reshape(-1, 2)
+    inter = np.array(
+        [lane.is_intersection for lane in raw_map.lanes] + [INTERSECTION_NONE] * 2 * n_c, np.int32
+    )
     return MapElements(cps=cps, ids=ids, type=mtype, boundary_type=btype, is_intersection=inter)

@@ -31,8 +31,9 @@ def heading_aligned_cov(heading, var_lon, var_lat) -> np.ndarray:
     """
     h = np.asarray(heading, dtype=np.float64)
     c, s = np.cos(h), np.sin(h)
-    vl, vt, _ = np.broadcast_arrays(np.asarray(var_lon, np.float64),
-                                    np.asarray(var_lat, np.float64), h)
+    vl, vt, _ = np.broadcast_arrays(
+        np.asarray(var_lon, np.float64), np.asarray(var_lat, np.float64), h
+    )
     xx = vl * c * c + vt * s * s
     yy = vl * s * s + vt * c * c
     xy = (vl - vt) * s * c
@@ -95,9 +96,13 @@ def family_noise_arrays(priors: Priors, families, horizon: str) -> dict[str, np.
         fp = priors[f]
         models[f] = fp.hist_noise if horizon == "hist" else fp.fut_noise
     a = len(fams)
-    out = {"is_ego": np.zeros(a, bool), "ego_cov": np.zeros((a, 2, 2)),
-           "range_coeffs": np.zeros((a, 3)),
-           "bearing_var": np.zeros(a), "const_var": np.zeros(a)}
+    out = {
+        "is_ego": np.zeros(a, bool),
+        "ego_cov": np.zeros((a, 2, 2)),
+        "range_coeffs": np.zeros((a, 3)),
+        "bearing_var": np.zeros(a),
+        "const_var": np.zeros(a),
+    }
     for i, f in enumerate(fams):
         m = models[f]
         if m.kind == "ego":
@@ -110,7 +115,9 @@ def family_noise_arrays(priors: Priors, families, horizon: str) -> dict[str, np.
     return out
 
 
-def position_noise(position, ego_position, ego_heading, params: dict[str, np.ndarray]) -> np.ndarray:
+def position_noise(
+    position, ego_position, ego_heading, params: dict[str, np.ndarray]
+) -> np.ndarray:
     """Per-agent, per-step position covariances (ego constant, others polar w.r.t. the AV).
 
     Args:
@@ -122,8 +129,13 @@ def position_noise(position, ego_position, ego_heading, params: dict[str, np.nda
     Returns:
       (A, T, 2, 2). Values at steps where an agent is not observed are finite but meaningless.
     """
-    polar = polar_cov(position, ego_position[None], ego_heading[None],
-                      params["range_coeffs"][:, None], params["bearing_var"][:, None],
-                      params["const_var"][:, None])
+    polar = polar_cov(
+        position,
+        ego_position[None],
+        ego_heading[None],
+        params["range_coeffs"][:, None],
+        params["bearing_var"][:, None],
+        params["const_var"][:, None],
+    )
     ego = np.broadcast_to(params["ego_cov"][:, None], polar.shape)
     return np.where(params["is_ego"][:, None, None, None], ego, polar)

@@ -194,7 +194,9 @@ def interleave_coefficients(a_matrix: np.ndarray, intercept_var: float) -> np.nd
     return out
 
 
-def monomial_prior(a_matrix: np.ndarray, intercept_var: float = FUT_PRIOR_INTERCEPT_VAR) -> np.ndarray:
+def monomial_prior(
+    a_matrix: np.ndarray, intercept_var: float = FUT_PRIOR_INTERCEPT_VAR
+) -> np.ndarray:
     """Monomial regression prior (REFERENCE §2.3): interleaved, intercept ``intercept_var * I``.
 
     Returns:
@@ -210,8 +212,11 @@ def reverse_cp_order(cov: np.ndarray) -> np.ndarray:
     return cov[..., idx[:, None], idx[None, :]]
 
 
-def bernstein_history_prior(a_matrix: np.ndarray, horizon: float = polynomials.HIST_HORIZON,
-                            intercept_var: float = HIST_PRIOR_INTERCEPT_VAR) -> np.ndarray:
+def bernstein_history_prior(
+    a_matrix: np.ndarray,
+    horizon: float = polynomials.HIST_HORIZON,
+    intercept_var: float = HIST_PRIOR_INTERCEPT_VAR,
+) -> np.ndarray:
     """Bernstein control-point prior of the history tracker (REFERENCE §2.3).
 
     Monomial prior in seconds (intercept ``intercept_var``) -> coefficients of tau = t / horizon
@@ -271,17 +276,30 @@ def _read_entry(path: pathlib.Path, degree: int, ego: bool) -> tuple[np.ndarray,
         if key not in doc:
             raise _fail(path, f"key {key!r} missing")
         if not isinstance(doc[key], list) or len(doc[key]) < degree:
-            has = (f"; it has {len(doc[key])}, too few for degree {degree}"
-                   if isinstance(doc[key], list) else "")
-            raise _fail(path, f"{key} must be a list with >= {degree} entries (degree {degree} is "
-                              f"entry {degree - 1}){has}")
+            has = (
+                f"; it has {len(doc[key])}, too few for degree {degree}"
+                if isinstance(doc[key], list)
+                else ""
+            )
+            raise _fail(
+                path,
+                f"{key} must be a list with >= {degree} entries (degree {degree} is "
+                f"entry {degree - 1}){has}",
+            )
     if "degree" in doc:
         degrees = doc["degree"]
-        if not isinstance(degrees, list) or len(degrees) < degree or int(degrees[degree - 1]) != degree:
-            raise _fail(path, f"degree list {degrees!r} does not have {degree} at index {degree - 1}")
+        if (
+            not isinstance(degrees, list)
+            or len(degrees) < degree
+            or int(degrees[degree - 1]) != degree
+        ):
+            raise _fail(
+                path, f"degree list {degrees!r} does not have {degree} at index {degree - 1}"
+            )
 
-    a = _as_matrix(path, doc["A_list"][degree - 1], (2 * degree, 2 * degree),
-                   f"A_list[{degree - 1}]")
+    a = _as_matrix(
+        path, doc["A_list"][degree - 1], (2 * degree, 2 * degree), f"A_list[{degree - 1}]"
+    )
     if not np.allclose(a, a.T, rtol=1e-8, atol=1e-10 * np.abs(a).max()):
         raise _fail(path, f"A_list[{degree - 1}] is not symmetric")
     try:
@@ -295,23 +313,30 @@ def _read_entry(path: pathlib.Path, degree: int, ego: bool) -> tuple[np.ndarray,
     needed = ("B_diag", "B_by_diag") if ego else ("B_d", "B_theta", "B_const")
     missing = [k for k in needed if k not in b]
     if missing:
-        raise _fail(path, f"B_list[{degree - 1}] lacks {missing} (has {sorted(b)}); "
-                          f"{'ego' if ego else 'non-ego'} files need {list(needed)}")
+        raise _fail(
+            path,
+            f"B_list[{degree - 1}] lacks {missing} (has {sorted(b)}); "
+            f"{'ego' if ego else 'non-ego'} files need {list(needed)}",
+        )
     if ego:
         diag = float(_as_matrix(path, b["B_diag"], (1,), "B_diag")[0])
         off = float(_as_matrix(path, b["B_by_diag"], (1,), "B_by_diag")[0])
         cov = np.array([[diag, off], [off, diag]])
         if diag <= 0 or abs(off) >= diag:
-            raise _fail(path, f"ego covariance [[{diag}, {off}], [{off}, {diag}]] is not positive "
-                              "definite")
+            raise _fail(
+                path, f"ego covariance [[{diag}, {off}], [{off}, {diag}]] is not positive definite"
+            )
         noise = NoiseModel(kind="ego", ego_cov=cov)
     else:
         beta = _as_matrix(path, b["B_d"], (3,), "B_d")
         theta = float(_as_matrix(path, b["B_theta"], (1,), "B_theta")[0])
         const = float(_as_matrix(path, b["B_const"], (1,), "B_const")[0])
         if beta[0] + const <= 0 or theta < 0 or const < 0:
-            raise _fail(path, f"noise variances must be non-negative with a positive floor, got "
-                              f"B_d={beta.tolist()}, B_theta={theta}, B_const={const}")
+            raise _fail(
+                path,
+                f"noise variances must be non-negative with a positive floor, got "
+                f"B_d={beta.tolist()}, B_theta={theta}, B_const={const}",
+            )
         noise = NoiseModel(kind="polar", range_coeffs=beta, bearing_var=theta, const_var=const)
     return a, noise, hashlib.sha256(raw).hexdigest()
 
@@ -321,9 +346,12 @@ def prior_file(priors_dir, dataset: str, family: str, seconds: int) -> pathlib.P
     return pathlib.Path(priors_dir) / dataset / family / f"{family}_{seconds}s.json"
 
 
-def load_priors(priors_dir: str | os.PathLike, dataset: str,
-                hist_degree: int = polynomials.HIST_DEGREE,
-                fut_degree: int = polynomials.FUT_DEGREE) -> Priors:
+def load_priors(
+    priors_dir: str | os.PathLike,
+    dataset: str,
+    hist_degree: int = polynomials.HIST_DEGREE,
+    fut_degree: int = polynomials.FUT_DEGREE,
+) -> Priors:
     """Loads and validates the 5 s and 6 s prior files of every family of a dataset.
 
     Args:
@@ -368,8 +396,15 @@ def load_priors(priors_dir: str | os.PathLike, dataset: str,
     digest = hashlib.sha256()
     for name in sorted(file_sha):
         digest.update(f"{name}\0{file_sha[name]}\n".encode())
-    return Priors(dataset=dataset, root=str(root), families=families, file_sha256=file_sha,
-                  sha256=digest.hexdigest(), hist_degree=hist_deg, fut_degree=fut_deg)
+    return Priors(
+        dataset=dataset,
+        root=str(root),
+        families=families,
+        file_sha256=file_sha,
+        sha256=digest.hexdigest(),
+        hist_degree=hist_deg,
+        fut_degree=fut_deg,
+    )
 
 
 def degree_of_priors(mats: np.ndarray, asked, kind: str) -> int:
@@ -387,11 +422,15 @@ def degree_of_priors(mats: np.ndarray, asked, kind: str) -> int:
     """
     n = mats.shape[-1]
     if n % 2 or n < 4 or mats.shape[-2] != n:
-        raise ValueError(f"{kind} prior matrices have shape {mats.shape}, expected (..., 2P, 2P) "
-                         "with P >= 2 control points")
+        raise ValueError(
+            f"{kind} prior matrices have shape {mats.shape}, expected (..., 2P, 2P) "
+            "with P >= 2 control points"
+        )
     degree = n // 2 - 1
     if asked is not None and polynomials.check_degree(asked, f"{kind} degree") != degree:
         key = {"history": "hist_degree", "future": "fut_degree"}[kind]
-        raise ValueError(f"{kind} degree {asked} asked, but the priors hold degree-{degree} "
-                         f"{kind} matrices; load them with load_priors(..., {key}={asked})")
+        raise ValueError(
+            f"{kind} degree {asked} asked, but the priors hold degree-{degree} "
+            f"{kind} matrices; load them with load_priors(..., {key}={asked})"
+        )
     return degree

@@ -92,8 +92,9 @@ class Windows:
         )
 
 
-def scene_windows(scene: RawScene, horizon_s: float, stride_steps: int = 10,
-                  dt: float = 0.1) -> dict[str, Windows]:
+def scene_windows(
+    scene: RawScene, horizon_s: float, stride_steps: int = 10, dt: float = 0.1
+) -> dict[str, Windows]:
     """Cut every track of a scene into windows of ``horizon_s`` seconds.
 
     A window is n + 1 = round(horizon_s / dt) + 1 consecutive valid steps; for non-ego tracks the AV
@@ -124,8 +125,13 @@ def scene_windows(scene: RawScene, horizon_s: float, stride_steps: int = 10,
             delta = np.zeros_like(pos)
         else:
             delta = pos - tr.position[av][idx]
-        w = Windows(times=times, rel=pos[:, 1:] - pos[:, :1], ego_delta=delta,
-                    ego_heading=tr.heading[av][idx], num_tracks=1)
+        w = Windows(
+            times=times,
+            rel=pos[:, 1:] - pos[:, :1],
+            ego_delta=delta,
+            ego_heading=tr.heading[av][idx],
+            num_tracks=1,
+        )
         out.setdefault(fam, []).append(w)
     return {f: Windows.concatenate(ws) for f, ws in out.items()}
 
@@ -146,6 +152,7 @@ def _window_starts(ok: np.ndarray, length: int, stride: int) -> list[int]:
 
 
 # ---------------------------------------------------------------- noise models (jnp, any leading shape)
+
 
 def polar_noise_cov(delta, ego_heading, beta, b_theta, b_const):
     """REFERENCE §2.4 polar (lidar-like) position covariance in the global frame.
@@ -181,6 +188,7 @@ def ego_noise_cov(b_diag, b_by_diag, shape):
 
 
 # ---------------------------------------------------------------- parameters
+
 
 def num_params(degree: int, family: str) -> int:
     """Free parameters: the symmetric 2d x 2d A plus 2 (ego) or 5 (polar) noise parameters."""
@@ -234,8 +242,10 @@ def prior_to_params(A: np.ndarray, B: dict, family: str, degree: int, horizon: f
 
 # ---------------------------------------------------------------- marginal likelihood
 
-def window_nll(chol_tau, noise: dict, family: str, horizon: float, times, rel, ego_delta,
-               ego_heading):
+
+def window_nll(
+    chol_tau, noise: dict, family: str, horizon: float, times, rel, ego_delta, ego_heading
+):
     """Negative log marginal likelihood of each window (jnp).
 
     The window covariance is C = D + U K U^T with D = blockdiag_i(Sigma_i) (2 x 2 per sample),
@@ -259,12 +269,18 @@ def window_nll(chol_tau, noise: dict, family: str, horizon: float, times, rel, e
     if family == "ego":
         sig = ego_noise_cov(noise["B_diag"], noise["B_by_diag"], (W, n + 1))
     else:
-        sig = polar_noise_cov(ego_delta, ego_heading, noise["B_d"], noise["B_theta"],
-                              noise["B_const"])
+        sig = polar_noise_cov(
+            ego_delta, ego_heading, noise["B_d"], noise["B_theta"], noise["B_const"]
+        )
     s_i = sig[:, 1:]  # (W, n, 2, 2)
     det = s_i[..., 0, 0] * s_i[..., 1, 1] - s_i[..., 0, 1] * s_i[..., 1, 0]
-    adj = jnp.stack([jnp.stack([s_i[..., 1, 1], -s_i[..., 0, 1]], -1),
-                     jnp.stack([-s_i[..., 1, 0], s_i[..., 0, 0]], -1)], -2)
+    adj = jnp.stack(
+        [
+            jnp.stack([s_i[..., 1, 1], -s_i[..., 0, 1]], -1),
+            jnp.stack([-s_i[..., 1, 0], s_i[..., 0, 0]], -1),
+        ],
+        -2,
+    )
     d_inv = adj / det[..., None, None]
     powers = jnp.arange(1, d + 1, dtype=times.dtype)
     v = (times / horizon)[:, :, None] ** powers[None, None, :]  # (W, n, d)
@@ -274,10 +290,10 @@ def window_nll(chol_tau, noise: dict, family: str, horizon: float, times, rel, e
     g00 = jnp.sum(d_inv, axis=1)  # (W, 2, 2)
     g0c = jnp.einsum("wnac,wnk->wack", d_inv, v).reshape(W, 2, m2)
     gcc = jnp.einsum("wnbc,wnj,wnk->wbjck", d_inv, v, v).reshape(W, m2, m2)
-    g = jnp.concatenate([jnp.concatenate([g00, g0c], -1),
-                         jnp.concatenate([jnp.swapaxes(g0c, 1, 2), gcc], -1)], 1)
-    h = jnp.concatenate([jnp.sum(dz, axis=1), jnp.einsum("wnb,wnj->wbj", dz, v).reshape(W, m2)],
-                        -1)
+    g = jnp.concatenate(
+        [jnp.concatenate([g00, g0c], -1), jnp.concatenate([jnp.swapaxes(g0c, 1, 2), gcc], -1)], 1
+    )
+    h = jnp.concatenate([jnp.sum(dz, axis=1), jnp.einsum("wnb,wnj->wbj", dz, v).reshape(W, m2)], -1)
     quad_d = jnp.sum(rel * dz, axis=(1, 2))
     l0 = jnp.linalg.cholesky(sig[:, 0])  # (W, 2, 2)
     lk = jnp.zeros((W, 2 + m2, 2 + m2), dtype=times.dtype)
@@ -288,8 +304,9 @@ def window_nll(chol_tau, noise: dict, family: str, horizon: float, times, rel, e
     b = jnp.einsum("wkm,wm->wk", lkt, h)
     a = jax.scipy.linalg.solve_triangular(cm, b[..., None], lower=True)[..., 0]
     quad = quad_d - jnp.sum(a * a, -1)
-    logdet = (jnp.sum(jnp.log(det), -1)
-              + 2.0 * jnp.sum(jnp.log(jnp.diagonal(cm, axis1=-2, axis2=-1)), -1))
+    logdet = jnp.sum(jnp.log(det), -1) + 2.0 * jnp.sum(
+        jnp.log(jnp.diagonal(cm, axis1=-2, axis2=-1)), -1
+    )
     return 0.5 * (quad + logdet + 2 * n * _LOG_2PI)
 
 
@@ -306,8 +323,13 @@ def mean_nll(A: np.ndarray, B: dict, family: str, windows: Windows, horizon: flo
     with jax.enable_x64(True):
         params = prior_to_params(A, B, family, degree, horizon)
         chol = _unpack_chol(params["L"], 2 * degree)
-        nll = _window_nll_jit(chol, params_to_noise(params, family), family, horizon,
-                              *(jnp.asarray(x) for x in _arrays(windows)))
+        nll = _window_nll_jit(
+            chol,
+            params_to_noise(params, family),
+            family,
+            horizon,
+            *(jnp.asarray(x) for x in _arrays(windows)),
+        )
         return float(jnp.mean(nll))
 
 
@@ -320,6 +342,7 @@ def _arrays(w: Windows):
 
 
 # ---------------------------------------------------------------- fitting
+
 
 @dataclasses.dataclass(frozen=True)
 class FitSettings:
@@ -344,16 +367,21 @@ def _initial_params(windows: Windows, family: str, degree: int, horizon: float) 
     coefs = np.asarray(coefs)
     A_tau = coefs.T @ coefs / max(1, len(coefs)) + 1e-4 * np.eye(2 * degree)
     # Residual variance underestimates the noise (the fit absorbs some); floor keeps logs finite.
-    rv = max(float(np.mean(np.square(res))) * windows.num_samples
-             / max(1, windows.num_samples - degree), 1e-6)
+    rv = max(
+        float(np.mean(np.square(res))) * windows.num_samples / max(1, windows.num_samples - degree),
+        1e-6,
+    )
     s = _scale_vector(degree, horizon)
     A = A_tau * s[:, None] * s[None, :]
     if family == "ego":
         B = {"B_diag": [rv], "B_by_diag": [0.0]}
     else:
         r = float(np.median(np.linalg.norm(windows.ego_delta, axis=-1))) + 1.0
-        B = {"B_d": [0.3 * rv, 0.1 * rv / r, 0.1 * rv / r ** 2], "B_theta": [0.1 * rv / r ** 2],
-             "B_const": [0.3 * rv]}
+        B = {
+            "B_d": [0.3 * rv, 0.1 * rv / r, 0.1 * rv / r**2],
+            "B_theta": [0.1 * rv / r**2],
+            "B_const": [0.3 * rv],
+        }
     return prior_to_params(A, B, family, degree, horizon)
 
 
@@ -378,10 +406,17 @@ def _masked_chol(lvec, mask):
 
 def _loss_per_degree(p, masks, batch, family: str, horizon: float):
     """(D,) mean NLL per window for each degree's parameters (vmapped over the leading axis)."""
+
     def one(lvec, noise, mask):
-        nll = window_nll(_masked_chol(lvec, mask), params_to_noise({"noise": noise}, family),
-                         family, horizon, *batch)
+        nll = window_nll(
+            _masked_chol(lvec, mask),
+            params_to_noise({"noise": noise}, family),
+            family,
+            horizon,
+            *batch,
+        )
         return jnp.mean(nll)
+
     return jax.vmap(one)(p["L"], p["noise"], masks)
 
 
@@ -393,6 +428,7 @@ def _adam_step(p, state, masks, batch, lr, family: str, horizon: float):
         losses = _loss_per_degree(q, masks, batch, family, horizon)
         # Degrees have disjoint parameters, so the sum's gradient is each degree's own gradient.
         return jnp.sum(losses), losses
+
     (_, losses), g = jax.value_and_grad(total, has_aux=True)(p)
     upd, state = _ADAM.update(g, state, p)
     return jax.tree_util.tree_map(lambda x, u: x - lr * u, p, upd), state, losses
@@ -403,8 +439,13 @@ def _full_loss(p, masks, data, family: str, horizon: float):
     return _loss_per_degree(p, masks, data, family, horizon)
 
 
-def fit_priors(windows: Windows, family: str, horizon: float, degrees: Sequence[int],
-               settings: FitSettings = FitSettings()) -> list[dict]:
+def fit_priors(
+    windows: Windows,
+    family: str,
+    horizon: float,
+    degrees: Sequence[int],
+    settings: FitSettings = FitSettings(),
+) -> list[dict]:
     """Maximise the marginal likelihood of ``windows`` over A and the noise parameters, for every
     degree at once (independent parameters, one compiled step; see ``_masked_chol``).
 
@@ -443,8 +484,10 @@ def fit_priors(windows: Windows, family: str, horizon: float, degrees: Sequence[
         params = {"L": jnp.asarray(np.stack(lvecs)), "noise": jnp.asarray(np.stack(noises))}
         masks = jnp.asarray(np.stack(masks))
         schedule = optax.cosine_decay_schedule(
-            settings.learning_rate, settings.steps,
-            alpha=settings.final_learning_rate / settings.learning_rate)
+            settings.learning_rate,
+            settings.steps,
+            alpha=settings.final_learning_rate / settings.learning_rate,
+        )
         data = tuple(jnp.asarray(x) for x in _arrays(windows))
         W = windows.num_windows
         bs = min(settings.batch_size, W)
@@ -475,8 +518,9 @@ def fit_priors(windows: Windows, family: str, horizon: float, degrees: Sequence[
                 batch = tuple(x[sel] for x in data)
             else:
                 batch = data
-            new_params, state, losses = _adam_step(params, state, masks, batch,
-                                                   jnp.asarray(schedule(it)), family, horizon)
+            new_params, state, losses = _adam_step(
+                params, state, masks, batch, jnp.asarray(schedule(it)), family, horizon
+            )
             if bs >= W:  # full batch: the step's losses are the full losses before the update
                 record(losses, it, params)
             if it == settings.steps:
@@ -488,16 +532,32 @@ def fit_priors(windows: Windows, family: str, horizon: float, degrees: Sequence[
             L = np.asarray(_masked_chol(jnp.asarray(best_params["L"][k]), masks[k]))
             s_vec = _scale_vector(d, horizon)
             A = (L @ L.T)[np.ix_(idx, idx)] * s_vec[:, None] * s_vec[None, :]
-            B = {key: np.asarray(v) for key, v in
-                 params_to_noise({"noise": jnp.asarray(best_params["noise"][k])}, family).items()}
-            out.append({"degree": d, "A": (0.5 * (A + A.T)).tolist(), "B": _b_json(B, family),
-                        "loss": float(best_loss[k]), "best_step": int(best_step[k]),
-                        "num_params": num_params(d, family)})
+            B = {
+                key: np.asarray(v)
+                for key, v in params_to_noise(
+                    {"noise": jnp.asarray(best_params["noise"][k])}, family
+                ).items()
+            }
+            out.append(
+                {
+                    "degree": d,
+                    "A": (0.5 * (A + A.T)).tolist(),
+                    "B": _b_json(B, family),
+                    "loss": float(best_loss[k]),
+                    "best_step": int(best_step[k]),
+                    "num_params": num_params(d, family),
+                }
+            )
     return out
 
 
-def fit_prior(windows: Windows, family: str, degree: int, horizon: float,
-              settings: FitSettings = FitSettings()) -> dict:
+def fit_prior(
+    windows: Windows,
+    family: str,
+    degree: int,
+    horizon: float,
+    settings: FitSettings = FitSettings(),
+) -> dict:
     """``fit_priors`` for a single degree."""
     return fit_priors(windows, family, horizon, [degree], settings)[0]
 
@@ -506,21 +566,31 @@ def _b_json(B: dict, family: str) -> dict:
     """Noise parameters in the published layout (B_d as a 3 x 1 column, scalars as 1-lists)."""
     if family == "ego":
         return {"B_diag": [float(B["B_diag"])], "B_by_diag": [float(B["B_by_diag"])]}
-    return {"B_d": [[float(v)] for v in np.ravel(B["B_d"])], "B_theta": [float(B["B_theta"])],
-            "B_const": [float(B["B_const"])]}
+    return {
+        "B_d": [[float(v)] for v in np.ravel(B["B_d"])],
+        "B_theta": [float(B["B_theta"])],
+        "B_const": [float(B["B_const"])],
+    }
 
 
-def estimate_family(windows: Windows, family: str, horizon: float,
-                    degrees: Iterable[int] = range(1, 9), settings: FitSettings = FitSettings(),
-                    dataset: str = "") -> dict:
+def estimate_family(
+    windows: Windows,
+    family: str,
+    horizon: float,
+    degrees: Iterable[int] = range(1, 9),
+    settings: FitSettings = FitSettings(),
+    dataset: str = "",
+) -> dict:
     """Fit every degree and assemble the JSON document of one ``<family>_<k>s.json``.
 
     ``degrees`` must be 1..D: the files are read by index (entry degree - 1).
     """
     degrees = [int(d) for d in degrees]
     if degrees != list(range(1, len(degrees) + 1)):
-        raise ValueError(f"degrees must be 1..D without gaps (the files are indexed by degree - 1), "
-                         f"got {degrees}")
+        raise ValueError(
+            f"degrees must be 1..D without gaps (the files are indexed by degree - 1), "
+            f"got {degrees}"
+        )
     n = windows.num_samples
     fits = fit_priors(windows, family, horizon, degrees, settings)
     losses = [f["loss"] for f in fits]
@@ -528,19 +598,35 @@ def estimate_family(windows: Windows, family: str, horizon: float,
     bic = [f["loss"] + f["num_params"] * math.log(n) / 2.0 for f in fits]
     ia, ib = int(np.argmin(aic)), int(np.argmin(bic))
     return {
-        "degree": degrees, "losses": losses,
-        "A_list": [f["A"] for f in fits], "B_list": [f["B"] for f in fits],
-        "bic_scores": bic, "best_bic": bic[ib], "best_bic_A": fits[ib]["A"],
-        "best_bic_B": fits[ib]["B"], "best_bic_deg": degrees[ib], "best_bic_deg_idx": ib,
-        "aic_scores": aic, "best_aic": aic[ia], "best_aic_A": fits[ia]["A"],
-        "best_aic_B": fits[ia]["B"], "best_aic_deg": degrees[ia], "best_aic_deg_idx": ia,
-        "lr": {"schedule": "cosine", "init": settings.learning_rate,
-               "final": settings.final_learning_rate},
-        "optimizer": "optax.adam", "epochs": settings.steps,
-        "best_epochs": [f["best_step"] for f in fits], "batch_size": settings.batch_size,
-        "num_windows": windows.num_windows, "num_tracks": windows.num_tracks,
-        "dataset": dataset, "estimator": "data_prep.priors_estimate (marginal likelihood, "
-                                         "start-point noise included)",
+        "degree": degrees,
+        "losses": losses,
+        "A_list": [f["A"] for f in fits],
+        "B_list": [f["B"] for f in fits],
+        "bic_scores": bic,
+        "best_bic": bic[ib],
+        "best_bic_A": fits[ib]["A"],
+        "best_bic_B": fits[ib]["B"],
+        "best_bic_deg": degrees[ib],
+        "best_bic_deg_idx": ib,
+        "aic_scores": aic,
+        "best_aic": aic[ia],
+        "best_aic_A": fits[ia]["A"],
+        "best_aic_B": fits[ia]["B"],
+        "best_aic_deg": degrees[ia],
+        "best_aic_deg_idx": ia,
+        "lr": {
+            "schedule": "cosine",
+            "init": settings.learning_rate,
+            "final": settings.final_learning_rate,
+        },
+        "optimizer": "optax.adam",
+        "epochs": settings.steps,
+        "best_epochs": [f["best_step"] for f in fits],
+        "batch_size": settings.batch_size,
+        "num_windows": windows.num_windows,
+        "num_tracks": windows.num_tracks,
+        "dataset": dataset,
+        "estimator": "data_prep.priors_estimate (marginal likelihood, start-point noise included)",
     }
 
 
@@ -554,6 +640,7 @@ def write_prior_file(doc: dict, out_dir: pathlib.Path, family: str, horizon_s: i
 
 # ---------------------------------------------------------------- dataset driver / CLI
 
+
 def _scenario_folders(raw: pathlib.Path) -> list[pathlib.Path]:
     """Every folder under ``raw`` that holds a ``scenario_*.parquet`` (A2 scenario layout), sorted."""
     folders = sorted({p.parent for p in raw.rglob("scenario_*.parquet")})
@@ -562,10 +649,17 @@ def _scenario_folders(raw: pathlib.Path) -> list[pathlib.Path]:
     return folders
 
 
-def estimate_dataset(raw: pathlib.Path, out: pathlib.Path, dataset_name: str = "",
-                     max_scenarios: int | None = None, horizons: Sequence[int] = (5, 6),
-                     degrees: Iterable[int] = range(1, 9), settings: FitSettings = FitSettings(),
-                     stride_steps: int = 10, progress: bool = True) -> list[pathlib.Path]:
+def estimate_dataset(
+    raw: pathlib.Path,
+    out: pathlib.Path,
+    dataset_name: str = "",
+    max_scenarios: int | None = None,
+    horizons: Sequence[int] = (5, 6),
+    degrees: Iterable[int] = range(1, 9),
+    settings: FitSettings = FitSettings(),
+    stride_steps: int = 10,
+    progress: bool = True,
+) -> list[pathlib.Path]:
     """Read A2-format scenario folders, cut windows, fit every family/horizon, write the JSONs."""
     from data_prep.argoverse2 import read_scenario_folder
 
@@ -574,6 +668,7 @@ def estimate_dataset(raw: pathlib.Path, out: pathlib.Path, dataset_name: str = "
     it = folders
     if progress:
         from tqdm import tqdm
+
         it = tqdm(folders, desc="priors: reading scenarios")
     for folder in it:
         scene = read_scenario_folder(folder)
@@ -596,8 +691,11 @@ def estimate_dataset(raw: pathlib.Path, out: pathlib.Path, dataset_name: str = "
 
 def add_cli(subparsers) -> None:
     """Register ``python -m data_prep priors``."""
-    p = subparsers.add_parser("priors", help="estimate trajectory priors (REFERENCE §2.3) from a "
-                                             "dataset's own tracks by empirical Bayes")
+    p = subparsers.add_parser(
+        "priors",
+        help="estimate trajectory priors (REFERENCE §2.3) from a "
+        "dataset's own tracks by empirical Bayes",
+    )
     p.add_argument("--raw", required=True, type=pathlib.Path, help="folder of A2-format scenarios")
     p.add_argument("--out", required=True, type=pathlib.Path, help="output priors/<dataset> folder")
     p.add_argument("--dataset-name", default="", help="recorded in the JSON files")
@@ -612,6 +710,14 @@ def add_cli(subparsers) -> None:
 
 def _run_cli(args: argparse.Namespace) -> int:
     settings = FitSettings(steps=args.steps, batch_size=args.batch_size)
-    estimate_dataset(args.raw, args.out, args.dataset_name, args.max_scenarios, args.horizons,
-                     args.degrees, settings, args.stride)
+    estimate_dataset(
+        args.raw,
+        args.out,
+        args.dataset_name,
+        args.max_scenarios,
+        args.horizons,
+        args.degrees,
+        settings,
+        args.stride,
+    )
     return 0

@@ -16,13 +16,13 @@ Dimension letters: N raw tracks, A agents (kept), T steps, M map elements.
 from __future__ import annotations
 
 import dataclasses
-
 import time
 from typing import Any
 
 import numpy as np
 
-from data_prep import argoverse2, future_fit, map_fit, priors as priors_mod, tracking
+from data_prep import argoverse2, future_fit, map_fit, tracking
+from data_prep import priors as priors_mod
 from data_prep.raw import RawDataError, RawScene
 from epd_jax import geometry, polynomials
 from epd_jax.metrics.types import A2_BOXES
@@ -37,6 +37,7 @@ TYPE_BOX_SIZES = np.array([A2_BOXES[name][1:] for name in AGENT_TYPES], np.float
 # Selection
 # --------------------------------------------------------------------------------------------
 
+
 def select_agents(raw: RawScene, max_agents: int) -> np.ndarray:
     """Rows of ``raw.tracks`` that become agents, in their original order.
 
@@ -48,7 +49,7 @@ def select_agents(raw: RawScene, max_agents: int) -> np.ndarray:
       (A,) int64 sorted row indices.
     """
     tr, cur = raw.tracks, raw.current_index
-    hist_valid = tr.valid[:, :cur + 1]
+    hist_valid = tr.valid[:, : cur + 1]
     rows = np.flatnonzero(hist_valid.any(axis=1))
     for name, idx in (("focal", raw.focal_index), ("AV", raw.av_index)):
         if idx not in rows:
@@ -58,9 +59,11 @@ def select_agents(raw: RawScene, max_agents: int) -> np.ndarray:
     # Last observed history position of every candidate.
     last = cur - np.argmax(hist_valid[rows, ::-1], axis=1)
     dist = np.hypot(*(tr.position[rows, last] - tr.position[raw.focal_index, cur]).T)
-    rank = np.where(rows == raw.focal_index, 0,
-                    np.where(rows == raw.av_index, 1,
-                             np.where(tr.category[rows] >= SCORED_CATEGORY, 2, 3)))
+    rank = np.where(
+        rows == raw.focal_index,
+        0,
+        np.where(rows == raw.av_index, 1, np.where(tr.category[rows] >= SCORED_CATEGORY, 2, 3)),
+    )
     order = np.lexsort((dist, rank))
     return np.sort(rows[order[:max_agents]])
 
@@ -85,6 +88,7 @@ def select_map_elements(ref_pos_scene: np.ndarray, max_elements: int) -> np.ndar
 # Fit-error statistics
 # --------------------------------------------------------------------------------------------
 
+
 def future_horizon(timestamps: np.ndarray, current_index: int) -> float:
     """Seconds of the future polynomial: 6 s (REFERENCE §1.2: A2, and homogenized WOMD whose 4.1 s of
     ground truth still use the 6 s horizon), or the logged span when it is longer (native WOMD:
@@ -93,8 +97,14 @@ def future_horizon(timestamps: np.ndarray, current_index: int) -> float:
     return polynomials.FUT_HORIZON if span <= polynomials.FUT_HORIZON + 0.05 else round(span, 1)
 
 
-def _future_rms(cps_fut: np.ndarray, has_fit: np.ndarray, pos: np.ndarray, valid: np.ndarray,
-                ts: np.ndarray, horizon: float = polynomials.FUT_HORIZON) -> float:
+def _future_rms(
+    cps_fut: np.ndarray,
+    has_fit: np.ndarray,
+    pos: np.ndarray,
+    valid: np.ndarray,
+    ts: np.ndarray,
+    horizon: float = polynomials.FUT_HORIZON,
+) -> float:
     """RMS (m) of the fitted future curves at the observed steps current..end (tau from time)."""
     if not has_fit.any():
         return 0.0
@@ -128,6 +138,7 @@ def _map_fit_rms(raw_map, cps: np.ndarray) -> float:
 # Record
 # --------------------------------------------------------------------------------------------
 
+
 def _pad_to_future(raw: RawScene, total_steps: int, dt: float = 0.1) -> RawScene:
     """Extends a history-only scene (the A2 ``test`` split has no future rows) to ``total_steps``
     with never-valid steps, so records of every split have the same fixed sizes."""
@@ -139,14 +150,24 @@ def _pad_to_future(raw: RawScene, total_steps: int, dt: float = 0.1) -> RawScene
         return np.concatenate([a, np.zeros((n, extra) + a.shape[2:], a.dtype)], axis=1)
 
     ts = np.concatenate([raw.timestamps, raw.timestamps[-1] + dt * np.arange(1, extra + 1)])
-    tracks = dataclasses.replace(tr, position=pad(tr.position), heading=pad(tr.heading),
-                                 velocity=pad(tr.velocity), valid=pad(tr.valid), z=pad(tr.z))
+    tracks = dataclasses.replace(
+        tr,
+        position=pad(tr.position),
+        heading=pad(tr.heading),
+        velocity=pad(tr.velocity),
+        valid=pad(tr.valid),
+        z=pad(tr.z),
+    )
     return dataclasses.replace(raw, timestamps=ts, tracks=tracks)
 
 
-def build_record(raw: RawScene, priors, sizes: SceneSizes,
-                 map_cache: map_fit.LaneFitCache | None = None,
-                 split: str = "train") -> tuple[dict[str, Any], dict]:
+def build_record(
+    raw: RawScene,
+    priors,
+    sizes: SceneSizes,
+    map_cache: map_fit.LaneFitCache | None = None,
+    split: str = "train",
+) -> tuple[dict[str, Any], dict]:
     """Fits a raw scene and assembles its padded scene record.
 
     Args:
@@ -172,8 +193,10 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     tr, cur = raw.tracks, raw.current_index
     num_t = len(raw.timestamps)
     if num_t != sizes.total_steps or cur != sizes.hist_steps - 1:
-        raise ValueError(f"{raw.scenario_id}: scene has {num_t} steps with current index {cur}; "
-                         f"sizes expect {sizes.total_steps} steps, current {sizes.hist_steps - 1}")
+        raise ValueError(
+            f"{raw.scenario_id}: scene has {num_t} steps with current index {cur}; "
+            f"sizes expect {sizes.total_steps} steps, current {sizes.hist_steps - 1}"
+        )
     if not tr.valid[raw.focal_index, cur]:
         raise RawDataError(f"{raw.scenario_id}: focal track not valid at the current step")
 
@@ -190,22 +213,39 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     t_rest = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
-    cps_hist_g = tracking.track_histories(pos[:, :cur + 1], vel[:, :cur + 1], head[:, :cur + 1],
-                                          valid[:, :cur + 1], raw.timestamps[:cur + 1], families,
-                                          av, priors, degree=sizes.hist_degree)
+    cps_hist_g = tracking.track_histories(
+        pos[:, : cur + 1],
+        vel[:, : cur + 1],
+        head[:, : cur + 1],
+        valid[:, : cur + 1],
+        raw.timestamps[: cur + 1],
+        families,
+        av,
+        priors,
+        degree=sizes.hist_degree,
+    )
     t_track = time.perf_counter() - t0
     t0 = time.perf_counter()
     fut_horizon = future_horizon(raw.timestamps, cur)
     if split == "test":
         cps_fut_g, has_fut = np.zeros((n_agents, sizes.fut_degree + 1, 2)), np.zeros(n_agents, bool)
     else:
-        cps_fut_g, has_fut = future_fit.fit_futures(pos, vel, head, valid, raw.timestamps, cur,
-                                                    families, av, priors, horizon=fut_horizon,
-                                                    degree=sizes.fut_degree)
+        cps_fut_g, has_fut = future_fit.fit_futures(
+            pos,
+            vel,
+            head,
+            valid,
+            raw.timestamps,
+            cur,
+            families,
+            av,
+            priors,
+            horizon=fut_horizon,
+            degree=sizes.fut_degree,
+        )
     t_fut = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = map_fit.fit_map(raw.map, map_cache, degree=sizes.map_degree,
-                               where=raw.scenario_id)
+    elements = map_fit.fit_map(raw.map, map_cache, degree=sizes.map_degree, where=raw.scenario_id)
     t_map = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -253,22 +293,33 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     rec["global_origin"][...] = origin
     rec["global_theta"][...] = theta
     rec["timestamps"][...] = raw.timestamps
-    rec["num_agents_total"][...] = int(np.sum(tr.valid[:, :cur + 1].any(axis=1)))
+    rec["num_agents_total"][...] = int(np.sum(tr.valid[:, : cur + 1].any(axis=1)))
     rec["num_map_elements_total"][...] = elements.num_elements
     rec["scenario_id"] = raw.scenario_id
     rec["agent_ids"] = [tr.ids[i] for i in rows] + [""] * (sizes.max_agents - a)
     rec["map_features"] = [
-        {"kind": f["kind"], "id": int(f["id"]),
-         "xy": geometry.to_frame(np.asarray(f["xy"], np.float64)[:, :2], origin, theta)
-         .astype(np.float32),
-         "z": (np.zeros(0, np.float32) if f.get("z") is None
-               else np.asarray(f["z"], np.float32))}
-        for f in raw.map.features]
+        {
+            "kind": f["kind"],
+            "id": int(f["id"]),
+            "xy": geometry.to_frame(np.asarray(f["xy"], np.float64)[:, :2], origin, theta).astype(
+                np.float32
+            ),
+            "z": (
+                np.zeros(0, np.float32) if f.get("z") is None else np.asarray(f["z"], np.float32)
+            ),
+        }
+        for f in raw.map.features
+    ]
     rec["traffic_signals"] = [
-        {"lane_id": int(s["lane_id"]), "states": np.asarray(s["states"], np.int8),
-         "stop_xy": geometry.to_frame(np.asarray(s["stop_xy"], np.float64), origin, theta)
-         .astype(np.float32)}
-        for s in raw.map.signals]
+        {
+            "lane_id": int(s["lane_id"]),
+            "states": np.asarray(s["states"], np.int8),
+            "stop_xy": geometry.to_frame(
+                np.asarray(s["stop_xy"], np.float64), origin, theta
+            ).astype(np.float32),
+        }
+        for s in raw.map.signals
+    ]
     rec["source"] = {str(k): str(v) for k, v in raw.source.items()}
     if fut_horizon != polynomials.FUT_HORIZON:  # only the native WOMD layout; the model assumes 6 s
         rec["source"]["fut_horizon"] = str(fut_horizon)
@@ -276,8 +327,9 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
     # Fit errors (m): tracker end point vs the current measurement, future curve RMS, map RMS.
     cur_obs = valid[:, cur]
     end_err = np.hypot(*(cps_hist[:, -1] - xy[:, cur]).T)[cur_obs]
-    fut_rms = _future_rms(cps_fut_g, has_fut, pos[:, cur:], valid[:, cur:],
-                          raw.timestamps[cur:], fut_horizon)
+    fut_rms = _future_rms(
+        cps_fut_g, has_fut, pos[:, cur:], valid[:, cur:], raw.timestamps[cur:], fut_horizon
+    )
     n_lanes = len(raw.map.lanes)
     stats = {
         "scenario_id": raw.scenario_id,
@@ -295,14 +347,17 @@ def build_record(raw: RawScene, priors, sizes: SceneSizes,
         "map_fit_rms": _map_fit_rms(raw.map, elements.cps[:n_lanes]),
     }
     t_rest += time.perf_counter() - t0
-    stats["timings"] = {"tracking": t_track, "future_fit": t_fut, "map_fit": t_map,
-                        "rest": t_rest}
+    stats["timings"] = {"tracking": t_track, "future_fit": t_fut, "map_fit": t_map, "rest": t_rest}
     return rec, stats
 
 
-def prepare_scenario(folder, priors, sizes: SceneSizes,
-                     map_cache: map_fit.LaneFitCache | None = None,
-                     split: str = "train") -> tuple[dict[str, Any], dict]:
+def prepare_scenario(
+    folder,
+    priors,
+    sizes: SceneSizes,
+    map_cache: map_fit.LaneFitCache | None = None,
+    split: str = "train",
+) -> tuple[dict[str, Any], dict]:
     """Reads an A2 scenario folder and builds its record (see ``build_record``).
 
     ``stats["timings"]["read"]`` is the reader's time; ``rest`` excludes it.

@@ -49,6 +49,7 @@ class PrepError(RuntimeError):
 # Atomic files
 # --------------------------------------------------------------------------------------------
 
+
 def _fsync_dir(path: pathlib.Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -94,8 +95,13 @@ def sha256_file(path: str | pathlib.Path, chunk: int = 1 << 24) -> str:
 # Shard files
 # --------------------------------------------------------------------------------------------
 
-def encode_shard(records: Sequence[Mapping[str, Any]], sizes: SceneSizes, meta: Mapping[str, Any],
-                 compression: str | None = None) -> bytes:
+
+def encode_shard(
+    records: Sequence[Mapping[str, Any]],
+    sizes: SceneSizes,
+    meta: Mapping[str, Any],
+    compression: str | None = None,
+) -> bytes:
     """The bytes of one shard file (Arrow IPC file, one record batch).
 
     Args:
@@ -106,7 +112,8 @@ def encode_shard(records: Sequence[Mapping[str, Any]], sizes: SceneSizes, meta: 
     if compression not in COMPRESSIONS:
         raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
     table = shard_format.records_to_table(
-        records, sizes, {shard_format.SHARD_META_KEY: json.dumps(meta, sort_keys=True).encode()})
+        records, sizes, {shard_format.SHARD_META_KEY: json.dumps(meta, sort_keys=True).encode()}
+    )
     sink = io.BytesIO()
     options = pa.ipc.IpcWriteOptions(compression=compression)
     with pa.ipc.new_file(sink, table.schema, options=options) as writer:
@@ -115,8 +122,13 @@ def encode_shard(records: Sequence[Mapping[str, Any]], sizes: SceneSizes, meta: 
     return sink.getvalue()
 
 
-def write_shard(path: str | pathlib.Path, records: Sequence[Mapping[str, Any]], sizes: SceneSizes,
-                meta: Mapping[str, Any], compression: str | None = None) -> dict[str, Any]:
+def write_shard(
+    path: str | pathlib.Path,
+    records: Sequence[Mapping[str, Any]],
+    sizes: SceneSizes,
+    meta: Mapping[str, Any],
+    compression: str | None = None,
+) -> dict[str, Any]:
     """Encodes and atomically writes one shard; returns ``{"bytes", "sha256"}`` of the file."""
     blob = encode_shard(records, sizes, meta, compression)
     atomic_write_bytes(path, blob)
@@ -129,6 +141,7 @@ read_shard = shard_format.read_shard
 # --------------------------------------------------------------------------------------------
 # Statistics
 # --------------------------------------------------------------------------------------------
+
 
 def flatten_stats(stats: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
     """Numeric leaves of a (nested) stats dict as float64 arrays, keyed by dotted path;
@@ -158,10 +171,13 @@ def summarize_stats(per_scene: Iterable[Mapping[str, Any]]) -> dict[str, dict[st
     for key in sorted(values):
         arr = np.concatenate(values[key])
         fin = arr[np.isfinite(arr)]
-        out[key] = {"count": int(fin.size), "sum": float(fin.sum()),
-                    "min": float(fin.min()) if fin.size else None,
-                    "max": float(fin.max()) if fin.size else None,
-                    "nonfinite": int(arr.size - fin.size)}
+        out[key] = {
+            "count": int(fin.size),
+            "sum": float(fin.sum()),
+            "min": float(fin.min()) if fin.size else None,
+            "max": float(fin.max()) if fin.size else None,
+            "nonfinite": int(arr.size - fin.size),
+        }
     return out
 
 
@@ -170,8 +186,9 @@ def merge_stats(parts: Iterable[Mapping[str, Mapping[str, Any]]]) -> dict[str, d
     out: dict[str, dict[str, Any]] = {}
     for part in parts:
         for key, s in part.items():
-            m = out.setdefault(key, {"count": 0, "sum": 0.0, "min": None, "max": None,
-                                     "nonfinite": 0})
+            m = out.setdefault(
+                key, {"count": 0, "sum": 0.0, "min": None, "max": None, "nonfinite": 0}
+            )
             m["count"] += s["count"]
             m["sum"] += s["sum"]
             m["nonfinite"] += s["nonfinite"]
@@ -189,9 +206,12 @@ def truncation_counts(records: Sequence[Mapping[str, Any]], sizes: SceneSizes) -
     maps = np.array([int(r["num_map_elements_total"]) for r in records], np.int64)
     over_a = np.maximum(agents - sizes.max_agents, 0)
     over_m = np.maximum(maps - sizes.max_map_elements, 0)
-    return {"scenes_truncated_agents": int((over_a > 0).sum()), "agents_dropped": int(over_a.sum()),
-            "scenes_truncated_map": int((over_m > 0).sum()),
-            "map_elements_dropped": int(over_m.sum())}
+    return {
+        "scenes_truncated_agents": int((over_a > 0).sum()),
+        "agents_dropped": int(over_a.sum()),
+        "scenes_truncated_map": int((over_m > 0).sum()),
+        "map_elements_dropped": int(over_m.sum()),
+    }
 
 
 def _merge_counts(parts: Iterable[Mapping[str, int]]) -> dict[str, int]:
@@ -206,17 +226,24 @@ def _merge_counts(parts: Iterable[Mapping[str, int]]) -> dict[str, int]:
 # Run identity
 # --------------------------------------------------------------------------------------------
 
+
 def code_files(prepare: Callable) -> list[pathlib.Path]:
     """Source files whose content determines the bytes a run writes: the shard format
     (``data_prep/shards.py``, ``epd_jax/data.py``, ``epd_jax/schema.py``), the module of
     ``prepare`` and the project modules that module uses directly (one import level)."""
     mod = sys.modules[prepare.__module__]
-    files = {pathlib.Path(__file__).resolve(), pathlib.Path(shard_format.__file__).resolve(),
-             pathlib.Path(sys.modules["epd_jax.schema"].__file__).resolve(),
-             pathlib.Path(mod.__file__).resolve()}
+    files = {
+        pathlib.Path(__file__).resolve(),
+        pathlib.Path(shard_format.__file__).resolve(),
+        pathlib.Path(sys.modules["epd_jax.schema"].__file__).resolve(),
+        pathlib.Path(mod.__file__).resolve(),
+    }
     for value in vars(mod).values():
-        used = value if inspect.ismodule(value) else sys.modules.get(
-            getattr(value, "__module__", None) or "")
+        used = (
+            value
+            if inspect.ismodule(value)
+            else sys.modules.get(getattr(value, "__module__", None) or "")
+        )
         name = getattr(used, "__name__", "")
         path = getattr(used, "__file__", None)
         if name.split(".")[0] in _PACKAGES and path:
@@ -235,27 +262,52 @@ def code_version(prepare: Callable) -> dict[str, Any]:
     commit = None
     if (_REPO / ".git").exists():
         try:
-            commit = subprocess.run(["git", "-C", str(_REPO), "rev-parse", "HEAD"], check=True,
-                                    capture_output=True, text=True, timeout=10).stdout.strip()
+            commit = subprocess.run(
+                ["git", "-C", str(_REPO), "rev-parse", "HEAD"],
+                check=True,
+                capture_output=True,
+                text=True,
+                timeout=10,
+            ).stdout.strip()
         except (OSError, subprocess.SubprocessError):
             commit = None
-    return {"package": epd_jax.__version__, "git_commit": commit,
-            "source_sha256": digest.hexdigest()}
+    return {
+        "package": epd_jax.__version__,
+        "git_commit": commit,
+        "source_sha256": digest.hexdigest(),
+    }
 
 
-def run_identity(*, sizes: SceneSizes, dataset: str, split: str, priors_sha256: str | None,
-                 shard_size: int, compression: str | None, prepare: str,
-                 source_sha256: str) -> dict[str, Any]:
+def run_identity(
+    *,
+    sizes: SceneSizes,
+    dataset: str,
+    split: str,
+    priors_sha256: str | None,
+    shard_size: int,
+    compression: str | None,
+    prepare: str,
+    source_sha256: str,
+) -> dict[str, Any]:
     """What must agree between a shard already on disk and the current run to reuse it."""
-    return {"format_version": shard_format.FORMAT_VERSION, "schema_version": SCHEMA_VERSION,
-            "sizes": sizes.to_dict(), "dataset": dataset, "split": split,
-            "priors_sha256": priors_sha256, "shard_size": int(shard_size),
-            "compression": compression, "prepare": prepare, "source_sha256": source_sha256}
+    return {
+        "format_version": shard_format.FORMAT_VERSION,
+        "schema_version": SCHEMA_VERSION,
+        "sizes": sizes.to_dict(),
+        "dataset": dataset,
+        "split": split,
+        "priors_sha256": priors_sha256,
+        "shard_size": int(shard_size),
+        "compression": compression,
+        "prepare": prepare,
+        "source_sha256": source_sha256,
+    }
 
 
 # --------------------------------------------------------------------------------------------
 # One shard of work
 # --------------------------------------------------------------------------------------------
+
 
 @dataclasses.dataclass
 class ShardTask:
@@ -309,8 +361,10 @@ def check_prepare(spec: str, split: str) -> Callable:
     """Resolves ``spec``; raises ``PrepError`` if it cannot prepare ``split``."""
     fn = resolve(spec)
     if split == "test" and not prepare_takes_split(fn):
-        raise PrepError(f"{spec} takes no `split` argument, so it cannot prepare the test split "
-                        f"(no future to fit)")
+        raise PrepError(
+            f"{spec} takes no `split` argument, so it cannot prepare the test split "
+            f"(no future to fit)"
+        )
     return fn
 
 
@@ -333,8 +387,10 @@ def run_shard_task(task: ShardTask) -> ShardResult:
         try:
             record, st = prepare(folder, task.priors, task.sizes, **kwargs)
             if record.get("scenario_id") != sid:
-                raise ValueError(f"record scenario_id {record.get('scenario_id')!r} differs from "
-                                 f"the folder name {sid!r}")
+                raise ValueError(
+                    f"record scenario_id {record.get('scenario_id')!r} differs from "
+                    f"the folder name {sid!r}"
+                )
             validate_record(record, task.sizes, where=str(folder))
             # Encode alone first: a record the codec rejects is this scenario's failure, not the
             # shard's.
@@ -349,19 +405,27 @@ def run_shard_task(task: ShardTask) -> ShardResult:
         records.append(record)
         stats.append(st)
         timings.append({k: float(v) for k, v in dict(st.get(TIMING_KEY, {})).items()})
-    meta = {"index": task.index, "file": SHARD_PATTERN.format(task.index), "run": task.run,
-            "inputs": [pathlib.Path(f).name for f in task.inputs],
-            "scene_ids": [r["scenario_id"] for r in records], "num_scenes": len(records),
-            "skipped": skipped, "truncation": truncation_counts(records, task.sizes),
-            "stats": summarize_stats(stats)}
-    info = write_shard(pathlib.Path(task.out_dir) / meta["file"], records, task.sizes, meta,
-                       task.compression)
+    meta = {
+        "index": task.index,
+        "file": SHARD_PATTERN.format(task.index),
+        "run": task.run,
+        "inputs": [pathlib.Path(f).name for f in task.inputs],
+        "scene_ids": [r["scenario_id"] for r in records],
+        "num_scenes": len(records),
+        "skipped": skipped,
+        "truncation": truncation_counts(records, task.sizes),
+        "stats": summarize_stats(stats),
+    }
+    info = write_shard(
+        pathlib.Path(task.out_dir) / meta["file"], records, task.sizes, meta, task.compression
+    )
     return ShardResult(task.index, meta, info, timings)
 
 
 # --------------------------------------------------------------------------------------------
 # A whole run
 # --------------------------------------------------------------------------------------------
+
 
 def plan(inputs: Sequence[str], shard_size: int) -> list[list[str]]:
     """Sorted inputs cut into consecutive slices of ``shard_size`` (shard k = slice k)."""
@@ -372,52 +436,84 @@ def plan(inputs: Sequence[str], shard_size: int) -> list[list[str]]:
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise PrepError(f"duplicate scenario ids among the inputs: {dup[:5]}")
-    return [list(inputs[i:i + shard_size]) for i in range(0, len(inputs), shard_size)]
+    return [list(inputs[i : i + shard_size]) for i in range(0, len(inputs), shard_size)]
 
 
-def _existing(out_dir: pathlib.Path, slices: list[list[str]], run: Mapping[str, Any]
-              ) -> dict[int, dict[str, Any]]:
+def _existing(
+    out_dir: pathlib.Path, slices: list[list[str]], run: Mapping[str, Any]
+) -> dict[int, dict[str, Any]]:
     """Metadata of the complete shards already in ``out_dir`` that belong to this run."""
     done = {}
     planned = {SHARD_PATTERN.format(k) for k in range(len(slices))}
     for path in sorted(out_dir.glob("shard-*.arrow")):
         if path.name not in planned:
-            raise PrepError(f"{path}: not a shard of this run ({len(slices)} shards planned); "
-                            f"use a fresh --out or --overwrite")
+            raise PrepError(
+                f"{path}: not a shard of this run ({len(slices)} shards planned); "
+                f"use a fresh --out or --overwrite"
+            )
         meta = shard_format.read_shard_meta(path)
         k = int(meta["index"])
         want_inputs = [pathlib.Path(f).name for f in slices[k]]
         if meta["run"] != run or meta["inputs"] != want_inputs:
             diff = [key for key in run if meta["run"].get(key) != run[key]]
             what = f"run settings differ in {diff}" if diff else "its input list differs"
-            raise PrepError(f"{path}: written by another run ({what}); use a fresh --out or "
-                            f"--overwrite")
+            raise PrepError(
+                f"{path}: written by another run ({what}); use a fresh --out or --overwrite"
+            )
         done[k] = meta
     return done
 
 
-def build_manifest(metas: Sequence[Mapping[str, Any]], files: Sequence[Mapping[str, Any]], *,
-                   run: Mapping[str, Any], code: Mapping[str, Any], priors_identity: Any,
-                   source: Mapping[str, Any], num_inputs: int) -> dict[str, Any]:
+def build_manifest(
+    metas: Sequence[Mapping[str, Any]],
+    files: Sequence[Mapping[str, Any]],
+    *,
+    run: Mapping[str, Any],
+    code: Mapping[str, Any],
+    priors_identity: Any,
+    source: Mapping[str, Any],
+    num_inputs: int,
+) -> dict[str, Any]:
     """The manifest of a complete run (deterministic: no times, no output path)."""
     shards = []
     for meta, info in zip(metas, files):
-        shards.append({"file": meta["file"], "index": meta["index"],
-                       "num_scenes": meta["num_scenes"], "scene_ids": meta["scene_ids"],
-                       "num_inputs": len(meta["inputs"]), "skipped": meta["skipped"],
-                       "truncation": meta["truncation"], "stats": meta["stats"], **info})
+        shards.append(
+            {
+                "file": meta["file"],
+                "index": meta["index"],
+                "num_scenes": meta["num_scenes"],
+                "scene_ids": meta["scene_ids"],
+                "num_inputs": len(meta["inputs"]),
+                "skipped": meta["skipped"],
+                "truncation": meta["truncation"],
+                "stats": meta["stats"],
+                **info,
+            }
+        )
     skipped = [s for meta in metas for s in meta["skipped"]]
     sizes = run["sizes"]
     return {
-        "format": shard_format.FORMAT_NAME, "format_version": shard_format.FORMAT_VERSION,
-        "schema_version": run["schema_version"], "sizes": sizes,
-        "degrees": {"hist": sizes["hist_degree"], "fut": sizes["fut_degree"],
-                    "map": sizes["map_degree"]},
-        "dataset": run["dataset"], "split": run["split"], "priors": priors_identity,
-        "shard_size": run["shard_size"], "compression": run["compression"],
-        "prepare": run["prepare"], "code_version": dict(code), "source": dict(source),
-        "num_inputs": num_inputs, "num_scenes": sum(m["num_scenes"] for m in metas),
-        "num_skipped": len(skipped), "num_shards": len(metas),
+        "format": shard_format.FORMAT_NAME,
+        "format_version": shard_format.FORMAT_VERSION,
+        "schema_version": run["schema_version"],
+        "sizes": sizes,
+        "degrees": {
+            "hist": sizes["hist_degree"],
+            "fut": sizes["fut_degree"],
+            "map": sizes["map_degree"],
+        },
+        "dataset": run["dataset"],
+        "split": run["split"],
+        "priors": priors_identity,
+        "shard_size": run["shard_size"],
+        "compression": run["compression"],
+        "prepare": run["prepare"],
+        "code_version": dict(code),
+        "source": dict(source),
+        "num_inputs": num_inputs,
+        "num_scenes": sum(m["num_scenes"] for m in metas),
+        "num_skipped": len(skipped),
+        "num_shards": len(metas),
         "skipped": skipped,
         "truncation": _merge_counts(m["truncation"] for m in metas),
         "stats": merge_stats(m["stats"] for m in metas),
@@ -433,13 +529,24 @@ class RunSummary:
     timings: list[dict[str, float]]  # per prepared scene of the shards written by this run
 
 
-def build_dataset(inputs: Sequence[str], out_dir: str | pathlib.Path, *, sizes: SceneSizes,
-                  dataset: str, split: str, priors: Any, priors_identity: Any,
-                  prepare: str, executor, shard_size: int = 1000, strict: bool = False,
-                  compression: str | None = None, overwrite: bool = False,
-                  source: Mapping[str, Any] | None = None,
-                  progress: Callable[[ShardResult | Mapping[str, Any]], None] | None = None
-                  ) -> RunSummary:
+def build_dataset(
+    inputs: Sequence[str],
+    out_dir: str | pathlib.Path,
+    *,
+    sizes: SceneSizes,
+    dataset: str,
+    split: str,
+    priors: Any,
+    priors_identity: Any,
+    prepare: str,
+    executor,
+    shard_size: int = 1000,
+    strict: bool = False,
+    compression: str | None = None,
+    overwrite: bool = False,
+    source: Mapping[str, Any] | None = None,
+    progress: Callable[[ShardResult | Mapping[str, Any]], None] | None = None,
+) -> RunSummary:
     """Prepares ``inputs`` into shards under ``out_dir`` and writes ``manifest.json``.
 
     Args:
@@ -465,17 +572,27 @@ def build_dataset(inputs: Sequence[str], out_dir: str | pathlib.Path, *, sizes: 
     slices = plan(inputs, shard_size)
     code = code_version(prepare_fn)
     sha = priors_identity.get("sha256") if isinstance(priors_identity, Mapping) else None
-    run = run_identity(sizes=sizes, dataset=dataset, split=split, priors_sha256=sha,
-                       shard_size=shard_size, compression=compression, prepare=prepare,
-                       source_sha256=code["source_sha256"])
+    run = run_identity(
+        sizes=sizes,
+        dataset=dataset,
+        split=split,
+        priors_sha256=sha,
+        shard_size=shard_size,
+        compression=compression,
+        prepare=prepare,
+        source_sha256=code["source_sha256"],
+    )
     metas = _existing(out, slices, run)
     resumed = sorted(metas)
     if progress:
         for k in resumed:
             progress(metas[k])
     files: dict[int, dict[str, Any]] = {}
-    tasks = [ShardTask(k, list(s), str(out), run, prepare, priors, sizes, split, strict,
-                       compression) for k, s in enumerate(slices) if k not in metas]
+    tasks = [
+        ShardTask(k, list(s), str(out), run, prepare, priors, sizes, split, strict, compression)
+        for k, s in enumerate(slices)
+        if k not in metas
+    ]
     timings: list[dict[str, float]] = []
     for result in executor.map_unordered(run_shard_task, tasks):
         metas[result.index] = result.meta
@@ -487,8 +604,14 @@ def build_dataset(inputs: Sequence[str], out_dir: str | pathlib.Path, *, sizes: 
         path = out / SHARD_PATTERN.format(k)
         files[k] = {"bytes": path.stat().st_size, "sha256": sha256_file(path)}
     order = range(len(slices))
-    manifest = build_manifest([metas[k] for k in order], [files[k] for k in order], run=run,
-                              code=code, priors_identity=priors_identity, source=source or {},
-                              num_inputs=sum(len(s) for s in slices))
+    manifest = build_manifest(
+        [metas[k] for k in order],
+        [files[k] for k in order],
+        run=run,
+        code=code,
+        priors_identity=priors_identity,
+        source=source or {},
+        num_inputs=sum(len(s) for s in slices),
+    )
     atomic_write_json(out / shard_format.MANIFEST_NAME, manifest)
     return RunSummary(manifest, resumed, sorted(files.keys() - set(resumed)), timings)

@@ -101,8 +101,12 @@ def _zeros_byte_tables(n: int) -> tuple[np.ndarray, ...]:
 
 def _apply_zeros(tables: tuple[np.ndarray, ...], reg: np.ndarray) -> np.ndarray:
     """Vectorised application of a zero-bytes operator to uint32 registers."""
-    return (tables[0][reg & 0xFF] ^ tables[1][(reg >> 8) & 0xFF]
-            ^ tables[2][(reg >> 16) & 0xFF] ^ tables[3][reg >> 24])
+    return (
+        tables[0][reg & 0xFF]
+        ^ tables[1][(reg >> 8) & 0xFF]
+        ^ tables[2][(reg >> 16) & 0xFF]
+        ^ tables[3][reg >> 24]
+    )
 
 
 def _crc_register_np(data: bytes, chunk: int) -> int:
@@ -111,7 +115,7 @@ def _crc_register_np(data: bytes, chunk: int) -> int:
     n_chunks = -(-n // chunk)
     # Leading zero bytes leave a zero register unchanged, so left-padding is free.
     buf = np.zeros(n_chunks * chunk, dtype=np.uint8)
-    buf[n_chunks * chunk - n:] = np.frombuffer(data, dtype=np.uint8)
+    buf[n_chunks * chunk - n :] = np.frombuffer(data, dtype=np.uint8)
     cols = buf.reshape(n_chunks, chunk).T.astype(np.uint32)  # (chunk, n_chunks), contiguous rows
     reg = np.zeros(n_chunks, dtype=np.uint32)
     tab = _TABLE_NP
@@ -163,9 +167,16 @@ class BadRecord:
     reason: str
 
 
-def iter_records(path: str | os.PathLike, *, check_crc: bool = True, skip_bad: bool = False,
-                 bad: list[BadRecord] | None = None, start: int = 0, index: int = 0,
-                 limit: int | None = None) -> Iterator[tuple[int, int, bytes]]:
+def iter_records(
+    path: str | os.PathLike,
+    *,
+    check_crc: bool = True,
+    skip_bad: bool = False,
+    bad: list[BadRecord] | None = None,
+    start: int = 0,
+    index: int = 0,
+    limit: int | None = None,
+) -> Iterator[tuple[int, int, bytes]]:
     """Yields ``(record index, byte offset of the record, payload)`` of a TFRecord file.
 
     Streams the file (one record in memory at a time).
@@ -210,8 +221,10 @@ def iter_records(path: str | os.PathLike, *, check_crc: bool = True, skip_bad: b
                 return
             body = f.read(length + 4)
             if len(body) < length + 4:
-                fail(f"truncated payload (record needs {length + 16} bytes at offset {pos}, "
-                     f"file has {12 + len(body)})")
+                fail(
+                    f"truncated payload (record needs {length + 16} bytes at offset {pos}, "
+                    f"file has {12 + len(body)})"
+                )
                 return
             payload = body[:length]
             (data_crc,) = struct.unpack_from("<I", body, length)
@@ -224,16 +237,21 @@ def iter_records(path: str | os.PathLike, *, check_crc: bool = True, skip_bad: b
             done += 1
 
 
-def read_records(path: str | os.PathLike, *, check_crc: bool = True,
-                 skip_bad: bool = False, bad: list[BadRecord] | None = None
-                 ) -> Iterator[tuple[int, bytes]]:
+def read_records(
+    path: str | os.PathLike,
+    *,
+    check_crc: bool = True,
+    skip_bad: bool = False,
+    bad: list[BadRecord] | None = None,
+) -> Iterator[tuple[int, bytes]]:
     """Yields ``(record index, payload bytes)``; see ``iter_records`` for the arguments."""
     for index, _, payload in iter_records(path, check_crc=check_crc, skip_bad=skip_bad, bad=bad):
         yield index, payload
 
 
-def read_record_at(path: str | os.PathLike, offset: int, index: int,
-                   check_crc: bool = True) -> bytes:
+def read_record_at(
+    path: str | os.PathLike, offset: int, index: int, check_crc: bool = True
+) -> bytes:
     """Payload of the record at byte ``offset`` (record ``index``, for messages), CRC-checked."""
     got = list(iter_records(path, check_crc=check_crc, start=offset, index=index, limit=1))
     if not got:
@@ -246,5 +264,9 @@ def write_records(path: str | os.PathLike, payloads: list[bytes]) -> None:
     with open(path, "wb") as f:
         for p in payloads:
             header = struct.pack("<Q", len(p))
-            f.write(header + struct.pack("<I", masked_crc32c(header)) + p
-                    + struct.pack("<I", masked_crc32c(p)))
+            f.write(
+                header
+                + struct.pack("<I", masked_crc32c(header))
+                + p
+                + struct.pack("<I", masked_crc32c(p))
+            )

@@ -71,7 +71,7 @@ def process_std(degree: int = DEGREE) -> np.ndarray:
         return PROCESS_STD.copy()
     tail = PROCESS_STD[-3:]
     p = degree + 1
-    return np.concatenate([np.zeros(max(p - 3, 0)), tail[max(3 - p, 0):]])
+    return np.concatenate([np.zeros(max(p - 3, 0)), tail[max(3 - p, 0) :]])
 
 
 def _kron_i2_stack(m: np.ndarray) -> np.ndarray:
@@ -124,21 +124,27 @@ def kalman_update(x, p, h, z, r, mask=None):
 
 def _check_inputs(position, velocity, heading, valid, timestamps, families, av_index):
     a, t = valid.shape
-    shapes = {"position": (position.shape, (a, t, 2)), "velocity": (velocity.shape, (a, t, 2)),
-              "heading": (heading.shape, (a, t)), "timestamps": (timestamps.shape, (t,)),
-              "families": (families.shape, (a,))}
+    shapes = {
+        "position": (position.shape, (a, t, 2)),
+        "velocity": (velocity.shape, (a, t, 2)),
+        "heading": (heading.shape, (a, t)),
+        "timestamps": (timestamps.shape, (t,)),
+        "families": (families.shape, (a,)),
+    }
     for name, (got, want) in shapes.items():
         if got != want:
             raise ValueError(f"{name} has shape {got}, expected {want} (valid is {valid.shape})")
     if not 0 <= av_index < a:
         raise ValueError(f"av_index {av_index} out of range for {a} agents")
     if families[av_index] != "ego":
-        raise ValueError(f"the AV (row {av_index}) must use the 'ego' prior family, got "
-                         f"{families[av_index]!r}")
+        raise ValueError(
+            f"the AV (row {av_index}) must use the 'ego' prior family, got {families[av_index]!r}"
+        )
     never = np.nonzero(~valid.any(axis=1))[0]
     if never.size:
-        raise ValueError(f"agents {never.tolist()} have no valid step (agents must be observed at "
-                         "least once)")
+        raise ValueError(
+            f"agents {never.tolist()} have no valid step (agents must be observed at least once)"
+        )
 
 
 def birth_states(position0, velocity0, is_ego, prior_cov):
@@ -158,17 +164,24 @@ def birth_states(position0, velocity0, is_ego, prior_cov):
     num_cps = degree + 1
     k = np.arange(num_cps)
     # -(5 - k) v0 at degree 5 (5 / 5 = 1.0 exactly: the same bits); the same line for any degree.
-    mean = ((-(degree - k) * (BIRTH_MEAN_SPAN / degree))[None, :, None]
-            * velocity0[:, None, :]).reshape(a, 2 * num_cps)
+    mean = (
+        (-(degree - k) * (BIRTH_MEAN_SPAN / degree))[None, :, None] * velocity0[:, None, :]
+    ).reshape(a, 2 * num_cps)
     tau_v = np.linspace(0.0, HORIZON, BIRTH_NUM_VEL) / HORIZON
-    h = polynomials.kron_i2(np.concatenate([
-        polynomials.basis(degree, tau_v, deriv=1, horizon=HORIZON),
-        polynomials.basis(degree, [1.0]),
-    ]))
+    h = polynomials.kron_i2(
+        np.concatenate(
+            [
+                polynomials.basis(degree, tau_v, deriv=1, horizon=HORIZON),
+                polynomials.basis(degree, [1.0]),
+            ]
+        )
+    )
     z = np.concatenate([np.tile(velocity0, (1, BIRTH_NUM_VEL)), np.zeros((a, 2))], axis=1)
     vel_var = np.where(is_ego, BIRTH_VEL_STD_EGO, BIRTH_VEL_STD) ** 2
-    diag = np.concatenate([np.repeat(vel_var[:, None], 2 * BIRTH_NUM_VEL, axis=1),
-                           np.full((a, 2), BIRTH_POS_STD ** 2)], axis=1)
+    diag = np.concatenate(
+        [np.repeat(vel_var[:, None], 2 * BIRTH_NUM_VEL, axis=1), np.full((a, 2), BIRTH_POS_STD**2)],
+        axis=1,
+    )
     r = diag[:, :, None] * np.eye(2 * (BIRTH_NUM_VEL + 1))
     x, p = kalman_update(mean, prior_cov, h, z, r)
     return x + np.tile(position0, (1, num_cps)), p
@@ -202,8 +215,9 @@ def _prediction_tables(valid, timestamps, degree: int = DEGREE):
         d_u, inverse = np.unique(delta, return_inverse=True)
         u = np.linspace(0.0, 1.0, num_cps)
         b1 = _bernstein_rows(u[None, :] * (HORIZON - d_u[:, None]) / HORIZON, degree)
-        b2 = _bernstein_rows((d_u[:, None] + u[None, :] * (HORIZON - d_u[:, None])) / HORIZON,
-                             degree)
+        b2 = _bernstein_rows(
+            (d_u[:, None] + u[None, :] * (HORIZON - d_u[:, None])) / HORIZON, degree
+        )
         b1t = np.swapaxes(b1, -1, -2)
         # (B1^T B1 + 5e-6 I)^-1 B1^T B2 on the P x P level: both bases are kron I2, so F is too.
         f_u = np.linalg.solve(b1t @ b1 + PRED_REG * np.eye(num_cps), b1t @ b2)
@@ -213,8 +227,17 @@ def _prediction_tables(valid, timestamps, degree: int = DEGREE):
     return pred, f6, row0, f12
 
 
-def track_histories(position, velocity, heading, valid, timestamps, families, av_index: int,
-                    priors: Priors, degree: int | None = None) -> np.ndarray:
+def track_histories(
+    position,
+    velocity,
+    heading,
+    valid,
+    timestamps,
+    families,
+    av_index: int,
+    priors: Priors,
+    degree: int | None = None,
+) -> np.ndarray:
     """Runs the polynomial Kalman tracker over the history steps (REFERENCE §2.5).
 
     Args:
@@ -253,8 +276,10 @@ def track_histories(position, velocity, heading, valid, timestamps, families, av
     a, t = valid.shape
     missing = np.nonzero(valid.any(axis=0) & ~valid[av_index])[0]
     if missing.size:
-        raise ValueError(f"the AV (row {av_index}) is not observed at history steps "
-                         f"{missing.tolist()} where other agents are; the polar noise model needs it")
+        raise ValueError(
+            f"the AV (row {av_index}) is not observed at history steps "
+            f"{missing.tolist()} where other agents are; the polar noise model needs it"
+        )
 
     params = noise.family_noise_arrays(priors, families, "hist")
     is_ego = params["is_ego"]
@@ -272,13 +297,21 @@ def track_histories(position, velocity, heading, valid, timestamps, families, av
     q = _kron_i2_stack(np.diag(process_std(degree) ** 2))
 
     # Observation model at the window end and its noise for every (agent, step).
-    h = polynomials.kron_i2(np.concatenate([
-        polynomials.basis(degree, [1.0]), polynomials.basis(degree, [1.0], deriv=1, horizon=HORIZON)]))
+    h = polynomials.kron_i2(
+        np.concatenate(
+            [
+                polynomials.basis(degree, [1.0]),
+                polynomials.basis(degree, [1.0], deriv=1, horizon=HORIZON),
+            ]
+        )
+    )
     r_pos = noise.position_noise(position, position[av_index], heading[av_index], params)
     r_pos[:, -1] /= LAST_STEP_POS_DIVISOR
-    r_vel = np.where(is_ego[:, None, None, None],
-                     noise.heading_aligned_cov(heading, VEL_STD_EGO_LON ** 2, VEL_STD_EGO_LAT ** 2),
-                     VEL_STD ** 2 * np.eye(2))
+    r_vel = np.where(
+        is_ego[:, None, None, None],
+        noise.heading_aligned_cov(heading, VEL_STD_EGO_LON**2, VEL_STD_EGO_LAT**2),
+        VEL_STD**2 * np.eye(2),
+    )
     r = np.zeros((a, t, 4, 4))
     r[:, :, :2, :2] = r_pos
     r[:, :, 2:, 2:] = r_vel

@@ -41,13 +41,26 @@ AGENT_TYPE_FROM_WOMD = {0: 9, 1: 0, 2: 1, 3: 3, 4: 9}
 LANE_TYPE_FROM_WOMD = {0: 0, 1: 0, 2: 0, 3: 1}
 # MapFeature oneof name -> epd_jax.schema.MAP_FEATURE_KINDS name.
 FEATURE_KIND = {
-    "lane": "lane_center", "road_line": "road_line", "road_edge": "road_edge",
-    "stop_sign": "stop_sign", "crosswalk": "crosswalk", "speed_bump": "speed_bump",
+    "lane": "lane_center",
+    "road_line": "road_line",
+    "road_edge": "road_edge",
+    "stop_sign": "stop_sign",
+    "crosswalk": "crosswalk",
+    "speed_bump": "speed_bump",
     "driveway": "driveway",
 }
 # Order of the per-step values in WomdExtras.states.
-STATE_FIELDS = ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
-                "velocity_x", "velocity_y")
+STATE_FIELDS = (
+    "center_x",
+    "center_y",
+    "center_z",
+    "length",
+    "width",
+    "height",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+)
 
 CURRENT_ROW = 49  # current row of every homogenized / native RawScene
 HIST_STEPS = 50
@@ -92,6 +105,7 @@ class WomdExtras:
 # 1. Reading
 # ----------------------------------------------------------------------------------------------
 
+
 def parse_scenario(payload: bytes, where: str = "record"):
     """Parses one serialized ``Scenario``; a protobuf error -> ``RawDataError`` naming ``where``."""
     try:
@@ -100,8 +114,13 @@ def parse_scenario(payload: bytes, where: str = "record"):
         raise RawDataError(f"{where}: not a valid Scenario protobuf ({e})") from e
 
 
-def read_scenarios(path: str | os.PathLike, *, check_crc: bool = True, skip_bad: bool = False,
-                   bad: list | None = None) -> Iterator[tuple[int, Any]]:
+def read_scenarios(
+    path: str | os.PathLike,
+    *,
+    check_crc: bool = True,
+    skip_bad: bool = False,
+    bad: list | None = None,
+) -> Iterator[tuple[int, Any]]:
     """Yields ``(record index, Scenario message)`` of a WOMD scenario TFRecord file.
 
     Args:
@@ -112,8 +131,9 @@ def read_scenarios(path: str | os.PathLike, *, check_crc: bool = True, skip_bad:
       bad: receives ``tfrecord.BadRecord`` entries in batch mode.
     """
     path = os.fspath(path)
-    for index, payload in tfrecord.read_records(path, check_crc=check_crc, skip_bad=skip_bad,
-                                                bad=bad):
+    for index, payload in tfrecord.read_records(
+        path, check_crc=check_crc, skip_bad=skip_bad, bad=bad
+    ):
         try:
             yield index, parse_scenario(payload, f"{path}: record {index}")
         except RawDataError as e:
@@ -126,6 +146,7 @@ def read_scenarios(path: str | os.PathLike, *, check_crc: bool = True, skip_bad:
 # ----------------------------------------------------------------------------------------------
 # 2. Decoding
 # ----------------------------------------------------------------------------------------------
+
 
 def _points(polyline) -> np.ndarray:
     """Repeated MapPoint -> (K, 3) float64."""
@@ -144,54 +165,82 @@ def _decode_map(msg, num_steps: int, where: str) -> RawMap:
         if kind == "lane":
             lane = f.lane
             pts = _points(lane.polyline)
-            features.append({"kind": "lane_center", "id": fid, "xy": pts[:, :2], "z": pts[:, 2],
-                             "type": int(lane.type)})
-            lanes.append(LaneSegment(
-                id=fid, lane_type=LANE_TYPE_FROM_WOMD.get(int(lane.type), 0),
-                centerline=pts[:, :2], left_mark=0, right_mark=0, is_intersection=2,
-                extra={"womd_type": int(lane.type), "z": pts[:, 2],
-                       "speed_limit_mph": float(lane.speed_limit_mph),
-                       "interpolating": bool(lane.interpolating),
-                       "entry_lanes": [int(x) for x in lane.entry_lanes],
-                       "exit_lanes": [int(x) for x in lane.exit_lanes],
-                       "left_neighbors": [int(n.feature_id) for n in lane.left_neighbors],
-                       "right_neighbors": [int(n.feature_id) for n in lane.right_neighbors]}))
+            features.append(
+                {
+                    "kind": "lane_center",
+                    "id": fid,
+                    "xy": pts[:, :2],
+                    "z": pts[:, 2],
+                    "type": int(lane.type),
+                }
+            )
+            lanes.append(
+                LaneSegment(
+                    id=fid,
+                    lane_type=LANE_TYPE_FROM_WOMD.get(int(lane.type), 0),
+                    centerline=pts[:, :2],
+                    left_mark=0,
+                    right_mark=0,
+                    is_intersection=2,
+                    extra={
+                        "womd_type": int(lane.type),
+                        "z": pts[:, 2],
+                        "speed_limit_mph": float(lane.speed_limit_mph),
+                        "interpolating": bool(lane.interpolating),
+                        "entry_lanes": [int(x) for x in lane.entry_lanes],
+                        "exit_lanes": [int(x) for x in lane.exit_lanes],
+                        "left_neighbors": [int(n.feature_id) for n in lane.left_neighbors],
+                        "right_neighbors": [int(n.feature_id) for n in lane.right_neighbors],
+                    },
+                )
+            )
         elif kind in ("road_line", "road_edge"):
             sub = getattr(f, kind)
             pts = _points(sub.polyline)
-            features.append({"kind": kind, "id": fid, "xy": pts[:, :2], "z": pts[:, 2],
-                             "type": int(sub.type)})
+            features.append(
+                {"kind": kind, "id": fid, "xy": pts[:, :2], "z": pts[:, 2], "type": int(sub.type)}
+            )
         elif kind == "stop_sign":
             s = f.stop_sign
             p = s.position
-            features.append({"kind": "stop_sign", "id": fid,
-                             "xy": np.asarray([[p.x, p.y]], dtype=np.float64),
-                             "z": np.asarray([p.z], dtype=np.float64),
-                             "lanes": [int(x) for x in s.lane]})
+            features.append(
+                {
+                    "kind": "stop_sign",
+                    "id": fid,
+                    "xy": np.asarray([[p.x, p.y]], dtype=np.float64),
+                    "z": np.asarray([p.z], dtype=np.float64),
+                    "lanes": [int(x) for x in s.lane],
+                }
+            )
         else:  # crosswalk, speed_bump, driveway: polygons
             pts = _points(getattr(f, kind).polygon)
-            features.append({"kind": FEATURE_KIND[kind], "id": fid, "xy": pts[:, :2],
-                             "z": pts[:, 2]})
+            features.append(
+                {"kind": FEATURE_KIND[kind], "id": fid, "xy": pts[:, :2], "z": pts[:, 2]}
+            )
             if kind == "crosswalk":
                 crosswalks.append(Crosswalk(id=fid, polygon=pts[:, :2]))
 
     # Dynamic map states: one per step; regroup per controlled lane (state 0 UNKNOWN where absent).
     signals: dict[int, dict[str, Any]] = {}
     if len(msg.dynamic_map_states) not in (0, num_steps):
-        raise RawDataError(f"{where}: {len(msg.dynamic_map_states)} dynamic_map_states for "
-                           f"{num_steps} timestamps")
+        raise RawDataError(
+            f"{where}: {len(msg.dynamic_map_states)} dynamic_map_states for {num_steps} timestamps"
+        )
     for t, dms in enumerate(msg.dynamic_map_states):
         for ls in dms.lane_states:
             lane_id = int(ls.lane)
             sig = signals.get(lane_id)
             if sig is None:
                 sig = signals[lane_id] = {
-                    "lane_id": lane_id, "states": np.zeros(num_steps, dtype=np.int8),
+                    "lane_id": lane_id,
+                    "states": np.zeros(num_steps, dtype=np.int8),
                     "stop_xy": np.asarray([ls.stop_point.x, ls.stop_point.y], dtype=np.float64),
-                    "stop_z": float(ls.stop_point.z)}
+                    "stop_z": float(ls.stop_point.z),
+                }
             sig["states"][t] = int(ls.state)
-    return RawMap(lanes=lanes, crosswalks=crosswalks, features=features,
-                  signals=list(signals.values()))
+    return RawMap(
+        lanes=lanes, crosswalks=crosswalks, features=features, signals=list(signals.values())
+    )
 
 
 def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, WomdExtras]:
@@ -229,10 +278,23 @@ def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, 
     for i, track in enumerate(msg.tracks):
         st = track.states
         if len(st) != t_steps:
-            raise RawDataError(f"{where}: track {i} (id {track.id}) has {len(st)} states for "
-                               f"{t_steps} timestamps")
-        states[i] = [(s.center_x, s.center_y, s.center_z, s.length, s.width, s.height,
-                      s.heading, s.velocity_x, s.velocity_y) for s in st]
+            raise RawDataError(
+                f"{where}: track {i} (id {track.id}) has {len(st)} states for {t_steps} timestamps"
+            )
+        states[i] = [
+            (
+                s.center_x,
+                s.center_y,
+                s.center_z,
+                s.length,
+                s.width,
+                s.height,
+                s.heading,
+                s.velocity_x,
+                s.velocity_y,
+            )
+            for s in st
+        ]
         valid[i] = [s.valid for s in st]
         ids[i] = track.id
         otype[i] = track.object_type
@@ -244,10 +306,16 @@ def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, 
     if ttp.size and (ttp.min() < 0 or ttp.max() >= n):
         raise RawDataError(f"{where}: tracks_to_predict index outside 0..{n - 1}: {ttp.tolist()}")
     extras = WomdExtras(
-        track_ids=ids, womd_object_type=otype, states=states, valid=valid,
-        tracks_to_predict=ttp, difficulty=diff,
+        track_ids=ids,
+        womd_object_type=otype,
+        states=states,
+        valid=valid,
+        tracks_to_predict=ttp,
+        difficulty=diff,
         objects_of_interest=np.asarray(list(msg.objects_of_interest), dtype=np.int64),
-        sdc_track_index=sdc, current_time_index=cur)
+        sdc_track_index=sdc,
+        current_time_index=cur,
+    )
 
     m = valid.astype(np.float64)
     tracks = RawTracks(
@@ -262,21 +330,34 @@ def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, 
         z=states[:, :, 2] * m,
     )
     raw = RawScene(
-        scenario_id=str(msg.scenario_id), dataset="waymo", timestamps=ts - ts[0],
-        current_index=cur, tracks=tracks, av_index=sdc, focal_index=-1,
+        scenario_id=str(msg.scenario_id),
+        dataset="waymo",
+        timestamps=ts - ts[0],
+        current_index=cur,
+        tracks=tracks,
+        av_index=sdc,
+        focal_index=-1,
         map=_decode_map(msg, t_steps, where),
-        source={"dataset": "waymo", "file_name": os.path.basename(path), "path": str(path),
-                "record": int(record), "layout": "decoded", "current_time_index": cur,
-                "sdc_track_index": sdc, "step_offset": 0,
-                "tracks_to_predict": ttp.tolist(),
-                "objects_of_interest": extras.objects_of_interest.tolist()})
+        source={
+            "dataset": "waymo",
+            "file_name": os.path.basename(path),
+            "path": str(path),
+            "record": int(record),
+            "layout": "decoded",
+            "current_time_index": cur,
+            "sdc_track_index": sdc,
+            "step_offset": 0,
+            "tracks_to_predict": ttp.tolist(),
+            "objects_of_interest": extras.objects_of_interest.tolist(),
+        },
+    )
     return raw, extras
 
 
 def _sizes_at(states: np.ndarray, valid: np.ndarray, step: int) -> np.ndarray:
     """(N, 3) box (length, width, height) at ``step``, else at the last valid step before it."""
     n = states.shape[0]
-    seen = valid[:, :step + 1]
+    seen = valid[:, : step + 1]
     last = np.where(seen.any(axis=1), step - np.argmax(seen[:, ::-1], axis=1), -1)
     out = np.zeros((n, 3), dtype=np.float64)
     has = last >= 0
@@ -287,6 +368,7 @@ def _sizes_at(states: np.ndarray, valid: np.ndarray, step: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # 3. Homogenization (REFERENCE §2.8)
 # ----------------------------------------------------------------------------------------------
+
 
 def _layout_rows(layout: str, t_steps: int, cur: int) -> tuple[int, int]:
     """(first WOMD step of row 0, number of rows) of a layout; row 49 is the current step."""
@@ -306,7 +388,7 @@ def _take_rows(arr: np.ndarray, first: int, rows: int) -> np.ndarray:
     """Rows ``first .. first+rows-1`` of axis 1 (WOMD steps), zero-padded for negative steps."""
     pad = max(0, -first)
     out = np.zeros((arr.shape[0], rows) + arr.shape[2:], dtype=arr.dtype)
-    out[:, pad:] = arr[:, first + pad:first + rows]
+    out[:, pad:] = arr[:, first + pad : first + rows]
     return out
 
 
@@ -327,8 +409,10 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
       SkipScenario: no focal agent, or the SDC is not valid wherever another agent is (the
         tracker's ego-relative noise model needs the SDC pose), or too few steps for the layout.
     """
-    where = f"{raw.source.get('path', '?')}: record {raw.source.get('record', '?')} " \
-            f"(scenario {raw.scenario_id})"
+    where = (
+        f"{raw.source.get('path', '?')}: record {raw.source.get('record', '?')} "
+        f"(scenario {raw.scenario_id})"
+    )
     t_steps = raw.timestamps.shape[0]
     cur = extras.current_time_index if layout == "native" else CURRENT_ROW
     try:
@@ -337,7 +421,7 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
         raise SkipScenario(f"{where}: {e}") from None
     valid = extras.valid
     hist_lo = max(0, first)
-    agents = np.nonzero(valid[:, hist_lo:cur + 1].any(axis=1))[0]
+    agents = np.nonzero(valid[:, hist_lo : cur + 1].any(axis=1))[0]
     sdc = extras.sdc_track_index
 
     focal = -1
@@ -346,8 +430,10 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
             focal = int(k)
             break
     if focal < 0:
-        raise SkipScenario(f"{where}: no tracks_to_predict entry (other than the SDC) is valid at "
-                           f"all steps {cur}..{t_steps - 1}")
+        raise SkipScenario(
+            f"{where}: no tracks_to_predict entry (other than the SDC) is valid at "
+            f"all steps {cur}..{t_steps - 1}"
+        )
     if sdc not in agents:
         raise SkipScenario(f"{where}: the SDC (track {sdc}) has no valid history step")
     others = agents[agents != sdc]
@@ -355,7 +441,7 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
         raise SkipScenario(f"{where}: the SDC is invalid at a step where another agent is valid")
 
     scored = {int(k) for k in extras.tracks_to_predict.tolist() if k != sdc and k != focal}
-    full_hist = valid[:, hist_lo:cur + 1].all(axis=1)
+    full_hist = valid[:, hist_lo : cur + 1].all(axis=1)
     category = np.where(full_hist, 1, 0).astype(np.int32)
     for k in scored:
         category[k] = 2
@@ -382,8 +468,9 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
     t_rows = np.concatenate([ts[0] - dt * np.arange(max(0, -first), 0, -1), ts[hist_lo:]])
     t_rows = t_rows - t_rows[0]
 
-    signals = [dict(s, states=_take_rows(s["states"][None], first, rows)[0])
-               for s in raw.map.signals]
+    signals = [
+        dict(s, states=_take_rows(s["states"][None], first, rows)[0]) for s in raw.map.signals
+    ]
     crosswalks, dropped = [], []
     for cw in raw.map.crosswalks:
         try:
@@ -392,20 +479,36 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
             dropped.append({"id": int(cw.id), "reason": str(e)})
             continue
         crosswalks.append(Crosswalk(id=cw.id, edge1=e1, edge2=e2, polygon=cw.polygon))
-    rmap = RawMap(lanes=raw.map.lanes, crosswalks=crosswalks,
-                  features=raw.map.features, signals=signals)
-    source = dict(raw.source, layout=layout, step_offset=int(first), dropped_crosswalks=dropped,
-                  track_indices=sel.tolist(),
-                  tracks_to_predict_rows=[row_of[k] for k in extras.tracks_to_predict.tolist()
-                                          if k in row_of])
-    return RawScene(scenario_id=raw.scenario_id, dataset="waymo", timestamps=t_rows,
-                    current_index=CURRENT_ROW, tracks=tracks, av_index=row_of[sdc],
-                    focal_index=row_of[focal], map=rmap, source=source)
+    rmap = RawMap(
+        lanes=raw.map.lanes, crosswalks=crosswalks, features=raw.map.features, signals=signals
+    )
+    source = dict(
+        raw.source,
+        layout=layout,
+        step_offset=int(first),
+        dropped_crosswalks=dropped,
+        track_indices=sel.tolist(),
+        tracks_to_predict_rows=[
+            row_of[k] for k in extras.tracks_to_predict.tolist() if k in row_of
+        ],
+    )
+    return RawScene(
+        scenario_id=raw.scenario_id,
+        dataset="waymo",
+        timestamps=t_rows,
+        current_index=CURRENT_ROW,
+        tracks=tracks,
+        av_index=row_of[sdc],
+        focal_index=row_of[focal],
+        map=rmap,
+        source=source,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # 4. Map elements of the homogenized model input (REFERENCE §2.8)
 # ----------------------------------------------------------------------------------------------
+
 
 def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two long opposite sides of a crosswalk polygon, oriented the same way (REFERENCE §2.8).
@@ -429,8 +532,9 @@ def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             raise RawDataError(f"crosswalk polygon with {len(p)} distinct points")
         rect = shapely.minimum_rotated_rectangle(shapely.MultiPoint(p))
         if rect.geom_type != "Polygon":
-            raise RawDataError(f"degenerate crosswalk polygon ({rect.geom_type}) from "
-                               f"{len(p)} points")
+            raise RawDataError(
+                f"degenerate crosswalk polygon ({rect.geom_type}) from {len(p)} points"
+            )
         p = np.asarray(rect.exterior.coords, np.float64)[:4]
     side = np.hypot(*(np.roll(p, -1, axis=0) - p).T)  # side i runs p[i] -> p[i+1]
     if side[0] + side[2] >= side[1] + side[3]:
@@ -440,8 +544,12 @@ def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, e2
 
 
-def womd_map_elements(raw_map: RawMap, cache: map_fit.LaneSplitCache | None = None,
-                      degree: int = 3, where: str = "map"):
+def womd_map_elements(
+    raw_map: RawMap,
+    cache: map_fit.LaneSplitCache | None = None,
+    degree: int = 3,
+    where: str = "map",
+):
     """The homogenized map elements: split lane centres, then 2 elements per crosswalk.
 
     Lanes (>= 2 points) -> ``split_fit_lane`` sub-elements, type VEHICLE/BIKE, boundaries zero,
@@ -468,8 +576,11 @@ def womd_map_elements(raw_map: RawMap, cache: map_fit.LaneSplitCache | None = No
         if not all(np.all(np.isfinite(np.asarray(p, np.float64))) for p in parts):
             raise RawDataError(f"{where}: crosswalk {cw.id}: non-finite coordinates")
     polylines = [lane.centerline for lane in lanes]
-    fitted = (cache.fit_many(polylines, degree) if cache is not None
-              else map_fit.split_fit_lanes(polylines, degree=degree))
+    fitted = (
+        cache.fit_many(polylines, degree)
+        if cache is not None
+        else map_fit.split_fit_lanes(polylines, degree=degree)
+    )
     for lane, subs in zip(lanes, fitted):
         cents += subs
         ids += [lane.id] * len(subs)
@@ -480,8 +591,12 @@ def womd_map_elements(raw_map: RawMap, cache: map_fit.LaneSplitCache | None = No
             e1, e2 = cw.edge1, cw.edge2
         else:
             e1, e2 = crosswalk_edges(cw.polygon)
-        c = map_fit.fit_line(0.5 * (np.asarray(e1)[:, :2] + np.asarray(e2)[:, :2]),
-                             map_fit.NUM_CROSSWALK_SAMPLES, tls=False, degree=degree)
+        c = map_fit.fit_line(
+            0.5 * (np.asarray(e1)[:, :2] + np.asarray(e2)[:, :2]),
+            map_fit.NUM_CROSSWALK_SAMPLES,
+            tls=False,
+            degree=degree,
+        )
         cents += [c, c[::-1]]
         ids += [cw.id, cw.id]
         types += [PED_MAP_TYPE, PED_MAP_TYPE]
@@ -491,20 +606,25 @@ def womd_map_elements(raw_map: RawMap, cache: map_fit.LaneSplitCache | None = No
     if m:
         cps[:, 2] = np.stack(cents)
     return map_fit.MapElements(
-        cps=cps, ids=np.asarray(ids, np.int64), type=np.asarray(types, np.int32),
+        cps=cps,
+        ids=np.asarray(ids, np.int64),
+        type=np.asarray(types, np.int32),
         boundary_type=np.repeat(np.asarray(btype, np.int32)[:, None], 2, axis=1),
-        is_intersection=np.full(m, 2, np.int32))
+        is_intersection=np.full(m, 2, np.int32),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # 5. Scene records
 # ----------------------------------------------------------------------------------------------
 
+
 def sizes_for_layout(layout: str, base=None):
     """``SceneSizes`` of a layout: 41 future steps homogenized, 80 native (caps from ``base``)."""
     import dataclasses as dc
 
     from epd_jax.schema import SceneSizes
+
     base = base or SceneSizes()
     fut = {"homogenized": 41, "native": 80}.get(layout)
     if fut is None:
@@ -515,6 +635,7 @@ def sizes_for_layout(layout: str, base=None):
 def _lane_fit_rms(raw_map: RawMap, elements) -> float:
     """RMS (m) distance of every raw lane vertex to the nearest of its lane's fitted sub-curves."""
     from epd_jax import polynomials
+
     grid = polynomials.basis(elements.cps.shape[-2] - 1, np.linspace(0.0, 1.0, 201))
     sq, count = 0.0, 0
     for lane in raw_map.lanes:
@@ -549,8 +670,9 @@ def build_womd_record(scene: RawScene, priors, sizes, cache: map_fit.LaneSplitCa
     from epd_jax import geometry
 
     agents_only = dataclasses.replace(
-        scene, map=RawMap(lanes=[], crosswalks=[], features=scene.map.features,
-                          signals=scene.map.signals))
+        scene,
+        map=RawMap(lanes=[], crosswalks=[], features=scene.map.features, signals=scene.map.signals),
+    )
     rec, stats = scene_mod.build_record(agents_only, priors, sizes)
     t0 = time.perf_counter()
     elements = womd_map_elements(scene.map, cache, sizes.map_degree, where=scene.scenario_id)
@@ -561,26 +683,39 @@ def build_womd_record(scene: RawScene, priors, sizes, cache: map_fit.LaneSplitCa
     ref_pos, _ = geometry.element_reference_pose(mcps[:, 2])
     keep = scene_mod.select_map_elements(ref_pos, sizes.max_map_elements)
     m = len(keep)
-    for name, value, fill in (("map_valid", True, False), ("map_ids", elements.ids[keep], 0),
-                              ("map_cps", mcps[keep], 0), ("map_type", elements.type[keep], -1),
-                              ("map_boundary_type", elements.boundary_type[keep], 0),
-                              ("map_is_intersection", elements.is_intersection[keep], 0)):
+    for name, value, fill in (
+        ("map_valid", True, False),
+        ("map_ids", elements.ids[keep], 0),
+        ("map_cps", mcps[keep], 0),
+        ("map_type", elements.type[keep], -1),
+        ("map_boundary_type", elements.boundary_type[keep], 0),
+        ("map_is_intersection", elements.is_intersection[keep], 0),
+    ):
         rec[name][...] = fill
         rec[name][:m] = value
     rec["num_map_elements_total"][...] = elements.num_elements
     # The absolute input path would make the shard bytes depend on where the raw data lives.
     rec["source"] = {k: v for k, v in rec["source"].items() if k != "path"}
-    stats.update(num_map_elements_total=elements.num_elements, num_map_elements=m,
-                 map_elements_truncated=elements.num_elements - m, num_lanes=len(scene.map.lanes),
-                 num_crosswalks=len(scene.map.crosswalks),
-                 map_fit_rms=_lane_fit_rms(scene.map, elements))
+    stats.update(
+        num_map_elements_total=elements.num_elements,
+        num_map_elements=m,
+        map_elements_truncated=elements.num_elements - m,
+        num_lanes=len(scene.map.lanes),
+        num_crosswalks=len(scene.map.crosswalks),
+        map_fit_rms=_lane_fit_rms(scene.map, elements),
+    )
     stats["timings"]["map_fit"] = t_map
     return rec, stats
 
 
-def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogenized",
-                 cache: map_fit.LaneSplitCache | None = None, skipped: list | None = None
-                 ) -> Iterator[tuple[dict, dict]]:
+def prepare_file(
+    path: str | os.PathLike,
+    priors,
+    sizes,
+    layout: str = "homogenized",
+    cache: map_fit.LaneSplitCache | None = None,
+    skipped: list | None = None,
+) -> Iterator[tuple[dict, dict]]:
     """Reads, decodes, homogenizes and fits every scenario of one TFRecord file (batch mode).
 
     Bad records (CRC, protobuf) and unusable scenarios (no focal agent, ...) are skipped and
@@ -606,8 +741,9 @@ def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogeni
             break
         finally:
             for b in bad:
-                skipped.append({"path": b.path, "record": b.index, "scenario_id": "",
-                                "reason": b.reason})
+                skipped.append(
+                    {"path": b.path, "record": b.index, "scenario_id": "", "reason": b.reason}
+                )
             bad.clear()
         try:
             raw, extras = decode_scenario(msg, path=path, record=index)
@@ -615,8 +751,14 @@ def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogeni
             t_read = time.perf_counter() - t0
             rec, stats = build_womd_record(scene, priors, sizes, cache)
         except (RawDataError, ValueError) as e:
-            skipped.append({"path": path, "record": index, "scenario_id": str(msg.scenario_id),
-                            "reason": str(e)})
+            skipped.append(
+                {
+                    "path": path,
+                    "record": index,
+                    "scenario_id": str(msg.scenario_id),
+                    "reason": str(e),
+                }
+            )
             continue
         stats["timings"]["read"] = t_read
         stats["source"] = {"path": path, "record": index}
@@ -630,7 +772,9 @@ def prepare_file(path: str | os.PathLike, priors, sizes, layout: str = "homogeni
 # component is the scenario id. A WOMD input is "<tfrecord path>#<record index>@<byte offset>/<id>",
 # found by an indexing pass that parses only the scenario id of every record.
 
-_WORKER_CACHE = map_fit.LaneSplitCache()  # per worker process; fits are deterministic, so only speed
+_WORKER_CACHE = (
+    map_fit.LaneSplitCache()
+)  # per worker process; fits are deterministic, so only speed
 _WORKER_CACHE_MAX = 200_000
 
 
@@ -646,8 +790,9 @@ def parse_input_spec(spec: str) -> tuple[str, int, int, str]:
         record, offset = rest.split("@")
         return path, int(record), int(offset), sid
     except ValueError:
-        raise ValueError(f"not a WOMD input spec '<file>#<record>@<offset>/<scenario id>': "
-                         f"{spec!r}") from None
+        raise ValueError(
+            f"not a WOMD input spec '<file>#<record>@<offset>/<scenario id>': {spec!r}"
+        ) from None
 
 
 def index_files(paths, skipped: list | None = None) -> list[str]:
@@ -662,8 +807,9 @@ def index_files(paths, skipped: list | None = None) -> list[str]:
     for path in paths:
         path = os.fspath(path)
         bad: list[tfrecord.BadRecord] = []
-        for index, offset, payload in tfrecord.iter_records(path, check_crc=False,
-                                                            skip_bad=True, bad=bad):
+        for index, offset, payload in tfrecord.iter_records(
+            path, check_crc=False, skip_bad=True, bad=bad
+        ):
             try:
                 sid = ScenarioHeader.FromString(payload).scenario_id
             except Exception as e:  # noqa: BLE001 - recorded, the record is skipped
@@ -674,8 +820,10 @@ def index_files(paths, skipped: list | None = None) -> list[str]:
                 continue
             specs.append(input_spec(path, index, offset, sid))
         if skipped is not None:
-            skipped += [{"scenario_id": "", "path": b.path, "record": b.index, "reason": b.reason}
-                        for b in bad]
+            skipped += [
+                {"scenario_id": "", "path": b.path, "record": b.index, "reason": b.reason}
+                for b in bad
+            ]
     return specs
 
 
@@ -692,15 +840,17 @@ def prepare_input(spec: str, priors, sizes, split: str = "val", layout: str | No
     if layout is None:
         layout = {41: "homogenized", 80: "native"}.get(sizes.fut_steps)
         if layout is None:
-            raise ValueError(f"sizes.fut_steps = {sizes.fut_steps}: expected 41 (homogenized) "
-                             f"or 80 (native)")
+            raise ValueError(
+                f"sizes.fut_steps = {sizes.fut_steps}: expected 41 (homogenized) or 80 (native)"
+            )
     path, record, offset, sid = parse_input_spec(spec)
     t0 = time.perf_counter()
     payload = tfrecord.read_record_at(path, offset, record)
     msg = parse_scenario(payload, f"{path}: record {record}")
     if msg.scenario_id != sid:
-        raise RawDataError(f"{path}: record {record} holds scenario {msg.scenario_id!r}, the "
-                           f"index said {sid!r}")
+        raise RawDataError(
+            f"{path}: record {record} holds scenario {msg.scenario_id!r}, the index said {sid!r}"
+        )
     raw, extras = decode_scenario(msg, path=path, record=record)
     scene = homogenize(raw, extras, layout)
     t_read = time.perf_counter() - t0
@@ -718,6 +868,7 @@ def prepare_input(spec: str, priors, sizes, split: str = "val", layout: str | No
 def _find_tfrecords(raw_paths) -> list[str]:
     """Files named by ``--raw`` (files, or folders searched for ``*tfrecord*``), sorted."""
     import pathlib
+
     files = []
     for p in map(pathlib.Path, raw_paths):
         if p.is_dir():
@@ -735,33 +886,57 @@ def _find_tfrecords(raw_paths) -> list[str]:
 def add_cli(subparsers) -> None:
     """Registers ``python -m data_prep waymo``."""
     import pathlib
+
     p = subparsers.add_parser(
-        "waymo", help="WOMD Scenario TFRecords -> shards (REFERENCE §2.8 homogenization)",
+        "waymo",
+        help="WOMD Scenario TFRecords -> shards (REFERENCE §2.8 homogenization)",
         description="Prepare Waymo Open Motion scenario TFRecords (no TensorFlow needed) into "
-                    "Arrow shards with a manifest. Reruns resume: complete shards are kept.")
-    p.add_argument("--raw", required=True, nargs="+", type=pathlib.Path,
-                   help="TFRecord files or folders of them (*tfrecord*)")
+        "Arrow shards with a manifest. Reruns resume: complete shards are kept.",
+    )
+    p.add_argument(
+        "--raw",
+        required=True,
+        nargs="+",
+        type=pathlib.Path,
+        help="TFRecord files or folders of them (*tfrecord*)",
+    )
     p.add_argument("--out", required=True, type=pathlib.Path, help="output shard folder")
-    p.add_argument("--priors", type=pathlib.Path, default=None,
-                   help="priors root holding waymo/<family>/<family>_<k>s.json")
-    p.add_argument("--layout", choices=LAYOUTS, default="homogenized",
-                   help="homogenized: current 49, 41 future steps (EP-Diffuser OoD protocol); "
-                        "native: current 10, 80 future steps, history front-padded to 50")
+    p.add_argument(
+        "--priors",
+        type=pathlib.Path,
+        default=None,
+        help="priors root holding waymo/<family>/<family>_<k>s.json",
+    )
+    p.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default="homogenized",
+        help="homogenized: current 49, 41 future steps (EP-Diffuser OoD protocol); "
+        "native: current 10, 80 future steps, history front-padded to 50",
+    )
     p.add_argument("--split", choices=("train", "val"), default="val")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes (default: all CPUs; 1 = in this process)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default: all CPUs; 1 = in this process)",
+    )
     p.add_argument("--limit", type=int, default=None, help="first N scenarios (sorted by id)")
     p.add_argument("--max-agents", type=int, default=64)
     p.add_argument("--max-map-elements", type=int, default=160)
     p.add_argument("--shard-size", type=int, default=1000, help="scenarios per shard")
     p.add_argument("--strict", action="store_true", help="stop at the first failing scenario")
     p.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
-    p.add_argument("--overwrite", action="store_true",
-                   help="delete shards of another run in --out instead of refusing")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete shards of another run in --out instead of refusing",
+    )
     p.add_argument("--executor", choices=("local", "ray"), default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (--executor ray)")
     p.add_argument("--no-progress", action="store_true")
     from data_prep.__main__ import add_degree_args
+
     add_degree_args(p)
     p.set_defaults(func=_run_cli)
 
@@ -776,14 +951,18 @@ def _run_cli(args) -> int:
     from epd_jax.schema import SceneSizes
 
     if args.priors is None:
-        print("error: --priors DIR is required (the published EP-Diffuser Waymo priors are "
-              "shared/data/priors, holding waymo/<family>/<family>_<k>s.json; or estimate them "
-              "with python -m data_prep priors)", file=sys.stderr)
+        print(
+            "error: --priors DIR is required (the published EP-Diffuser Waymo priors are "
+            "shared/data/priors, holding waymo/<family>/<family>_<k>s.json; or estimate them "
+            "with python -m data_prep priors)",
+            file=sys.stderr,
+        )
         return 2
     try:
         files = _find_tfrecords(args.raw)
-        priors = load_priors(args.priors, "waymo", hist_degree=args.hist_degree,
-                             fut_degree=args.fut_degree)
+        priors = load_priors(
+            args.priors, "waymo", hist_degree=args.hist_degree, fut_degree=args.fut_degree
+        )
     except (FileNotFoundError, PriorsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -791,17 +970,23 @@ def _run_cli(args) -> int:
     specs = index_files(files, index_skipped)
     specs.sort(key=lambda s: parse_input_spec(s)[3])
     if args.limit is not None:
-        specs = specs[:args.limit]
+        specs = specs[: args.limit]
     if not specs:
         print(f"error: no scenario records in {len(files)} file(s)", file=sys.stderr)
         return 1
-    sizes = sizes_for_layout(args.layout, SceneSizes(max_agents=args.max_agents,
-                                                     max_map_elements=args.max_map_elements,
-                                                     **degree_kwargs(args)))
+    sizes = sizes_for_layout(
+        args.layout,
+        SceneSizes(
+            max_agents=args.max_agents,
+            max_map_elements=args.max_map_elements,
+            **degree_kwargs(args),
+        ),
+    )
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
+
         bar = tqdm(total=len(specs), unit="scene", desc=f"waymo {args.layout}", file=sys.stderr)
 
     def progress(item) -> None:
@@ -809,15 +994,30 @@ def _run_cli(args) -> int:
         if bar is not None:
             bar.update(len(meta["inputs"]))
 
-    source = {"raw": [os.path.abspath(f) for f in files], "layout": args.layout,
-              "limit": args.limit, "index_skipped": index_skipped}
+    source = {
+        "raw": [os.path.abspath(f) for f in files],
+        "layout": args.layout,
+        "limit": args.limit,
+        "index_skipped": index_skipped,
+    }
     try:
         summary = shards.build_dataset(
-            specs, args.out, sizes=sizes, dataset="waymo", split=args.split, priors=priors,
-            priors_identity=priors.identity(), prepare="data_prep.waymo:prepare_input",
-            executor=ex, shard_size=args.shard_size, strict=args.strict,
+            specs,
+            args.out,
+            sizes=sizes,
+            dataset="waymo",
+            split=args.split,
+            priors=priors,
+            priors_identity=priors.identity(),
+            prepare="data_prep.waymo:prepare_input",
+            executor=ex,
+            shard_size=args.shard_size,
+            strict=args.strict,
             compression=None if args.compression == "none" else args.compression,
-            overwrite=args.overwrite, source=source, progress=progress)
+            overwrite=args.overwrite,
+            source=source,
+            progress=progress,
+        )
     except (shards.PrepError, executor_mod.ExecutorError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -825,9 +1025,11 @@ def _run_cli(args) -> int:
         if bar is not None:
             bar.close()
     m = summary.manifest
-    print(f"waymo {args.layout}: {m['num_scenes']} scenes in {m['num_shards']} shards -> "
-          f"{args.out} ({len(summary.resumed)} shards kept, {m['num_skipped']} scenarios skipped, "
-          f"{len(index_skipped)} unreadable records)")
+    print(
+        f"waymo {args.layout}: {m['num_scenes']} scenes in {m['num_shards']} shards -> "
+        f"{args.out} ({len(summary.resumed)} shards kept, {m['num_skipped']} scenarios skipped, "
+        f"{len(index_skipped)} unreadable records)"
+    )
     for s in (index_skipped + m["skipped"])[:10]:
         print(f"  skipped {s.get('scenario_id') or s.get('path', '')}: {s['reason']}")
     if m["num_scenes"] == 0:

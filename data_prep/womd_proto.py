@@ -141,14 +141,16 @@ _MESSAGES: dict[str, list[tuple[str, int, str, bool, str | None]]] = {
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     """The proto2 ``FileDescriptorProto`` holding every message of ``_MESSAGES``."""
-    fdp = descriptor_pb2.FileDescriptorProto(name="epd_womd_scenario.proto", package=_PACKAGE,
-                                             syntax="proto2")
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="epd_womd_scenario.proto", package=_PACKAGE, syntax="proto2"
+    )
     for msg_name, fields in _MESSAGES.items():
         mdp = fdp.message_type.add(name=msg_name)
         oneofs: list[str] = []
         for name, number, typ, repeated, oneof in fields:
-            fd = mdp.field.add(name=name, number=number,
-                               label=_F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL)
+            fd = mdp.field.add(
+                name=name, number=number, label=_F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL
+            )
             if typ in _SCALAR:
                 fd.type = _SCALAR[typ]
             else:

@@ -22,12 +22,15 @@ from epd_jax import geometry
 def _to_global(record: Mapping[str, Any], scene_xy: np.ndarray, scene_heading: np.ndarray):
     origin = np.asarray(record["global_origin"], np.float64)
     theta = float(record["global_theta"])
-    return (geometry.from_frame(scene_xy.astype(np.float64), origin, theta),
-            geometry.wrap_angle(scene_heading.astype(np.float64) + theta))
+    return (
+        geometry.from_frame(scene_xy.astype(np.float64), origin, theta),
+        geometry.wrap_angle(scene_heading.astype(np.float64) + theta),
+    )
 
 
-def constant_velocity(record: Mapping[str, Any], num_samples: int, dt: float = 0.1,
-                      num_steps: int | None = None) -> dict[str, np.ndarray]:
+def constant_velocity(
+    record: Mapping[str, Any], num_samples: int, dt: float = 0.1, num_steps: int | None = None
+) -> dict[str, np.ndarray]:
     """Constant-velocity extrapolation from the current step.
 
     Args:
@@ -45,8 +48,10 @@ def constant_velocity(record: Mapping[str, Any], num_samples: int, dt: float = 0
     xy = cur[:, None, :2] + cur[:, None, 3:5] * k[None, :, None]  # (A, T, 2)
     head = np.broadcast_to(cur[:, None, 2], xy.shape[:2])
     gxy, gh = _to_global(record, xy, head)
-    return {"global_xy": np.broadcast_to(gxy, (num_samples,) + gxy.shape).copy(),
-            "global_heading": np.broadcast_to(gh, (num_samples,) + gh.shape).copy()}
+    return {
+        "global_xy": np.broadcast_to(gxy, (num_samples,) + gxy.shape).copy(),
+        "global_heading": np.broadcast_to(gh, (num_samples,) + gh.shape).copy(),
+    }
 
 
 def _logged_future(record: Mapping[str, Any]):
@@ -67,12 +72,15 @@ def logged_replay(record: Mapping[str, Any], num_samples: int) -> dict[str, np.n
     """The logged future, ``num_samples`` identical copies."""
     xy, head = _logged_future(record)
     gxy, gh = _to_global(record, xy, head)
-    return {"global_xy": np.broadcast_to(gxy, (num_samples,) + gxy.shape).copy(),
-            "global_heading": np.broadcast_to(gh, (num_samples,) + gh.shape).copy()}
+    return {
+        "global_xy": np.broadcast_to(gxy, (num_samples,) + gxy.shape).copy(),
+        "global_heading": np.broadcast_to(gh, (num_samples,) + gh.shape).copy(),
+    }
 
 
-def logged_with_noise(record: Mapping[str, Any], num_samples: int, sigma: float = 0.5,
-                      seed: int = 0) -> dict[str, np.ndarray]:
+def logged_with_noise(
+    record: Mapping[str, Any], num_samples: int, sigma: float = 0.5, seed: int = 0
+) -> dict[str, np.ndarray]:
     """The logged future plus N(0, sigma^2) position noise, independent per sample, agent and step."""
     xy, head = _logged_future(record)
     rng = np.random.default_rng(seed)

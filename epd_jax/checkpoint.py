@@ -31,8 +31,17 @@ from flax import nnx
 
 from epd_jax.config import Config, ConfigError, ModelConfig
 
-__all__ = ["Checkpointer", "save_params", "restore_params", "tree_to_nested", "nested_to_tree",
-           "CheckpointError", "LoadedModel", "load_model", "export_model"]
+__all__ = [
+    "Checkpointer",
+    "save_params",
+    "restore_params",
+    "tree_to_nested",
+    "nested_to_tree",
+    "CheckpointError",
+    "LoadedModel",
+    "load_model",
+    "export_model",
+]
 
 
 class CheckpointError(RuntimeError):
@@ -77,19 +86,23 @@ def nested_to_tree(nested: Mapping, target):
 
 def _abstract(target):
     """ShapeDtypeStructs (with shardings where known) of an array / abstract tree."""
+
     def one(x):
         if isinstance(x, jax.ShapeDtypeStruct):
             return x
         sharding = getattr(x, "sharding", None)
         return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding)
+
     return jax.tree.map(one, target)
 
 
 def _check_shapes(restored, target, where: str):
     for (path, r), t in zip(jax.tree_util.tree_leaves_with_path(restored), jax.tree.leaves(target)):
         if tuple(r.shape) != tuple(t.shape) or r.dtype != t.dtype:
-            raise CheckpointError(f"{where}: {jax.tree_util.keystr(path)} is {r.shape} {r.dtype}, "
-                                  f"the target expects {t.shape} {t.dtype}")
+            raise CheckpointError(
+                f"{where}: {jax.tree_util.keystr(path)} is {r.shape} {r.dtype}, "
+                f"the target expects {t.shape} {t.dtype}"
+            )
 
 
 class Checkpointer:
@@ -103,23 +116,39 @@ class Checkpointer:
 
     def __init__(self, directory: str | pathlib.Path, keep: int = 3, async_save: bool = False):
         self.directory = pathlib.Path(directory).absolute()
-        opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
-                                            enable_async_checkpointing=async_save)
+        opts = ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=async_save
+        )
         self._mngr = ocp.CheckpointManager(
-            self.directory, options=opts,
-            item_handlers={"state": ocp.StandardCheckpointHandler(),
-                           "cursor": ocp.JsonCheckpointHandler(),
-                           "meta": ocp.JsonCheckpointHandler()})
+            self.directory,
+            options=opts,
+            item_handlers={
+                "state": ocp.StandardCheckpointHandler(),
+                "cursor": ocp.JsonCheckpointHandler(),
+                "meta": ocp.JsonCheckpointHandler(),
+            },
+        )
 
-    def save(self, step: int, state, cursor: Mapping[str, Any] | None = None,
-             meta: Mapping[str, Any] | None = None, force: bool = True) -> None:
+    def save(
+        self,
+        step: int,
+        state,
+        cursor: Mapping[str, Any] | None = None,
+        meta: Mapping[str, Any] | None = None,
+        force: bool = True,
+    ) -> None:
         """Saves ``state`` (any pytree of arrays) with the cursor dict and metadata at ``step``."""
         if hasattr(cursor, "to_dict"):
             cursor = cursor.to_dict()
-        self._mngr.save(int(step), args=ocp.args.Composite(
-            state=ocp.args.StandardSave(tree_to_nested(state)),
-            cursor=ocp.args.JsonSave(dict(cursor or {})),
-            meta=ocp.args.JsonSave(dict(meta or {}))), force=force)
+        self._mngr.save(
+            int(step),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(tree_to_nested(state)),
+                cursor=ocp.args.JsonSave(dict(cursor or {})),
+                meta=ocp.args.JsonSave(dict(meta or {})),
+            ),
+            force=force,
+        )
 
     def wait(self) -> None:
         self._mngr.wait_until_finished()
@@ -141,12 +170,18 @@ class Checkpointer:
         if step is None:
             raise CheckpointError(f"{self.directory}: no checkpoint to restore")
         if step not in self._mngr.all_steps():
-            raise CheckpointError(f"{self.directory}: no checkpoint at step {step} "
-                                  f"(have {self.steps()})")
+            raise CheckpointError(
+                f"{self.directory}: no checkpoint at step {step} (have {self.steps()})"
+            )
         abstract = _abstract(target)
-        out = self._mngr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(tree_to_nested(abstract)),
-            cursor=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()))
+        out = self._mngr.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(tree_to_nested(abstract)),
+                cursor=ocp.args.JsonRestore(),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
         state = nested_to_tree(out["state"], abstract)
         _check_shapes(state, abstract, f"{self.directory}/{step}")
         return state, dict(out["cursor"] or {}), dict(out["meta"] or {})
@@ -168,9 +203,13 @@ def save_params(path: str | pathlib.Path, params, meta: Mapping[str, Any] | None
     ``path`` must not exist yet (Orbax refuses to overwrite a finished checkpoint)."""
     path = pathlib.Path(path).absolute()
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
-        ckpt.save(path, args=ocp.args.Composite(
-            params=ocp.args.StandardSave(tree_to_nested(params)),
-            meta=ocp.args.JsonSave(dict(meta or {}))))
+        ckpt.save(
+            path,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardSave(tree_to_nested(params)),
+                meta=ocp.args.JsonSave(dict(meta or {})),
+            ),
+        )
 
 
 def restore_params(path: str | pathlib.Path, target):
@@ -183,8 +222,13 @@ def restore_params(path: str | pathlib.Path, target):
         raise CheckpointError(f"{path}: not a params checkpoint (written by save_params)")
     abstract = _abstract(target)
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
-        out = ckpt.restore(path, args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(tree_to_nested(abstract)), meta=ocp.args.JsonRestore()))
+        out = ckpt.restore(
+            path,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(tree_to_nested(abstract)),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
     params = nested_to_tree(out["params"], abstract)
     _check_shapes(params, abstract, str(path))
     return params
@@ -241,8 +285,9 @@ def _abstract_model(cfg: Config):
     return train.split_model(abstract)
 
 
-def export_model(path: str | pathlib.Path, params, cfg: Config,
-                 meta: Mapping[str, Any] | None = None) -> pathlib.Path:
+def export_model(
+    path: str | pathlib.Path, params, cfg: Config, meta: Mapping[str, Any] | None = None
+) -> pathlib.Path:
     """Weights-only checkpoint that carries the whole config (``load_model`` reads it back).
 
     Args:
@@ -254,8 +299,11 @@ def export_model(path: str | pathlib.Path, params, cfg: Config,
     with jax.transfer_guard("allow"):
         host = jax.device_get(params)
     # model_config repeats config["model"] for readers that need only the network's shape.
-    save_params(path, host, meta={**dict(meta or {}), "config": cfg.to_dict(),
-                                  "model_config": cfg.to_dict()["model"]})
+    save_params(
+        path,
+        host,
+        meta={**dict(meta or {}), "config": cfg.to_dict(), "model_config": cfg.to_dict()["model"]},
+    )
     return pathlib.Path(path)
 
 
@@ -269,8 +317,10 @@ def _config_of_export(path: pathlib.Path, meta: Mapping[str, Any]) -> tuple[Conf
         except TypeError as e:
             raise CheckpointError(f"{path}: model_config: {e}") from e
         return Config(model=model_cfg), " (model config only: diffusion/eval settings are defaults)"
-    raise CheckpointError(f"{path}: checkpoint metadata has neither 'config' nor 'model_config', so "
-                          f"the model is unknown (metadata keys: {sorted(meta)})")
+    raise CheckpointError(
+        f"{path}: checkpoint metadata has neither 'config' nor 'model_config', so "
+        f"the model is unknown (metadata keys: {sorted(meta)})"
+    )
 
 
 def _load_export(path: pathlib.Path) -> LoadedModel:
@@ -282,8 +332,15 @@ def _load_export(path: pathlib.Path) -> LoadedModel:
     graphdef, a_params, rest = _abstract_model(cfg)
     params = restore_params(path, a_params)
     step = meta.get("step")
-    return LoadedModel(graphdef, params, rest, cfg, f"{path}{note}",
-                       int(step) if step is not None else None, "export")
+    return LoadedModel(
+        graphdef,
+        params,
+        rest,
+        cfg,
+        f"{path}{note}",
+        int(step) if step is not None else None,
+        "export",
+    )
 
 
 def _load_train_state(workdir: pathlib.Path, weights: str, step: int | None) -> LoadedModel:
@@ -299,8 +356,9 @@ def _load_train_state(workdir: pathlib.Path, weights: str, step: int | None) -> 
         raise CheckpointError(f"{cfg_path}: {e}") from e
     graphdef, _, _ = _abstract_model(cfg)
     tx = train.make_optimizer(cfg.train, 1)  # the optimizer state's structure, not its schedule
-    abstract = jax.eval_shape(lambda: train.init_state(
-        model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg))
+    abstract = jax.eval_shape(
+        lambda: train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg)
+    )
     with Checkpointer(workdir / "checkpoints") as ck:
         if ck.latest_step() is None:
             raise CheckpointError(f"{workdir}/checkpoints: no complete checkpoint")
@@ -310,12 +368,20 @@ def _load_train_state(workdir: pathlib.Path, weights: str, step: int | None) -> 
     params = state.ema_params if use_ema else state.params
     got = int(np.asarray(state.step))
     kind = "EMA" if use_ema else ("raw; the run kept no EMA" if weights == "ema" else "raw")
-    return LoadedModel(graphdef, params, state.rest, cfg,
-                       f"{workdir}/checkpoints/{got} ({kind})", got, "ema" if use_ema else "raw")
+    return LoadedModel(
+        graphdef,
+        params,
+        state.rest,
+        cfg,
+        f"{workdir}/checkpoints/{got} ({kind})",
+        got,
+        "ema" if use_ema else "raw",
+    )
 
 
-def load_model(path: str | pathlib.Path, weights: str = "ema", step: int | None = None
-               ) -> LoadedModel:
+def load_model(
+    path: str | pathlib.Path, weights: str = "ema", step: int | None = None
+) -> LoadedModel:
     """Loads a model with its whole config, from any of the three places weights live.
 
     * a weights-only checkpoint (``export_model`` / ``save_params`` folder with ``params/``);
@@ -342,5 +408,7 @@ def load_model(path: str | pathlib.Path, weights: str = "ema", step: int | None 
     if exports:
         return _load_export(exports[-1])
     at = f" at step {step}" if step is not None else ""
-    raise CheckpointError(f"{path}: not a params checkpoint (no params/) nor a training run (no "
-                          f"checkpoints/ or export/step_<N>{at})")
+    raise CheckpointError(
+        f"{path}: not a params checkpoint (no params/) nor a training run (no "
+        f"checkpoints/ or export/step_<N>{at})"
+    )

@@ -13,7 +13,6 @@ from typing import Any, Iterable, Mapping
 
 from epd_jax.schema import SceneSizes
 
-
 PREDICTIONS = ("eps", "v")  # meanings of the network output (ModelConfig.prediction)
 
 
@@ -58,11 +57,14 @@ class ModelConfig:
 
     def __post_init__(self):
         if self.prediction not in PREDICTIONS:
-            raise ValueError(f"ModelConfig.prediction must be one of {PREDICTIONS}, got "
-                             f"{self.prediction!r}")
+            raise ValueError(
+                f"ModelConfig.prediction must be one of {PREDICTIONS}, got {self.prediction!r}"
+            )
         if not (self.x0_scale > 0 and self.x0_scale < float("inf")):
-            raise ValueError(f"ModelConfig.x0_scale must be a positive finite number of metres, "
-                             f"got {self.x0_scale!r}")
+            raise ValueError(
+                f"ModelConfig.x0_scale must be a positive finite number of metres, "
+                f"got {self.x0_scale!r}"
+            )
 
     # Sizes depend on the representation: ``epd_jax.representation`` decides them (imported here,
     # not at the top, because it imports the feature code that imports this module).
@@ -70,18 +72,21 @@ class ModelConfig:
     def x_dim(self) -> int:
         """Size of the diffused variable per agent (12 polynomial at degree 6, 120 sequence)."""
         from epd_jax import representation
+
         return representation.of(self).x_dim
 
     @property
     def hist_input_dim(self) -> int:
         """Size of the history input per agent (10 polynomial, 98 sequence)."""
         from epd_jax import representation
+
         return representation.of(self).hist_input_dim
 
     @property
     def map_input_dim(self) -> int:
         """Size of the map input per element (6 polynomial, 18 sequence)."""
         from epd_jax import representation
+
         return representation.of(self).map_input_dim
 
 
@@ -158,17 +163,20 @@ class EvalConfig:
 
     def __post_init__(self):
         if isinstance(self.baselines, str):  # "--set eval.baselines=cv,replay"
-            object.__setattr__(self, "baselines",
-                               tuple(b.strip() for b in self.baselines.split(",") if b.strip()))
+            object.__setattr__(
+                self, "baselines", tuple(b.strip() for b in self.baselines.split(",") if b.strip())
+            )
         else:
             object.__setattr__(self, "baselines", tuple(self.baselines))
         unknown = sorted(set(self.baselines) - set(BASELINE_NAMES))
         if unknown:
-            raise ValueError(f"EvalConfig.baselines: unknown {unknown}; choose from "
-                             f"{list(BASELINE_NAMES)}")
+            raise ValueError(
+                f"EvalConfig.baselines: unknown {unknown}; choose from {list(BASELINE_NAMES)}"
+            )
         if str(self.wosac_config) not in WOSAC_CONFIGS:
-            raise ValueError(f"EvalConfig.wosac_config must be one of {WOSAC_CONFIGS}, got "
-                             f"{self.wosac_config!r}")
+            raise ValueError(
+                f"EvalConfig.wosac_config must be one of {WOSAC_CONFIGS}, got {self.wosac_config!r}"
+            )
         object.__setattr__(self, "wosac_config", str(self.wosac_config))
         if self.num_samples < 1 or self.ddim_steps < 1 or self.batch_size < 1:
             raise ValueError("EvalConfig: num_samples, ddim_steps and batch_size must be >= 1")
@@ -214,13 +222,13 @@ def json_safe(obj):
 
 def _from_dict(cls, d, where: str):
     if not isinstance(d, Mapping):
-        raise ConfigError(f"{where}: expected a mapping for {cls.__name__}, got "
-                          f"{type(d).__name__}")
+        raise ConfigError(f"{where}: expected a mapping for {cls.__name__}, got {type(d).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise ConfigError(f"{where}: unknown {cls.__name__} field(s) {unknown} (known: "
-                          f"{sorted(fields)})")
+        raise ConfigError(
+            f"{where}: unknown {cls.__name__} field(s) {unknown} (known: {sorted(fields)})"
+        )
     kwargs = {}
     for name, value in d.items():
         default = fields[name].default
@@ -248,7 +256,9 @@ def replace(cfg, **changes):
             flat[key] = value
     for head, sub in nested.items():
         if not hasattr(cfg, head) or not dataclasses.is_dataclass(getattr(cfg, head)):
-            raise ConfigError(f"unknown config section {head!r} in override {head}.{next(iter(sub))}")
+            raise ConfigError(
+                f"unknown config section {head!r} in override {head}.{next(iter(sub))}"
+            )
         flat[head] = replace(getattr(cfg, head), **sub)
     known = {f.name for f in dataclasses.fields(cfg)}
     unknown = sorted(set(flat) - known)

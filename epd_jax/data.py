@@ -38,8 +38,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from epd_jax.schema import (MAP_FEATURE_KINDS, SCHEMA_VERSION, VARIABLE_FIELDS, RecordError,
-                            SceneSizes, empty_record, fixed_fields)
+from epd_jax.schema import (
+    MAP_FEATURE_KINDS,
+    SCHEMA_VERSION,
+    VARIABLE_FIELDS,
+    RecordError,
+    SceneSizes,
+    empty_record,
+    fixed_fields,
+)
 
 FORMAT_NAME = "epd-shards"
 FORMAT_VERSION = 1
@@ -55,17 +62,21 @@ _ARROW_TYPES = {
     np.dtype(np.float64): pa.float64(),
 }
 _XY = pa.list_(pa.float32(), 2)
-_MAP_FEATURE = pa.struct([
-    pa.field("kind", pa.string(), nullable=False),
-    pa.field("id", pa.int64(), nullable=False),
-    pa.field("xy", pa.list_(_XY), nullable=False),
-    pa.field("z", pa.list_(pa.float32()), nullable=True),  # null <-> None in the record
-])
-_SIGNAL = pa.struct([
-    pa.field("lane_id", pa.int64(), nullable=False),
-    pa.field("states", pa.list_(pa.int8()), nullable=False),
-    pa.field("stop_xy", _XY, nullable=False),
-])
+_MAP_FEATURE = pa.struct(
+    [
+        pa.field("kind", pa.string(), nullable=False),
+        pa.field("id", pa.int64(), nullable=False),
+        pa.field("xy", pa.list_(_XY), nullable=False),
+        pa.field("z", pa.list_(pa.float32()), nullable=True),  # null <-> None in the record
+    ]
+)
+_SIGNAL = pa.struct(
+    [
+        pa.field("lane_id", pa.int64(), nullable=False),
+        pa.field("states", pa.list_(pa.int8()), nullable=False),
+        pa.field("stop_xy", _XY, nullable=False),
+    ]
+)
 
 
 class ShardFormatError(ValueError):
@@ -79,6 +90,7 @@ class ManifestMismatchError(ValueError):
 # --------------------------------------------------------------------------------------------
 # Codec: records <-> Arrow table
 # --------------------------------------------------------------------------------------------
+
 
 def arrow_schema(sizes: SceneSizes) -> pa.Schema:
     """The Arrow schema of a shard for ``sizes`` (without the per-shard metadata)."""
@@ -143,8 +155,8 @@ def _encode_map_features(records: Sequence[Mapping[str, Any]], where: Sequence[s
     zflat = np.concatenate(zs) if zs else np.zeros(0, np.float32)
     z = _list_of([len(a) for a in zs], pa.array(zflat, pa.float32()), np.array(z_null, bool))
     struct = pa.StructArray.from_arrays(
-        [pa.array(kinds, pa.string()), pa.array(ids, pa.int64()), xy, z],
-        fields=list(_MAP_FEATURE))
+        [pa.array(kinds, pa.string()), pa.array(ids, pa.int64()), xy, z], fields=list(_MAP_FEATURE)
+    )
     return _list_of(per_rec, struct)
 
 
@@ -156,7 +168,9 @@ def _encode_signals(records: Sequence[Mapping[str, Any]], where: Sequence[str]) 
         for i, s in enumerate(sigs):
             sw = f"{w}: traffic_signals[{i}]"
             if set(s) != {"lane_id", "states", "stop_xy"}:
-                raise RecordError(f"{sw}: keys {sorted(s)}, expected ['lane_id', 'states', 'stop_xy']")
+                raise RecordError(
+                    f"{sw}: keys {sorted(s)}, expected ['lane_id', 'states', 'stop_xy']"
+                )
             st = np.asarray(s["states"])
             if st.dtype != np.int8 or st.ndim != 1:
                 raise RecordError(f"{sw}.states: {st.dtype} {st.shape}, expected int8 (T,)")
@@ -168,13 +182,21 @@ def _encode_signals(records: Sequence[Mapping[str, Any]], where: Sequence[str]) 
             stops.append(stop.reshape(1, 2))
     sflat = np.concatenate(states) if states else np.zeros(0, np.int8)
     struct = pa.StructArray.from_arrays(
-        [pa.array(lanes, pa.int64()), _list_of([len(a) for a in states], pa.array(sflat, pa.int8())),
-         _xy_array(stops)], fields=list(_SIGNAL))
+        [
+            pa.array(lanes, pa.int64()),
+            _list_of([len(a) for a in states], pa.array(sflat, pa.int8())),
+            _xy_array(stops),
+        ],
+        fields=list(_SIGNAL),
+    )
     return _list_of(per_rec, struct)
 
 
-def records_to_table(records: Sequence[Mapping[str, Any]], sizes: SceneSizes,
-                     metadata: Mapping[bytes, bytes] | None = None) -> pa.Table:
+def records_to_table(
+    records: Sequence[Mapping[str, Any]],
+    sizes: SceneSizes,
+    metadata: Mapping[bytes, bytes] | None = None,
+) -> pa.Table:
     """Encodes scene records as one Arrow table (one row per record).
 
     Args:
@@ -201,16 +223,22 @@ def records_to_table(records: Sequence[Mapping[str, Any]], sizes: SceneSizes,
         for i, rec in enumerate(records):
             arr = np.asarray(rec[name])
             if arr.dtype != dtype or arr.shape != shape:
-                raise RecordError(f"{where[i]}: field {name!r} is {arr.dtype} {arr.shape}, "
-                                  f"expected {dtype} {shape}")
+                raise RecordError(
+                    f"{where[i]}: field {name!r} is {arr.dtype} {arr.shape}, "
+                    f"expected {dtype} {shape}"
+                )
             stacked[i] = arr
         values = pa.array(stacked.reshape(-1), _ARROW_TYPES[dtype])
-        columns.append(values if shape == () else
-                       pa.FixedSizeListArray.from_arrays(values, int(np.prod(shape))))
+        columns.append(
+            values
+            if shape == ()
+            else pa.FixedSizeListArray.from_arrays(values, int(np.prod(shape)))
+        )
     for rec, w in zip(records, where):
         if len(rec["agent_ids"]) != sizes.max_agents:
-            raise RecordError(f"{w}: agent_ids has {len(rec['agent_ids'])} entries, "
-                              f"expected {sizes.max_agents}")
+            raise RecordError(
+                f"{w}: agent_ids has {len(rec['agent_ids'])} entries, expected {sizes.max_agents}"
+            )
     columns += [
         pa.array([str(r["scenario_id"]) for r in records], pa.string()),
         pa.array([[str(a) for a in r["agent_ids"]] for r in records], pa.list_(pa.string())),
@@ -253,11 +281,16 @@ def _decode_map_features(col: pa.Array) -> list[list[dict[str, Any]]]:
     xy_np = _np_values(xy_vals.flatten()).reshape(-1, 2)
     z_vals, z_starts = _list_parts(z)
     z_np, z_null = _np_values(z_vals), _np_values(z.is_null())
-    feats = [{"kind": kinds[j], "id": int(ids[j]),
-              "xy": xy_np[xy_starts[j]:xy_starts[j + 1]].copy(),
-              "z": None if z_null[j] else z_np[z_starts[j]:z_starts[j + 1]].copy()}
-             for j in range(len(kinds))]
-    return [feats[rec_starts[i]:rec_starts[i + 1]] for i in range(len(col))]
+    feats = [
+        {
+            "kind": kinds[j],
+            "id": int(ids[j]),
+            "xy": xy_np[xy_starts[j] : xy_starts[j + 1]].copy(),
+            "z": None if z_null[j] else z_np[z_starts[j] : z_starts[j + 1]].copy(),
+        }
+        for j in range(len(kinds))
+    ]
+    return [feats[rec_starts[i] : rec_starts[i + 1]] for i in range(len(col))]
 
 
 def _decode_signals(col: pa.Array) -> list[list[dict[str, Any]]]:
@@ -267,9 +300,15 @@ def _decode_signals(col: pa.Array) -> list[list[dict[str, Any]]]:
     st_vals, st_starts = _list_parts(states)
     st_np = _np_values(st_vals)
     stop_np = _np_values(stop.flatten()).reshape(-1, 2)
-    sigs = [{"lane_id": int(lanes[j]), "states": st_np[st_starts[j]:st_starts[j + 1]].copy(),
-             "stop_xy": stop_np[j].copy()} for j in range(len(lanes))]
-    return [sigs[rec_starts[i]:rec_starts[i + 1]] for i in range(len(col))]
+    sigs = [
+        {
+            "lane_id": int(lanes[j]),
+            "states": st_np[st_starts[j] : st_starts[j + 1]].copy(),
+            "stop_xy": stop_np[j].copy(),
+        }
+        for j in range(len(lanes))
+    ]
+    return [sigs[rec_starts[i] : rec_starts[i + 1]] for i in range(len(col))]
 
 
 def table_to_records(table: pa.Table, sizes: SceneSizes) -> list[dict[str, Any]]:
@@ -284,8 +323,13 @@ def table_to_records(table: pa.Table, sizes: SceneSizes) -> list[dict[str, Any]]
     records = []
     for i in range(len(table)):
         rec = {name: np.array(arr[i]) for name, arr in fixed.items()}
-        rec.update(scenario_id=ids[i], agent_ids=agent_ids[i], map_features=feats[i],
-                   traffic_signals=sigs[i], source=json.loads(sources[i]))
+        rec.update(
+            scenario_id=ids[i],
+            agent_ids=agent_ids[i],
+            map_features=feats[i],
+            traffic_signals=sigs[i],
+            source=json.loads(sources[i]),
+        )
         records.append(rec)
     return records
 
@@ -293,6 +337,7 @@ def table_to_records(table: pa.Table, sizes: SceneSizes) -> list[dict[str, Any]]
 # --------------------------------------------------------------------------------------------
 # Files
 # --------------------------------------------------------------------------------------------
+
 
 def open_shard_table(path: str | pathlib.Path) -> pa.Table:
     """Reads a shard file memory-mapped (zero-copy when uncompressed)."""
@@ -325,17 +370,23 @@ def read_shard(path: str | pathlib.Path) -> tuple[list[dict[str, Any]], dict[str
 def read_manifest(shard_dir: str | pathlib.Path) -> dict[str, Any]:
     path = pathlib.Path(shard_dir) / MANIFEST_NAME
     if not path.is_file():
-        raise ShardFormatError(f"{path}: no manifest (is {shard_dir} a complete shard directory "
-                               f"written by `python -m data_prep`?)")
+        raise ShardFormatError(
+            f"{path}: no manifest (is {shard_dir} a complete shard directory "
+            f"written by `python -m data_prep`?)"
+        )
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ShardFormatError(f"{path}: invalid JSON ({e})") from e
     if manifest.get("format") != FORMAT_NAME:
-        raise ShardFormatError(f"{path}: format {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
+        raise ShardFormatError(
+            f"{path}: format {manifest.get('format')!r}, expected {FORMAT_NAME!r}"
+        )
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise ShardFormatError(f"{path}: format_version {manifest.get('format_version')!r}, this "
-                               f"code reads {FORMAT_VERSION}")
+        raise ShardFormatError(
+            f"{path}: format_version {manifest.get('format_version')!r}, this "
+            f"code reads {FORMAT_VERSION}"
+        )
     return manifest
 
 
@@ -345,13 +396,16 @@ def check_manifest(manifest: Mapping[str, Any], config, where: str = MANIFEST_NA
     the model's degrees and step counts."""
     problems = []
     if manifest.get("schema_version") != SCHEMA_VERSION:
-        problems.append(f"schema_version is {manifest.get('schema_version')!r} in the manifest "
-                        f"but {SCHEMA_VERSION} in epd_jax.schema")
+        problems.append(
+            f"schema_version is {manifest.get('schema_version')!r} in the manifest "
+            f"but {SCHEMA_VERSION} in epd_jax.schema"
+        )
     sizes = manifest["sizes"]
     for key, want in config.data.to_dict().items():
         if sizes.get(key) != want:
-            problems.append(f"sizes.{key} is {sizes.get(key)!r} in the manifest but {want!r} "
-                            f"in Config.data")
+            problems.append(
+                f"sizes.{key} is {sizes.get(key)!r} in the manifest but {want!r} in Config.data"
+            )
     model = getattr(config, "model", None)
     if model is not None:
         problems += model_mismatches(sizes, model)
@@ -359,8 +413,7 @@ def check_manifest(manifest: Mapping[str, Any], config, where: str = MANIFEST_NA
         raise ManifestMismatchError(f"{where}: does not match the config: " + "; ".join(problems))
 
 
-def model_mismatches(sizes: Mapping[str, Any], model, shorter_future_ok: bool = False
-                     ) -> list[str]:
+def model_mismatches(sizes: Mapping[str, Any], model, shorter_future_ok: bool = False) -> list[str]:
     """Where manifest sizes and a ``ModelConfig`` disagree (degrees and step counts).
 
     ``shorter_future_ok``: scoring shards may log fewer future steps than the model predicts
@@ -379,6 +432,7 @@ def model_mismatches(sizes: Mapping[str, Any], model, shorter_future_ok: bool = 
 # --------------------------------------------------------------------------------------------
 # Loader
 # --------------------------------------------------------------------------------------------
+
 
 @dataclasses.dataclass(frozen=True)
 class Cursor:
@@ -437,9 +491,15 @@ class ShardDataset:
       missing_ok: with ``subset``, ignore ids that are not in the shards (default: raise).
     """
 
-    def __init__(self, shard_dir: str | pathlib.Path, config=None, *,
-                 subset: Iterable[str] | None = None, missing_ok: bool = False,
-                 cache_shards: int = 4):
+    def __init__(
+        self,
+        shard_dir: str | pathlib.Path,
+        config=None,
+        *,
+        subset: Iterable[str] | None = None,
+        missing_ok: bool = False,
+        cache_shards: int = 4,
+    ):
         self.path = pathlib.Path(shard_dir)
         self.manifest = read_manifest(self.path)
         self.manifest_path = self.path / MANIFEST_NAME
@@ -453,15 +513,20 @@ class ShardDataset:
         found = set()
         for s in self.manifest["shards"]:
             ids = list(s["scene_ids"])
-            rows = np.arange(len(ids)) if keep is None else np.array(
-                [i for i, sid in enumerate(ids) if sid in keep], dtype=np.int64)
+            rows = (
+                np.arange(len(ids))
+                if keep is None
+                else np.array([i for i, sid in enumerate(ids) if sid in keep], dtype=np.int64)
+            )
             self._rows.append(rows.astype(np.int64))
             self._ids.append(ids)
             found.update(ids[i] for i in rows)
         if keep is not None and not missing_ok and keep - found:
             missing = sorted(keep - found)
-            raise ShardFormatError(f"{self.manifest_path}: {len(missing)} requested scenario ids are "
-                                   f"not in the shards, e.g. {missing[:3]}")
+            raise ShardFormatError(
+                f"{self.manifest_path}: {len(missing)} requested scenario ids are "
+                f"not in the shards, e.g. {missing[:3]}"
+            )
         self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
         self._cache_size = max(1, cache_shards)
 
@@ -481,8 +546,9 @@ class ShardDataset:
     def _table(self, k: int) -> pa.Table:
         table = open_shard_table(self.shard_files[k])
         if len(table) != len(self._ids[k]):
-            raise ShardFormatError(f"{self.shard_files[k]}: {len(table)} rows, the manifest says "
-                                   f"{len(self._ids[k])}")
+            raise ShardFormatError(
+                f"{self.shard_files[k]}: {len(table)} rows, the manifest says {len(self._ids[k])}"
+            )
         return table
 
     def _fixed(self, k: int) -> dict[str, np.ndarray]:
@@ -496,8 +562,9 @@ class ShardDataset:
         return arrays
 
     # --- shuffling ---------------------------------------------------------------------------
-    def epoch_order(self, epoch: int, seed: int, window: int = 1
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def epoch_order(
+        self, epoch: int, seed: int, window: int = 1
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The scene sequence of one epoch.
 
         Returns:
@@ -510,7 +577,7 @@ class ShardDataset:
         order = np.random.default_rng([seed, epoch]).permutation(self.num_shards)
         shards, rows, wpos, wstart = [], [], [], [0]
         for w0 in range(0, self.num_shards, window):
-            ks = order[w0:w0 + window]
+            ks = order[w0 : w0 + window]
             sk = np.concatenate([np.full(len(self._rows[k]), k, np.int64) for k in ks])
             rk = np.concatenate([self._rows[k] for k in ks])
             perm = np.random.default_rng([seed, epoch, 1 + w0]).permutation(len(sk))
@@ -518,16 +585,19 @@ class ShardDataset:
             rows.append(rk[perm])
             wpos.append(w0)
             wstart.append(wstart[-1] + len(sk))
-        cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64))
+        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)
         return cat(shards), cat(rows), np.array(wpos, np.int64), np.array(wstart, np.int64)
 
-    def _gather(self, shards: np.ndarray, rows: np.ndarray, batch_size: int
-                ) -> tuple[dict[str, np.ndarray], list[str]]:
-        out = {name: np.zeros((batch_size,) + shape, dtype)
-               for name, (dtype, shape) in fixed_fields(self.sizes).items()}
+    def _gather(
+        self, shards: np.ndarray, rows: np.ndarray, batch_size: int
+    ) -> tuple[dict[str, np.ndarray], list[str]]:
+        out = {
+            name: np.zeros((batch_size,) + shape, dtype)
+            for name, (dtype, shape) in fixed_fields(self.sizes).items()
+        }
         pad = empty_record(self.sizes)
         for name in out:  # padded rows hold the schema's padded values (-1 for types)
-            out[name][len(rows):] = pad[name]
+            out[name][len(rows) :] = pad[name]
         ids = [""] * batch_size
         for k in np.unique(shards):
             sel = np.nonzero(shards == k)[0]
@@ -537,13 +607,20 @@ class ShardDataset:
             for j in sel:
                 ids[j] = self._ids[int(k)][rows[j]]
         valid = np.zeros(batch_size, bool)
-        valid[:len(rows)] = True
+        valid[: len(rows)] = True
         out["scene_valid"] = valid
         return out, ids
 
-    def batches(self, batch_size: int, *, seed: int = 0, cursor: Cursor | None = None,
-                window: int = 1, drop_last: bool = True, num_epochs: int | None = None
-                ) -> Iterator[Batch]:
+    def batches(
+        self,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        cursor: Cursor | None = None,
+        window: int = 1,
+        drop_last: bool = True,
+        num_epochs: int | None = None,
+    ) -> Iterator[Batch]:
         """Shuffled fixed-shape batches, epoch after epoch (see the module docstring).
 
         Args:
@@ -560,16 +637,20 @@ class ShardDataset:
         if cursor is None:
             cursor = Cursor(seed=seed, window=window, num_scenes=n)
         if cursor.window != window or cursor.num_scenes != n:
-            raise ValueError(f"cursor {cursor} was made with window={cursor.window}, "
-                             f"num_scenes={cursor.num_scenes}; this stream has window={window}, "
-                             f"num_scenes={n}")
+            raise ValueError(
+                f"cursor {cursor} was made with window={cursor.window}, "
+                f"num_scenes={cursor.num_scenes}; this stream has window={window}, "
+                f"num_scenes={n}"
+            )
         # Every shard of a window is touched by its batches: keep them all decoded.
         self._cache_size = max(self._cache_size, window + 1)
         epoch, seed = cursor.epoch, cursor.seed
         sk, rk, wpos, wstart = self.epoch_order(epoch, seed, window)
         w = int(np.searchsorted(wpos, cursor.shard))
         if w >= len(wpos) or wpos[w] != cursor.shard:
-            raise ValueError(f"cursor shard {cursor.shard} is not a window start of window={window}")
+            raise ValueError(
+                f"cursor shard {cursor.shard} is not a window start of window={window}"
+            )
         pos = int(wstart[w]) + cursor.offset
         while num_epochs is None or epoch < num_epochs:
             remaining = n - pos
@@ -609,5 +690,9 @@ class ShardDataset:
 
 def stack_records(records: Sequence[Mapping[str, Any]], sizes: SceneSizes) -> dict[str, np.ndarray]:
     """Fixed-size fields of ``records`` stacked with a leading B (host numpy)."""
-    return {name: np.stack([np.asarray(r[name], dtype) for r in records]).reshape(
-        (len(records),) + shape) for name, (dtype, shape) in fixed_fields(sizes).items()}
+    return {
+        name: np.stack([np.asarray(r[name], dtype) for r in records]).reshape(
+            (len(records),) + shape
+        )
+        for name, (dtype, shape) in fixed_fields(sizes).items()
+    }

@@ -45,8 +45,15 @@ class Denoiser(nnx.Module):
         self.sample_embed = input_embedding(cfg.x_dim, cfg, rngs=rngs)  # Fourier or flat MLP
 
         def attn(bipartite):
-            return AttentionLayer(h, cfg.num_heads, cfg.dropout, cfg.ff_multiplier, eps,
-                                  bipartite=bipartite, rngs=rngs)
+            return AttentionLayer(
+                h,
+                cfg.num_heads,
+                cfg.dropout,
+                cfg.ff_multiplier,
+                eps,
+                bipartite=bipartite,
+                rngs=rngs,
+            )
 
         self.pl2a_attn_layers = nnx.List([attn(True) for _ in range(cfg.num_denoiser_layers)])
         self.a2a_attn_layers = nnx.List([attn(False) for _ in range(cfg.num_denoiser_layers)])
@@ -79,8 +86,9 @@ class Denoiser(nnx.Module):
             keys = list(jax.random.split(key, 2 * n))
         y = self.embed(x_t, t, enc.agent_cond)
         for l in range(n):
-            y = self.pl2a_attn_layers[l](y, enc.r_pl2a, enc.pl2a_mask, x_src=enc.map_tokens,
-                                         key=keys[2 * l])
+            y = self.pl2a_attn_layers[l](
+                y, enc.r_pl2a, enc.pl2a_mask, x_src=enc.map_tokens, key=keys[2 * l]
+            )
             y = self.a2a_attn_layers[l](y, enc.r_a2a, enc.a2a_mask, key=keys[2 * l + 1])
         return self.output_layer(y)
 
@@ -89,13 +97,21 @@ class Denoiser(nnx.Module):
         pk, pv, akr, avr = [], [], [], []
         pl2a_edges = project_edges_shared(list(self.pl2a_attn_layers), enc.r_pl2a)
         a2a_edges = project_edges_shared(list(self.a2a_attn_layers), enc.r_a2a)
-        for pl2a, a2a, (pkr, pvr), (kr, vr) in zip(self.pl2a_attn_layers, self.a2a_attn_layers,
-                                                   pl2a_edges, a2a_edges):
+        for pl2a, a2a, (pkr, pvr), (kr, vr) in zip(
+            self.pl2a_attn_layers, self.a2a_attn_layers, pl2a_edges, a2a_edges
+        ):
             kf, vf = pl2a.fuse_shared_src(*pl2a.project_src(enc.map_tokens), pkr, pvr)
             pk.append(kf), pv.append(vf)
             akr.append(a2a.edge_major(kr)), avr.append(a2a.edge_major(vr))
-        return DenoiserCache(enc.agent_cond, tuple(pk), tuple(pv), tuple(akr), tuple(avr),
-                             enc.pl2a_mask, enc.a2a_mask)
+        return DenoiserCache(
+            enc.agent_cond,
+            tuple(pk),
+            tuple(pv),
+            tuple(akr),
+            tuple(avr),
+            enc.pl2a_mask,
+            enc.a2a_mask,
+        )
 
     def call_cached(self, cache: DenoiserCache, x_t, t):
         """Same as ``__call__`` in evaluation mode, from a ``prepare``d cache. (S, A, X) -> (S, A, X)."""

@@ -101,26 +101,32 @@ def q_sample(sched: Schedule, x0, t, eps):
     Returns:
       (..., X) x_t.
     """
-    return _at(sched.sqrt_alphas_cumprod, t, x0) * x0 + _at(
-        sched.sqrt_one_minus_alphas_cumprod, t, x0) * eps
+    return (
+        _at(sched.sqrt_alphas_cumprod, t, x0) * x0
+        + _at(sched.sqrt_one_minus_alphas_cumprod, t, x0) * eps
+    )
 
 
 def eps_to_x0(sched: Schedule, x_t, t, eps):
     """One-step estimate ``x0 = (x_t - sqrt(1 - abar_t) eps) / sqrt(abar_t)`` (shapes as ``q_sample``)."""
     return (x_t - _at(sched.sqrt_one_minus_alphas_cumprod, t, x_t) * eps) / _at(
-        sched.sqrt_alphas_cumprod, t, x_t)
+        sched.sqrt_alphas_cumprod, t, x_t
+    )
 
 
 def x0_to_eps(sched: Schedule, x_t, t, x0):
     """Inverse of ``eps_to_x0``: ``eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)``."""
     return (x_t - _at(sched.sqrt_alphas_cumprod, t, x_t) * x0) / _at(
-        sched.sqrt_one_minus_alphas_cumprod, t, x_t)
+        sched.sqrt_one_minus_alphas_cumprod, t, x_t
+    )
 
 
 def v_target(sched: Schedule, x0, t, eps):
     """Velocity target ``v = sqrt(abar_t) eps - sqrt(1 - abar_t) x0`` (Salimans & Ho 2022)."""
-    return _at(sched.sqrt_alphas_cumprod, t, x0) * eps - _at(
-        sched.sqrt_one_minus_alphas_cumprod, t, x0) * x0
+    return (
+        _at(sched.sqrt_alphas_cumprod, t, x0) * eps
+        - _at(sched.sqrt_one_minus_alphas_cumprod, t, x0) * x0
+    )
 
 
 def output_to_eps(sched: Schedule, x_t, t, out, prediction: str = "eps"):
@@ -134,12 +140,16 @@ def output_to_eps(sched: Schedule, x_t, t, out, prediction: str = "eps"):
     if prediction == "eps":
         return out
     if prediction == "v":
-        return _at(sched.sqrt_one_minus_alphas_cumprod, t, x_t) * x_t + _at(
-            sched.sqrt_alphas_cumprod, t, x_t) * out
+        return (
+            _at(sched.sqrt_one_minus_alphas_cumprod, t, x_t) * x_t
+            + _at(sched.sqrt_alphas_cumprod, t, x_t) * out
+        )
     raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
 
 
-def ddim_timesteps(num_steps: int, num_train_timesteps: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+def ddim_timesteps(
+    num_steps: int, num_train_timesteps: int = 1000
+) -> tuple[np.ndarray, np.ndarray]:
     """The reference's DDIM visits: t = T, T - T/K, ..., T/K, each stepping to t_prev = t - T/K.
 
     Args:
@@ -154,8 +164,10 @@ def ddim_timesteps(num_steps: int, num_train_timesteps: int = 1000) -> tuple[np.
     """
     k, total = int(num_steps), int(num_train_timesteps)
     if k < 1 or total % k != 0:
-        raise ValueError(f"DDIM step count K = {num_steps} must be a positive divisor of "
-                         f"{total} (e.g. 1, 2, 4, 5, 8, 10, 20, 25, 40, 50, ...)")
+        raise ValueError(
+            f"DDIM step count K = {num_steps} must be a positive divisor of "
+            f"{total} (e.g. 1, 2, 4, 5, 8, 10, 20, 25, 40, 50, ...)"
+        )
     step = total // k
     t = np.arange(total, 0, -step, dtype=np.int32)
     return t, (t - step).astype(np.int32)
@@ -187,7 +199,7 @@ def ddim_step(sched: Schedule, x_t, eps, t, t_prev, eta: float = 0.0, noise=None
     if noise is None:
         raise ValueError("ddim_step: eta > 0 needs `noise`")
     sigma = eta * jnp.sqrt((1.0 - abar_p) / (1.0 - abar_t)) * jnp.sqrt(1.0 - abar_t / abar_p)
-    dir_coef = jnp.sqrt(jnp.maximum(1.0 - abar_p - sigma ** 2, 0.0))
+    dir_coef = jnp.sqrt(jnp.maximum(1.0 - abar_p - sigma**2, 0.0))
     return jnp.sqrt(abar_p) * x0 + dir_coef * eps + sigma * noise
 
 
@@ -214,7 +226,8 @@ def ddpm_step(sched: Schedule, x_t, eps, t, noise):
     abar_p = _at(sched.alphas_cumprod, t - 1, x_t)
     x0 = (x_t - jnp.sqrt(1.0 - abar_t) * eps) / jnp.sqrt(abar_t)
     mean = (jnp.sqrt(abar_p) * beta / (1.0 - abar_t)) * x0 + (
-        jnp.sqrt(1.0 - beta) * (1.0 - abar_p) / (1.0 - abar_t)) * x_t
+        jnp.sqrt(1.0 - beta) * (1.0 - abar_p) / (1.0 - abar_t)
+    ) * x_t
     return mean + jnp.where(t > 1, jnp.sqrt(beta), 0.0) * noise
 
 
@@ -228,8 +241,15 @@ def sampler_timesteps(cfg: DiffusionConfig, num_steps: int) -> tuple[np.ndarray,
     raise ValueError(f"DiffusionConfig.sampler must be 'ddim' or 'ddpm', got {cfg.sampler!r}")
 
 
-def reverse_loop(sched: Schedule, cfg: DiffusionConfig, eps_fn: Callable, x_T, num_steps: int,
-                 key=None, trace: bool = False):
+def reverse_loop(
+    sched: Schedule,
+    cfg: DiffusionConfig,
+    eps_fn: Callable,
+    x_T,
+    num_steps: int,
+    key=None,
+    trace: bool = False,
+):
     """The full reverse process as one ``lax.scan`` over precomputed (t, t_prev) pairs.
 
     Args:

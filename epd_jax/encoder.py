@@ -49,10 +49,20 @@ class Encoder(nnx.Module):
         self.type_a_emb = embed(cfg.num_agent_types, h, rngs=rngs)
         self.x_a_time_emb = MLPLayer(2, h, h, eps, rngs=rngs)
         self.x_a_emb = input_embedding(cfg.hist_input_dim, cfg, rngs=rngs)
-        self.pl2pl_layers = nnx.List([
-            AttentionLayer(h, cfg.num_heads, cfg.dropout, cfg.ff_multiplier, eps, bipartite=False,
-                           rngs=rngs)
-            for _ in range(cfg.num_encoder_layers)])
+        self.pl2pl_layers = nnx.List(
+            [
+                AttentionLayer(
+                    h,
+                    cfg.num_heads,
+                    cfg.dropout,
+                    cfg.ff_multiplier,
+                    eps,
+                    bipartite=False,
+                    rngs=rngs,
+                )
+                for _ in range(cfg.num_encoder_layers)
+            ]
+        )
 
     def map_tokens_pre_attn(self, inputs: Mapping[str, Any]):
         """(M, D) map tokens before the map-map attention."""

@@ -31,11 +31,11 @@ import numpy as np
 
 from epd_jax import baselines as baselines_mod
 from epd_jax import data, features, geometry, representation, sampler, schema, timing, train
-from epd_jax.metrics import scene as ms
 from epd_jax import subsets as subsets_mod
 from epd_jax.checkpoint import LoadedModel
-from epd_jax.config import Config, EvalConfig, ModelConfig
+from epd_jax.config import EvalConfig, ModelConfig
 from epd_jax.metrics import get_metric, score_scenario
+from epd_jax.metrics import scene as ms
 from epd_jax.postprocess import PostprocessConfig, postprocess
 
 MODEL = "model"
@@ -51,6 +51,7 @@ class EvalError(RuntimeError):
 # Shards against the model
 # --------------------------------------------------------------------------------------------
 
+
 def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -> None:
     """Shards to sample and score must match the model's schema, degrees and history steps; their
     padding sizes may differ, and they may log fewer future steps than the model predicts
@@ -60,28 +61,41 @@ def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -
       data.ManifestMismatchError: naming the manifest and every field.
     """
     m = dataset.manifest
-    problems = [] if m.get("schema_version") == schema.SCHEMA_VERSION else [
-        f"schema_version is {m.get('schema_version')!r} in the manifest but "
-        f"{schema.SCHEMA_VERSION} in epd_jax.schema"]
+    problems = (
+        []
+        if m.get("schema_version") == schema.SCHEMA_VERSION
+        else [
+            f"schema_version is {m.get('schema_version')!r} in the manifest but "
+            f"{schema.SCHEMA_VERSION} in epd_jax.schema"
+        ]
+    )
     problems += data.model_mismatches(m["sizes"], model_cfg, shorter_future_ok=True)
     if problems:
-        raise data.ManifestMismatchError(f"{dataset.manifest_path}: does not match the model: "
-                                         + "; ".join(problems))
+        raise data.ManifestMismatchError(
+            f"{dataset.manifest_path}: does not match the model: " + "; ".join(problems)
+        )
 
 
 # --------------------------------------------------------------------------------------------
 # Sampling and post-processing
 # --------------------------------------------------------------------------------------------
 
+
 def postprocess_config(model_cfg: ModelConfig, enabled: bool) -> PostprocessConfig:
     """REFERENCE §9.2, with the headings of the representation (Seq-Diffuser samples have no
     control points: finite differences)."""
-    return PostprocessConfig(enabled=enabled,
-                             heading_source=representation.of(model_cfg).heading_source)
+    return PostprocessConfig(
+        enabled=enabled, heading_source=representation.of(model_cfg).heading_source
+    )
 
 
-def futures_of(out: Mapping[str, np.ndarray], b: int, record: Mapping[str, Any],
-               model_cfg: ModelConfig, pp: PostprocessConfig) -> dict[str, Any]:
+def futures_of(
+    out: Mapping[str, np.ndarray],
+    b: int,
+    record: Mapping[str, Any],
+    model_cfg: ModelConfig,
+    pp: PostprocessConfig,
+) -> dict[str, Any]:
     """Post-processed global futures of scene ``b`` of a (host) sampler output.
 
     Returns:
@@ -90,14 +104,24 @@ def futures_of(out: Mapping[str, np.ndarray], b: int, record: Mapping[str, Any],
     """
     tb = features.target_builder(record)
     cps = out["cps"][b] if representation.of(model_cfg).has_control_points else None
-    fut = postprocess(out["traj_agent"][b], cps, tb["agent_origin"], tb["agent_theta"],
-                      np.zeros(2, np.float32), np.float32(0.0), pp)
+    fut = postprocess(
+        out["traj_agent"][b],
+        cps,
+        tb["agent_origin"],
+        tb["agent_theta"],
+        np.zeros(2, np.float32),
+        np.float32(0.0),
+        pp,
+    )
     scene_xy = np.asarray(fut.scene_xy, np.float64)
     theta = float(record["global_theta"])
     gxy = geometry.from_frame(scene_xy, np.asarray(record["global_origin"], np.float64), theta)
     gh = geometry.wrap_angle(np.asarray(fut.global_heading, np.float64) + theta)
-    return {"global_xy": gxy, "global_heading": gh,
-            "stationary_fraction": float(np.mean(np.asarray(fut.stationary)))}
+    return {
+        "global_xy": gxy,
+        "global_heading": gh,
+        "stationary_fraction": float(np.mean(np.asarray(fut.stationary))),
+    }
 
 
 def chunks(records: Iterable[Mapping[str, Any]], size: int) -> Iterator[list]:
@@ -123,15 +147,24 @@ class ModelSampler:
       postprocess: REFERENCE §9.2 post-processing in ``futures``.
     """
 
-    def __init__(self, model: LoadedModel, num_samples: int, ddim_steps: int, batch_size: int,
-                 seed: int = 0, postprocess: bool = True):
+    def __init__(
+        self,
+        model: LoadedModel,
+        num_samples: int,
+        ddim_steps: int,
+        batch_size: int,
+        seed: int = 0,
+        postprocess: bool = True,
+    ):
         self.model = model
         self.num_samples, self.ddim_steps = int(num_samples), int(ddim_steps)
         self.batch_size = int(batch_size)
         try:
-            self.jitted = jax.jit(sampler.make_sample_fn(model.graphdef, model.config,
-                                                         self.num_samples, self.ddim_steps,
-                                                         jit=False))
+            self.jitted = jax.jit(
+                sampler.make_sample_fn(
+                    model.graphdef, model.config, self.num_samples, self.ddim_steps, jit=False
+                )
+            )
         except ValueError as e:  # e.g. K not a divisor of the schedule length
             raise EvalError(f"sampler (S={num_samples}, K={ddim_steps}): {e}") from e
         self.pp = postprocess_config(model.config.model, postprocess)
@@ -145,8 +178,9 @@ class ModelSampler:
             raise ValueError(f"{len(records)} records for a batch of {self.batch_size}")
         recs = list(records) + [records[-1]] * (self.batch_size - len(records))
         mc = self.model.config.model
-        return train.batch_from_records(recs, monitor=False, representation=mc.representation,
-                                        seq_map_points=mc.seq_map_points)
+        return train.batch_from_records(
+            recs, monitor=False, representation=mc.representation, seq_map_points=mc.seq_map_points
+        )
 
     def batch_key(self, index: int):
         return jax.random.fold_in(self.key, index)
@@ -155,21 +189,24 @@ class ModelSampler:
         """Compiles ahead of time for ``batch``'s shapes (later calls run only that executable);
         returns the compile seconds."""
         t0 = time.perf_counter()
-        self.fn = self.jitted.lower(self.variables, jax.device_put(batch),
-                                    self.batch_key(0)).compile()
+        self.fn = self.jitted.lower(
+            self.variables, jax.device_put(batch), self.batch_key(0)
+        ).compile()
         return time.perf_counter() - t0
 
     def sample(self, batch: Mapping[str, Any], index: int) -> dict[str, Any]:
         """Device outputs of the sampler for batch number ``index`` (not blocked on)."""
         return self.fn(self.variables, batch, self.batch_key(index))
 
-    def futures(self, records: Sequence[Mapping[str, Any]], host_out: Mapping[str, np.ndarray]
-                ) -> list[dict[str, Any]]:
+    def futures(
+        self, records: Sequence[Mapping[str, Any]], host_out: Mapping[str, np.ndarray]
+    ) -> list[dict[str, Any]]:
         mc = self.model.config.model
         return [futures_of(host_out, b, rec, mc, self.pp) for b, rec in enumerate(records)]
 
-    def __call__(self, records: Sequence[Mapping[str, Any]], index: int
-                 ) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
+    def __call__(
+        self, records: Sequence[Mapping[str, Any]], index: int
+    ) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
         """(host sampler outputs of the real rows, post-processed futures) of batch ``index``."""
         out = jax.device_get(self.sample(jax.device_put(self.host_batch(records)), index))
         n = len(records)
@@ -180,6 +217,7 @@ class ModelSampler:
 # --------------------------------------------------------------------------------------------
 # Scoring
 # --------------------------------------------------------------------------------------------
+
 
 def prepare_scene(record: Mapping[str, Any]):
     """(padded MetricScene, StepConfig, max_eval) of a record; padding keeps recompiles rare."""
@@ -203,12 +241,14 @@ def displacement_metrics(scene, rollouts, steps) -> dict[str, float]:
     return out
 
 
-def score_futures(record, futures: Mapping[str, np.ndarray], wosac_config: str,
-                  prepared=None) -> dict[str, Any]:
+def score_futures(
+    record, futures: Mapping[str, np.ndarray], wosac_config: str, prepared=None
+) -> dict[str, Any]:
     """All report fields of one scene and predictor (WOSAC fields + displacement metrics)."""
     scene, steps, max_eval = prepared or prepare_scene(record)
-    rollouts = ms.rollouts_from_futures(record, futures["global_xy"], futures["global_heading"],
-                                        scene=scene)
+    rollouts = ms.rollouts_from_futures(
+        record, futures["global_xy"], futures["global_heading"], scene=scene
+    )
     out = score_scenario(scene, rollouts, wosac_config, steps, max_eval)
     out.update(displacement_metrics(scene, rollouts, steps))
     if "stationary_fraction" in futures:
@@ -230,8 +270,11 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, dict[str
     for r in rows:
         d = by.setdefault(r["predictor"], {})
         for k, v in r.items():
-            if k in ("predictor", "scenario_id") or isinstance(v, bool) \
-                    or not isinstance(v, (int, float)):
+            if (
+                k in ("predictor", "scenario_id")
+                or isinstance(v, bool)
+                or not isinstance(v, (int, float))
+            ):
                 continue
             d.setdefault(k, []).append(float(v))
     out: dict[str, dict[str, dict[str, float]]] = {}
@@ -240,8 +283,11 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, dict[str
         for k, vals in fields.items():
             a = np.asarray(vals, np.float64)
             a = a[np.isfinite(a)]
-            out[pred][k] = {"mean": float(a.mean()) if a.size else math.nan,
-                            "std": float(a.std()) if a.size else math.nan, "n": int(a.size)}
+            out[pred][k] = {
+                "mean": float(a.mean()) if a.size else math.nan,
+                "std": float(a.std()) if a.size else math.nan,
+                "n": int(a.size),
+            }
     return out
 
 
@@ -249,15 +295,18 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, dict[str
 # Scene selection and the driver
 # --------------------------------------------------------------------------------------------
 
+
 def progress_bar(it, total, enabled: bool, desc: str):
     if not enabled:
         return it
     from tqdm import tqdm
+
     return tqdm(it, total=total, desc=desc, unit="scene", file=sys.stderr)
 
 
-def select_scenes(shards, ecfg: EvalConfig, progress: bool = False
-                  ) -> tuple[list[str], int, dict[str, dict]]:
+def select_scenes(
+    shards, ecfg: EvalConfig, progress: bool = False
+) -> tuple[list[str], int, dict[str, dict]]:
     """(scenario ids, number of listed ids missing, cached constant-velocity rows) of
     ``ecfg.subset``. C500 scores constant velocity with ``ecfg.num_samples`` copies first (the
     cached rows equal the main pass's exactly)."""
@@ -267,8 +316,9 @@ def select_scenes(shards, ecfg: EvalConfig, progress: bool = False
         ds = data.ShardDataset(shards)
         scores = {}
         for rec in progress_bar(ds.records(), ds.num_scenes, progress, "C500: constant velocity"):
-            res = score_futures(rec, baseline_futures("cv", rec, ecfg.num_samples),
-                                ecfg.wosac_config)
+            res = score_futures(
+                rec, baseline_futures("cv", rec, ecfg.num_samples), ecfg.wosac_config
+            )
             cv_cache[rec["scenario_id"]] = res
             scores[rec["scenario_id"]] = res["realism_meta_metric"]
         return subsets_mod.c500(scores, 500), 0, cv_cache
@@ -279,8 +329,9 @@ def select_scenes(shards, ecfg: EvalConfig, progress: bool = False
     return ids, missing, cv_cache
 
 
-def open_scenes(shards, ecfg: EvalConfig, model_cfg: ModelConfig | None = None,
-                progress: bool = False) -> tuple[data.ShardDataset, int, dict[str, dict]]:
+def open_scenes(
+    shards, ecfg: EvalConfig, model_cfg: ModelConfig | None = None, progress: bool = False
+) -> tuple[data.ShardDataset, int, dict[str, dict]]:
     """The selected scenes of a shard directory, checked against the model when there is one."""
     ids, missing, cv_cache = select_scenes(shards, ecfg, progress)
     ds = data.ShardDataset(shards, subset=ids, missing_ok=True)
@@ -289,10 +340,16 @@ def open_scenes(shards, ecfg: EvalConfig, model_cfg: ModelConfig | None = None,
     return ds, missing, cv_cache
 
 
-def evaluate(shards, model: LoadedModel | None, ecfg: EvalConfig, *,
-             out: str | pathlib.Path | None = None, progress: bool = True,
-             plot: Callable[[Mapping, Mapping, pathlib.Path], None] | None = None,
-             checkpoint_name: str | None = None) -> dict:
+def evaluate(
+    shards,
+    model: LoadedModel | None,
+    ecfg: EvalConfig,
+    *,
+    out: str | pathlib.Path | None = None,
+    progress: bool = True,
+    plot: Callable[[Mapping, Mapping, pathlib.Path], None] | None = None,
+    checkpoint_name: str | None = None,
+) -> dict:
     """Samples, post-processes and scores every selected scene; the baselines beside the model.
 
     Args:
@@ -311,13 +368,15 @@ def evaluate(shards, model: LoadedModel | None, ecfg: EvalConfig, *,
     t_start = time.perf_counter()
     if model is None and not ecfg.baselines:
         raise EvalError("nothing to evaluate: no model and no baselines")
-    ds, missing, cv_cache = open_scenes(shards, ecfg, model.config.model if model else None,
-                                        progress)
+    ds, missing, cv_cache = open_scenes(
+        shards, ecfg, model.config.model if model else None, progress
+    )
     batch_size = max(1, min(ecfg.batch_size, ds.num_scenes))  # larger: only repeated scenes
     msampler = None
     if model is not None:
-        msampler = ModelSampler(model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed,
-                                ecfg.postprocess)
+        msampler = ModelSampler(
+            model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed, ecfg.postprocess
+        )
     out_dir = pathlib.Path(out) if out is not None else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -354,13 +413,20 @@ def evaluate(shards, model: LoadedModel | None, ecfg: EvalConfig, *,
         if jsonl is not None:
             jsonl.close()
     summary = {
-        "run": {"shards": str(shards),
-                "checkpoint": (checkpoint_name or model.source) if model is not None else "none",
-                "subset": ecfg.subset, "subset_missing": int(missing),
-                "samples": ecfg.num_samples, "ddim_steps": ecfg.ddim_steps,
-                "config": ecfg.wosac_config, "postprocess": ecfg.postprocess,
-                "baselines": list(ecfg.baselines), "seed": ecfg.seed, "batch_size": batch_size,
-                "wall_seconds": time.perf_counter() - t_start},
+        "run": {
+            "shards": str(shards),
+            "checkpoint": (checkpoint_name or model.source) if model is not None else "none",
+            "subset": ecfg.subset,
+            "subset_missing": int(missing),
+            "samples": ecfg.num_samples,
+            "ddim_steps": ecfg.ddim_steps,
+            "config": ecfg.wosac_config,
+            "postprocess": ecfg.postprocess,
+            "baselines": list(ecfg.baselines),
+            "seed": ecfg.seed,
+            "batch_size": batch_size,
+            "wall_seconds": time.perf_counter() - t_start,
+        },
         "num_scenes": len({r["scenario_id"] for r in rows}),
         "predictors": summarize(rows),
     }
@@ -373,6 +439,7 @@ def evaluate(shards, model: LoadedModel | None, ecfg: EvalConfig, *,
 # --------------------------------------------------------------------------------------------
 # Timed passes over a fixed scene set (sweeps and ablations)
 # --------------------------------------------------------------------------------------------
+
 
 class SceneSet:
     """Selected scenes, their metric scenes and host batches (padded as ``ModelSampler`` pads),
@@ -399,8 +466,9 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
       dict: ddim_steps, compile_s, warmup_s, sample_s_total, sample_s_per_scene,
       compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
     """
-    msampler = ModelSampler(model, ecfg.num_samples, ecfg.ddim_steps, scenes.batch_size,
-                            ecfg.seed, ecfg.postprocess)
+    msampler = ModelSampler(
+        model, ecfg.num_samples, ecfg.ddim_steps, scenes.batch_size, ecfg.seed, ecfg.postprocess
+    )
     host = [msampler.host_batch(c) for c in scenes.chunks]
     compile_s = msampler.compile(host[0])
     dev = [jax.device_put(b) for b in host]
@@ -423,10 +491,17 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
             rows.append({"scenario_id": rec["scenario_id"], "predictor": MODEL, **res})
             j += 1
     n = len(scenes.records)
-    return {"ddim_steps": ecfg.ddim_steps, "compile_s": compile_s, "warmup_s": warmup_s,
-            "sample_s_total": total, "sample_s_per_scene": total / n,
-            "compiles_during_timing": n_compiles, "num_scenes": n,
-            "predictors": summarize(rows), "rows": rows}
+    return {
+        "ddim_steps": ecfg.ddim_steps,
+        "compile_s": compile_s,
+        "warmup_s": warmup_s,
+        "sample_s_total": total,
+        "sample_s_per_scene": total / n,
+        "compiles_during_timing": n_compiles,
+        "num_scenes": n,
+        "predictors": summarize(rows),
+        "rows": rows,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -435,10 +510,14 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
 
 # Columns of the report table: (field, header, digits).
 TABLE = (
-    ("realism_meta_metric", "Realism meta", 3), ("kinematic_metrics", "Kinematic", 3),
-    ("interactive_metrics", "Interactive", 3), ("map_based_metrics", "Map", 3),
-    ("min_average_displacement_error", "minADE (WOSAC, m)", 3), ("min_ade", "minADE (m)", 3),
-    ("min_fde", "minFDE (m)", 3), ("coverage", "Coverage (m)", 3),
+    ("realism_meta_metric", "Realism meta", 3),
+    ("kinematic_metrics", "Kinematic", 3),
+    ("interactive_metrics", "Interactive", 3),
+    ("map_based_metrics", "Map", 3),
+    ("min_average_displacement_error", "minADE (WOSAC, m)", 3),
+    ("min_ade", "minADE (m)", 3),
+    ("min_fde", "minFDE (m)", 3),
+    ("coverage", "Coverage (m)", 3),
 )
 
 
@@ -448,24 +527,39 @@ def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
     order = [p for p in (MODEL, *BASELINES.values()) if p in preds]
     lines = [f"# {title}", ""]
     info = summary["run"]
-    model = (f"{info['ddim_steps']} DDIM steps, post-processing "
-             f"{'on' if info['postprocess'] else 'off'}, checkpoint `{info['checkpoint']}`"
-             if info["checkpoint"] != "none" else "baselines only")
-    lines.append(f"Shards `{info['shards']}`, subset `{info['subset']}` ({summary['num_scenes']} "
-                 f"scenes), WOSAC config {info['config']}, {info['samples']} samples, {model}.")
+    model = (
+        f"{info['ddim_steps']} DDIM steps, post-processing "
+        f"{'on' if info['postprocess'] else 'off'}, checkpoint `{info['checkpoint']}`"
+        if info["checkpoint"] != "none"
+        else "baselines only"
+    )
+    lines.append(
+        f"Shards `{info['shards']}`, subset `{info['subset']}` ({summary['num_scenes']} "
+        f"scenes), WOSAC config {info['config']}, {info['samples']} samples, {model}."
+    )
     if info.get("subset_missing"):
         lines.append(f"{info['subset_missing']} ids of the subset list are not in the shards.")
-    lines += ["", "| Method | " + " | ".join(h for _, h, _ in TABLE) + " |",
-              "|---" * (len(TABLE) + 1) + "|"]
+    lines += [
+        "",
+        "| Method | " + " | ".join(h for _, h, _ in TABLE) + " |",
+        "|---" * (len(TABLE) + 1) + "|",
+    ]
     for p in order:
         cells = []
         for field, _, dig in TABLE:
             s = preds[p].get(field)
-            cells.append("–" if s is None or not np.isfinite(s["mean"])
-                         else f"{s['mean']:.{dig}f} ± {s['std']:.{dig}f}")
+            cells.append(
+                "–"
+                if s is None or not np.isfinite(s["mean"])
+                else f"{s['mean']:.{dig}f} ± {s['std']:.{dig}f}"
+            )
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
-    lines += ["", "minADE (WOSAC): scene-level min over samples of the mean ADE over evaluated "
-              "agents, history steps in the denominator (REFERENCE §9.5). minADE / minFDE: future "
-              "steps only, per-agent min over samples. Coverage: mean pairwise distance of the "
-              "samples' final positions (REFERENCE §9.6).", ""]
+    lines += [
+        "",
+        "minADE (WOSAC): scene-level min over samples of the mean ADE over evaluated "
+        "agents, history steps in the denominator (REFERENCE §9.5). minADE / minFDE: future "
+        "steps only, per-agent min over samples. Coverage: mean pairwise distance of the "
+        "samples' final positions (REFERENCE §9.6).",
+        "",
+    ]
     return "\n".join(lines)

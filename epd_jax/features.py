@@ -83,17 +83,20 @@ def target_builder(record: Mapping[str, Any]) -> dict:
         "agent_theta": theta,
         "agent_R": geometry.rotation_matrix(theta),
         "target": xp.concatenate([fut_pos, fut_head[..., None]], axis=-1),
-        "cps_hist_agent": geometry.to_frame(record["agent_cps_hist"], origin[:, None, :],
-                                            theta[:, None]),
-        "cps_fut_agent": geometry.to_frame(record["agent_cps_fut"], origin[:, None, :],
-                                           theta[:, None]),
+        "cps_hist_agent": geometry.to_frame(
+            record["agent_cps_hist"], origin[:, None, :], theta[:, None]
+        ),
+        "cps_fut_agent": geometry.to_frame(
+            record["agent_cps_fut"], origin[:, None, :], theta[:, None]
+        ),
         "map_ref_pos": ref_pos,
         "map_ref_heading": ref_head,
     }
 
 
-def model_inputs(record: Mapping[str, Any], representation: str = "polynomial", *,
-                 seq_map_points: int = 10) -> dict:
+def model_inputs(
+    record: Mapping[str, Any], representation: str = "polynomial", *, seq_map_points: int = 10
+) -> dict:
     """Per-node network inputs and diffusion targets of one scene (REFERENCE §1.3, §4, §6.3).
 
     ``representation="sequence"`` gives the Seq-Diffuser inputs instead (``sequence_inputs``,
@@ -119,8 +122,9 @@ def model_inputs(record: Mapping[str, Any], representation: str = "polynomial", 
     # The representation object chooses (imported here: it imports this module).
     from epd_jax import representation as rep
 
-    return rep.of(ModelConfig(representation=representation,
-                              seq_map_points=seq_map_points)).inputs(record)
+    return rep.of(ModelConfig(representation=representation, seq_map_points=seq_map_points)).inputs(
+        record
+    )
 
 
 def polynomial_inputs(record: Mapping[str, Any]) -> dict:
@@ -131,7 +135,9 @@ def polynomial_inputs(record: Mapping[str, Any]) -> dict:
     current = valid & record["agent_x_mask"][:, -1].astype(bool)
     full_future = xp.all(record["agent_y_mask"].astype(bool), axis=-1)
     centre = record["map_cps"][:, CENTRELINE]
-    map_local = geometry.to_frame(centre, tb["map_ref_pos"][:, None, :], tb["map_ref_heading"][:, None])
+    map_local = geometry.to_frame(
+        centre, tb["map_ref_pos"][:, None, :], tb["map_ref_heading"][:, None]
+    )
     return {
         "agent_pos": tb["agent_origin"],
         "agent_heading": tb["agent_theta"],
@@ -139,7 +145,9 @@ def polynomial_inputs(record: Mapping[str, Any]) -> dict:
         "agent_current": current,
         "agent_type": xp.maximum(record["agent_type"], 0).astype(xp.int32),
         "time_window": record["agent_time_window"],
-        "hist_input": polynomials.flatten_interleaved(polynomials.ctrl_to_deltas(tb["cps_hist_agent"])),
+        "hist_input": polynomials.flatten_interleaved(
+            polynomials.ctrl_to_deltas(tb["cps_hist_agent"])
+        ),
         "map_pos": tb["map_ref_pos"],
         "map_heading": tb["map_ref_heading"],
         "map_valid": record["map_valid"].astype(bool),
@@ -230,7 +238,7 @@ def polynomials_point(ctrl, tau):
     xp = array_namespace(ctrl, tau)
     n = ctrl.shape[-2] - 1
     coef = [math.comb(n, k) for k in range(n + 1)]
-    rows = xp.stack([coef[k] * tau ** k * (1.0 - tau) ** (n - k) for k in range(n + 1)], axis=-1)
+    rows = xp.stack([coef[k] * tau**k * (1.0 - tau) ** (n - k) for k in range(n + 1)], axis=-1)
     return xp.sum(rows[..., None] * ctrl, axis=-2)
 
 
@@ -340,8 +348,9 @@ def pl2pl_cap_mask(in_radius, mode: str = "original", max_neighbors: int = 151):
         cand = in_radius & not_self
         rank = xp.cumsum(cand.astype(xp.int32), axis=1)
         return cand & (rank <= max_neighbors - 1)
-    raise ValueError(f"features.pl2pl_cap_mask: unknown pl2pl_cap_mode {mode!r} "
-                     "(expected 'original' or 'fixed')")
+    raise ValueError(
+        f"features.pl2pl_cap_mask: unknown pl2pl_cap_mode {mode!r} (expected 'original' or 'fixed')"
+    )
 
 
 def edge_features(inputs: Mapping[str, Any], cfg: ModelConfig) -> dict:
@@ -367,18 +376,20 @@ def edge_features(inputs: Mapping[str, Any], cfg: ModelConfig) -> dict:
     r = float(cfg.radius)
 
     pl2a_mask = _within(a_pos, m_pos, r) & a_cur[:, None] & m_valid[None, :]
-    a2a_mask = (_within(a_pos, a_pos, r) & a_cur[:, None] & a_cur[None, :]
-                & ~xp.eye(na, dtype=bool))
+    a2a_mask = _within(a_pos, a_pos, r) & a_cur[:, None] & a_cur[None, :] & ~xp.eye(na, dtype=bool)
     in_radius = _within(m_pos, m_pos, r) & m_valid[:, None] & m_valid[None, :]
     pl2pl_mask = pl2pl_cap_mask(in_radius, cfg.pl2pl_cap_mode, cfg.pl2pl_max_neighbors)
     return {
-        "pl2a_feat": relative_features(a_pos[:, None, :], a_head[:, None],
-                                        m_pos[None, :, :], m_head[None, :]),
+        "pl2a_feat": relative_features(
+            a_pos[:, None, :], a_head[:, None], m_pos[None, :, :], m_head[None, :]
+        ),
         "pl2a_mask": pl2a_mask,
-        "a2a_feat": relative_features(a_pos[:, None, :], a_head[:, None],
-                                       a_pos[None, :, :], a_head[None, :]),
+        "a2a_feat": relative_features(
+            a_pos[:, None, :], a_head[:, None], a_pos[None, :, :], a_head[None, :]
+        ),
         "a2a_mask": a2a_mask,
-        "pl2pl_feat": relative_features(m_pos[:, None, :], m_head[:, None],
-                                         m_pos[None, :, :], m_head[None, :]),
+        "pl2pl_feat": relative_features(
+            m_pos[:, None, :], m_head[:, None], m_pos[None, :, :], m_head[None, :]
+        ),
         "pl2pl_mask": pl2pl_mask,
     }

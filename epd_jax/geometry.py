@@ -102,8 +102,9 @@ def relative_pose_features(pos_dst, head_dst, pos_src, head_src):
     xp = array_namespace(pos_dst, head_dst, pos_src, head_src)
     pos_src, pos_dst = _bcast(xp.asarray(pos_src), xp.asarray(pos_dst))
     d = pos_src - pos_dst
-    dx, dy, head_dst, head_src = _bcast(d[..., 0], d[..., 1], xp.asarray(head_dst),
-                                        xp.asarray(head_src))
+    dx, dy, head_dst, head_src = _bcast(
+        d[..., 0], d[..., 1], xp.asarray(head_dst), xp.asarray(head_src)
+    )
     hx, hy = xp.cos(head_dst), xp.sin(head_dst)
     dot = hx * dx + hy * dy
     cross = hx * dy - hy * dx

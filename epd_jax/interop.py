@@ -28,19 +28,35 @@ class InteropError(ValueError):
 
 # NNX module attribute -> PyTorch sub-module name (TORCH_LAYOUT.md "Sub-module naming").
 _MODULE_NAMES = {
-    "lin1": "mlp.0", "norm": "mlp.1", "lin2": "mlp.3",  # MLPLayer
-    "ff1": "ff_mlp.0", "ff2": "ff_mlp.3",  # AttentionLayer feed-forward
-    "prenorm_src": "attn_prenorm_x_src", "prenorm_dst": "attn_prenorm_x_dst",
-    "prenorm_r": "attn_prenorm_r", "postnorm": "attn_postnorm",
-    "out_norm": "to_out.0", "out_proj": "to_out.2",  # FourierEmbedding head
+    "lin1": "mlp.0",
+    "norm": "mlp.1",
+    "lin2": "mlp.3",  # MLPLayer
+    "ff1": "ff_mlp.0",
+    "ff2": "ff_mlp.3",  # AttentionLayer feed-forward
+    "prenorm_src": "attn_prenorm_x_src",
+    "prenorm_dst": "attn_prenorm_x_dst",
+    "prenorm_r": "attn_prenorm_r",
+    "postnorm": "attn_postnorm",
+    "out_norm": "to_out.0",
+    "out_proj": "to_out.2",  # FourierEmbedding head
 }
 # Leaf parameter name -> (PyTorch leaf, transpose?).
-_LEAF_NAMES = {"kernel": ("weight", True), "bias": ("bias", False), "scale": ("weight", False),
-               "embedding": ("weight", False), "freqs": ("freqs.weight", False)}
+_LEAF_NAMES = {
+    "kernel": ("weight", True),
+    "bias": ("bias", False),
+    "scale": ("weight", False),
+    "embedding": ("weight", False),
+    "freqs": ("freqs.weight", False),
+}
 # Stacked FourierEmbedding per-dimension parameters -> (key pattern with {i}, transpose?).
-_STACKED = {"w1": ("mlps.{i}.0.weight", True), "b1": ("mlps.{i}.0.bias", False),
-            "ln_scale": ("mlps.{i}.1.weight", False), "ln_bias": ("mlps.{i}.1.bias", False),
-            "w2": ("mlps.{i}.3.weight", True), "b2": ("mlps.{i}.3.bias", False)}
+_STACKED = {
+    "w1": ("mlps.{i}.0.weight", True),
+    "b1": ("mlps.{i}.0.bias", False),
+    "ln_scale": ("mlps.{i}.1.weight", False),
+    "ln_bias": ("mlps.{i}.1.bias", False),
+    "w2": ("mlps.{i}.3.weight", True),
+    "b2": ("mlps.{i}.3.bias", False),
+}
 _ALIAS_SRC, _ALIAS_DST = "attn_prenorm_x_src", "attn_prenorm_x_dst"
 
 
@@ -97,16 +113,20 @@ def _check(state_dict: Mapping[str, np.ndarray], model: nnx.Module, where: str):
         problems.append(f"{len(missing)} missing key(s): {missing[:10]}")
     if unexpected:
         problems.append(f"{len(unexpected)} unexpected key(s): {unexpected[:10]}")
-    shapes = [f"{k}: got {tuple(np.shape(state_dict[k]))}, expected {s}"
-              for k, s in expected.items() if k in state_dict and tuple(np.shape(state_dict[k])) != s]
+    shapes = [
+        f"{k}: got {tuple(np.shape(state_dict[k]))}, expected {s}"
+        for k, s in expected.items()
+        if k in state_dict and tuple(np.shape(state_dict[k])) != s
+    ]
     if shapes:
         problems.append(f"{len(shapes)} wrongly shaped key(s): {shapes[:10]}")
     if problems:
         raise InteropError(f"{where}: state dict does not match the model: " + "; ".join(problems))
 
 
-def load_torch_state_dict(model: nnx.Module, state_dict: Mapping[str, np.ndarray],
-                          where: str = "state_dict") -> None:
+def load_torch_state_dict(
+    model: nnx.Module, state_dict: Mapping[str, np.ndarray], where: str = "state_dict"
+) -> None:
     """Loads the reference's parameters into ``model`` in place.
 
     Args:
@@ -124,8 +144,10 @@ def load_torch_state_dict(model: nnx.Module, state_dict: Mapping[str, np.ndarray
     entries, aliases = _entries(model)
     for dst, src in aliases.items():
         if not np.array_equal(sd[dst], sd[src]):
-            raise InteropError(f"{where}: {dst} should be an alias of {src} (one shared LayerNorm in "
-                               "a self-attention layer) but the values differ")
+            raise InteropError(
+                f"{where}: {dst} should be an alias of {src} (one shared LayerNorm in "
+                "a self-attention layer) but the values differ"
+            )
     bad = [k for k, v in sd.items() if not np.all(np.isfinite(v))]
     if bad:
         raise InteropError(f"{where}: non-finite values in {bad[:10]}")
@@ -143,7 +165,9 @@ def load_torch_state_dict(model: nnx.Module, state_dict: Mapping[str, np.ndarray
     nnx.update(model, nnx.from_flat_state(flat))
 
 
-def read_state_dict(path: str | pathlib.Path, *, trust_pickle: bool = False) -> dict[str, np.ndarray]:
+def read_state_dict(
+    path: str | pathlib.Path, *, trust_pickle: bool = False
+) -> dict[str, np.ndarray]:
     """Reads a reference state dict from an ``.npz`` (same keys) or a PyTorch/Lightning checkpoint.
 
     Args:
@@ -162,32 +186,41 @@ def read_state_dict(path: str | pathlib.Path, *, trust_pickle: bool = False) -> 
         with np.load(path, allow_pickle=False) as z:
             return {k: np.asarray(z[k]) for k in z.files}
     if path.suffix not in (".ckpt", ".pt", ".pth"):
-        raise InteropError(f"{path}: unknown state-dict format {path.suffix!r} "
-                           "(expected .npz, .ckpt, .pt or .pth)")
+        raise InteropError(
+            f"{path}: unknown state-dict format {path.suffix!r} (expected .npz, .ckpt, .pt or .pth)"
+        )
     try:
         import torch  # noqa: PLC0415  (optional dependency, imported lazily)
     except ImportError as err:
-        raise InteropError(f"{path}: reading a PyTorch checkpoint needs torch (pip install "
-                           "epd-jax[torch]), or convert it to .npz first") from err
+        raise InteropError(
+            f"{path}: reading a PyTorch checkpoint needs torch (pip install "
+            "epd-jax[torch]), or convert it to .npz first"
+        ) from err
     try:
         obj = torch.load(path, map_location="cpu", weights_only=not trust_pickle)
     except Exception as err:  # torch raises various types for unpicklable content
-        raise InteropError(f"{path}: torch.load failed ({err}); if the file is trusted, retry with "
-                           "trust_pickle=True (--trust-pickle)") from err
+        raise InteropError(
+            f"{path}: torch.load failed ({err}); if the file is trusted, retry with "
+            "trust_pickle=True (--trust-pickle)"
+        ) from err
     if isinstance(obj, Mapping) and "state_dict" in obj:
         obj = obj["state_dict"]
     if not isinstance(obj, Mapping):
         raise InteropError(f"{path}: expected a state dict (mapping), got {type(obj).__name__}")
-    return {str(k): v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v)
-            for k, v in obj.items()}
+    return {
+        str(k): v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v)
+        for k, v in obj.items()
+    }
 
 
 def to_torch_state_dict(model: nnx.Module) -> dict[str, np.ndarray]:
     """The inverse of ``load_torch_state_dict``: the model's parameters under the reference's keys
     (ALIAS keys included), PyTorch layouts, float32 numpy."""
     entries, aliases = _entries(model)
-    values = {path: np.asarray(var.get_value())
-              for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param))}
+    values = {
+        path: np.asarray(var.get_value())
+        for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param))
+    }
     out = {}
     for e in entries:
         arr = values[e.path] if e.index is None else values[e.path][e.index]

@@ -33,8 +33,9 @@ EMBED_INIT = jax.nn.initializers.normal(stddev=0.02)
 
 def linear(din: int, dout: int, *, rngs: nnx.Rngs, use_bias: bool = True) -> nnx.Linear:
     """``nnx.Linear`` initialised like ``torch.nn.Linear`` in the reference (Xavier-uniform, bias 0)."""
-    return nnx.Linear(din, dout, use_bias=use_bias, kernel_init=xavier_uniform(), bias_init=zeros,
-                      rngs=rngs)
+    return nnx.Linear(
+        din, dout, use_bias=use_bias, kernel_init=xavier_uniform(), bias_init=zeros, rngs=rngs
+    )
 
 
 def layer_norm(dim: int, eps: float, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
@@ -103,7 +104,7 @@ def _fourier_dim_hidden(u, freqs, w1, b1, ln_s, ln_b, eps: float):
     """
     nf = freqs.shape[0]
     sin, cos = sincos((2.0 * math.pi) * u * freqs[None, :])
-    z = cos @ w1[:nf] + sin @ w1[nf:2 * nf] + u * w1[2 * nf][None, :] + b1[None, :]
+    z = cos @ w1[:nf] + sin @ w1[nf : 2 * nf] + u * w1[2 * nf][None, :] + b1[None, :]
     zc = z - jnp.mean(z, axis=-1, keepdims=True)
     rstd = jax.lax.rsqrt(jnp.mean(jnp.square(zc), axis=-1, keepdims=True) + eps)
     zn = zc * rstd
@@ -136,7 +137,8 @@ def fourier_mlp_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps: float):
         # Few rows (the per-step sample embedding: S A rows): all dimensions at once, as batched
         # matmuls; a scan of D tiny matmuls is bound by per-iteration overhead there.
         *_, y = jax.vmap(_fourier_dim_hidden, in_axes=(0,) * 6 + (None,))(
-            xd, freqs, w1, b1, ln_s, ln_b, eps)
+            xd, freqs, w1, b1, ln_s, ln_b, eps
+        )
         # sum_d h_d W2_d as ONE (N, D H) x (D H, H) product.
         d, n, h = y.shape
         hid = jnp.transpose(jax.nn.relu(y), (1, 0, 2)).reshape(n, d * h)
@@ -204,10 +206,13 @@ def _fourier_mlp_sum_bwd(eps, res, g):
         dy = jnp.where(y > 0, g @ a2.T, jnp.zeros_like(y))
         d_ln_s, d_ln_b = jnp.sum(dy * zn, axis=0), jnp.sum(dy, axis=0)
         gn = dy * s1[None, :]
-        dz = rstd * (gn - jnp.mean(gn, axis=-1, keepdims=True)
-                     - zn * jnp.mean(gn * zn, axis=-1, keepdims=True))
+        dz = rstd * (
+            gn
+            - jnp.mean(gn, axis=-1, keepdims=True)
+            - zn * jnp.mean(gn * zn, axis=-1, keepdims=True)
+        )
         dw1 = jnp.concatenate([cos.T @ dz, sin.T @ dz, jnp.sum(u * dz, axis=0)[None, :]], axis=0)
-        d_cos, d_sin = dz @ a1[:nf].T, dz @ a1[nf:2 * nf].T
+        d_cos, d_sin = dz @ a1[:nf].T, dz @ a1[nf : 2 * nf].T
         d_ang = d_sin * cos - d_cos * sin  # (N, F), d/d(2 pi u F)
         d_fr = two_pi * jnp.sum(d_ang * u, axis=0)
         du = dz @ a1[2 * nf] + two_pi * (d_ang @ fr)
@@ -215,7 +220,8 @@ def _fourier_mlp_sum_bwd(eps, res, g):
 
     xd = jnp.moveaxis(x, -1, 0)[..., None]
     _, (du, d_fr, dw1, db1, d_ln_s, d_ln_b, dw2) = jax.lax.scan(
-        one_dim, None, (xd, freqs, w1, b1, ln_s, ln_b, w2))
+        one_dim, None, (xd, freqs, w1, b1, ln_s, ln_b, w2)
+    )
     db2 = jnp.broadcast_to(jnp.sum(g, axis=0), (x.shape[-1], g.shape[-1]))
     return jnp.moveaxis(du, 0, -1), d_fr, dw1, db1, d_ln_s, d_ln_b, dw2, db2
 
@@ -308,8 +314,9 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
     Parameters: 33,472 D + 16,768 for H = 128, 64 bands.
     """
 
-    def __init__(self, input_dim: int, hidden: int, num_freq_bands: int, eps: float, *,
-                 rngs: nnx.Rngs):
+    def __init__(
+        self, input_dim: int, hidden: int, num_freq_bands: int, eps: float, *, rngs: nnx.Rngs
+    ):
         d, h, f = input_dim, hidden, num_freq_bands
         self.input_dim, self.eps = d, eps
         self.freqs = nnx.Param(EMBED_INIT(rngs.params(), (d, f)))
@@ -340,8 +347,15 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
 
     def _stacked(self, dims=None):
         """(freqs, w1, b1, ln_scale, ln_bias, w2, b2), optionally of the given dimensions only."""
-        ps = (self.freqs[...], self.w1[...], self.b1[...], self.ln_scale[...], self.ln_bias[...],
-              self.w2[...], self.b2[...])
+        ps = (
+            self.freqs[...],
+            self.w1[...],
+            self.b1[...],
+            self.ln_scale[...],
+            self.ln_bias[...],
+            self.w2[...],
+            self.b2[...],
+        )
         return ps if dims is None else tuple(p[np.asarray(dims)] for p in ps)
 
     def embed_dims_pairwise(self, x, symmetric_dims: Sequence[int]):
@@ -362,8 +376,10 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
         """
         n = x.shape[0]
         if x.shape != (n, n, self.input_dim):
-            raise ValueError(f"FourierEmbedding.embed_dims_pairwise: expected ({n}, {n}, "
-                             f"{self.input_dim}) pairwise inputs, got {x.shape}")
+            raise ValueError(
+                f"FourierEmbedding.embed_dims_pairwise: expected ({n}, {n}, "
+                f"{self.input_dim}) pairwise inputs, got {x.shape}"
+            )
         sym = sorted(set(int(d) for d in symmetric_dims))
         rest = [d for d in range(self.input_dim) if d not in sym]
         if not sym:
@@ -374,13 +390,13 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
         if rest:
             flat = x.reshape((n * n, self.input_dim))[:, np.asarray(rest)]
             total = total + fourier_mlp_sum(flat, *self._stacked(rest), self.eps).reshape(
-                (n, n, -1))
+                (n, n, -1)
+            )
         return total
 
     def pairwise(self, x, symmetric_dims: Sequence[int]):
         """``self(x)`` (no categorical inputs) through ``embed_dims_pairwise``: (n, n, D) -> (n, n, H)."""
         return self.head(self.embed_dims_pairwise(x, symmetric_dims))
-
 
 
 class SequenceEmbedding(_EmbeddingHead, nnx.Module):
@@ -392,8 +408,15 @@ class SequenceEmbedding(_EmbeddingHead, nnx.Module):
     H = 128 (128 D + 33,664 with H1 = H).
     """
 
-    def __init__(self, input_dim: int, hidden: int, eps: float, *, first_hidden: int | None = None,
-                 rngs: nnx.Rngs):
+    def __init__(
+        self,
+        input_dim: int,
+        hidden: int,
+        eps: float,
+        *,
+        first_hidden: int | None = None,
+        rngs: nnx.Rngs,
+    ):
         h1 = hidden if first_hidden is None else int(first_hidden)
         self.input_dim = input_dim
         self.mlp_in = linear(input_dim, h1, rngs=rngs)
@@ -405,10 +428,11 @@ class SequenceEmbedding(_EmbeddingHead, nnx.Module):
     def embed_dims(self, x):
         """(..., D) -> (..., H): the flat MLP, before categorical inputs and the head."""
         if x.shape[-1] != self.input_dim:
-            raise ValueError(f"SequenceEmbedding: expected {self.input_dim} inputs, got {x.shape} "
-                             "(model inputs built for another representation or degree?)")
+            raise ValueError(
+                f"SequenceEmbedding: expected {self.input_dim} inputs, got {x.shape} "
+                "(model inputs built for another representation or degree?)"
+            )
         return self.mlp_out(jax.nn.relu(self.mlp_norm(self.mlp_in(x))))
-
 
 
 def input_embedding(input_dim: int, cfg, *, rngs: nnx.Rngs):
@@ -419,10 +443,12 @@ def input_embedding(input_dim: int, cfg, *, rngs: nnx.Rngs):
     embeddings are not built here: they stay Fourier in both representations.
     """
     if representation.of(cfg).embedding == "fourier":
-        return FourierEmbedding(input_dim, cfg.hidden, cfg.num_freq_bands, cfg.layer_norm_eps,
-                                rngs=rngs)
-    return SequenceEmbedding(input_dim, cfg.hidden, cfg.layer_norm_eps,
-                             first_hidden=cfg.seq_embed_hidden, rngs=rngs)
+        return FourierEmbedding(
+            input_dim, cfg.hidden, cfg.num_freq_bands, cfg.layer_norm_eps, rngs=rngs
+        )
+    return SequenceEmbedding(
+        input_dim, cfg.hidden, cfg.layer_norm_eps, first_hidden=cfg.seq_embed_hidden, rngs=rngs
+    )
 
 
 def project_edges_shared(layers: Sequence["AttentionLayer"], r):
@@ -444,8 +470,9 @@ def project_edges_shared(layers: Sequence["AttentionLayer"], r):
     if len(eps) != 1:
         raise ValueError(f"project_edges_shared: layers disagree on the LayerNorm epsilon {eps}")
     mean = jnp.mean(r, axis=-1, keepdims=True)
-    n = (r - mean) * jax.lax.rsqrt(jnp.mean(jnp.square(r - mean), axis=-1, keepdims=True)
-                                   + eps.pop())
+    n = (r - mean) * jax.lax.rsqrt(
+        jnp.mean(jnp.square(r - mean), axis=-1, keepdims=True) + eps.pop()
+    )
     ws, bs = [], []
     for l in layers:
         g, b = l.prenorm_r.scale[...], l.prenorm_r.bias[...]
@@ -454,7 +481,7 @@ def project_edges_shared(layers: Sequence["AttentionLayer"], r):
         bs += [b @ wk, b @ wv + l.to_v_r.bias[...]]
     y = n @ jnp.concatenate(ws, axis=1) + _expand_to(jnp.concatenate(bs), n.ndim)
     d = layers[0].hidden
-    parts = [layers[0]._heads(y[..., i * d:(i + 1) * d]) for i in range(len(ws))]
+    parts = [layers[0]._heads(y[..., i * d : (i + 1) * d]) for i in range(len(ws))]
     return [(parts[2 * i], parts[2 * i + 1]) for i in range(len(layers))]
 
 
@@ -478,8 +505,17 @@ class AttentionLayer(nnx.Module):
     serves both (self attention: pl2pl, a2a). Parameters: 281,216 (self) / 281,472 (bipartite).
     """
 
-    def __init__(self, hidden: int, num_heads: int, dropout_rate: float, ff_multiplier: int,
-                 eps: float, *, bipartite: bool, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        hidden: int,
+        num_heads: int,
+        dropout_rate: float,
+        ff_multiplier: int,
+        eps: float,
+        *,
+        bipartite: bool,
+        rngs: nnx.Rngs,
+    ):
         if hidden % num_heads:
             raise ValueError(f"AttentionLayer: hidden {hidden} not divisible by {num_heads} heads")
         h = hidden
@@ -539,12 +575,14 @@ class AttentionLayer(nnx.Module):
         xd = self.norm_dst(x_dst)
         q = self._heads(self.to_q(xd))
         src = "...jhd" if k.ndim == q.ndim else "jhd"
-        logits = (jnp.einsum(f"...ihd,{src}->...hij", q, k)
-                  + jnp.einsum("...ihd,ijhd->...hij", q, k_r)) / math.sqrt(self.head_dim)
+        logits = (
+            jnp.einsum(f"...ihd,{src}->...hij", q, k) + jnp.einsum("...ihd,ijhd->...hij", q, k_r)
+        ) / math.sqrt(self.head_dim)
         alpha = _masked_softmax(logits, _expand_to(mask, logits.ndim))
         alpha = dropout(alpha, self.dropout_rate, k_attn)
-        msg = (jnp.einsum(f"...hij,{src}->...ihd", alpha, v)
-               + jnp.einsum("...hij,ijhd->...ihd", alpha, v_r))
+        msg = jnp.einsum(f"...hij,{src}->...ihd", alpha, v) + jnp.einsum(
+            "...hij,ijhd->...ihd", alpha, v_r
+        )
         return self._update(x_dst, xd, msg, k_ff)
 
     def _update(self, x_dst, xd, msg, k_ff=None):
@@ -582,8 +620,10 @@ class AttentionLayer(nnx.Module):
         Returns:
           kf, vf: (N_dst, H, N_src, hd).
         """
-        return (self.edge_major(_expand_to(k, k_r.ndim) + k_r),
-                self.edge_major(_expand_to(v, v_r.ndim) + v_r))
+        return (
+            self.edge_major(_expand_to(k, k_r.ndim) + k_r),
+            self.edge_major(_expand_to(v, v_r.ndim) + v_r),
+        )
 
     def attend_fused(self, x_dst, kf, vf, mask):
         """``attend`` (evaluation mode) from ``fuse_shared_src`` keys/values.
@@ -613,8 +653,9 @@ class AttentionLayer(nnx.Module):
             raise ValueError("AttentionLayer.attend_self_cached: needs a self-attention layer")
         # Self attention: destination and source share prenorm_src, so q, k, v, s and the x part
         # of the gate come from one matmul.
-        q, k, v, s, gx = self._dst_proj(self.prenorm_src(x_dst),
-                                        (self.to_q, self.to_k, self.to_v, self.to_s))
+        q, k, v, s, gx = self._dst_proj(
+            self.prenorm_src(x_dst), (self.to_q, self.to_k, self.to_v, self.to_s)
+        )
         q, k, v = self._heads(q), self._heads(k), self._heads(v)
         # Token terms batch over (sample, head), edge terms over (destination, head); each einsum
         # keeps its dot's natural output order and the (small) transposes are explicit.
@@ -622,8 +663,7 @@ class AttentionLayer(nnx.Module):
         logits = (tok + _edge_logits(q, kr_t)) * (1.0 / math.sqrt(self.head_dim))
         e, scale = _softmax_numerators(logits, mask)
         msg_tok = jnp.einsum("shij,sjhd->sihd", jnp.transpose(e, (2, 1, 0, 3)), v)
-        msg = (msg_tok * _sample_major(scale)
-               + _sample_major(_edge_messages(e, vr_t) * scale))
+        msg = msg_tok * _sample_major(scale) + _sample_major(_edge_messages(e, vr_t) * scale)
         return self._update_cached(x_dst, msg, s, gx)
 
     def _dst_proj(self, xd, linears):
@@ -640,12 +680,12 @@ class AttentionLayer(nnx.Module):
         ws = [l.kernel[...] for l in linears] + [self.to_g.kernel[...][h:]]
         bs = [l.bias[...] if l.bias is not None else zero for l in linears] + [self.to_g.bias[...]]
         y = xd @ jnp.concatenate(ws, axis=1) + _expand_to(jnp.concatenate(bs), xd.ndim)
-        return tuple(y[..., i * h:(i + 1) * h] for i in range(len(ws)))
+        return tuple(y[..., i * h : (i + 1) * h] for i in range(len(ws)))
 
     def _update_cached(self, x_dst, msg, s, gx):
         """``_update`` (evaluation mode) given ``s = to_s(xd)`` and ``gx`` from ``_dst_proj``."""
         msg = msg.reshape(msg.shape[:-2] + (self.hidden,))
-        gate = jax.nn.sigmoid(msg @ self.to_g.kernel[...][:self.hidden] + gx)
+        gate = jax.nn.sigmoid(msg @ self.to_g.kernel[...][: self.hidden] + gx)
         out = msg + gate * (s - msg)
         x = x_dst + self.postnorm(self.to_out(out))
         return x + self.ff_postnorm(self.ff2(jax.nn.relu(self.ff1(self.ff_prenorm(x)))))
@@ -672,14 +712,17 @@ class AttentionLayer(nnx.Module):
         q = self._heads(self.to_q(xd))
         src = "...jhd" if k.ndim == q.ndim else "jhd"
         q_r = jnp.einsum("...ihd,chd->...ihc", q, wk)
-        logits = (jnp.einsum(f"...ihd,{src}->...hij", q, k)
-                  + jnp.einsum("...ihc,ijc->...hij", q_r, rn)) / math.sqrt(hd)
+        logits = (
+            jnp.einsum(f"...ihd,{src}->...hij", q, k) + jnp.einsum("...ihc,ijc->...hij", q_r, rn)
+        ) / math.sqrt(hd)
         alpha = _masked_softmax(logits, _expand_to(mask, logits.ndim))
         alpha = dropout(alpha, self.dropout_rate, k_attn)
         a_r = jnp.einsum("...hij,ijc->...ihc", alpha, rn)
-        msg = (jnp.einsum(f"...hij,{src}->...ihd", alpha, v)
-               + jnp.einsum("...ihc,chd->...ihd", a_r, wv)
-               + jnp.swapaxes(jnp.sum(alpha, axis=-1), -1, -2)[..., None] * _expand_to(bv, q.ndim))
+        msg = (
+            jnp.einsum(f"...hij,{src}->...ihd", alpha, v)
+            + jnp.einsum("...ihc,chd->...ihd", a_r, wv)
+            + jnp.swapaxes(jnp.sum(alpha, axis=-1), -1, -2)[..., None] * _expand_to(bv, q.ndim)
+        )
         return self._update(x_dst, xd, msg, k_ff)
 
     def __call__(self, x_dst, r, mask, x_src=None, *, key=None):

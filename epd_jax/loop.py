@@ -97,17 +97,29 @@ def host_batch(arrays, model_cfg, monitor: bool = False) -> dict[str, np.ndarray
     """Data-loader arrays (stacked schema fields) -> numpy model-input batch (host)."""
     n = next(iter(arrays.values())).shape[0]
     records = [{k: v[i] for k, v in arrays.items()} for i in range(n)]
-    return train.batch_from_records(records, monitor=monitor, frames=False,
-                                    representation=model_cfg.representation,
-                                    seq_map_points=model_cfg.seq_map_points)
+    return train.batch_from_records(
+        records,
+        monitor=monitor,
+        frames=False,
+        representation=model_cfg.representation,
+        seq_map_points=model_cfg.seq_map_points,
+    )
 
 
-def validate(eval_step, state, dataset: data.ShardDataset, cfg: Config, mesh, key,
-             max_batches: int | None = None) -> dict[str, float]:
+def validate(
+    eval_step,
+    state,
+    dataset: data.ShardDataset,
+    cfg: Config,
+    mesh,
+    key,
+    max_batches: int | None = None,
+) -> dict[str, float]:
     """Validation loss and the one-step minADE/minFDE monitor over a shard directory."""
     tot: dict[str, float] = {}
-    for i, b in enumerate(dataset.batches(cfg.train.batch_size, seed=0, drop_last=False,
-                                          num_epochs=1)):
+    for i, b in enumerate(
+        dataset.batches(cfg.train.batch_size, seed=0, drop_last=False, num_epochs=1)
+    ):
         if max_batches is not None and i >= max_batches:
             break
         dev = train.shard_batch(host_batch(b.arrays, cfg.model, monitor=True), mesh)
@@ -125,12 +137,21 @@ def _open_dataset(src, cfg: Config) -> data.ShardDataset:
     return src if isinstance(src, data.ShardDataset) else data.ShardDataset(src, cfg)
 
 
-def train_and_evaluate(cfg: Config, train_data, val_data=None,
-                       workdir: str | pathlib.Path | None = None, *, resume: bool = False,
-                       init_from: str | pathlib.Path | None = None,
-                       micro_batch: int | None = None, val_batches: int | None = None,
-                       export: bool = True, export_to: str | pathlib.Path | None = None,
-                       progress: bool = True, log: Callable[[str], None] = print) -> TrainResult:
+def train_and_evaluate(
+    cfg: Config,
+    train_data,
+    val_data=None,
+    workdir: str | pathlib.Path | None = None,
+    *,
+    resume: bool = False,
+    init_from: str | pathlib.Path | None = None,
+    micro_batch: int | None = None,
+    val_batches: int | None = None,
+    export: bool = True,
+    export_to: str | pathlib.Path | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> TrainResult:
     """Trains ``cfg`` on ``train_data`` (a shard directory or ``data.ShardDataset``).
 
     Args:
@@ -176,8 +197,9 @@ def train_and_evaluate(cfg: Config, train_data, val_data=None,
         return train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(cfg.train.seed)), tx, cfg)
 
     rep = train.replicated(mesh)
-    abstract_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
-                                  jax.eval_shape(init))
+    abstract_state = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), jax.eval_shape(init)
+    )
     update = train.make_train_step(gd, tx, cfg, micro_batch=micro_batch)
     eval_step = train.make_eval_step(gd, cfg) if val is not None else None
 
@@ -186,8 +208,10 @@ def train_and_evaluate(cfg: Config, train_data, val_data=None,
     cursor = None
     try:
         if ckpt.latest_step() is not None and not resume:
-            raise TrainError(f"{workdir}: has checkpoints (latest step {ckpt.latest_step()}); "
-                             "resume to continue or choose another workdir")
+            raise TrainError(
+                f"{workdir}: has checkpoints (latest step {ckpt.latest_step()}); "
+                "resume to continue or choose another workdir"
+            )
         if resume and ckpt.latest_step() is not None:
             state, cur, _ = ckpt.restore(abstract_state)
             cursor = data.Cursor.from_dict(cur)
@@ -196,15 +220,23 @@ def train_and_evaluate(cfg: Config, train_data, val_data=None,
             state = jax.jit(init, out_shardings=rep)()
             if init_from is not None:
                 loaded = checkpoint.load_model(init_from)
-                want = [(tuple(x.shape), np.dtype(x.dtype))
-                        for x in jax.tree.leaves(abstract_state.params)]
-                got = [(tuple(np.shape(x)), np.asarray(x).dtype)
-                       for x in jax.tree.leaves(loaded.params)]
-                if (jax.tree.structure(abstract_state.params) != jax.tree.structure(loaded.params)
-                        or want != got):
-                    raise TrainError(f"init_from {loaded.source}: its model "
-                                     f"({loaded.config.model}) does not match this run's "
-                                     f"({cfg.model})")
+                want = [
+                    (tuple(x.shape), np.dtype(x.dtype))
+                    for x in jax.tree.leaves(abstract_state.params)
+                ]
+                got = [
+                    (tuple(np.shape(x)), np.asarray(x).dtype)
+                    for x in jax.tree.leaves(loaded.params)
+                ]
+                if (
+                    jax.tree.structure(abstract_state.params) != jax.tree.structure(loaded.params)
+                    or want != got
+                ):
+                    raise TrainError(
+                        f"init_from {loaded.source}: its model "
+                        f"({loaded.config.model}) does not match this run's "
+                        f"({cfg.model})"
+                    )
                 params = jax.device_put(loaded.params, rep)
                 state = state.replace(params=params)
                 if cfg.train.ema_decay is not None:
@@ -214,9 +246,24 @@ def train_and_evaluate(cfg: Config, train_data, val_data=None,
         (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
         base_key = jax.device_put(jax.random.key(cfg.train.seed), rep)
         with jax.transfer_guard("disallow"):
-            result = _loop(cfg, state, update, eval_step, dataset, val, mesh, base_key, ckpt,
-                           cursor, total_steps, steps_per_epoch, workdir, val_batches, progress,
-                           log)
+            result = _loop(
+                cfg,
+                state,
+                update,
+                eval_step,
+                dataset,
+                val,
+                mesh,
+                base_key,
+                ckpt,
+                cursor,
+                total_steps,
+                steps_per_epoch,
+                workdir,
+                val_batches,
+                progress,
+                log,
+            )
     finally:
         ckpt.close()
     state, step, losses, first_s, train_s, last_val = result
@@ -225,18 +272,45 @@ def train_and_evaluate(cfg: Config, train_data, val_data=None,
         out = export_weights(workdir, state, cfg, step, export_to)
         log(f"weights for sampling/evaluation: {out}")
     start = step - len(losses)
-    return TrainResult(state=state, graphdef=gd, config=cfg, steps=step, steps_run=step - start,
-                       export=out, losses=losses, first_step_s=first_s, train_s=train_s,
-                       num_params=num_params, last_val=last_val)
+    return TrainResult(
+        state=state,
+        graphdef=gd,
+        config=cfg,
+        steps=step,
+        steps_run=step - start,
+        export=out,
+        losses=losses,
+        first_step_s=first_s,
+        train_s=train_s,
+        num_params=num_params,
+        last_val=last_val,
+    )
 
 
-def _loop(cfg, state, update, eval_step, dataset, val, mesh, base_key, ckpt, cursor, total_steps,
-          steps_per_epoch, workdir, val_batches, progress, log):
+def _loop(
+    cfg,
+    state,
+    update,
+    eval_step,
+    dataset,
+    val,
+    mesh,
+    base_key,
+    ckpt,
+    cursor,
+    total_steps,
+    steps_per_epoch,
+    workdir,
+    val_batches,
+    progress,
+    log,
+):
     start = int(jax.device_get(state.step))
     eval_every = cfg.train.eval_every or steps_per_epoch
     bar = None
     if progress:
         from tqdm import tqdm
+
         bar = tqdm(total=total_steps, initial=start, desc="train", dynamic_ncols=True)
     losses: list[float] = []
     first_s, t_first_done, last_val = math.nan, None, None
@@ -276,8 +350,12 @@ def _loop(cfg, state, update, eval_step, dataset, val, mesh, base_key, ckpt, cur
                 report(pending)
             pending = metrics
             if step % cfg.train.checkpoint_every == 0 or step == total_steps:
-                ckpt.save(step, state, cursor=b.cursor,
-                          meta={"config": cfg.name, "seed": cfg.train.seed, "time": time.time()})
+                ckpt.save(
+                    step,
+                    state,
+                    cursor=b.cursor,
+                    meta={"config": cfg.name, "seed": cfg.train.seed, "time": time.time()},
+                )
             if val is not None and step % eval_every == 0:
                 last_val = validate(eval_step, state, val, cfg, mesh, base_key, val_batches)
                 metrics_log.write(json.dumps({"step": step, **last_val}) + "\n")
@@ -294,16 +372,24 @@ def _loop(cfg, state, update, eval_step, dataset, val, mesh, base_key, ckpt, cur
     return state, step, losses, first_s, train_s, last_val
 
 
-def export_weights(workdir: pathlib.Path, state, cfg: Config, step: int,
-                   out: str | pathlib.Path | None = None) -> pathlib.Path:
+def export_weights(
+    workdir: pathlib.Path, state, cfg: Config, step: int, out: str | pathlib.Path | None = None
+) -> pathlib.Path:
     """Writes the weights the sampler should use (EMA when kept, else the parameters) with the
     whole config as ``out`` (default ``workdir/export/step_<N>``; ``checkpoint.load_model``
     reads it)."""
-    out = pathlib.Path(out) if out is not None else (
-        pathlib.Path(workdir) / "export" / f"step_{step:08d}")
+    out = (
+        pathlib.Path(out)
+        if out is not None
+        else (pathlib.Path(workdir) / "export" / f"step_{step:08d}")
+    )
     if out.exists():  # a rerun that trained no further steps
         return out
     ema = state.ema_params is not None
     params = state.ema_params if ema else state.params
-    return checkpoint.export_model(out, params, cfg, meta={
-        "step": int(step), "weights": "ema" if ema else "raw", "source": str(workdir)})
+    return checkpoint.export_model(
+        out,
+        params,
+        cfg,
+        meta={"step": int(step), "weights": "ema" if ema else "raw", "source": str(workdir)},
+    )

@@ -24,7 +24,9 @@ def _dropout_key(deterministic: bool, rate: float, rngs, where: str):
     if deterministic or rate <= 0.0:
         return None
     if rngs is None:
-        raise ValueError(f"EPDiffuser.{where}: deterministic=False needs rngs (a PRNG key or nnx.Rngs)")
+        raise ValueError(
+            f"EPDiffuser.{where}: deterministic=False needs rngs (a PRNG key or nnx.Rngs)"
+        )
     if isinstance(rngs, nnx.Rngs):
         return rngs.dropout() if "dropout" in rngs else rngs()
     return rngs
@@ -38,14 +40,26 @@ class EPDiffuser(nnx.Module):
         self.encoder = Encoder(cfg, rngs=rngs)
         self.denoiser = Denoiser(cfg, rngs=rngs)
 
-    def encode(self, inputs: Mapping[str, Any], *, deterministic: bool,
-               rngs: nnx.Rngs | jax.Array | None = None) -> EncoderOutput:
+    def encode(
+        self,
+        inputs: Mapping[str, Any],
+        *,
+        deterministic: bool,
+        rngs: nnx.Rngs | jax.Array | None = None,
+    ) -> EncoderOutput:
         """Encodes one scene (``features.model_inputs`` output) -> EncoderOutput."""
         key = _dropout_key(deterministic, self.cfg.dropout, rngs, "encode")
         return self.encoder(inputs, key=key)
 
-    def denoise(self, enc: EncoderOutput, x_t, t, *, deterministic: bool,
-                rngs: nnx.Rngs | jax.Array | None = None):
+    def denoise(
+        self,
+        enc: EncoderOutput,
+        x_t,
+        t,
+        *,
+        deterministic: bool,
+        rngs: nnx.Rngs | jax.Array | None = None,
+    ):
         """Predicted noise (S, A, X) for x_t (S, A, X) at integer steps t (S, A)."""
         key = _dropout_key(deterministic, self.cfg.dropout, rngs, "denoise")
         return self.denoiser(enc, x_t, t, key=key)

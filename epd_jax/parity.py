@@ -18,8 +18,12 @@ def parity_dir() -> pathlib.Path:
     return shared / "data" / "parity"
 
 
-def parity_record(name: str, max_agents: int | None = None, max_map: int | None = None,
-                  folder: str | pathlib.Path | None = None) -> dict:
+def parity_record(
+    name: str,
+    max_agents: int | None = None,
+    max_map: int | None = None,
+    folder: str | pathlib.Path | None = None,
+) -> dict:
     """The parity scene ``name`` ("S1"/"S2") as a scene record, optionally truncated.
 
     Only the fixed-size fields the model, loss and sampler read are filled (plus frames).

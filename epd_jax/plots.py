@@ -36,21 +36,29 @@ import numpy as np  # noqa: E402
 from epd_jax import geometry, polynomials  # noqa: E402
 
 AGGRESSIVE_BANDS = {
-    "lon_accel": (-4.05, 2.40),   # m/s^2, nuPlan ego_is_comfortable
-    "lon_jerk": (-4.13, 4.13),    # m/s^3, nuPlan ego_is_comfortable
-    "yaw_rate": (-0.95, 0.95),    # rad/s, nuPlan ego_is_comfortable
+    "lon_accel": (-4.05, 2.40),  # m/s^2, nuPlan ego_is_comfortable
+    "lon_jerk": (-4.13, 4.13),  # m/s^3, nuPlan ego_is_comfortable
+    "yaw_rate": (-0.95, 0.95),  # rad/s, nuPlan ego_is_comfortable
 }
 PEDESTRIAN_MAP_TYPE = 3
 
 
 def _to_scene(record, global_xy):
-    return geometry.to_frame(np.asarray(global_xy, np.float64),
-                             np.asarray(record["global_origin"], np.float64),
-                             float(record["global_theta"]))
+    return geometry.to_frame(
+        np.asarray(global_xy, np.float64),
+        np.asarray(record["global_origin"], np.float64),
+        float(record["global_theta"]),
+    )
 
 
-def plot_scene(record: Mapping[str, Any], global_xy, agents: Sequence[int] | None = None,
-               path: str | pathlib.Path | None = None, title: str = "", radius: float = 60.0):
+def plot_scene(
+    record: Mapping[str, Any],
+    global_xy,
+    agents: Sequence[int] | None = None,
+    path: str | pathlib.Path | None = None,
+    title: str = "",
+    radius: float = 60.0,
+):
     """Map, histories, ground truth and sampled futures of one scene.
 
     Args:
@@ -98,11 +106,24 @@ def plot_scene(record: Mapping[str, Any], global_xy, agents: Sequence[int] | Non
     samples = _to_scene(record, global_xy)  # (S, A, T, 2)
     for i, a in enumerate(agents):
         for s in range(samples.shape[0]):
-            ax.plot(samples[s, a, :, 0], samples[s, a, :, 1], color="tab:orange", lw=0.6,
-                    alpha=0.45, zorder=5, label="samples" if (i == 0 and s == 0) else None)
+            ax.plot(
+                samples[s, a, :, 0],
+                samples[s, a, :, 1],
+                color="tab:orange",
+                lw=0.6,
+                alpha=0.45,
+                zorder=5,
+                label="samples" if (i == 0 and s == 0) else None,
+            )
         g = y[a][ym[a]]
-        ax.plot(g[:, 0], g[:, 1], color="tab:green", lw=1.6, zorder=6,
-                label="ground truth" if i == 0 else None)
+        ax.plot(
+            g[:, 0],
+            g[:, 1],
+            color="tab:green",
+            lw=1.6,
+            zorder=6,
+            label="ground truth" if i == 0 else None,
+        )
     ax.plot([], [], color="tab:blue", label="histories")
     ax.plot([], [], color="0.75", label="lane centrelines")
     ax.set_xlim(-radius, radius)
@@ -129,20 +150,33 @@ def kinematics(global_xy, global_heading, start_xy, start_heading, dt: float = 0
     xy = np.asarray(global_xy, np.float64)
     s = xy.shape[0]
     p = np.concatenate([np.broadcast_to(np.asarray(start_xy, np.float64), (s, 1, 2)), xy], 1)
-    h = np.concatenate([np.full((s, 1), float(start_heading)),
-                        np.asarray(global_heading, np.float64)], 1)
+    h = np.concatenate(
+        [np.full((s, 1), float(start_heading)), np.asarray(global_heading, np.float64)], 1
+    )
     h = np.unwrap(h, axis=1)
-    v = np.diff(p, axis=1) / dt                                       # (S, T, 2)
+    v = np.diff(p, axis=1) / dt  # (S, T, 2)
     lon = v[..., 0] * np.cos(h[:, 1:]) + v[..., 1] * np.sin(h[:, 1:])
     acc = np.diff(np.concatenate([lon[:, :1], lon], 1), axis=1) / dt
     jerk = np.diff(np.concatenate([acc[:, :1], acc], 1), axis=1) / dt
     yaw = np.diff(h, axis=1) / dt
-    return {"heading": h[:, 1:], "lon_speed": lon, "lon_accel": acc, "lon_jerk": jerk,
-            "yaw_rate": yaw}
+    return {
+        "heading": h[:, 1:],
+        "lon_speed": lon,
+        "lon_accel": acc,
+        "lon_jerk": jerk,
+        "yaw_rate": yaw,
+    }
 
 
-def plot_kinematics(record: Mapping[str, Any], global_xy, global_heading, agent: int,
-                    path: str | pathlib.Path | None = None, dt: float = 0.1, title: str = ""):
+def plot_kinematics(
+    record: Mapping[str, Any],
+    global_xy,
+    global_heading,
+    agent: int,
+    path: str | pathlib.Path | None = None,
+    dt: float = 0.1,
+    title: str = "",
+):
     """Heading, longitudinal speed, acceleration and jerk of one agent's samples vs the log.
 
     Args:
@@ -159,19 +193,28 @@ def plot_kinematics(record: Mapping[str, Any], global_xy, global_heading, agent:
     cur = np.asarray(record["agent_x"], np.float64)[agent, -1]
     start_xy = geometry.from_frame(cur[:2], origin, theta)
     start_h = cur[2] + theta
-    k = kinematics(np.asarray(global_xy)[:, agent], np.asarray(global_heading)[:, agent],
-                   start_xy, start_h, dt)
+    k = kinematics(
+        np.asarray(global_xy)[:, agent], np.asarray(global_heading)[:, agent], start_xy, start_h, dt
+    )
     y = np.asarray(record["agent_y"], np.float64)[agent]
     ym = np.asarray(record["agent_y_mask"], bool)[agent]
     t_gt = y.shape[0]
-    gt = kinematics(geometry.from_frame(y[None, :, :2], origin, theta), y[None, :, 2] + theta,
-                    start_xy, start_h, dt)
+    gt = kinematics(
+        geometry.from_frame(y[None, :, :2], origin, theta),
+        y[None, :, 2] + theta,
+        start_xy,
+        start_h,
+        dt,
+    )
     t = np.arange(1, k["heading"].shape[1] + 1) * dt
     tg = np.arange(1, t_gt + 1) * dt
     fig, axes = plt.subplots(4, 1, figsize=(7, 9), dpi=110, sharex=True)
-    panels = (("heading", "heading (rad)", None), ("lon_speed", "lon. speed (m/s)", None),
-              ("lon_accel", "lon. accel. (m/s$^2$)", AGGRESSIVE_BANDS["lon_accel"]),
-              ("lon_jerk", "lon. jerk (m/s$^3$)", AGGRESSIVE_BANDS["lon_jerk"]))
+    panels = (
+        ("heading", "heading (rad)", None),
+        ("lon_speed", "lon. speed (m/s)", None),
+        ("lon_accel", "lon. accel. (m/s$^2$)", AGGRESSIVE_BANDS["lon_accel"]),
+        ("lon_jerk", "lon. jerk (m/s$^3$)", AGGRESSIVE_BANDS["lon_jerk"]),
+    )
     for ax, (key, label, band) in zip(axes, panels):
         for s in range(k[key].shape[0]):
             ax.plot(t, k[key][s], color="tab:orange", lw=0.6, alpha=0.4)
@@ -183,8 +226,14 @@ def plot_kinematics(record: Mapping[str, Any], global_xy, global_heading, agent:
             data = np.concatenate([k[key].ravel(), g[np.isfinite(g)]])
             lim = max(lim, float(np.nanmax(np.abs(data))) * 1.05 if data.size else lim)
             ax.axhspan(hi, lim, color="tab:red", alpha=0.12, lw=0)
-            ax.axhspan(-lim, lo, color="tab:red", alpha=0.12, lw=0,
-                       label=f"aggressive (outside [{lo}, {hi}], nuPlan)")
+            ax.axhspan(
+                -lim,
+                lo,
+                color="tab:red",
+                alpha=0.12,
+                lw=0,
+                label=f"aggressive (outside [{lo}, {hi}], nuPlan)",
+            )
             ax.set_ylim(-lim, lim)
             ax.legend(loc="upper right", fontsize=7)
         ax.set_ylabel(label)
@@ -192,8 +241,9 @@ def plot_kinematics(record: Mapping[str, Any], global_xy, global_heading, agent:
     axes[0].plot([], [], color="tab:orange", label="samples")
     axes[0].legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time after the current step (s)")
-    fig.suptitle(title or f"scenario {record.get('scenario_id', '')}, agent "
-                 f"{record['agent_ids'][agent]}")
+    fig.suptitle(
+        title or f"scenario {record.get('scenario_id', '')}, agent {record['agent_ids'][agent]}"
+    )
     fig.tight_layout()
     return _finish(fig, path)
 
@@ -207,8 +257,9 @@ def _finish(fig, path):
     return fig
 
 
-def plot_predictions(record: Mapping[str, Any], predictions: Mapping[str, Mapping[str, Any]],
-                     folder) -> None:
+def plot_predictions(
+    record: Mapping[str, Any], predictions: Mapping[str, Mapping[str, Any]], folder
+) -> None:
     """Scene and focal-agent kinematics figures of one scene's predictions (the model's if it is
     among them, else the first predictor's), as ``<id>_<predictor>_{scene,kinematics}.png``."""
     import pathlib
@@ -217,9 +268,15 @@ def plot_predictions(record: Mapping[str, Any], predictions: Mapping[str, Mappin
     fut = predictions[name]
     sid = record["scenario_id"]
     folder = pathlib.Path(folder)
-    plot_scene(record, fut["global_xy"], path=folder / f"{sid}_{name}_scene.png",
-               title=f"{sid}: {name}")
+    plot_scene(
+        record, fut["global_xy"], path=folder / f"{sid}_{name}_scene.png", title=f"{sid}: {name}"
+    )
     focal = int(record["focal_index"])
-    plot_kinematics(record, fut["global_xy"], fut["global_heading"], focal,
-                    path=folder / f"{sid}_{name}_kinematics.png",
-                    title=f"{sid}: {name}, focal agent {record['agent_ids'][focal]}")
+    plot_kinematics(
+        record,
+        fut["global_xy"],
+        fut["global_heading"],
+        focal,
+        path=folder / f"{sid}_{name}_kinematics.png",
+        title=f"{sid}: {name}, focal agent {record['agent_ids'][focal]}",
+    )

@@ -122,8 +122,12 @@ def future_taus(num_steps: int = NUM_FUTURE_STEPS) -> np.ndarray:
     return np.linspace(0.0, 1.0, num_steps + 1)[1:]
 
 
-def future_basis(num_steps: int = NUM_FUTURE_STEPS, degree: int = FUT_DEGREE, deriv: int = 0,
-                 horizon: float = FUT_HORIZON) -> np.ndarray:
+def future_basis(
+    num_steps: int = NUM_FUTURE_STEPS,
+    degree: int = FUT_DEGREE,
+    deriv: int = 0,
+    horizon: float = FUT_HORIZON,
+) -> np.ndarray:
     """(num_steps, degree + 1) future basis on ``future_taus`` (positions, or derivatives)."""
     return basis(degree, future_taus(num_steps), deriv=deriv, horizon=horizon)
 
@@ -188,8 +192,7 @@ def bernstein_to_monomial(ctrl, horizon: float = 1.0):
     xp = array_namespace(ctrl)
     n = ctrl.shape[-2] - 1
     m = bernstein_matrix(n)
-    a_tau = xp.einsum("ik,...kc->...ic", xp.asarray(m, dtype=ctrl.dtype), ctrl,
-                      **matmul_kwargs(xp))
+    a_tau = xp.einsum("ik,...kc->...ic", xp.asarray(m, dtype=ctrl.dtype), ctrl, **matmul_kwargs(xp))
     scale = xp.asarray(float(horizon) ** -np.arange(n + 1), dtype=ctrl.dtype)
     return a_tau * scale.reshape((1,) * (ctrl.ndim - 2) + (n + 1, 1))
 

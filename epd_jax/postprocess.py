@@ -20,7 +20,6 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from epd_jax import geometry, polynomials
 
@@ -79,8 +78,15 @@ def _hold_heading(heading0, heading, slow):
     return jnp.take_along_axis(full, src, axis=-1)
 
 
-def postprocess(traj_agent, ctrl_agent, agent_origin, agent_theta, global_origin, global_theta,
-                cfg: PostprocessConfig = PostprocessConfig()) -> Futures:
+def postprocess(
+    traj_agent,
+    ctrl_agent,
+    agent_origin,
+    agent_theta,
+    global_origin,
+    global_theta,
+    cfg: PostprocessConfig = PostprocessConfig(),
+) -> Futures:
     """Post-processes sampled futures of one scene (jnp; jit/vmap friendly).
 
     Args:
@@ -102,11 +108,13 @@ def postprocess(traj_agent, ctrl_agent, agent_origin, agent_theta, global_origin
             raise ValueError("heading_source='derivative' needs the control points")
         deg = ctrl_agent.shape[-2] - 1
         taus = polynomials.future_taus(polynomials.NUM_FUTURE_STEPS)[:t]
-        vel = polynomials.evaluate(ctrl_agent, polynomials.basis(deg, taus, deriv=1,
-                                                                 horizon=cfg.horizon))
+        vel = polynomials.evaluate(
+            ctrl_agent, polynomials.basis(deg, taus, deriv=1, horizon=cfg.horizon)
+        )
     elif cfg.heading_source == "finite_difference":
-        prev = jnp.concatenate([jnp.zeros_like(traj_agent[..., :1, :]), traj_agent[..., :-1, :]],
-                               axis=-2)
+        prev = jnp.concatenate(
+            [jnp.zeros_like(traj_agent[..., :1, :]), traj_agent[..., :-1, :]], axis=-2
+        )
         vel = (traj_agent - prev) / cfg.dt
     else:
         raise ValueError(f"unknown heading_source {cfg.heading_source!r}")
@@ -124,9 +132,13 @@ def postprocess(traj_agent, ctrl_agent, agent_origin, agent_theta, global_origin
     stationary = stationary & (cfg.enabled and cfg.stationary)
     traj = jnp.where(stationary[:, :, None, None], 0.0, traj_agent)
     heading = jnp.where(stationary[:, :, None], base[:, :, None], heading)
-    scene_xy = geometry.from_frame(traj, agent_origin[None, :, None, :],
-                                   agent_theta[None, :, None])
+    scene_xy = geometry.from_frame(traj, agent_origin[None, :, None, :], agent_theta[None, :, None])
     global_xy = geometry.from_frame(scene_xy, global_origin, global_theta)
-    return Futures(agent_xy=traj, scene_xy=scene_xy, global_xy=global_xy,
-                   global_heading=heading, speed=speed, stationary=stationary)
-
+    return Futures(
+        agent_xy=traj,
+        scene_xy=scene_xy,
+        global_xy=global_xy,
+        global_heading=heading,
+        speed=speed,
+        stationary=stationary,
+    )

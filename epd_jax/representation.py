@@ -61,10 +61,17 @@ class Polynomial:
         c = self.cfg
         cps = polynomials.deltas_to_ctrl(polynomials.unflatten_interleaved(x0))
         pos_b = jnp.asarray(polynomials.future_basis(c.fut_steps, c.fut_degree), x0.dtype)
-        vel_b = jnp.asarray(polynomials.future_basis(c.fut_steps, c.fut_degree, deriv=1,
-                                                     horizon=polynomials.FUT_HORIZON), x0.dtype)
-        return {"cps": cps, "traj": polynomials.evaluate(cps, pos_b),
-                "vel": polynomials.evaluate(cps, vel_b)}
+        vel_b = jnp.asarray(
+            polynomials.future_basis(
+                c.fut_steps, c.fut_degree, deriv=1, horizon=polynomials.FUT_HORIZON
+            ),
+            x0.dtype,
+        )
+        return {
+            "cps": cps,
+            "traj": polynomials.evaluate(cps, pos_b),
+            "vel": polynomials.evaluate(cps, vel_b),
+        }
 
 
 class Sequence:
@@ -110,6 +117,8 @@ def of(model_cfg) -> Polynomial | Sequence:
     """The representation object of a ``ModelConfig`` (or anything with its fields)."""
     name = model_cfg.representation
     if name not in REPRESENTATIONS:
-        raise ValueError(f"unknown representation {name!r} (ModelConfig.representation): expected "
-                         f"one of {sorted(REPRESENTATIONS)}")
+        raise ValueError(
+            f"unknown representation {name!r} (ModelConfig.representation): expected "
+            f"one of {sorted(REPRESENTATIONS)}"
+        )
     return REPRESENTATIONS[name](model_cfg)

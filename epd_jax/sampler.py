@@ -26,6 +26,7 @@ from flax import nnx
 from epd_jax import diffusion, geometry, representation
 from epd_jax.config import Config
 
+
 def _params_of(state_or_params, use_ema: bool):
     """(params, rest) from a TrainState (EMA weights when present and wanted) or a params State."""
     if hasattr(state_or_params, "opt_state"):
@@ -68,16 +69,33 @@ def future_outputs(x0, agent_pos, agent_heading, global_origin, global_theta, cf
     traj_g = geometry.from_frame(traj_s, g_org, g_th)
     vel_g = geometry.rotate(vel_s, g_th)
     head_g = geometry.wrap_angle(head_s + g_th)
-    out = {"cps": cps, "traj_agent": traj_a, "vel_agent": vel_a, "heading_agent": head_a,
-           "traj_scene": traj_s, "vel_scene": vel_s, "heading_scene": head_s,
-           "traj_global": traj_g, "vel_global": vel_g, "heading_global": head_g}
+    out = {
+        "cps": cps,
+        "traj_agent": traj_a,
+        "vel_agent": vel_a,
+        "heading_agent": head_a,
+        "traj_scene": traj_s,
+        "vel_scene": vel_s,
+        "heading_scene": head_s,
+        "traj_global": traj_g,
+        "vel_global": vel_g,
+        "heading_global": head_g,
+    }
     if cps is None:  # sequence representation: no control points
         del out["cps"]
     return out
 
 
-def make_sample_fn(graphdef, cfg: Config, num_samples: int, ddim_steps: int, *,
-                   trace: bool = False, use_ema: bool = True, jit: bool = True) -> Callable:
+def make_sample_fn(
+    graphdef,
+    cfg: Config,
+    num_samples: int,
+    ddim_steps: int,
+    *,
+    trace: bool = False,
+    use_ema: bool = True,
+    jit: bool = True,
+) -> Callable:
     """Builds ``sample(state_or_params, batch, key, x_T=None) -> dict``.
 
     Args:
@@ -111,21 +129,30 @@ def make_sample_fn(graphdef, cfg: Config, num_samples: int, ddim_steps: int, *,
             cache = model.prepare(enc)
         num_agents = inputs["agent_pos"].shape[0]
         if x_T is None:
-            x_T = jax.random.normal(jax.random.fold_in(key, 0), (num_samples, num_agents, x_dim),
-                                    jnp.float32)
+            x_T = jax.random.normal(
+                jax.random.fold_in(key, 0), (num_samples, num_agents, x_dim), jnp.float32
+            )
 
         def eps_fn(x, t):
             out = model.denoise_cached(cache, x, jnp.full(x.shape[:-1], t, jnp.int32))
             return diffusion.output_to_eps(sched, x, t, out, cfg.model.prediction)
 
         with jax.named_scope("ddim_loop"):
-            res = diffusion.reverse_loop(sched, dcfg, eps_fn, x_T, ddim_steps,
-                                         key=jax.random.fold_in(key, 1), trace=trace)
+            res = diffusion.reverse_loop(
+                sched, dcfg, eps_fn, x_T, ddim_steps, key=jax.random.fold_in(key, 1), trace=trace
+            )
         x0, tr = res if trace else (res, None)
-        x0 = cfg.model.x0_scale * x0  # diffusion units -> metres (the trace stays in diffusion units)
-        out = future_outputs(x0, inputs["agent_pos"], inputs["agent_heading"],
-                             inputs.get("global_origin", jnp.zeros(2, jnp.float32)),
-                             inputs.get("global_theta", jnp.zeros((), jnp.float32)), cfg)
+        x0 = (
+            cfg.model.x0_scale * x0
+        )  # diffusion units -> metres (the trace stays in diffusion units)
+        out = future_outputs(
+            x0,
+            inputs["agent_pos"],
+            inputs["agent_heading"],
+            inputs.get("global_origin", jnp.zeros(2, jnp.float32)),
+            inputs.get("global_theta", jnp.zeros((), jnp.float32)),
+            cfg,
+        )
         out["x0"] = x0
         if trace:
             out["trace"] = tr

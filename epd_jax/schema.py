@@ -27,25 +27,52 @@ SCHEMA_VERSION = 1
 
 # REFERENCE §2.1: object_type index.
 AGENT_TYPES = (
-    "vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
-    "construction", "riderless_bicycle", "unknown",
+    "vehicle",
+    "pedestrian",
+    "motorcyclist",
+    "cyclist",
+    "bus",
+    "static",
+    "background",
+    "construction",
+    "riderless_bicycle",
+    "unknown",
 )
 # A2 object_category / REFERENCE §2.1 track_category.
 TRACK_CATEGORIES = ("TRACK_FRAGMENT", "UNSCORED_TRACK", "SCORED_TRACK", "FOCAL_TRACK")
 # REFERENCE §2.7.
 MAP_TYPES = ("VEHICLE", "BIKE", "BUS", "PEDESTRIAN")
 BOUNDARY_TYPES = (
-    "DASH_SOLID_YELLOW", "DASH_SOLID_WHITE", "DASHED_WHITE", "DASHED_YELLOW",
-    "DOUBLE_SOLID_YELLOW", "DOUBLE_SOLID_WHITE", "DOUBLE_DASH_YELLOW", "DOUBLE_DASH_WHITE",
-    "SOLID_YELLOW", "SOLID_WHITE", "SOLID_DASH_WHITE", "SOLID_DASH_YELLOW", "SOLID_BLUE", "NONE",
-    "UNKNOWN", "CROSSWALK", "CENTERLINE",
+    "DASH_SOLID_YELLOW",
+    "DASH_SOLID_WHITE",
+    "DASHED_WHITE",
+    "DASHED_YELLOW",
+    "DOUBLE_SOLID_YELLOW",
+    "DOUBLE_SOLID_WHITE",
+    "DOUBLE_DASH_YELLOW",
+    "DOUBLE_DASH_WHITE",
+    "SOLID_YELLOW",
+    "SOLID_WHITE",
+    "SOLID_DASH_WHITE",
+    "SOLID_DASH_YELLOW",
+    "SOLID_BLUE",
+    "NONE",
+    "UNKNOWN",
+    "CROSSWALK",
+    "CENTERLINE",
 )
 INTERSECTION_FLAGS = ("TRUE", "FALSE", "NONE")  # mapel_is_intersection: 0 True, 1 False, 2 None
 
 # Kinds of variable-length metric map features (field ``map_features``).
 MAP_FEATURE_KINDS = (
-    "drivable_area", "crosswalk", "road_edge", "road_line", "lane_center", "stop_sign",
-    "speed_bump", "driveway",
+    "drivable_area",
+    "crosswalk",
+    "road_edge",
+    "road_line",
+    "lane_center",
+    "stop_sign",
+    "speed_bump",
+    "driveway",
 )
 
 
@@ -87,7 +114,10 @@ def fixed_fields(sizes: SceneSizes) -> dict[str, tuple[np.dtype, tuple[int, ...]
         "agent_category": (i32, (a,)),  # TRACK_CATEGORIES index; -1 padded
         "av_index": (i32, ()),  # row of the AV ("AV" track / WOMD SDC)
         "focal_index": (i32, ()),  # row of the focal agent (scene-frame origin)
-        "agent_x": (f32, (a, th, 5)),  # [x, y, heading, vx, vy], 0 where unobserved; heading unwrapped
+        "agent_x": (
+            f32,
+            (a, th, 5),
+        ),  # [x, y, heading, vx, vy], 0 where unobserved; heading unwrapped
         "agent_y": (f32, (a, tf, 5)),  # same for the future steps
         "agent_x_mask": (b, (a, th)),  # observed per history step; [:, -1] = current-observed
         "agent_y_mask": (b, (a, tf)),
@@ -144,8 +174,10 @@ def validate_record(record: Mapping[str, Any], sizes: SceneSizes, where: str = "
         if name not in record:
             raise RecordError(f"{where}: missing field {name!r}")
     if len(record["agent_ids"]) != sizes.max_agents:
-        raise RecordError(f"{where}: agent_ids has {len(record['agent_ids'])} entries, "
-                          f"expected {sizes.max_agents}")
+        raise RecordError(
+            f"{where}: agent_ids has {len(record['agent_ids'])} entries, "
+            f"expected {sizes.max_agents}"
+        )
 
 
 def empty_record(sizes: SceneSizes) -> dict[str, Any]:
@@ -154,6 +186,11 @@ def empty_record(sizes: SceneSizes) -> dict[str, Any]:
     for name, (dtype, shape) in fixed_fields(sizes).items():
         fill = -1 if name in ("agent_type", "agent_category", "map_type") else 0
         rec[name] = np.full(shape, fill, dtype=dtype)
-    rec.update(scenario_id="", agent_ids=[""] * sizes.max_agents, map_features=[],
-               traffic_signals=[], source={})
+    rec.update(
+        scenario_id="",
+        agent_ids=[""] * sizes.max_agents,
+        map_features=[],
+        traffic_signals=[],
+        source={},
+    )
     return rec

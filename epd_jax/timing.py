@@ -30,6 +30,7 @@ def count_backend_compiles():
         active[0] = False  # inert even if the (private) unregister below changes
         with contextlib.suppress(Exception):
             from jax._src import monitoring
+
             monitoring.unregister_event_duration_listener(listener)
 
 
@@ -50,4 +51,4 @@ def matmul_gflops(n: int = 2048, reps: int = 5) -> float:
     a = jnp.ones((n, n), jnp.float32)
     f = jax.jit(lambda x: x @ x)
     med, _ = median_time(lambda: f(a), reps=reps)
-    return 2 * n ** 3 / med / 1e9
+    return 2 * n**3 / med / 1e9

@@ -22,11 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from epd_jax import diffusion, features, polynomials
-from epd_jax.representation import of as representation_of
 from epd_jax.config import Config, ModelConfig, TrainConfig
+from epd_jax.representation import of as representation_of
 
 DATA_AXIS = "data"
 FOCAL_CATEGORY = 3  # schema.TRACK_CATEGORIES index of FOCAL_TRACK
@@ -57,6 +58,7 @@ class TrainState:
 # Learning-rate schedule and optimizer (REFERENCE §7)
 # ----------------------------------------------------------------------------------------------
 
+
 def epoch_lr(epoch, tcfg: TrainConfig):
     """LR at a (possibly fractional) epoch index e = 0..epochs-1.
 
@@ -82,8 +84,10 @@ def make_lr_schedule(tcfg: TrainConfig, steps_per_epoch: int) -> Callable:
         return lambda count: epoch_lr(count // steps_per_epoch, tcfg)
     if tcfg.schedule_granularity == "step":
         return lambda count: epoch_lr(jnp.asarray(count, jnp.float32) / steps_per_epoch, tcfg)
-    raise ValueError(f"TrainConfig.schedule_granularity must be 'epoch' or 'step', "
-                     f"got {tcfg.schedule_granularity!r}")
+    raise ValueError(
+        f"TrainConfig.schedule_granularity must be 'epoch' or 'step', "
+        f"got {tcfg.schedule_granularity!r}"
+    )
 
 
 # Parameter names in the decay group: nnx.Linear kernels, and the stacked per-dimension Linear weights
@@ -100,20 +104,29 @@ def _param_name(path) -> str:
 
 def decay_mask(params):
     """Pytree of bools over ``params``: True on the Linear weights (the original's decay group)."""
-    return jax.tree_util.tree_map_with_path(lambda path, _: _param_name(path) in DECAY_NAMES, params)
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: _param_name(path) in DECAY_NAMES, params
+    )
 
 
 def make_optimizer(tcfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTransformation:
     """AdamW(b1, b2, eps) with the §7 schedule and the kernel-only weight-decay mask."""
     schedule = make_lr_schedule(tcfg, steps_per_epoch)
-    tx = optax.adamw(schedule, b1=tcfg.b1, b2=tcfg.b2, eps=tcfg.adam_eps,
-                     weight_decay=tcfg.weight_decay, mask=decay_mask)
+    tx = optax.adamw(
+        schedule,
+        b1=tcfg.b1,
+        b2=tcfg.b2,
+        eps=tcfg.adam_eps,
+        weight_decay=tcfg.weight_decay,
+        mask=decay_mask,
+    )
     return _WithSchedule(tx.init, tx.update, schedule)
 
 
 # ----------------------------------------------------------------------------------------------
 # Loss (REFERENCE §6.2-6.3)
 # ----------------------------------------------------------------------------------------------
+
 
 def cumulative_noise_sq(eps_hat, eps):
     """Per-agent sum of squared errors of the cumulative noise on control points.
@@ -128,8 +141,15 @@ def cumulative_noise_sq(eps_hat, eps):
     return jnp.sum(jnp.cumsum(d, axis=-2) ** 2, axis=(-2, -1))
 
 
-def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusion.Schedule,
-                     cfg: Config, deterministic: bool = False, t=None):
+def scene_loss_terms(
+    model,
+    inputs: Mapping[str, jax.Array],
+    key,
+    sched: diffusion.Schedule,
+    cfg: Config,
+    deterministic: bool = False,
+    t=None,
+):
     """Denoising terms of ONE scene (the reference's training forward, REFERENCE §6.2).
 
     Args:
@@ -161,8 +181,7 @@ def scene_loss_terms(model, inputs: Mapping[str, jax.Array], key, sched: diffusi
         raise ValueError(f"train.noise_draws must be >= 1, got {draws}")
     k_t, k_eps, k_enc, k_den = jax.random.split(key, 4)
     if t is None:
-        t = jax.random.randint(k_t, (draws * num_agents,), dcfg.train_t_min,
-                               dcfg.train_t_max + 1)
+        t = jax.random.randint(k_t, (draws * num_agents,), dcfg.train_t_min, dcfg.train_t_max + 1)
     t = jnp.asarray(t, jnp.int32)
     t = jnp.broadcast_to(t.reshape(-1, num_agents) if t.ndim else t, (draws, num_agents))  # (K, A)
     eps = jax.random.normal(k_eps, (draws, num_agents, x_dim), x0.dtype)
@@ -187,8 +206,7 @@ def reduce_loss(sq, mask, x_dim: int):
     return jnp.sum(sq * mask) / (x_dim * jnp.maximum(jnp.sum(mask), 1.0))
 
 
-def batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic, t=None,
-                   keys=None):
+def batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic, t=None, keys=None):
     """Per-scene terms vmapped over the batch; scene b uses ``split(key, B)[b]`` (or ``keys[b]``)."""
     if keys is None:
         keys = jax.random.split(key, batch["x0"].shape[0])
@@ -204,6 +222,7 @@ def batched_terms(graphdef, params, rest, batch, key, sched, cfg, deterministic,
 # State, update step, validation
 # ----------------------------------------------------------------------------------------------
 
+
 def split_model(model):
     """``(graphdef, params, rest)`` with params = the ``nnx.Param`` variables."""
     return nnx.split(model, nnx.Param, ...)
@@ -216,13 +235,18 @@ def init_state(model, tx: optax.GradientTransformation, cfg: Config, base_key=No
     if base_key is None:
         base_key = jax.random.key(cfg.train.seed)
     return TrainState(
-        step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params),
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        rest=rest,
+        opt_state=tx.init(params),
         ema_params=params if cfg.train.ema_decay is not None else None,
-        base_key=jax.random.key_data(base_key))
+        base_key=jax.random.key_data(base_key),
+    )
 
 
-def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config,
-                    micro_batch: int | None = None) -> Callable:
+def make_train_step(
+    graphdef, tx: optax.GradientTransformation, cfg: Config, micro_batch: int | None = None
+) -> Callable:
     """Returns the jitted, donated ``update(state, batch, base_key) -> (state, metrics)``.
 
     ``base_key`` is a typed PRNG key (``jax.random.key(seed)``); the step's key is
@@ -250,18 +274,21 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config,
     def grads_chunked(state, batch, key):
         num_scenes = batch["x0"].shape[0]
         if num_scenes % micro_batch:
-            raise ValueError(f"micro_batch {micro_batch} does not divide the batch size "
-                             f"{num_scenes}")
+            raise ValueError(
+                f"micro_batch {micro_batch} does not divide the batch size {num_scenes}"
+            )
         n = num_scenes // micro_batch
         keys = jax.random.split(key, num_scenes)  # the same per-scene keys as grads_full
         n_mask = jnp.sum(batch["loss_mask"].astype(jnp.float32))
         denom = x_dim * jnp.maximum(n_mask, 1.0)
-        chunks = jax.tree.map(lambda x: x.reshape((n, micro_batch) + x.shape[1:]),
-                              {"batch": batch, "keys": keys})
+        chunks = jax.tree.map(
+            lambda x: x.reshape((n, micro_batch) + x.shape[1:]), {"batch": batch, "keys": keys}
+        )
 
         def chunk_loss(params, ch):
-            terms = batched_terms(graphdef, params, state.rest, ch["batch"], None, sched, cfg,
-                                   False, keys=ch["keys"])
+            terms = batched_terms(
+                graphdef, params, state.rest, ch["batch"], None, sched, cfg, False, keys=ch["keys"]
+            )
             return jnp.sum(terms["sq"] * terms["mask"]) / denom
 
         def body(acc, ch):
@@ -292,8 +319,9 @@ def make_train_step(graphdef, tx: optax.GradientTransformation, cfg: Config,
             "l2_updates": optax.tree.norm(updates),
             "lr": _current_lr(tx, state.step),
         }
-        new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
-                                  ema_params=ema_params)
+        new_state = state.replace(
+            step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema_params
+        )
         return new_state, metrics
 
     return jax.jit(update, donate_argnums=(0,))
@@ -328,11 +356,14 @@ def make_eval_step(graphdef, cfg: Config) -> Callable:
 
     def evaluate(params, rest, batch, key):
         terms = batched_terms(graphdef, params, rest, batch, key, sched, cfg, True)
-        out = {"sq_sum": jnp.sum(terms["sq"] * terms["mask"]),
-               "elements": x_dim * jnp.sum(terms["mask"])}
+        out = {
+            "sq_sum": jnp.sum(terms["sq"] * terms["mask"]),
+            "elements": x_dim * jnp.sum(terms["mask"]),
+        }
         if "fut_target" in batch:
-            mon = batched_terms(graphdef, params, rest, batch, jax.random.fold_in(key, 1), sched,
-                                 cfg, True, t=t_max)
+            mon = batched_terms(
+                graphdef, params, rest, batch, jax.random.fold_in(key, 1), sched, cfg, True, t=t_max
+            )
             out.update(one_step_monitor(mon["x0_hat"], batch, cfg))
         return out
 
@@ -358,25 +389,35 @@ def one_step_monitor(x0_hat, batch, cfg: Config):
     last = jnp.argmax(jnp.where(m > 0, jnp.arange(tf), -1), axis=-1)
     fde = jnp.take_along_axis(err, last[..., None], axis=-1)[..., 0]
     focal = batch["is_focal"].astype(jnp.float32) * (n_valid > 0)
-    return {"ade_sum": jnp.sum(ade * focal), "fde_sum": jnp.sum(fde * focal),
-            "focal": jnp.sum(focal)}
+    return {
+        "ade_sum": jnp.sum(ade * focal),
+        "fde_sum": jnp.sum(fde * focal),
+        "focal": jnp.sum(focal),
+    }
 
 
 def check_finite(metrics: Mapping[str, Any]) -> None:
     """Raises FloatingPointError naming the step if the (host) loss is not finite."""
     loss = float(np.asarray(metrics["loss"]))
     if not math.isfinite(loss):
-        raise FloatingPointError(f"non-finite training loss {loss} at step {int(metrics['step'])}; "
-                                 "stopping (restart from the last checkpoint with a lower LR)")
+        raise FloatingPointError(
+            f"non-finite training loss {loss} at step {int(metrics['step'])}; "
+            "stopping (restart from the last checkpoint with a lower LR)"
+        )
 
 
 # ----------------------------------------------------------------------------------------------
 # Batches from scene records
 # ----------------------------------------------------------------------------------------------
 
-def batch_from_records(records: Sequence[Mapping[str, Any]], monitor: bool = True,
-                       frames: bool = True, representation: str = "polynomial",
-                       seq_map_points: int = 10) -> dict[str, np.ndarray]:
+
+def batch_from_records(
+    records: Sequence[Mapping[str, Any]],
+    monitor: bool = True,
+    frames: bool = True,
+    representation: str = "polynomial",
+    seq_map_points: int = 10,
+) -> dict[str, np.ndarray]:
     """Stacks per-scene ``features.model_inputs`` of scene records into a numpy batch (host side).
 
     Args:
@@ -390,16 +431,19 @@ def batch_from_records(records: Sequence[Mapping[str, Any]], monitor: bool = Tru
     Returns:
       dict of (B, ...) arrays; float64 inputs are cast to float32.
     """
-    rep = representation_of(ModelConfig(representation=representation,
-                                        seq_map_points=seq_map_points))
+    rep = representation_of(
+        ModelConfig(representation=representation, seq_map_points=seq_map_points)
+    )
     rows = []
     for rec in records:
         row = dict(rep.inputs(rec))
         if monitor:
             tb = features.target_builder(rec)
             row["fut_target"] = tb["target"][..., :2]
-            row["fut_mask"] = np.asarray(rec["agent_y_mask"], bool) & np.asarray(
-                rec["agent_valid"], bool)[:, None]
+            row["fut_mask"] = (
+                np.asarray(rec["agent_y_mask"], bool)
+                & np.asarray(rec["agent_valid"], bool)[:, None]
+            )
             row["is_focal"] = np.asarray(rec["agent_category"]) == FOCAL_CATEGORY
         if frames:
             row["global_origin"] = np.asarray(rec["global_origin"])
@@ -416,11 +460,13 @@ def batch_from_records(records: Sequence[Mapping[str, Any]], monitor: bool = Tru
 # Data parallelism
 # ----------------------------------------------------------------------------------------------
 
+
 def make_mesh(devices=None) -> jax.sharding.Mesh:
     """1-D mesh named ``data`` over all local devices (or the given ones)."""
     devices = list(devices) if devices is not None else jax.local_devices()
-    return jax.make_mesh((len(devices),), (DATA_AXIS,), devices=devices,
-                         axis_types=(jax.sharding.AxisType.Auto,))
+    return jax.make_mesh(
+        (len(devices),), (DATA_AXIS,), devices=devices, axis_types=(jax.sharding.AxisType.Auto,)
+    )
 
 
 def batch_sharding(mesh) -> NamedSharding:
@@ -436,8 +482,10 @@ def shard_batch(batch, mesh):
     n = mesh.shape[DATA_AXIS]
     for k, v in batch.items():
         if v.shape[0] % n:
-            raise ValueError(f"batch field {k!r} has {v.shape[0]} scenes, not divisible by the "
-                             f"{n} devices of the mesh")
+            raise ValueError(
+                f"batch field {k!r} has {v.shape[0]} scenes, not divisible by the "
+                f"{n} devices of the mesh"
+            )
     return jax.device_put(batch, batch_sharding(mesh))
 
 

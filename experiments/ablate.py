@@ -43,11 +43,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-
 COLUMNS = (
-    ("realism_meta_metric", "Realism meta", 4), ("kinematic_metrics", "Kinematic", 4),
-    ("interactive_metrics", "Interactive", 4), ("map_based_metrics", "Map", 4),
-    ("min_average_displacement_error", "minADE (WOSAC, m)", 3), ("min_ade", "minADE (m)", 3),
+    ("realism_meta_metric", "Realism meta", 4),
+    ("kinematic_metrics", "Kinematic", 4),
+    ("interactive_metrics", "Interactive", 4),
+    ("map_based_metrics", "Map", 4),
+    ("min_average_displacement_error", "minADE (WOSAC, m)", 3),
+    ("min_ade", "minADE (m)", 3),
     ("coverage", "Coverage (m)", 3),
 )
 SPEC_KEYS = {"out", "train_shards", "eval_shards", "config", "set", "seed", "eval", "variants"}
@@ -61,6 +63,7 @@ class AblationError(RuntimeError):
 # --------------------------------------------------------------------------------------------
 # Spec
 # --------------------------------------------------------------------------------------------
+
 
 def load_spec(path) -> dict:
     """Reads and validates a spec; relative paths are resolved against the spec's folder."""
@@ -90,8 +93,9 @@ def load_spec(path) -> dict:
         if extra:
             raise AblationError(f"{path}: variant {v['name']!r} has unknown keys {extra}")
         if "train.seed" in v.get("set", {}):
-            raise AblationError(f"{path}: variant {v['name']!r} sets train.seed; the seed is "
-                                "shared (spec 'seed')")
+            raise AblationError(
+                f"{path}: variant {v['name']!r} sets train.seed; the seed is shared (spec 'seed')"
+            )
     base = path.parent
 
     def res(p):
@@ -100,8 +104,10 @@ def load_spec(path) -> dict:
     spec = dict(spec)
     spec["out"] = res(spec["out"])
     spec["train_shards"], spec["eval_shards"] = res(spec["train_shards"]), res(spec["eval_shards"])
-    spec["variants"] = [dict(v, train_shards=res(v.get("train_shards")),
-                             eval_shards=res(v.get("eval_shards"))) for v in spec["variants"]]
+    spec["variants"] = [
+        dict(v, train_shards=res(v.get("train_shards")), eval_shards=res(v.get("eval_shards")))
+        for v in spec["variants"]
+    ]
     spec["_path"] = str(path)
     return spec
 
@@ -116,8 +122,9 @@ def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
     try:
         cfg = get_config(spec.get("config", "base"), **overrides)
     except (TypeError, ValueError, KeyError) as e:  # ConfigError is a ValueError
-        raise AblationError(f"{spec['_path']}: variant {variant['name']!r}: bad override ({e})") \
-            from e
+        raise AblationError(
+            f"{spec['_path']}: variant {variant['name']!r}: bad override ({e})"
+        ) from e
     seed = int(spec.get("seed", cfg.train.seed))
     return replace(cfg, **{"train.seed": seed}, data=sizes)
 
@@ -125,6 +132,7 @@ def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
 # --------------------------------------------------------------------------------------------
 # One variant
 # --------------------------------------------------------------------------------------------
+
 
 def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: bool) -> dict:
     """Trains (``epd_jax.loop``), exports and evaluates (``epd_jax.evaluate``) one variant; writes
@@ -145,42 +153,69 @@ def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: b
     cfg = variant_config(spec, variant, sizes)
     if progress:
         print(f"[{name}] training ({cfg.model.representation}, {train_shards})", file=sys.stderr)
-    tr = loop.train_and_evaluate(cfg, train_shards, None, workdir, export_to=workdir / "params",
-                                 progress=False, log=_logger(progress, name))
+    tr = loop.train_and_evaluate(
+        cfg,
+        train_shards,
+        None,
+        workdir,
+        export_to=workdir / "params",
+        progress=False,
+        log=_logger(progress, name),
+    )
     e = dict(spec.get("eval", {}))
-    eval_fields = {"num_samples": int(e.get("samples", 32)),
-                   "ddim_steps": int(e.get("ddim_steps", 10)), "subset": e.get("subset", "all"),
-                   "batch_size": int(e.get("batch_size", 8)),
-                   "wosac_config": str(e.get("config", "2024")),
-                   "postprocess": bool(e.get("postprocess", True)),
-                   "seed": int(spec.get("seed", 0))}
+    eval_fields = {
+        "num_samples": int(e.get("samples", 32)),
+        "ddim_steps": int(e.get("ddim_steps", 10)),
+        "subset": e.get("subset", "all"),
+        "batch_size": int(e.get("batch_size", 8)),
+        "wosac_config": str(e.get("config", "2024")),
+        "postprocess": bool(e.get("postprocess", True)),
+        "seed": int(spec.get("seed", 0)),
+    }
     model = checkpoint.load_model(tr.export)
     ecfg = replace(model.config, **{f"eval.{k}": v for k, v in eval_fields.items()}).eval
     if progress:
-        print(f"[{name}] evaluating ({eval_shards}, S={ecfg.num_samples}, K={ecfg.ddim_steps})",
-              file=sys.stderr)
+        print(
+            f"[{name}] evaluating ({eval_shards}, S={ecfg.num_samples}, K={ecfg.ddim_steps})",
+            file=sys.stderr,
+        )
     res = ev_lib.timed_pass(model, ev_lib.SceneSet(eval_shards, ecfg, cfg.model), ecfg)
     with (workdir / "eval_rows.jsonl").open("w") as f:
         for r in res["rows"]:
             f.write(json.dumps(r, sort_keys=True) + "\n")
-    metrics = {f: res["predictors"][ev_lib.MODEL].get(f, {"mean": math.nan, "std": math.nan})
-               for f, _, _ in COLUMNS}
-    result = {
-        "name": name, "representation": cfg.model.representation,
-        "degrees": {"hist": cfg.model.hist_degree, "fut": cfg.model.fut_degree,
-                    "map": cfg.model.map_degree},
-        "overrides": variant.get("set", {}), "train_shards": train_shards,
-        "eval_shards": eval_shards, "num_params": tr.num_params, "steps": tr.steps,
-        "train_s": tr.train_s, "train_s_per_step": tr.train_s_per_step,
-        "first_step_s": tr.first_step_s, "final_loss": tr.final_loss,
-        "weights": model.source,
-        "sample_s_per_scene": res["sample_s_per_scene"], "compile_sampler_s": res["compile_s"],
-        "compiles_during_timing": res["compiles_during_timing"],
-        "num_eval_scenes": res["num_scenes"], "samples": ecfg.num_samples,
-        "ddim_steps": ecfg.ddim_steps, "metrics": metrics,
+    metrics = {
+        f: res["predictors"][ev_lib.MODEL].get(f, {"mean": math.nan, "std": math.nan})
+        for f, _, _ in COLUMNS
     }
-    (workdir / "eval.json").write_text(json.dumps(
-        {k2: v for k2, v in res.items() if k2 != "rows"}, indent=2, sort_keys=True))
+    result = {
+        "name": name,
+        "representation": cfg.model.representation,
+        "degrees": {
+            "hist": cfg.model.hist_degree,
+            "fut": cfg.model.fut_degree,
+            "map": cfg.model.map_degree,
+        },
+        "overrides": variant.get("set", {}),
+        "train_shards": train_shards,
+        "eval_shards": eval_shards,
+        "num_params": tr.num_params,
+        "steps": tr.steps,
+        "train_s": tr.train_s,
+        "train_s_per_step": tr.train_s_per_step,
+        "first_step_s": tr.first_step_s,
+        "final_loss": tr.final_loss,
+        "weights": model.source,
+        "sample_s_per_scene": res["sample_s_per_scene"],
+        "compile_sampler_s": res["compile_s"],
+        "compiles_during_timing": res["compiles_during_timing"],
+        "num_eval_scenes": res["num_scenes"],
+        "samples": ecfg.num_samples,
+        "ddim_steps": ecfg.ddim_steps,
+        "metrics": metrics,
+    }
+    (workdir / "eval.json").write_text(
+        json.dumps({k2: v for k2, v in res.items() if k2 != "rows"}, indent=2, sort_keys=True)
+    )
     # result.json last: its presence marks the variant finished.
     (workdir / "result.json").write_text(json.dumps(result, indent=2, sort_keys=True))
     return result
@@ -190,12 +225,14 @@ def _logger(progress: bool, name: str):
     def log(msg: str) -> None:
         if progress:
             print(f"  [{name}] {msg}", file=sys.stderr)
+
     return log
 
 
 # --------------------------------------------------------------------------------------------
 # Driver and reports
 # --------------------------------------------------------------------------------------------
+
 
 def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) -> dict:
     """Runs every unfinished variant of the spec, then writes the comparison.
@@ -223,8 +260,14 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
             continue
         results.append(run_variant(spec, v, progress))
         ran.append(v["name"])
-    summary = {"spec": spec["_path"], "eval": spec.get("eval", {}), "set": spec.get("set", {}),
-               "seed": spec.get("seed"), "results": results, "ran": ran}
+    summary = {
+        "spec": spec["_path"],
+        "eval": spec.get("eval", {}),
+        "set": spec.get("set", {}),
+        "seed": spec.get("seed"),
+        "results": results,
+        "ran": ran,
+    }
     (out / "comparison.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
     (out / "comparison.md").write_text(markdown(summary))
     if results:
@@ -234,13 +277,18 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
 
 def markdown(summary: Mapping[str, Any]) -> str:
     e = summary.get("eval", {})
-    lines = ["# Ablations", "",
-             f"Spec `{summary['spec']}`: shared overrides `{json.dumps(summary.get('set', {}))}`, "
-             f"seed {summary.get('seed')}, evaluation S = {e.get('samples', 32)}, "
-             f"K = {e.get('ddim_steps', 10)}, subset `{e.get('subset', 'all')}`.", "",
-             "| Variant | Repr. | Degrees h/f/m | Params | " + " | ".join(h for _, h, _ in COLUMNS)
-             + " | Train (s) | Train compile+1st (s) | Sampling (ms/scene) |",
-             "|---" * (len(COLUMNS) + 7) + "|"]
+    lines = [
+        "# Ablations",
+        "",
+        f"Spec `{summary['spec']}`: shared overrides `{json.dumps(summary.get('set', {}))}`, "
+        f"seed {summary.get('seed')}, evaluation S = {e.get('samples', 32)}, "
+        f"K = {e.get('ddim_steps', 10)}, subset `{e.get('subset', 'all')}`.",
+        "",
+        "| Variant | Repr. | Degrees h/f/m | Params | "
+        + " | ".join(h for _, h, _ in COLUMNS)
+        + " | Train (s) | Train compile+1st (s) | Sampling (ms/scene) |",
+        "|---" * (len(COLUMNS) + 7) + "|",
+    ]
     for r in summary["results"]:
         d = r["degrees"]
         cells = []
@@ -248,28 +296,42 @@ def markdown(summary: Mapping[str, Any]) -> str:
             m = r["metrics"].get(f, {})
             mean, std = m.get("mean", math.nan), m.get("std", math.nan)
             cells.append("–" if not np.isfinite(mean) else f"{mean:.{dig}f} ± {std:.{dig}f}")
-        lines.append(f"| {r['name']} | {r['representation']} | {d['hist']}/{d['fut']}/{d['map']} "
-                     f"| {r['num_params']:,} | " + " | ".join(cells)
-                     + f" | {r['train_s']:.1f} ({r['steps']} steps) | {r['first_step_s']:.1f} "
-                     f"| {1e3 * r['sample_s_per_scene']:.1f} |")
-    lines += ["", "Mean ± std over evaluation scenes. Train time: updates after the first "
-              "(compile + first update reported apart). Sampling: compiled sampler per scene.", ""]
+        lines.append(
+            f"| {r['name']} | {r['representation']} | {d['hist']}/{d['fut']}/{d['map']} "
+            f"| {r['num_params']:,} | "
+            + " | ".join(cells)
+            + f" | {r['train_s']:.1f} ({r['steps']} steps) | {r['first_step_s']:.1f} "
+            f"| {1e3 * r['sample_s_per_scene']:.1f} |"
+        )
+    lines += [
+        "",
+        "Mean ± std over evaluation scenes. Train time: updates after the first "
+        "(compile + first update reported apart). Sampling: compiled sampler per scene.",
+        "",
+    ]
     return "\n".join(lines)
 
 
 def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
     """Bar panels per variant: realism meta, minADE, train time, sampling time."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     res = summary["results"]
     names = [r["name"] for r in res]
     panels = [
-        ("realism meta", [r["metrics"]["realism_meta_metric"]["mean"] for r in res],
-         [r["metrics"]["realism_meta_metric"]["std"] for r in res]),
-        ("minADE (WOSAC, m)", [r["metrics"]["min_average_displacement_error"]["mean"] for r in res],
-         [r["metrics"]["min_average_displacement_error"]["std"] for r in res]),
+        (
+            "realism meta",
+            [r["metrics"]["realism_meta_metric"]["mean"] for r in res],
+            [r["metrics"]["realism_meta_metric"]["std"] for r in res],
+        ),
+        (
+            "minADE (WOSAC, m)",
+            [r["metrics"]["min_average_displacement_error"]["mean"] for r in res],
+            [r["metrics"]["min_average_displacement_error"]["std"] for r in res],
+        ),
         ("train time (s)", [r["train_s"] for r in res], None),
         ("sampling (ms/scene)", [1e3 * r["sample_s_per_scene"] for r in res], None),
     ]
@@ -292,8 +354,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from epd_jax.evaluate import EvalError
     from epd_jax.loop import TrainError
 
-    ap = argparse.ArgumentParser(prog="python -m experiments.ablate",
-                                 description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.ablate", description=__doc__.split("\n\n")[0]
+    )
     ap.add_argument("--spec", required=True, help="ablation spec (JSON)")
     ap.add_argument("--only", default=None, help="comma list: run only these variants now")
     ap.add_argument("--quiet", action="store_true")
@@ -301,8 +364,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     try:
         summary = ablate(args.spec, only, progress=not args.quiet)
-    except (AblationError, EvalError, CheckpointError, ConfigError, TrainError, FileNotFoundError,
-            data.ManifestMismatchError, data.ShardFormatError) as e:
+    except (
+        AblationError,
+        EvalError,
+        CheckpointError,
+        ConfigError,
+        TrainError,
+        FileNotFoundError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+    ) as e:
         print(f"ablate: {e}", file=sys.stderr)
         return 2
     print(markdown(summary))

@@ -55,6 +55,7 @@ class DemoError(RuntimeError):
 # Settings
 # --------------------------------------------------------------------------------------------
 
+
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
     """Everything a demo run depends on (the stage keys are built from these).
@@ -108,10 +109,25 @@ class DemoSettings:
     tiny: bool = False
 
 
-TINY = dict(train_scenes=4, val_scenes=2, steps=3, batch_size=2, model="smoke", prior_steps=20,
-            max_agents=16, max_map_elements=32, sensor_stride=100, sensor_limit=1,
-            num_samples=32, ddim_steps=5, workers=1, eval_batch_size=1, plots=1,
-            val_during_training=False, progress=False)
+TINY = dict(
+    train_scenes=4,
+    val_scenes=2,
+    steps=3,
+    batch_size=2,
+    model="smoke",
+    prior_steps=20,
+    max_agents=16,
+    max_map_elements=32,
+    sensor_stride=100,
+    sensor_limit=1,
+    num_samples=32,
+    ddim_steps=5,
+    workers=1,
+    eval_batch_size=1,
+    plots=1,
+    val_during_training=False,
+    progress=False,
+)
 
 
 # The released architecture costs ~12x the smoke model per step on CPU (6.1 vs 0.51 CPU-s at batch
@@ -135,6 +151,7 @@ def _digest(obj) -> str:
 # --------------------------------------------------------------------------------------------
 # Stage runner
 # --------------------------------------------------------------------------------------------
+
 
 @dataclasses.dataclass
 class StageResult:
@@ -167,8 +184,9 @@ class Runner:
         self.log = log
         self._k = 0
 
-    def stage(self, name: str, key: dict, fn: Callable[[pathlib.Path], dict],
-              needs: tuple[str, ...] = ()) -> StageResult:
+    def stage(
+        self, name: str, key: dict, fn: Callable[[pathlib.Path], dict], needs: tuple[str, ...] = ()
+    ) -> StageResult:
         """Runs ``fn(folder) -> info`` unless ``folder/DONE.json`` holds the same key.
 
         ``key`` is extended with the digests of the stages in ``needs``, so a changed input
@@ -182,8 +200,15 @@ class Runner:
         if done.is_file():
             prev = json.loads(done.read_text())
             if prev.get("key") == json.loads(json.dumps(key, default=str)):
-                res = StageResult(name, folder, key, prev["info"], prev["seconds"], True,
-                                  prev.get("cpu_seconds", 0.0))
+                res = StageResult(
+                    name,
+                    folder,
+                    key,
+                    prev["info"],
+                    prev["seconds"],
+                    True,
+                    prev.get("cpu_seconds", 0.0),
+                )
                 self.results[name] = res
                 self.log(f"{head}: complete, skipped ({prev['info'].get('summary', '')})")
                 return res
@@ -202,13 +227,19 @@ class Runner:
             raise DemoError(f"stage {name!r} failed: {type(e).__name__}: {e}") from e
         seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
         tmp = folder / (DONE + ".tmp")
-        tmp.write_text(json.dumps({"key": key, "info": info, "seconds": seconds,
-                                   "cpu_seconds": cpu}, indent=1, default=str))
+        tmp.write_text(
+            json.dumps(
+                {"key": key, "info": info, "seconds": seconds, "cpu_seconds": cpu},
+                indent=1,
+                default=str,
+            )
+        )
         tmp.replace(done)
         res = StageResult(name, folder, key, info, seconds, False, cpu)
         self.results[name] = res
-        self.log(f"{head}: done in {seconds:.1f} s wall, {cpu:.1f} s CPU "
-                 f"({info.get('summary', '')})")
+        self.log(
+            f"{head}: done in {seconds:.1f} s wall, {cpu:.1f} s CPU ({info.get('summary', '')})"
+        )
         return res
 
 
@@ -216,9 +247,16 @@ class Runner:
 # Data stages
 # --------------------------------------------------------------------------------------------
 
+
 def _complete_scenarios(folder: pathlib.Path) -> list[pathlib.Path]:
-    return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")
-                  and any(p.glob("scenario_*.parquet")) and any(p.glob("log_map_archive_*.json")))
+    return sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_dir()
+        and not p.name.startswith(".")
+        and any(p.glob("scenario_*.parquet"))
+        and any(p.glob("log_map_archive_*.json"))
+    )
 
 
 def stage_sumo(s: DemoSettings, split: str) -> tuple[dict, Callable]:
@@ -231,15 +269,20 @@ def stage_sumo(s: DemoSettings, split: str) -> tuple[dict, Callable]:
         from data_prep.sumo.generate import JobSettings, generate
 
         raw = folder / "raw"
-        res = generate(raw, n, seed, s.workers, JobSettings(network=network),
-                       progress=s.progress)
+        res = generate(raw, n, seed, s.workers, JobSettings(network=network), progress=s.progress)
         got = _complete_scenarios(raw)
         if len(got) != n:
-            raise DemoError(f"sumo-{split}: {len(got)} complete scenario folders in {raw}, "
-                            f"expected {n}")
-        return {"raw": str(raw), "scenes": len(res["scenarios"]), "network": network,
-                "seed": seed, "cpu_seconds": res["cpu_seconds"],
-                "summary": f"{n} SUMO scenes on {network!r}, seed {seed}"}
+            raise DemoError(
+                f"sumo-{split}: {len(got)} complete scenario folders in {raw}, expected {n}"
+            )
+        return {
+            "raw": str(raw),
+            "scenes": len(res["scenarios"]),
+            "network": network,
+            "seed": seed,
+            "cpu_seconds": res["cpu_seconds"],
+            "summary": f"{n} SUMO scenes on {network!r}, seed {seed}",
+        }
 
     return key, run
 
@@ -251,13 +294,18 @@ def stage_sensor(s: DemoSettings) -> tuple[dict, Callable]:
         from data_prep import av2_sensor
 
         raw = folder / "raw"
-        summ = av2_sensor.convert_logs(s.sensor_logs, raw, stride=s.sensor_stride,
-                                       limit=s.sensor_limit)
+        summ = av2_sensor.convert_logs(
+            s.sensor_logs, raw, stride=s.sensor_stride, limit=s.sensor_limit
+        )
         if not summ.folders:
             raise DemoError(f"sensor: no scene from {s.sensor_logs} ({summ.skipped})")
-        return {"raw": str(raw), "scenes": len(summ.folders), "skipped": summ.skipped,
-                "sweep_dt": summ.sweep_dt,
-                "summary": f"{len(summ.folders)} scenes from {len(summ.sweep_dt)} sensor logs"}
+        return {
+            "raw": str(raw),
+            "scenes": len(summ.folders),
+            "skipped": summ.skipped,
+            "sweep_dt": summ.sweep_dt,
+            "summary": f"{len(summ.folders)} scenes from {len(summ.sweep_dt)} sensor logs",
+        }
 
     return key, run
 
@@ -270,36 +318,53 @@ def stage_priors(s: DemoSettings, train_raw: pathlib.Path) -> tuple[dict, Callab
 
         if s.priors is not None:
             pri = load_priors(s.priors, "argoverse2")
-            return {"root": str(pathlib.Path(s.priors).resolve()), "sha256": pri.sha256,
-                    "estimated": False, "summary": f"given: {s.priors}"}
+            return {
+                "root": str(pathlib.Path(s.priors).resolve()),
+                "sha256": pri.sha256,
+                "estimated": False,
+                "summary": f"given: {s.priors}",
+            }
         from data_prep import priors_estimate as pe
 
         out = folder / "argoverse2"
         settings = pe.FitSettings(steps=s.prior_steps, batch_size=512)
         # Degrees 1..6: the loader reads entry d-1 of degree d (5 for 5 s, 6 for 6 s).
-        pe.estimate_dataset(train_raw, out, "sumo-demo", degrees=range(1, 7), settings=settings,
-                            progress=s.progress)
-        missing = [f for f in FAMILIES for k in (5, 6)
-                   if not (out / f / f"{f}_{k}s.json").is_file()]
+        pe.estimate_dataset(
+            train_raw, out, "sumo-demo", degrees=range(1, 7), settings=settings, progress=s.progress
+        )
+        missing = [
+            f for f in FAMILIES for k in (5, 6) if not (out / f / f"{f}_{k}s.json").is_file()
+        ]
         if missing:
-            raise DemoError(f"priors: the training scenes have no windows for {sorted(set(missing))}"
-                            f" (data_prep.priors_estimate.estimate_dataset wrote none); use more "
-                            f"--scenes or --priors DIR")
+            raise DemoError(
+                f"priors: the training scenes have no windows for {sorted(set(missing))}"
+                f" (data_prep.priors_estimate.estimate_dataset wrote none); use more "
+                f"--scenes or --priors DIR"
+            )
         pri = load_priors(folder, "argoverse2")
-        return {"root": str(folder), "sha256": pri.sha256, "estimated": True,
-                "summary": f"estimated from {train_raw} ({s.prior_steps} Adam steps)"}
+        return {
+            "root": str(folder),
+            "sha256": pri.sha256,
+            "estimated": True,
+            "summary": f"estimated from {train_raw} ({s.prior_steps} Adam steps)",
+        }
 
     return key, run
 
 
-def stage_shards(s: DemoSettings, splits: dict[str, tuple[pathlib.Path, str]],
-                 priors_root: pathlib.Path) -> tuple[dict, Callable]:
+def stage_shards(
+    s: DemoSettings, splits: dict[str, tuple[pathlib.Path, str]], priors_root: pathlib.Path
+) -> tuple[dict, Callable]:
     """Shards of every split with the ``python -m data_prep av2`` command (``run_av2``)."""
     from data_prep import scene, shards
 
     code = shards.code_version(scene.prepare_scenario)["source_sha256"]
-    key = {"max_agents": s.max_agents, "max_map_elements": s.max_map_elements, "code": code,
-           "splits": sorted(splits)}
+    key = {
+        "max_agents": s.max_agents,
+        "max_map_elements": s.max_map_elements,
+        "code": code,
+        "splits": sorted(splits),
+    }
 
     def run(folder: pathlib.Path) -> dict:
         from data_prep.__main__ import main as prep_main
@@ -308,10 +373,28 @@ def stage_shards(s: DemoSettings, splits: dict[str, tuple[pathlib.Path, str]],
         info = {}
         for name, (raw, split) in splits.items():
             out = folder / name
-            argv = ["av2", "--raw", str(raw), "--out", str(out), "--priors", str(priors_root),
-                    "--split", split, "--workers", str(s.workers), "--max-agents",
-                    str(s.max_agents), "--max-map-elements", str(s.max_map_elements),
-                    "--shard-size", "64", "--no-progress", "--prepare", PREPARE]
+            argv = [
+                "av2",
+                "--raw",
+                str(raw),
+                "--out",
+                str(out),
+                "--priors",
+                str(priors_root),
+                "--split",
+                split,
+                "--workers",
+                str(s.workers),
+                "--max-agents",
+                str(s.max_agents),
+                "--max-map-elements",
+                str(s.max_map_elements),
+                "--shard-size",
+                "64",
+                "--no-progress",
+                "--prepare",
+                PREPARE,
+            ]
             rc = prep_main(argv)
             if rc != 0:
                 raise DemoError(f"shards: `python -m data_prep {' '.join(argv)}` exited with {rc}")
@@ -327,6 +410,7 @@ def stage_shards(s: DemoSettings, splits: dict[str, tuple[pathlib.Path, str]],
 # Model stages
 # --------------------------------------------------------------------------------------------
 
+
 def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
     """The demo's training config: ``smoke``, ``S`` (``small``) or ``base`` (``full``) of
     ``experiments.configs``
@@ -334,8 +418,10 @@ def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
     name = {"smoke": "smoke", "small": "S", "full": "base"}[s.model]
     steps_per_epoch = max(1, s.train_scenes // s.batch_size)
     return name, {
-        "data.max_agents": s.max_agents, "data.max_map_elements": s.max_map_elements,
-        "train.max_steps": s.steps, "train.batch_size": s.batch_size,
+        "data.max_agents": s.max_agents,
+        "data.max_map_elements": s.max_map_elements,
+        "train.max_steps": s.steps,
+        "train.batch_size": s.batch_size,
         "train.steps_per_epoch": steps_per_epoch,
         "train.epochs": max(1, -(-s.steps // steps_per_epoch)),
         "train.warmup_epochs": 1,
@@ -343,11 +429,13 @@ def config_overrides(s: DemoSettings) -> tuple[str, dict[str, Any]]:
         "train.eval_every": max(1, s.steps // 4),
         # A few checkpoints (each save costs ~1 s): the last step always saves.
         "train.checkpoint_every": max(1, s.steps // 4) if s.steps >= 8 else s.steps,
-        "eval.num_samples": s.num_samples, "eval.ddim_steps": s.ddim_steps,
+        "eval.num_samples": s.num_samples,
+        "eval.ddim_steps": s.ddim_steps,
         # The short-budget recipe of BENCHMARKS ("Why the short runs were dispersed"): unit-RMS
         # diffusion units (3 m ~ the RMS of SUMO displacements), v-prediction, and EMA weights
         # for sampling with a horizon of ~1/6 of the run (init weight 0.25 % at 600+ steps).
-        "model.x0_scale": DEMO_X0_SCALE, "model.prediction": "v",
+        "model.x0_scale": DEMO_X0_SCALE,
+        "model.prediction": "v",
         "train.ema_decay": ema_decay_for(s.steps),
     }
 
@@ -368,27 +456,56 @@ def model_config(s: DemoSettings):
 # CLI
 # --------------------------------------------------------------------------------------------
 
+
 def settings_from_args(argv=None) -> DemoSettings:
-    p = argparse.ArgumentParser(prog="python -m experiments.demo", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("demo_out"),
-                   help="output root (default %(default)s); rerun with the same --out to resume")
-    p.add_argument("--scenes", type=int, default=None,
-                   help=f"SUMO training scenes (default {DemoSettings.train_scenes}; validation: a "
-                        f"quarter, at least 2)")
-    p.add_argument("--steps", type=int, default=None,
-                   help=f"training updates (default {DemoSettings.steps} smoke, "
-                        f"{FULL_DEFAULT_STEPS} full)")
-    p.add_argument("--model", choices=("smoke", "small", "full"), default=None,
-                   help="smoke: width 16; small: width 64 (config S); full: the released "
-                        "architecture (width 128)")
-    p.add_argument("--priors", type=pathlib.Path, default=None,
-                   help="priors root (<root>/argoverse2/<family>/...) instead of estimating them")
-    p.add_argument("--workers", type=int, default=None,
-                   help=f"processes for SUMO and shard preparation (default {DemoSettings.workers})")
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.demo", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path("demo_out"),
+        help="output root (default %(default)s); rerun with the same --out to resume",
+    )
+    p.add_argument(
+        "--scenes",
+        type=int,
+        default=None,
+        help=f"SUMO training scenes (default {DemoSettings.train_scenes}; validation: a "
+        f"quarter, at least 2)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help=f"training updates (default {DemoSettings.steps} smoke, {FULL_DEFAULT_STEPS} full)",
+    )
+    p.add_argument(
+        "--model",
+        choices=("smoke", "small", "full"),
+        default=None,
+        help="smoke: width 16; small: width 64 (config S); full: the released "
+        "architecture (width 128)",
+    )
+    p.add_argument(
+        "--priors",
+        type=pathlib.Path,
+        default=None,
+        help="priors root (<root>/argoverse2/<family>/...) instead of estimating them",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help=f"processes for SUMO and shard preparation (default {DemoSettings.workers})",
+    )
     p.add_argument("--seed", type=int, default=0, help="SUMO seed of the training split")
-    p.add_argument("--tiny", action="store_true",
-                   help="the test configuration (4 + 2 scenes, 3 steps; ~2-3 CPU-minutes, nearly "
-                        "all of it XLA compiles)")
+    p.add_argument(
+        "--tiny",
+        action="store_true",
+        help="the test configuration (4 + 2 scenes, 3 steps; ~2-3 CPU-minutes, nearly "
+        "all of it XLA compiles)",
+    )
     a = p.parse_args(argv)
     kw: dict[str, Any] = dict(TINY) if a.tiny else {}
     kw.update(out=a.out, seed=a.seed, priors=a.priors, tiny=a.tiny)
@@ -405,8 +522,9 @@ def settings_from_args(argv=None) -> DemoSettings:
     return s
 
 
-def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib.Path
-                ) -> tuple[dict, Callable]:
+def stage_train(
+    s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib.Path
+) -> tuple[dict, Callable]:
     """``epd_jax.loop.train_and_evaluate`` on the demo shards (resumes from its own checkpoints)."""
     base, overrides = config_overrides(s)
     key = {"model": s.model, "config": overrides, "val": s.val_during_training}
@@ -416,26 +534,38 @@ def stage_train(s: DemoSettings, train_shards: pathlib.Path, val_shards: pathlib
 
         cfg = model_config(s)
         # The tiny run skips validation during training: one compile less.
-        res = loop.train_and_evaluate(cfg, train_shards,
-                                      val_shards if s.val_during_training else None, folder,
-                                      resume=True, progress=s.progress)
+        res = loop.train_and_evaluate(
+            cfg,
+            train_shards,
+            val_shards if s.val_during_training else None,
+            folder,
+            resume=True,
+            progress=s.progress,
+        )
         metrics = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
         losses = [m for m in metrics if "loss" in m]
         vals = [m for m in metrics if "val_loss" in m]
-        info = {"workdir": str(folder), "export": str(res.export), "config": base,
-                "params": res.num_params, "steps": s.steps, "batch_size": s.batch_size,
-                "first_loss": losses[0]["loss"] if losses else None,
-                "last_loss": losses[-1]["loss"] if losses else None,
-                "last_val": vals[-1] if vals else None,
-                "summary": f"{base} model ({res.num_params:,} parameters, width "
-                           f"{cfg.model.hidden}), {s.steps} steps of batch {s.batch_size}"}
+        info = {
+            "workdir": str(folder),
+            "export": str(res.export),
+            "config": base,
+            "params": res.num_params,
+            "steps": s.steps,
+            "batch_size": s.batch_size,
+            "first_loss": losses[0]["loss"] if losses else None,
+            "last_loss": losses[-1]["loss"] if losses else None,
+            "last_val": vals[-1] if vals else None,
+            "summary": f"{base} model ({res.num_params:,} parameters, width "
+            f"{cfg.model.hidden}), {s.steps} steps of batch {s.batch_size}",
+        }
         return info
 
     return key, run
 
 
-def stage_eval(s: DemoSettings, export: pathlib.Path, shard_dirs: dict[str, pathlib.Path]
-               ) -> tuple[dict, Callable]:
+def stage_eval(
+    s: DemoSettings, export: pathlib.Path, shard_dirs: dict[str, pathlib.Path]
+) -> tuple[dict, Callable]:
     """``epd_jax.evaluate.evaluate`` of the trained model (its exported weights and settings) and
     the constant-velocity and logged-replay baselines on every evaluation split."""
     key = {"num_samples": s.num_samples, "ddim_steps": s.ddim_steps, "splits": sorted(shard_dirs)}
@@ -446,20 +576,33 @@ def stage_eval(s: DemoSettings, export: pathlib.Path, shard_dirs: dict[str, path
         from epd_jax.config import replace
 
         model = checkpoint.load_model(export)
-        ecfg = replace(model.config.eval, baselines=("cv", "replay"),
-                       batch_size=s.eval_batch_size, seed=s.seed, plots=s.plots)
+        ecfg = replace(
+            model.config.eval,
+            baselines=("cv", "replay"),
+            batch_size=s.eval_batch_size,
+            seed=s.seed,
+            plots=s.plots,
+        )
         info: dict[str, Any] = {"params": {"params": str(export), "from": model.source}}
         for name, shards_dir in shard_dirs.items():
             t0 = time.perf_counter()
-            summary = ev_lib.evaluate(shards_dir, model, ecfg, out=folder / name,
-                                      progress=s.progress, plot=plots.plot_predictions)
+            summary = ev_lib.evaluate(
+                shards_dir,
+                model,
+                ecfg,
+                out=folder / name,
+                progress=s.progress,
+                plot=plots.plot_predictions,
+            )
             (folder / name / "report.md").write_text(ev_lib.markdown(summary))
             summary.pop("rows", None)
-            info[name] = {"dir": str(folder / name), "num_scenes": summary["num_scenes"],
-                          "predictors": summary["predictors"],
-                          "seconds": time.perf_counter() - t0}
-        info["summary"] = ", ".join(
-            f"{n}: {info[n]['num_scenes']} scenes" for n in shard_dirs)
+            info[name] = {
+                "dir": str(folder / name),
+                "num_scenes": summary["num_scenes"],
+                "predictors": summary["predictors"],
+                "seconds": time.perf_counter() - t0,
+            }
+        info["summary"] = ", ".join(f"{n}: {info[n]['num_scenes']} scenes" for n in shard_dirs)
         return info
 
     return key, run
@@ -472,79 +615,113 @@ def _fmt(stat: dict | None, digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {stat['std']:.{digits}f}"
 
 
-REPORT_FIELDS = (("realism_meta_metric", "Realism meta"), ("kinematic_metrics", "Kinematic"),
-                 ("interactive_metrics", "Interactive"), ("map_based_metrics", "Map"),
-                 ("min_ade", "minADE (m)"), ("min_fde", "minFDE (m)"))
-SPLIT_TITLES = {"sumo-val": "SUMO validation (unseen network)",
-                "sensor": "AV2 sensor logs (real, converted)",
-                "a2-real": "Real Argoverse 2 scenario"}
+REPORT_FIELDS = (
+    ("realism_meta_metric", "Realism meta"),
+    ("kinematic_metrics", "Kinematic"),
+    ("interactive_metrics", "Interactive"),
+    ("map_based_metrics", "Map"),
+    ("min_ade", "minADE (m)"),
+    ("min_fde", "minFDE (m)"),
+)
+SPLIT_TITLES = {
+    "sumo-val": "SUMO validation (unseen network)",
+    "sensor": "AV2 sensor logs (real, converted)",
+    "a2-real": "Real Argoverse 2 scenario",
+}
 
 
 def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.Path:
     """``folder/report.md``: settings, stages, training, one results table per split, plots."""
     res = r.results
     tr, ev = res["train"].info, res["eval"].info
-    lines = ["# EP-Diffuser demo report", "",
-             f"Configuration: {'tiny (test)' if s.tiny else 'default'}; SUMO "
-             f"{s.train_scenes} training scenes on `{s.train_network}` (seed {s.seed}), "
-             f"{s.val_scenes} validation scenes on `{s.val_network}` (seed {s.seed + 1}); record "
-             f"caps {s.max_agents} agents / {s.max_map_elements} map elements.", "",
-             "## Stages", "", "| Stage | Wall (s) | CPU (s) | This run | What |",
-             "|---|---|---|---|---|"]
+    lines = [
+        "# EP-Diffuser demo report",
+        "",
+        f"Configuration: {'tiny (test)' if s.tiny else 'default'}; SUMO "
+        f"{s.train_scenes} training scenes on `{s.train_network}` (seed {s.seed}), "
+        f"{s.val_scenes} validation scenes on `{s.val_network}` (seed {s.seed + 1}); record "
+        f"caps {s.max_agents} agents / {s.max_map_elements} map elements.",
+        "",
+        "## Stages",
+        "",
+        "| Stage | Wall (s) | CPU (s) | This run | What |",
+        "|---|---|---|---|---|",
+    ]
     for name, st in res.items():
         if name == "report":
             continue
-        lines.append(f"| {name} | {st.seconds:.1f} | {st.cpu_seconds:.1f} | "
-                     f"{'reused' if st.skipped else 'ran'} | {st.info.get('summary', '')} |")
+        lines.append(
+            f"| {name} | {st.seconds:.1f} | {st.cpu_seconds:.1f} | "
+            f"{'reused' if st.skipped else 'ran'} | {st.info.get('summary', '')} |"
+        )
     pri = res["priors"].info
-    lines += ["", "## Model", "",
-              f"- {tr['summary']}. This is a reduced budget (the paper trains the width-128 model "
-              f"for 64 epochs on 200k scenes): expect a model that has learned the scale of "
-              f"motion, not a competitive one.",
-              f"- Recipe (options of ours, README \"Training\"): v-prediction, diffusion units of "
-              f"{DEMO_X0_SCALE:g} m, EMA decay {ema_decay_for(s.steps):g} (EMA weights sampled); "
-              f"the loss below is the cumulative MSE of v.",
-              f"- Training loss {tr['first_loss']:.4f} (first logged step) -> "
-              f"{tr['last_loss']:.4f} (last)." if tr.get("first_loss") is not None else
-              "- Training loss: not logged.",
-              f"- Priors: {'estimated from the SUMO training scenes' if pri['estimated'] else 'given'}"
-              f" (`{pri['root']}`, sha256 {pri['sha256'][:12]}).",
-              f"- Evaluation: {s.num_samples} DDIM samples ({s.ddim_steps} steps) per scene, "
-              f"post-processed, WOSAC 2024 metric; baselines constant velocity and logged replay "
-              f"(the replay is the realism ceiling).", ""]
+    lines += [
+        "",
+        "## Model",
+        "",
+        f"- {tr['summary']}. This is a reduced budget (the paper trains the width-128 model "
+        f"for 64 epochs on 200k scenes): expect a model that has learned the scale of "
+        f"motion, not a competitive one.",
+        f'- Recipe (options of ours, README "Training"): v-prediction, diffusion units of '
+        f"{DEMO_X0_SCALE:g} m, EMA decay {ema_decay_for(s.steps):g} (EMA weights sampled); "
+        f"the loss below is the cumulative MSE of v.",
+        f"- Training loss {tr['first_loss']:.4f} (first logged step) -> "
+        f"{tr['last_loss']:.4f} (last)."
+        if tr.get("first_loss") is not None
+        else "- Training loss: not logged.",
+        f"- Priors: {'estimated from the SUMO training scenes' if pri['estimated'] else 'given'}"
+        f" (`{pri['root']}`, sha256 {pri['sha256'][:12]}).",
+        f"- Evaluation: {s.num_samples} DDIM samples ({s.ddim_steps} steps) per scene, "
+        f"post-processed, WOSAC 2024 metric; baselines constant velocity and logged replay "
+        f"(the replay is the realism ceiling).",
+        "",
+    ]
     if tr.get("last_val"):
         lv = tr["last_val"]
-        lines.append("- Last validation monitor: " + ", ".join(
-            f"{k} {v:.3f}" for k, v in lv.items() if k != "step") + f" (step {lv.get('step')}).")
+        lines.append(
+            "- Last validation monitor: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in lv.items() if k != "step")
+            + f" (step {lv.get('step')})."
+        )
         lines.append("")
     lines += ["## Results", ""]
     for split in (n for n in ("sumo-val", "sensor", "a2-real") if n in ev):
         e = ev[split]
-        lines += [f"### {SPLIT_TITLES[split]}", "",
-                  f"{e['num_scenes']} scenes; full per-scene rows: `{e['dir']}/per_scenario.jsonl`,"
-                  f" the eval helper's table: `{e['dir']}/report.md`.", "",
-                  "| Method | " + " | ".join(h for _, h in REPORT_FIELDS) + " |",
-                  "|---" * (len(REPORT_FIELDS) + 1) + "|"]
+        lines += [
+            f"### {SPLIT_TITLES[split]}",
+            "",
+            f"{e['num_scenes']} scenes; full per-scene rows: `{e['dir']}/per_scenario.jsonl`,"
+            f" the eval helper's table: `{e['dir']}/report.md`.",
+            "",
+            "| Method | " + " | ".join(h for _, h in REPORT_FIELDS) + " |",
+            "|---" * (len(REPORT_FIELDS) + 1) + "|",
+        ]
         for pred in ("model", "constant_velocity", "logged_replay"):
             if pred in e["predictors"]:
                 p = e["predictors"][pred]
-                lines.append(f"| {pred} | " + " | ".join(_fmt(p.get(f)) for f, _ in REPORT_FIELDS)
-                             + " |")
+                lines.append(
+                    f"| {pred} | " + " | ".join(_fmt(p.get(f)) for f, _ in REPORT_FIELDS) + " |"
+                )
         pngs = sorted(pathlib.Path(e["dir"]).glob("plots/*.png"))
         if pngs:
             lines += [""] + [f"![{p.stem}]({os.path.relpath(p, folder)})" for p in pngs]
         lines.append("")
-    lines += ["## Where to look", "",
-              f"- Plots: `{res['eval'].folder}/<split>/plots/` (scene overlays and focal-agent "
-              f"kinematics of the first scenes of each split).",
-              f"- Training curve: `{tr['workdir']}/metrics.jsonl`; checkpoints: "
-              f"`{tr['workdir']}/checkpoints/`; exported weights: `{ev['params']['params']}`.",
-              f"- Scenario folders (A2 format): `{res['sumo-train'].info['raw']}`, "
-              f"`{res['sumo-val'].info['raw']}`"
-              + (f", `{res['sensor'].info['raw']}`" if "sensor" in res else "") + ".",
-              f"- Shards and their manifests (skips, fit errors): `{res['shards'].folder}/<split>/`.",
-              "- Rerun the same command to reuse every complete stage; change a setting and only "
-              "the stages it affects rerun.", ""]
+    lines += [
+        "## Where to look",
+        "",
+        f"- Plots: `{res['eval'].folder}/<split>/plots/` (scene overlays and focal-agent "
+        f"kinematics of the first scenes of each split).",
+        f"- Training curve: `{tr['workdir']}/metrics.jsonl`; checkpoints: "
+        f"`{tr['workdir']}/checkpoints/`; exported weights: `{ev['params']['params']}`.",
+        f"- Scenario folders (A2 format): `{res['sumo-train'].info['raw']}`, "
+        f"`{res['sumo-val'].info['raw']}`"
+        + (f", `{res['sensor'].info['raw']}`" if "sensor" in res else "")
+        + ".",
+        f"- Shards and their manifests (skips, fit errors): `{res['shards'].folder}/<split>/`.",
+        "- Rerun the same command to reuse every complete stage; change a setting and only "
+        "the stages it affects rerun.",
+        "",
+    ]
     path = folder / "report.md"
     path.write_text("\n".join(lines))
     return path
@@ -577,9 +754,11 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
     # XLA compiles dominate a short run on CPU; the persistent cache makes the evaluation splits
     # (same shapes, a fresh jitted sampler each) and any rerun reuse them.
     jax.config.update("jax_compilation_cache_dir", str((out / "jax_cache").resolve()))
-    log(f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
+    log(
+        f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
         f"; {s.train_scenes} training / {s.val_scenes} validation SUMO scenes, {s.model} model, "
-        f"{s.steps} steps)")
+        f"{s.steps} steps)"
+    )
     r = Runner(out, len(STAGES), log)
     r.stage("sumo-train", *stage_sumo(s, "train"))
     r.stage("sumo-val", *stage_sumo(s, "val"))
@@ -599,18 +778,28 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
     r.stage("priors", *stage_priors(s, train_raw), needs=("sumo-train",))
     priors_root = pathlib.Path(r.results["priors"].info["root"])
     splits = {"train": (train_raw, "train"), **eval_splits}
-    r.stage("shards", *stage_shards(s, splits, priors_root),
-            needs=tuple(n for n in ("sumo-train", "sumo-val", "sensor", "priors")
-                        if n in r.results))
+    r.stage(
+        "shards",
+        *stage_shards(s, splits, priors_root),
+        needs=tuple(n for n in ("sumo-train", "sumo-val", "sensor", "priors") if n in r.results),
+    )
     sh = r.results["shards"].info
-    r.stage("train", *stage_train(s, pathlib.Path(sh["train"]["dir"]),
-                                  pathlib.Path(sh["sumo-val"]["dir"])), needs=("shards",))
+    r.stage(
+        "train",
+        *stage_train(s, pathlib.Path(sh["train"]["dir"]), pathlib.Path(sh["sumo-val"]["dir"])),
+        needs=("shards",),
+    )
     eval_dirs = {n: pathlib.Path(sh[n]["dir"]) for n in eval_splits}
-    r.stage("eval", *stage_eval(s, pathlib.Path(r.results["train"].info["export"]), eval_dirs),
-            needs=("shards", "train"))
+    r.stage(
+        "eval",
+        *stage_eval(s, pathlib.Path(r.results["train"].info["export"]), eval_dirs),
+        needs=("shards", "train"),
+    )
     r.stage("report", *stage_report(s, r), needs=tuple(r.results))
-    log(f"demo: finished in {time.perf_counter() - t_start:.1f} s; report: "
-        f"{(out / 'report' / 'report.md').resolve()}")
+    log(
+        f"demo: finished in {time.perf_counter() - t_start:.1f} s; report: "
+        f"{(out / 'report' / 'report.md').resolve()}"
+    )
     return r.results
 
 
@@ -622,8 +811,10 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted: complete stages are kept; rerun the same command to resume",
-              file=sys.stderr)
+        print(
+            "interrupted: complete stages are kept; rerun the same command to resume",
+            file=sys.stderr,
+        )
         return 130
     return 0
 

@@ -24,16 +24,27 @@ import sys
 from typing import Sequence
 
 # eval.* fields the flags below set (flag dest -> EvalConfig field).
-FLAG_FIELDS = {"subset": "subset", "samples": "num_samples", "ddim_steps": "ddim_steps",
-               "wosac_config": "wosac_config", "baselines": "baselines",
-               "batch_size": "batch_size", "seed": "seed", "plots": "plots"}
+FLAG_FIELDS = {
+    "subset": "subset",
+    "samples": "num_samples",
+    "ddim_steps": "ddim_steps",
+    "wosac_config": "wosac_config",
+    "baselines": "baselines",
+    "batch_size": "batch_size",
+    "seed": "seed",
+    "plots": "plots",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m experiments.eval",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True,
-                    help="export / run directory / imported weights, or 'none' (baselines only)")
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.eval", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument(
+        "--checkpoint",
+        required=True,
+        help="export / run directory / imported weights, or 'none' (baselines only)",
+    )
     ap.add_argument("--shards", required=True, help="shard directory (A2 or homogenized WOMD)")
     ap.add_argument("--subset", help="all | R20P | C500 | id-list file")
     ap.add_argument("--samples", type=int)
@@ -44,10 +55,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch-size", type=int)
     ap.add_argument("--seed", type=int)
     ap.add_argument("--plots", type=int, help="scenes to draw")
-    ap.add_argument("--weights", default="ema", choices=("ema", "raw"),
-                    help="from a training run: EMA (when kept) or raw weights")
-    ap.add_argument("--set", action="append", default=[], metavar="eval.KEY=VALUE",
-                    help="any EvalConfig field (repeatable)")
+    ap.add_argument(
+        "--weights",
+        default="ema",
+        choices=("ema", "raw"),
+        help="from a training run: EMA (when kept) or raw weights",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="eval.KEY=VALUE",
+        help="any EvalConfig field (repeatable)",
+    )
     ap.add_argument("--out", default="eval_out")
     ap.add_argument("--no-progress", action="store_true")
     return ap
@@ -57,20 +77,26 @@ def eval_overrides(args) -> dict:
     """Dotted ``eval.*`` overrides of the flags and ``--set`` (only what was given)."""
     from epd_jax.config import ConfigError, parse_overrides
 
-    out = {f"eval.{field}": getattr(args, dest) for dest, field in FLAG_FIELDS.items()
-           if getattr(args, dest) is not None}
+    out = {
+        f"eval.{field}": getattr(args, dest)
+        for dest, field in FLAG_FIELDS.items()
+        if getattr(args, dest) is not None
+    }
     if args.no_postprocess:
         out["eval.postprocess"] = False
     extra = parse_overrides(args.set)
     bad = sorted(k for k in extra if not k.startswith("eval."))
     if bad:
-        raise ConfigError(f"--set {bad}: evaluation overrides only (eval.*); the model's other "
-                          "settings are those it was trained with")
+        raise ConfigError(
+            f"--set {bad}: evaluation overrides only (eval.*); the model's other "
+            "settings are those it was trained with"
+        )
     return {**out, **extra}
 
 
-def evaluate(shards, checkpoint=None, *, out=None, progress: bool = True, weights: str = "ema",
-             **eval_fields) -> dict:
+def evaluate(
+    shards, checkpoint=None, *, out=None, progress: bool = True, weights: str = "ema", **eval_fields
+) -> dict:
     """``epd_jax.evaluate.evaluate`` with the model at ``checkpoint`` (None/"none": baselines only),
     its saved eval settings overridden by ``eval_fields`` (EvalConfig fields; ``samples`` and
     ``config`` are accepted for ``num_samples`` and ``wosac_config``); writes report.md and plots."""
@@ -88,8 +114,9 @@ def evaluate(shards, checkpoint=None, *, out=None, progress: bool = True, weight
         model = ckpt_lib.load_model(checkpoint, weights=weights)
     base = model.config if model is not None else Config()
     ecfg = replace(base, **{f"eval.{k}": v for k, v in fields.items()}).eval
-    summary = ev_lib.evaluate(shards, model, ecfg, out=out, progress=progress,
-                              plot=plots.plot_predictions)
+    summary = ev_lib.evaluate(
+        shards, model, ecfg, out=out, progress=progress, plot=plots.plot_predictions
+    )
     if out is not None:
         (pathlib.Path(out) / "report.md").write_text(ev_lib.markdown(summary))
     return summary
@@ -97,20 +124,37 @@ def evaluate(shards, checkpoint=None, *, out=None, progress: bool = True, weight
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data, evaluate as ev_lib
-    from epd_jax.metrics import scene as metric_scene
+    from epd_jax import data
+    from epd_jax import evaluate as ev_lib
     from epd_jax.checkpoint import CheckpointError
     from epd_jax.config import ConfigError
+    from epd_jax.metrics import scene as metric_scene
 
     try:
         over = {k.split(".", 1)[1]: v for k, v in eval_overrides(args).items()}
         if over:
-            print("eval: overriding the saved evaluation settings: "
-                  + ", ".join(f"{k}={v!r}" for k, v in over.items()), file=sys.stderr)
-        summary = evaluate(args.shards, args.checkpoint, out=args.out,
-                           progress=not args.no_progress, weights=args.weights, **over)
-    except (ev_lib.EvalError, CheckpointError, ConfigError, metric_scene.MetricSceneError,
-            data.ManifestMismatchError, data.ShardFormatError, FileNotFoundError) as e:
+            print(
+                "eval: overriding the saved evaluation settings: "
+                + ", ".join(f"{k}={v!r}" for k, v in over.items()),
+                file=sys.stderr,
+            )
+        summary = evaluate(
+            args.shards,
+            args.checkpoint,
+            out=args.out,
+            progress=not args.no_progress,
+            weights=args.weights,
+            **over,
+        )
+    except (
+        ev_lib.EvalError,
+        CheckpointError,
+        ConfigError,
+        metric_scene.MetricSceneError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+        FileNotFoundError,
+    ) as e:
         print(f"eval: {e}", file=sys.stderr)
         return 2
     print(ev_lib.markdown(summary))

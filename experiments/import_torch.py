@@ -21,8 +21,12 @@ from epd_jax.config import Config, ModelConfig
 from epd_jax.model import EPDiffuser, count_params
 
 
-def import_state_dict(state_dict_path: str | pathlib.Path, out: str | pathlib.Path,
-                      cfg: ModelConfig = ModelConfig(), trust_pickle: bool = False) -> EPDiffuser:
+def import_state_dict(
+    state_dict_path: str | pathlib.Path,
+    out: str | pathlib.Path,
+    cfg: ModelConfig = ModelConfig(),
+    trust_pickle: bool = False,
+) -> EPDiffuser:
     """Reads, validates and loads the state dict, writes the params checkpoint; returns the model."""
     out = pathlib.Path(out)
     if out.exists():
@@ -32,9 +36,16 @@ def import_state_dict(state_dict_path: str | pathlib.Path, out: str | pathlib.Pa
     model = nnx.eval_shape(lambda: EPDiffuser(cfg, nnx.Rngs(0)))
     interop.load_torch_state_dict(model, sd, where=str(state_dict_path))
     # The original's run: its model with every other setting at the original's defaults.
-    checkpoint.export_model(out, nnx.state(model, nnx.Param), Config(name="original", model=cfg),
-                            meta={"source": str(pathlib.Path(state_dict_path).absolute()),
-                                  "format": "torch_state_dict", "num_params": count_params(model)})
+    checkpoint.export_model(
+        out,
+        nnx.state(model, nnx.Param),
+        Config(name="original", model=cfg),
+        meta={
+            "source": str(pathlib.Path(state_dict_path).absolute()),
+            "format": "torch_state_dict",
+            "num_params": count_params(model),
+        },
+    )
     return model
 
 
@@ -42,8 +53,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--state-dict", required=True, help=".npz / .ckpt / .pt of the PyTorch model")
     ap.add_argument("--out", required=True, help="checkpoint directory to create")
-    ap.add_argument("--trust-pickle", action="store_true",
-                    help="allow arbitrary pickled objects in a .ckpt (trusted files only)")
+    ap.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="allow arbitrary pickled objects in a .ckpt (trusted files only)",
+    )
     args = ap.parse_args(argv)
     try:
         model = import_state_dict(args.state_dict, args.out, trust_pickle=args.trust_pickle)

@@ -29,13 +29,20 @@ import pathlib
 import sys
 import time
 
-DEFAULT_FIELDS = ("cps", "traj_scene", "heading_scene", "traj_global", "heading_global",
-                  "vel_global")
+DEFAULT_FIELDS = (
+    "cps",
+    "traj_scene",
+    "heading_scene",
+    "traj_global",
+    "heading_global",
+    "vel_global",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.sample",
-                                description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.sample", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--shards", required=True)
     p.add_argument("--checkpoint", required=True, help="export / run directory / weights")
     p.add_argument("--weights", default="ema", choices=("ema", "raw"))
@@ -51,9 +58,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def sample(shards, checkpoint, out, *, weights: str = "ema", fields=DEFAULT_FIELDS,
-           max_scenes: int | None = None, subset_file: str | None = None,
-           **eval_fields) -> dict:
+def sample(
+    shards,
+    checkpoint,
+    out,
+    *,
+    weights: str = "ema",
+    fields=DEFAULT_FIELDS,
+    max_scenes: int | None = None,
+    subset_file: str | None = None,
+    **eval_fields,
+) -> dict:
     """Samples every (selected) scene and writes ``out`` (npz); returns its meta dict."""
     import numpy as np
 
@@ -73,8 +88,9 @@ def sample(shards, checkpoint, out, *, weights: str = "ema", fields=DEFAULT_FIEL
     if n_total == 0:
         raise ev_lib.EvalError(f"{shards}: no scenes to sample")
     batch_size = max(1, min(ecfg.batch_size, n_total))
-    ms = ev_lib.ModelSampler(model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed,
-                             ecfg.postprocess)
+    ms = ev_lib.ModelSampler(
+        model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed, ecfg.postprocess
+    )
     records = (rec for i, rec in zip(range(n_total), ds.records()))
     arrays: dict[str, list] = {f: [] for f in fields}
     gxy, gh, ids, valid, current = [], [], [], [], []
@@ -83,54 +99,93 @@ def sample(shards, checkpoint, out, *, weights: str = "ema", fields=DEFAULT_FIEL
         raw, futs = ms(recs, index)
         for f in fields:
             if f not in raw:
-                raise ev_lib.EvalError(f"--fields: unknown sampler output {f!r} (have "
-                                       f"{sorted(raw)})")
+                raise ev_lib.EvalError(
+                    f"--fields: unknown sampler output {f!r} (have {sorted(raw)})"
+                )
             arrays[f].append(raw[f])
         gxy += [f["global_xy"] for f in futs]
         gh += [f["global_heading"] for f in futs]
         ids += [r["scenario_id"] for r in recs]
         valid += [np.asarray(r["agent_valid"], bool) for r in recs]
-        current += [np.asarray(r["agent_valid"], bool) & np.asarray(r["agent_x_mask"], bool)[:, -1]
-                    for r in recs]
+        current += [
+            np.asarray(r["agent_valid"], bool) & np.asarray(r["agent_x_mask"], bool)[:, -1]
+            for r in recs
+        ]
         print(f"sample: {len(ids)}/{n_total} scenes", file=sys.stderr, flush=True)
-    meta = {"weights": model.source, "num_samples": ecfg.num_samples,
-            "ddim_steps": ecfg.ddim_steps, "seed": ecfg.seed, "batch_size": batch_size,
-            "postprocess": ecfg.postprocess, "overrides": eval_fields,
-            "sampler": model.config.diffusion.sampler, "eta": model.config.diffusion.eta,
-            "seconds": time.time() - t0}
+    meta = {
+        "weights": model.source,
+        "num_samples": ecfg.num_samples,
+        "ddim_steps": ecfg.ddim_steps,
+        "seed": ecfg.seed,
+        "batch_size": batch_size,
+        "postprocess": ecfg.postprocess,
+        "overrides": eval_fields,
+        "sampler": model.config.diffusion.sampler,
+        "eta": model.config.diffusion.eta,
+        "seconds": time.time() - t0,
+    }
     out = pathlib.Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, scenario_id=np.asarray(ids), agent_valid=np.stack(valid),
-             agent_current=np.stack(current), global_xy=np.stack(gxy),
-             global_heading=np.stack(gh), meta_json=np.asarray(json.dumps(meta)),
-             **{f: np.concatenate(v) for f, v in arrays.items()})
+    np.savez(
+        out,
+        scenario_id=np.asarray(ids),
+        agent_valid=np.stack(valid),
+        agent_current=np.stack(current),
+        global_xy=np.stack(gxy),
+        global_heading=np.stack(gh),
+        meta_json=np.asarray(json.dumps(meta)),
+        **{f: np.concatenate(v) for f, v in arrays.items()},
+    )
     meta["num_scenes"] = len(ids)
     return meta
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data, evaluate as ev_lib
+    from epd_jax import data
+    from epd_jax import evaluate as ev_lib
     from epd_jax.checkpoint import CheckpointError
     from epd_jax.config import ConfigError
 
-    flags = {"num_samples": args.num_samples, "ddim_steps": args.ddim_steps,
-             "batch_size": args.batch_size, "seed": args.seed,
-             "postprocess": False if args.no_postprocess else None}
+    flags = {
+        "num_samples": args.num_samples,
+        "ddim_steps": args.ddim_steps,
+        "batch_size": args.batch_size,
+        "seed": args.seed,
+        "postprocess": False if args.no_postprocess else None,
+    }
     over = {k: v for k, v in flags.items() if v is not None}
     if over:
-        print("sample: overriding the saved evaluation settings: "
-              + ", ".join(f"{k}={v!r}" for k, v in over.items()), file=sys.stderr)
+        print(
+            "sample: overriding the saved evaluation settings: "
+            + ", ".join(f"{k}={v!r}" for k, v in over.items()),
+            file=sys.stderr,
+        )
     try:
-        meta = sample(args.shards, args.checkpoint, args.out, weights=args.weights,
-                      fields=[f for f in args.fields.split(",") if f],
-                      max_scenes=args.max_scenes, subset_file=args.subset, **over)
-    except (ev_lib.EvalError, CheckpointError, ConfigError, data.ManifestMismatchError,
-            data.ShardFormatError, FileNotFoundError) as e:
+        meta = sample(
+            args.shards,
+            args.checkpoint,
+            args.out,
+            weights=args.weights,
+            fields=[f for f in args.fields.split(",") if f],
+            max_scenes=args.max_scenes,
+            subset_file=args.subset,
+            **over,
+        )
+    except (
+        ev_lib.EvalError,
+        CheckpointError,
+        ConfigError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+        FileNotFoundError,
+    ) as e:
         print(f"sample: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {args.out}: {meta['num_scenes']} scenes x {meta['num_samples']} samples, "
-          f"K={meta['ddim_steps']}, {meta['seconds']:.1f} s ({meta['weights']})")
+    print(
+        f"wrote {args.out}: {meta['num_scenes']} scenes x {meta['num_samples']} samples, "
+        f"K={meta['ddim_steps']}, {meta['seconds']:.1f} s ({meta['weights']})"
+    )
     return 0
 
 

@@ -26,9 +26,14 @@ from typing import Sequence
 
 import numpy as np
 
+from epd_jax.metrics import (
+    MetricSceneError,
+    StepConfig,
+    SubmissionError,
+    rollouts_from_joint_scenes,
+    score_scenario,
+)
 from epd_jax.metrics import scene as ms
-from epd_jax.metrics import (MetricSceneError, StepConfig, SubmissionError,
-                             rollouts_from_joint_scenes, score_scenario)
 
 LAYOUTS = {"native": StepConfig.womd(), "homogenized": StepConfig.womd_homogenized()}
 NUM_ROLLOUTS = 32
@@ -48,16 +53,25 @@ def read_submission(path: str | pathlib.Path) -> dict:
         if data[k].ndim != 3:
             raise SubmissionError(f"{path}: {k} has shape {data[k].shape}, expected (R, N, F)")
     if data["object_id"].ndim != 1:
-        raise SubmissionError(f"{path}: object_id has shape {data['object_id'].shape}, "
-                              f"expected (N,)")
+        raise SubmissionError(
+            f"{path}: object_id has shape {data['object_id'].shape}, expected (N,)"
+        )
     return data
 
 
 def joint_scenes(sub: dict) -> list[dict]:
     """The npz arrays as R joint scenes (``rollouts_from_joint_scenes`` input)."""
     r = sub["x"].shape[0]
-    return [{"object_id": sub["object_id"], "center_x": sub["x"][i], "center_y": sub["y"][i],
-             "center_z": sub["z"][i], "heading": sub["heading"][i]} for i in range(r)]
+    return [
+        {
+            "object_id": sub["object_id"],
+            "center_x": sub["x"][i],
+            "center_y": sub["y"][i],
+            "center_z": sub["z"][i],
+            "heading": sub["heading"][i],
+        }
+        for i in range(r)
+    ]
 
 
 def find_scenario(womd: str | pathlib.Path, scenario_id: str | None):
@@ -71,8 +85,9 @@ def find_scenario(womd: str | pathlib.Path, scenario_id: str | None):
     if not found:
         raise SubmissionError(f"{womd}: no scenario {scenario_id!r}")
     if len(found) > 1:
-        raise SubmissionError(f"{womd}: {len(found)} scenarios; name one with a scenario_id "
-                              f"array in the rollouts npz")
+        raise SubmissionError(
+            f"{womd}: {len(found)} scenarios; name one with a scenario_id array in the rollouts npz"
+        )
     return found[0]
 
 
@@ -86,16 +101,18 @@ def score_file(womd, rollouts, config: str = "2024", layout: str = "native") -> 
     scene = ms.metric_scene_from_womd(msg, steps, where=where)
     aligned = rollouts_from_joint_scenes(scene, sid, joint_scenes(sub), steps.n_sim, NUM_ROLLOUTS)
     padded = ms.pad_scene(scene)
-    aligned = np.pad(aligned, [(0, 0), (0, padded.valid.shape[0] - aligned.shape[1]), (0, 0),
-                               (0, 0)])
+    aligned = np.pad(
+        aligned, [(0, 0), (0, padded.valid.shape[0] - aligned.shape[1]), (0, 0), (0, 0)]
+    )
     n_eval = int(np.sum(scene.eval_mask))
     metrics = score_scenario(padded, aligned, config, steps, max(16, ms.bucket(n_eval)))
     return {"scenario_id": sid, "config": config, "layout": layout, "metrics": metrics}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.score_rollouts",
-                                 description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.score_rollouts", description=__doc__.split("\n\n")[0]
+    )
     ap.add_argument("--womd", required=True, help="WOMD Scenario TFRecord")
     ap.add_argument("--rollouts", required=True, help="npz: object_id, x, y, z, heading")
     ap.add_argument("--config", default="2024", choices=("2024", "2025"))

@@ -26,15 +26,26 @@ from typing import Any, Mapping, Sequence
 
 # (field, header, digits) of the sweep table; timings are added by ``markdown``.
 TABLE = (
-    ("realism_meta_metric", "Realism meta", 4), ("kinematic_metrics", "Kinematic", 4),
-    ("interactive_metrics", "Interactive", 4), ("map_based_metrics", "Map", 4),
-    ("min_average_displacement_error", "minADE (WOSAC, m)", 3), ("min_ade", "minADE (m)", 3),
+    ("realism_meta_metric", "Realism meta", 4),
+    ("kinematic_metrics", "Kinematic", 4),
+    ("interactive_metrics", "Interactive", 4),
+    ("map_based_metrics", "Map", 4),
+    ("min_average_displacement_error", "minADE (WOSAC, m)", 3),
+    ("min_ade", "minADE (m)", 3),
     ("coverage", "Coverage (m)", 3),
 )
 
 
-def sweep(checkpoint, shards, ddim_steps: Sequence[int], *, out=None, progress: bool = True,
-          weights: str = "ema", **eval_fields) -> dict:
+def sweep(
+    checkpoint,
+    shards,
+    ddim_steps: Sequence[int],
+    *,
+    out=None,
+    progress: bool = True,
+    weights: str = "ema",
+    **eval_fields,
+) -> dict:
     """Runs the sweep (module docstring); returns {"run": ..., "results": [timed_pass dicts]}."""
     from epd_jax import checkpoint as ckpt_lib
     from epd_jax import diffusion
@@ -55,15 +66,26 @@ def sweep(checkpoint, shards, ddim_steps: Sequence[int], *, out=None, progress: 
         results.append(res)
         if progress:
             meta = res["predictors"][ev_lib.MODEL]["realism_meta_metric"]["mean"]
-            print(f"K={k}: realism meta {meta:.4f}, {1e3 * res['sample_s_per_scene']:.1f} ms/scene "
-                  f"(compile {res['compile_s']:.1f} s)", file=sys.stderr)
-    summary = {"run": {"checkpoint": model.source, "shards": str(shards), "subset": ecfg.subset,
-                       "samples": ecfg.num_samples, "batch_size": scenes.batch_size,
-                       "config": ecfg.wosac_config, "seed": ecfg.seed,
-                       "postprocess": ecfg.postprocess,
-                       "representation": model.config.model.representation,
-                       "num_scenes": len(scenes.records)},
-               "results": results}
+            print(
+                f"K={k}: realism meta {meta:.4f}, {1e3 * res['sample_s_per_scene']:.1f} ms/scene "
+                f"(compile {res['compile_s']:.1f} s)",
+                file=sys.stderr,
+            )
+    summary = {
+        "run": {
+            "checkpoint": model.source,
+            "shards": str(shards),
+            "subset": ecfg.subset,
+            "samples": ecfg.num_samples,
+            "batch_size": scenes.batch_size,
+            "config": ecfg.wosac_config,
+            "seed": ecfg.seed,
+            "postprocess": ecfg.postprocess,
+            "representation": model.config.model.representation,
+            "num_scenes": len(scenes.records),
+        },
+        "results": results,
+    }
     if out is not None:
         write_outputs(summary, pathlib.Path(out))
     return summary
@@ -76,28 +98,40 @@ def _mean(res, field):
 
 def markdown(summary: Mapping[str, Any]) -> str:
     run = summary["run"]
-    lines = ["# DDIM step sweep", "",
-             f"Checkpoint `{run['checkpoint']}` ({run['representation']}), "
-             f"shards `{run['shards']}`, subset `{run['subset']}` ({run['num_scenes']} scenes), "
-             f"{run['samples']} samples, "
-             f"batch {run['batch_size']}, WOSAC config {run['config']}.", "",
-             "| K | " + " | ".join(h for _, h, _ in TABLE)
-             + " | Sampling (ms/scene) | Compile (s) |",
-             "|---" * (len(TABLE) + 3) + "|"]
+    lines = [
+        "# DDIM step sweep",
+        "",
+        f"Checkpoint `{run['checkpoint']}` ({run['representation']}), "
+        f"shards `{run['shards']}`, subset `{run['subset']}` ({run['num_scenes']} scenes), "
+        f"{run['samples']} samples, "
+        f"batch {run['batch_size']}, WOSAC config {run['config']}.",
+        "",
+        "| K | " + " | ".join(h for _, h, _ in TABLE) + " | Sampling (ms/scene) | Compile (s) |",
+        "|---" * (len(TABLE) + 3) + "|",
+    ]
     for r in summary["results"]:
         cells = [f"{_mean(r, f):.{d}f}" for f, _, d in TABLE]
-        lines.append(f"| {r['ddim_steps']} | " + " | ".join(cells)
-                     + f" | {1e3 * r['sample_s_per_scene']:.2f} | {r['compile_s']:.2f} |")
-    lines += ["", "Sampling time: compiled sampler only (compile reported apart, one warm-up call "
-              "excluded), per real scene, including the encoder; post-processing and scoring "
-              "excluded.", ""]
+        lines.append(
+            f"| {r['ddim_steps']} | "
+            + " | ".join(cells)
+            + f" | {1e3 * r['sample_s_per_scene']:.2f} | {r['compile_s']:.2f} |"
+        )
+    lines += [
+        "",
+        "Sampling time: compiled sampler only (compile reported apart, one warm-up call "
+        "excluded), per real scene, including the encoder; post-processing and scoring "
+        "excluded.",
+        "",
+    ]
     return "\n".join(lines)
 
 
 def write_outputs(summary: Mapping[str, Any], out: pathlib.Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    slim = {"run": summary["run"],
-            "results": [{k: v for k, v in r.items() if k != "rows"} for r in summary["results"]]}
+    slim = {
+        "run": summary["run"],
+        "results": [{k: v for k, v in r.items() if k != "rows"} for r in summary["results"]],
+    }
     (out / "sweep.json").write_text(json.dumps(slim, indent=2, sort_keys=True))
     (out / "sweep.md").write_text(markdown(summary))
     plot(summary, out / "sweep.png")
@@ -106,6 +140,7 @@ def write_outputs(summary: Mapping[str, Any], out: pathlib.Path) -> None:
 def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
     """Log-log panels: realism meta metric vs K and sampling time per scene vs K."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -120,20 +155,23 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
     for ax in axes:
         ax.set_xlabel("DDIM steps K")
         ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(f"DDIM sweep ({summary['run']['representation']}, "
-                 f"{summary['run']['num_scenes']} scenes)")
+    fig.suptitle(
+        f"DDIM sweep ({summary['run']['representation']}, {summary['run']['num_scenes']} scenes)"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m experiments.sweep",
-                                 description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0]
+    )
     ap.add_argument("--checkpoint", required=True, help="export / run directory / weights")
     ap.add_argument("--shards", required=True)
-    ap.add_argument("--ddim-steps", default="1,2,5,10,20,50,100",
-                    help="comma list of K (divisors of 1000)")
+    ap.add_argument(
+        "--ddim-steps", default="1,2,5,10,20,50,100", help="comma list of K (divisors of 1000)"
+    )
     ap.add_argument("--samples", type=int)
     ap.add_argument("--subset")
     ap.add_argument("--batch-size", type=int)
@@ -149,31 +187,55 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data, evaluate as ev_lib
-    from epd_jax.metrics import scene as metric_scene
+    from epd_jax import data
+    from epd_jax import evaluate as ev_lib
     from epd_jax.checkpoint import CheckpointError
     from epd_jax.config import ConfigError, parse_overrides
+    from epd_jax.metrics import scene as metric_scene
 
     try:
         ks = [int(s) for s in args.ddim_steps.split(",") if s.strip()]
     except ValueError:
-        print(f"sweep: --ddim-steps {args.ddim_steps!r}: expected a comma list of integers",
-              file=sys.stderr)
+        print(
+            f"sweep: --ddim-steps {args.ddim_steps!r}: expected a comma list of integers",
+            file=sys.stderr,
+        )
         return 2
-    flags = {"num_samples": args.samples, "subset": args.subset, "batch_size": args.batch_size,
-             "wosac_config": args.wosac_config, "seed": args.seed,
-             "postprocess": False if args.no_postprocess else None}
+    flags = {
+        "num_samples": args.samples,
+        "subset": args.subset,
+        "batch_size": args.batch_size,
+        "wosac_config": args.wosac_config,
+        "seed": args.seed,
+        "postprocess": False if args.no_postprocess else None,
+    }
     try:
         extra = parse_overrides(args.set)
         bad = sorted(k for k in extra if not k.startswith("eval."))
         if bad:
             raise ConfigError(f"--set {bad}: evaluation overrides only (eval.*)")
-        fields = {**{k: v for k, v in flags.items() if v is not None},
-                  **{k.split(".", 1)[1]: v for k, v in extra.items()}}
-        summary = sweep(args.checkpoint, args.shards, ks, out=args.out, progress=not args.quiet,
-                        weights=args.weights, **fields)
-    except (ev_lib.EvalError, CheckpointError, ConfigError, metric_scene.MetricSceneError,
-            data.ManifestMismatchError, data.ShardFormatError, FileNotFoundError) as e:
+        fields = {
+            **{k: v for k, v in flags.items() if v is not None},
+            **{k.split(".", 1)[1]: v for k, v in extra.items()},
+        }
+        summary = sweep(
+            args.checkpoint,
+            args.shards,
+            ks,
+            out=args.out,
+            progress=not args.quiet,
+            weights=args.weights,
+            **fields,
+        )
+    except (
+        ev_lib.EvalError,
+        CheckpointError,
+        ConfigError,
+        metric_scene.MetricSceneError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+        FileNotFoundError,
+    ) as e:
         print(f"sweep: {e}", file=sys.stderr)
         return 2
     print(markdown(summary))

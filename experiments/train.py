@@ -17,8 +17,9 @@ import sys
 def parse_args(argv=None):
     from experiments.configs.base import NAMES
 
-    p = argparse.ArgumentParser(prog="python -m experiments.train",
-                                description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.train", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--shards", help="training shard directory")
     p.add_argument("--workdir", help="run directory (checkpoints, metrics, export)")
     p.add_argument("--config", default="base", choices=NAMES, help="named model/run config")
@@ -28,10 +29,19 @@ def parse_args(argv=None):
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many total steps")
     p.add_argument("--val-shards", default=None, help="validation shard directory")
     p.add_argument("--val-batches", type=int, default=None, help="limit validation batches")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, e.g. --set train.lr=1e-3 (repeatable)")
-    p.add_argument("--micro-batch", type=int, default=None,
-                   help="scenes per gradient chunk (lax.scan accumulation; bounds memory)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. --set train.lr=1e-3 (repeatable)",
+    )
+    p.add_argument(
+        "--micro-batch",
+        type=int,
+        default=None,
+        help="scenes per gradient chunk (lax.scan accumulation; bounds memory)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if not args.dry_run and (args.shards is None or args.workdir is None):
@@ -60,17 +70,32 @@ def main(argv=None) -> int:
             from flax import nnx
 
             from epd_jax import model as model_lib
+
             n = model_lib.count_params(
-                nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0))))
+                nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
+            )
             print(json.dumps(cfg.to_dict(), indent=2))
             print(f"parameters: {n}")
             return 0
-        loop.train_and_evaluate(cfg, args.shards, args.val_shards, args.workdir,
-                                resume=args.resume, init_from=args.init_from,
-                                micro_batch=args.micro_batch, val_batches=args.val_batches,
-                                progress=not args.no_progress)
-    except (ConfigError, loop.TrainError, data.ManifestMismatchError, data.ShardFormatError,
-            FileNotFoundError, ValueError) as e:
+        loop.train_and_evaluate(
+            cfg,
+            args.shards,
+            args.val_shards,
+            args.workdir,
+            resume=args.resume,
+            init_from=args.init_from,
+            micro_batch=args.micro_batch,
+            val_batches=args.val_batches,
+            progress=not args.no_progress,
+        )
+    except (
+        ConfigError,
+        loop.TrainError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+        FileNotFoundError,
+        ValueError,
+    ) as e:
         print(f"train: {e}", file=sys.stderr)
         return 2
     return 0

@@ -14,8 +14,9 @@ import pathlib
 # asserted. Set before jax is imported; subprocess tests inherit it; an explicit level in
 # XLA_FLAGS is kept.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=1").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1"
+    ).strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

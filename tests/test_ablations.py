@@ -19,8 +19,7 @@ from epd_jax.model import EPDiffuser, count_params
 from experiments import ablate, sweep
 
 SAMPLES = 4  # as tests/test_eval.py: the jitted WOSAC scorer is shared
-TINY = dict(hidden=16, num_heads=2, num_freq_bands=4, num_encoder_layers=0,
-            num_denoiser_layers=1)
+TINY = dict(hidden=16, num_heads=2, num_freq_bands=4, num_encoder_layers=0, num_denoiser_layers=1)
 
 
 def test_compile_counter_can_fail():
@@ -56,9 +55,23 @@ def test_sweep_compiles_once_per_k(shard_dir, tmp_path, monkeypatch):  # noqa: F
 
     monkeypatch.setattr(sampler_mod, "make_sample_fn", counting)
     out = tmp_path / "out"
-    rc = sweep.main(["--checkpoint", str(tmp_path / "ckpt"), "--shards", str(shard_dir),
-                     "--ddim-steps", "1,2", "--samples", str(SAMPLES), "--batch-size", "2",
-                     "--out", str(out), "--quiet"])
+    rc = sweep.main(
+        [
+            "--checkpoint",
+            str(tmp_path / "ckpt"),
+            "--shards",
+            str(shard_dir),
+            "--ddim-steps",
+            "1,2",
+            "--samples",
+            str(SAMPLES),
+            "--batch-size",
+            "2",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     assert traces == [1, 2]  # one trace per K although 2 batches (+ warm-up) ran per K
     res = json.loads((out / "sweep.json").read_text())
@@ -72,18 +85,39 @@ def test_sweep_compiles_once_per_k(shard_dir, tmp_path, monkeypatch):  # noqa: F
     assert "| 2 |" in (out / "sweep.md").read_text()
     assert (out / "sweep.png").stat().st_size > 0
     # K must divide 1000
-    assert sweep.main(["--checkpoint", str(tmp_path / "ckpt"), "--shards", str(shard_dir),
-                       "--ddim-steps", "3", "--out", str(out), "--quiet"]) == 2
+    assert (
+        sweep.main(
+            [
+                "--checkpoint",
+                str(tmp_path / "ckpt"),
+                "--shards",
+                str(shard_dir),
+                "--ddim-steps",
+                "3",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
 
 
 def test_ablate_tiny_spec_and_resume(shard_dir, tmp_path, capsys):  # noqa: F811
     common = {f"model.{k}": v for k, v in TINY.items()}
-    spec = {"out": "res", "train_shards": str(shard_dir), "eval_shards": str(shard_dir),
-            "config": "smoke", "seed": 7,
-            "set": {**common, "train.batch_size": 2, "train.max_steps": 2, "train.log_every": 1},
-            "eval": {"samples": SAMPLES, "ddim_steps": 2, "batch_size": 3},
-            "variants": [{"name": "poly"},
-                         {"name": "seq", "set": {"model.representation": "sequence"}}]}
+    spec = {
+        "out": "res",
+        "train_shards": str(shard_dir),
+        "eval_shards": str(shard_dir),
+        "config": "smoke",
+        "seed": 7,
+        "set": {**common, "train.batch_size": 2, "train.max_steps": 2, "train.log_every": 1},
+        "eval": {"samples": SAMPLES, "ddim_steps": 2, "batch_size": 3},
+        "variants": [
+            {"name": "poly"},
+            {"name": "seq", "set": {"model.representation": "sequence"}},
+        ],
+    }
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec))
     summary = ablate.ablate(path, progress=False)

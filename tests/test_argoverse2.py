@@ -65,7 +65,9 @@ def test_agent_order_is_first_appearance_in_history(raw):
     """Independent re-derivation from the raw rows (python loop, no dictionary encoding)."""
     table = pq.read_table(next(_folder().glob("*.parquet")), columns=["track_id", "timestep"])
     seen = []
-    for tid, step in zip(table.column("track_id").to_pylist(), table.column("timestep").to_pylist()):
+    for tid, step in zip(
+        table.column("track_id").to_pylist(), table.column("timestep").to_pylist()
+    ):
         if step < 50 and tid not in seen:
             seen.append(tid)
     assert raw.tracks.ids == seen
@@ -76,13 +78,13 @@ def test_agent_order_is_first_appearance_in_history(raw):
 def test_interp_arc_and_centerline_hand_cases():
     pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 3.0, 0.0]])  # length 4
     out = argoverse2.interp_arc(5, pts)
-    np.testing.assert_allclose(out, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [1, 2, 0], [1, 3, 0]],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        out, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [1, 2, 0], [1, 3, 0]], atol=1e-12
+    )
     left = np.array([[0.0, 1.0, 0.0], [10.0, 1.0, 0.0]])
     right = np.array([[0.0, -1.0, 0.0], [4.0, -1.0, 0.0], [10.0, -1.0, 0.0]])
     cl = argoverse2.lane_centerline(left, right)
-    np.testing.assert_allclose(cl, np.stack([np.linspace(0, 10, 10), np.zeros(10)], -1),
-                               atol=1e-12)
+    np.testing.assert_allclose(cl, np.stack([np.linspace(0, 10, 10), np.zeros(10)], -1), atol=1e-12)
     # Arc length includes z (av2 resamples the 3-D boundaries).
     up = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 3.0], [2.0, 0.0, 3.0]])  # 3-D lengths sqrt10, 1
     mid = argoverse2.interp_arc(3, up)[1]
@@ -96,10 +98,12 @@ def test_map_attributes(raw, fixture):
     ids = [lane.id for lane in m.lanes] + [c.id for c in m.crosswalks] * 2
     np.testing.assert_array_equal(ids, fixture["mapel_ids"])
     np.testing.assert_array_equal([lane.lane_type for lane in m.lanes], fixture["mapel_type"][:71])
-    np.testing.assert_array_equal([(lane.left_mark, lane.right_mark) for lane in m.lanes],
-                                  fixture["mapel_boundary_type"][:71])
-    np.testing.assert_array_equal([lane.is_intersection for lane in m.lanes],
-                                  fixture["mapel_is_intersection"][:71])
+    np.testing.assert_array_equal(
+        [(lane.left_mark, lane.right_mark) for lane in m.lanes], fixture["mapel_boundary_type"][:71]
+    )
+    np.testing.assert_array_equal(
+        [lane.is_intersection for lane in m.lanes], fixture["mapel_is_intersection"][:71]
+    )
     assert sum(lane.lane_type == 1 for lane in m.lanes) == 37  # README: 34 vehicle, 37 bike
     kinds = [f["kind"] for f in m.features]
     assert kinds.count("drivable_area") == 2 and kinds.count("crosswalk") == 6
@@ -123,6 +127,7 @@ def test_centerline_ignores_map_field(raw):
 # ------------------------------------------------------------------------------------------
 # Bad input
 # ------------------------------------------------------------------------------------------
+
 
 def _copy(tmp_path):
     dst = tmp_path / SCENARIO
@@ -177,8 +182,9 @@ def test_nan_positions(tmp_path):
 def test_focal_missing_at_current_step(tmp_path):
     folder, pq_path, _ = _copy(tmp_path)
     table = pq.read_table(pq_path)
-    drop = pc.and_(pc.equal(table.column("track_id"), "138951"),
-                   pc.equal(table.column("timestep"), 49))
+    drop = pc.and_(
+        pc.equal(table.column("track_id"), "138951"), pc.equal(table.column("timestep"), 49)
+    )
     pq.write_table(table.filter(pc.invert(drop)), pq_path)
     _expect(folder, pq_path, "focal", "current step")
 

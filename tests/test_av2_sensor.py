@@ -74,12 +74,14 @@ def _info(folder):
 
 def _ref_city(ann_rows, poses):
     """Independent city-frame positions/yaws of annotation rows (scipy, exact pose lookup)."""
-    idx = np.array([np.flatnonzero(poses["timestamp_ns"] == t)[0]
-                    for t in ann_rows["timestamp_ns"]])
+    idx = np.array(
+        [np.flatnonzero(poses["timestamp_ns"] == t)[0] for t in ann_rows["timestamp_ns"]]
+    )
     p = _rows(poses, idx)
     r_ego = Rotation.from_quat(_stack(p, ["qx", "qy", "qz", "qw"]))  # scipy: scalar last
-    xyz = (r_ego.apply(_stack(ann_rows, ["tx_m", "ty_m", "tz_m"]))
-           + _stack(p, ["tx_m", "ty_m", "tz_m"]))
+    xyz = r_ego.apply(_stack(ann_rows, ["tx_m", "ty_m", "tz_m"])) + _stack(
+        p, ["tx_m", "ty_m", "tz_m"]
+    )
     r_box = Rotation.from_quat(_stack(ann_rows, ["qx", "qy", "qz", "qw"]))
     m = (r_ego * r_box).as_matrix()
     return xyz[:, :2], np.arctan2(m[:, 1, 0], m[:, 0, 0])
@@ -116,8 +118,10 @@ def test_positions_match_independent_transform(converted, ann, poses):
     mid-window step equals the linear interpolation of the two bracketing sweeps."""
     folder = converted[1].folders[0]
     info = _info(folder)
-    table = {k: np.asarray(v) for k, v in
-             pq.read_table(next(folder.glob("scenario_*.parquet"))).to_pydict().items()}
+    table = {
+        k: np.asarray(v)
+        for k, v in pq.read_table(next(folder.glob("scenario_*.parquet"))).to_pydict().items()
+    }
     sweeps = np.unique(ann["timestamp_ns"])
     assert info["start_timestamp_ns"] == sweeps[0]
     uuid_of = info["track_uuids"]
@@ -137,8 +141,9 @@ def test_positions_match_independent_transform(converted, ann, poses):
                 yaw = yaw0 + w * np.angle(np.exp(1j * (yaw1 - yaw0)))
             else:
                 xy, yaw = xy0, yaw0
-            np.testing.assert_allclose([table["position_x"][r], table["position_y"][r]], xy[0],
-                                       atol=1e-6)
+            np.testing.assert_allclose(
+                [table["position_x"][r], table["position_y"][r]], xy[0], atol=1e-6
+            )
             assert abs(np.angle(np.exp(1j * (table["heading"][r] - yaw[0])))) < 1e-6
             checked += 1
     assert checked > 40
@@ -191,11 +196,15 @@ def test_type_table():
     v = np.ones((4, 110), bool)
     types = av2_sensor.object_types(["BICYCLE", "BICYCLE", "BOLLARD", "MOTORCYCLE"], p, v)
     assert types == ["riderless_bicycle", "unknown", "static", "riderless_bicycle"]
-    assert av2_sensor.object_types(["REGULAR_VEHICLE", "BUS", "PEDESTRIAN", "BICYCLIST"], p, v) \
-        == ["vehicle", "bus", "pedestrian", "cyclist"]
+    assert av2_sensor.object_types(["REGULAR_VEHICLE", "BUS", "PEDESTRIAN", "BICYCLIST"], p, v) == [
+        "vehicle",
+        "bus",
+        "pedestrian",
+        "cyclist",
+    ]
     assert set(av2_sensor.SENSOR_TO_A2) >= {"MOTORCYCLIST", "CONSTRUCTION_CONE", "SIGN", "STROLLER"}
     for rule in av2_sensor.SENSOR_TO_A2.values():
-        for t in (rule if isinstance(rule, tuple) else (rule,)):
+        for t in rule if isinstance(rule, tuple) else (rule,):
             assert t in AGENT_TYPES
 
 
@@ -208,15 +217,26 @@ def test_finite_difference_velocity():
 
 
 def test_schema_matches_real_a2(converted):
-    real = pq.read_schema(shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID,
-                                      f"scenario_{A2_ID}.parquet"))
+    real = pq.read_schema(
+        shared_path(
+            "data", "real", "argoverse2", "motion_forecasting", A2_ID, f"scenario_{A2_ID}.parquet"
+        )
+    )
     folder = converted[1].folders[0]
     ours = pq.read_schema(next(folder.glob("scenario_*.parquet")))
     assert ours.names == real.names
     assert [f.type for f in ours] == [f.type for f in real]
     m = json.loads(next(folder.glob("log_map_archive_*.json")).read_text())
-    real_m = json.loads(shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID,
-                                    f"log_map_archive_{A2_ID}.json").read_text())
+    real_m = json.loads(
+        shared_path(
+            "data",
+            "real",
+            "argoverse2",
+            "motion_forecasting",
+            A2_ID,
+            f"log_map_archive_{A2_ID}.json",
+        ).read_text()
+    )
     assert list(m) == list(real_m)
     lane = next(iter(m["lane_segments"].values()))
     real_lane = next(iter(real_m["lane_segments"].values()))
@@ -243,8 +263,9 @@ def test_map_crop(converted):
     raw = argoverse2.read_scenario_folder(folder)
     av = raw.tracks.position[raw.av_index]
     for eid, el in full["lane_segments"].items():
-        pts = np.array([[p["x"], p["y"]]
-                        for p in el["left_lane_boundary"] + el["right_lane_boundary"]])
+        pts = np.array(
+            [[p["x"], p["y"]] for p in el["left_lane_boundary"] + el["right_lane_boundary"]]
+        )
         near = np.min(np.hypot(*(pts[:, None] - av[None]).transpose(2, 0, 1))) <= 100.0
         assert (eid in ours["lane_segments"]) == near
         if near:

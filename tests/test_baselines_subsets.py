@@ -31,8 +31,9 @@ def test_constant_velocity_in_global_frame():
     assert out["global_xy"].shape == (4, 3, 5, 2)
     # scene (1 + 10 t, 2) rotated by 90 deg: (-2, 1 + 10 t) + (100, 50)
     t = np.arange(1, 6) * 0.1
-    np.testing.assert_allclose(out["global_xy"][2, 0], np.stack([98 + 0 * t, 51 + 10 * t], -1),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        out["global_xy"][2, 0], np.stack([98 + 0 * t, 51 + 10 * t], -1), atol=1e-9
+    )
     np.testing.assert_allclose(out["global_heading"][:, 0], np.pi / 2, atol=1e-12)
 
 

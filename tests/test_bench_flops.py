@@ -9,16 +9,23 @@ from flax import nnx
 from epd_jax import layers, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
-from experiments.tools.bench_train_sample import (compiled_flops, encode_prepare_fn,
-                                                  loop_free_flops)
+from experiments.tools.bench_train_sample import compiled_flops, encode_prepare_fn, loop_free_flops
 
 
 def test_loop_free_flops_counts_every_dimension_and_scales_with_samples(monkeypatch):
-    cfg = replace(Config(), **{"model.hidden": 16, "model.num_heads": 2,
-                               "model.num_freq_bands": 4, "model.num_denoiser_layers": 1})
+    cfg = replace(
+        Config(),
+        **{
+            "model.hidden": 16,
+            "model.num_heads": 2,
+            "model.num_freq_bands": 4,
+            "model.num_denoiser_layers": 1,
+        },
+    )
     gd, params, rest = train.split_model(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
-    batch = jax.device_put(train.batch_from_records([parity_record("S2")], monitor=False,
-                                                    frames=False))
+    batch = jax.device_put(
+        train.batch_from_records([parity_record("S2")], monitor=False, frames=False)
+    )
 
     enc_fn = encode_prepare_fn(gd, rest)
     # Force the per-dimension scan everywhere: XLA's count of the plain compile then sees one

@@ -16,8 +16,11 @@ from epd_jax.config import Config
 class _Tiny(nnx.Module):
     def __init__(self, rngs):
         self.lin = nnx.Linear(3, 4, rngs=rngs)
-        self.layers = nnx.List([nnx.LayerNorm(4, rngs=rngs) for _ in range(2)]) if hasattr(
-            nnx, "List") else [nnx.LayerNorm(4, rngs=rngs) for _ in range(2)]
+        self.layers = (
+            nnx.List([nnx.LayerNorm(4, rngs=rngs) for _ in range(2)])
+            if hasattr(nnx, "List")
+            else [nnx.LayerNorm(4, rngs=rngs) for _ in range(2)]
+        )
 
 
 def _state(seed=0):
@@ -28,11 +31,16 @@ def _state(seed=0):
 
 def test_roundtrip_into_abstract_target(tmp_path):
     state, tx = _state(0)
-    state = state.replace(step=jnp.asarray(7, jnp.int32),
-                          params=jax.tree.map(lambda x: x + 1.5, state.params))
+    state = state.replace(
+        step=jnp.asarray(7, jnp.int32), params=jax.tree.map(lambda x: x + 1.5, state.params)
+    )
     with checkpoint.Checkpointer(tmp_path / "ck", keep=2) as ck:
-        ck.save(7, state, cursor={"epoch": 1, "shard": 2, "offset": 30, "seed": 4},
-                meta={"config": "smoke"})
+        ck.save(
+            7,
+            state,
+            cursor={"epoch": 1, "shard": 2, "offset": 30, "seed": 4},
+            meta={"config": "smoke"},
+        )
         abstract = jax.eval_shape(lambda: _state(1)[0])
         restored, cursor, meta = ck.restore(abstract)
     assert cursor == {"epoch": 1, "shard": 2, "offset": 30, "seed": 4}
@@ -76,8 +84,12 @@ def test_restore_rejects_mismatched_target(tmp_path):
     state, _ = _state(0)
     with checkpoint.Checkpointer(tmp_path / "ck") as ck:
         ck.save(1, state)
-        bad = jax.tree.map(lambda x: jax.ShapeDtypeStruct((x.shape[0] + 1,) + x.shape[1:], x.dtype)
-                           if x.ndim else x, jax.eval_shape(lambda: state))
+        bad = jax.tree.map(
+            lambda x: (
+                jax.ShapeDtypeStruct((x.shape[0] + 1,) + x.shape[1:], x.dtype) if x.ndim else x
+            ),
+            jax.eval_shape(lambda: state),
+        )
         with pytest.raises(Exception):
             ck.restore(bad)
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):

@@ -8,13 +8,26 @@ import json
 
 import pytest
 
-from epd_jax.config import (Config, ConfigError, DiffusionConfig, EvalConfig, ModelConfig,
-                            TrainConfig, parse_overrides, replace)
+from epd_jax.config import (
+    Config,
+    ConfigError,
+    DiffusionConfig,
+    EvalConfig,
+    ModelConfig,
+    TrainConfig,
+    parse_overrides,
+    replace,
+)
 from epd_jax.schema import SceneSizes
 from experiments.configs.base import NAMES, get_config
 
-SECTIONS = {"model": ModelConfig, "diffusion": DiffusionConfig, "train": TrainConfig,
-            "eval": EvalConfig, "data": SceneSizes}
+SECTIONS = {
+    "model": ModelConfig,
+    "diffusion": DiffusionConfig,
+    "train": TrainConfig,
+    "eval": EvalConfig,
+    "data": SceneSizes,
+}
 
 
 def _non_default(cls):
@@ -28,13 +41,25 @@ def _non_default(cls):
             changes[f.name] = v + 1
         elif isinstance(v, float):
             changes[f.name] = v * 1.5 + 0.25
-    special = {"representation": "sequence", "prediction": "v", "schedule": "paper_linear",
-               "sampler": "ddpm", "pl2pl_cap_mode": "fixed", "schedule_granularity": "step",
-               "wosac_config": "2025", "subset": "R20P", "baselines": ("cv",),
-               "seq_embed_hidden": 96, "ema_decay": 0.99, "max_steps": 7,
-               "steps_per_epoch": 3, "eval_every": 11}
-    changes.update({k: v for k, v in special.items() if k in {f.name for f in
-                                                             dataclasses.fields(cls)}})
+    special = {
+        "representation": "sequence",
+        "prediction": "v",
+        "schedule": "paper_linear",
+        "sampler": "ddpm",
+        "pl2pl_cap_mode": "fixed",
+        "schedule_granularity": "step",
+        "wosac_config": "2025",
+        "subset": "R20P",
+        "baselines": ("cv",),
+        "seq_embed_hidden": 96,
+        "ema_decay": 0.99,
+        "max_steps": 7,
+        "steps_per_epoch": 3,
+        "eval_every": 11,
+    }
+    changes.update(
+        {k: v for k, v in special.items() if k in {f.name for f in dataclasses.fields(cls)}}
+    )
     return cls(**changes)
 
 
@@ -56,8 +81,11 @@ def test_named_configs_round_trip(name):
 def test_unknown_fields_are_refused_by_name():
     d = Config().to_dict()
     d["diffusion"]["ddim_steps"] = 10  # a removed field (it was never read)
-    with pytest.raises(ConfigError, match=r"run.json: diffusion: unknown DiffusionConfig "
-                                          r"field\(s\) \['ddim_steps'\]"):
+    with pytest.raises(
+        ConfigError,
+        match=r"run.json: diffusion: unknown DiffusionConfig "
+        r"field\(s\) \['ddim_steps'\]",
+    ):
         Config.from_dict(d, "run.json")
     with pytest.raises(ConfigError, match=r"unknown Config field\(s\) \['sample'\]"):
         Config.from_dict({**Config().to_dict(), "sample": {}})
@@ -70,10 +98,15 @@ def test_missing_fields_take_defaults():
 
 
 def test_dotted_overrides_and_parser():
-    over = parse_overrides(["train.lr=1e-3", "eval.baselines=cv,replay", "model.prediction=v",
-                            "train.ema_decay=None"])
-    assert over == {"train.lr": 1e-3, "eval.baselines": "cv,replay", "model.prediction": "v",
-                    "train.ema_decay": None}
+    over = parse_overrides(
+        ["train.lr=1e-3", "eval.baselines=cv,replay", "model.prediction=v", "train.ema_decay=None"]
+    )
+    assert over == {
+        "train.lr": 1e-3,
+        "eval.baselines": "cv,replay",
+        "model.prediction": "v",
+        "train.ema_decay": None,
+    }
     cfg = replace(Config(), **over)
     assert cfg.eval.baselines == ("cv", "replay") and cfg.train.lr == 1e-3
     with pytest.raises(ConfigError, match="KEY=VALUE"):

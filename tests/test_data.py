@@ -8,13 +8,13 @@ import shutil
 
 import numpy as np
 import pytest
+from test_shards import FAKE, TINY, assert_records_equal, fake_prepare, make_raw
 
 from data_prep import shards
 from data_prep.executor import LocalExecutor
 from epd_jax import config as config_mod
 from epd_jax import data
 from epd_jax.schema import fixed_fields
-from test_shards import FAKE, TINY, assert_records_equal, fake_prepare, make_raw
 
 N = 11  # scenes: shards of 3, 3, 3, 2
 
@@ -23,9 +23,18 @@ N = 11  # scenes: shards of 3, 3, 3, 2
 def shard_dir(tmp_path_factory) -> pathlib.Path:
     root = tmp_path_factory.mktemp("data")
     folders = make_raw(root / "raw", N + 1, bad=(7,))  # one skipped: 11 scenes remain
-    shards.build_dataset(folders, root / "out", sizes=TINY, dataset="synthetic", split="train",
-                         priors=None, priors_identity={"sha256": "p"}, prepare=FAKE,
-                         executor=LocalExecutor(1), shard_size=3)
+    shards.build_dataset(
+        folders,
+        root / "out",
+        sizes=TINY,
+        dataset="synthetic",
+        split="train",
+        priors=None,
+        priors_identity={"sha256": "p"},
+        prepare=FAKE,
+        executor=LocalExecutor(1),
+        shard_size=3,
+    )
     return root / "out"
 
 
@@ -36,17 +45,26 @@ def originals(shard_dir):
 
 
 def tiny_config(**changes):
-    cfg = config_mod.replace(config_mod.Config(), data=TINY, **{
-        "model.hist_degree": TINY.hist_degree, "model.fut_degree": TINY.fut_degree,
-        "model.map_degree": TINY.map_degree, "model.hist_steps": TINY.hist_steps,
-        "model.fut_steps": TINY.fut_steps})
+    cfg = config_mod.replace(
+        config_mod.Config(),
+        data=TINY,
+        **{
+            "model.hist_degree": TINY.hist_degree,
+            "model.fut_degree": TINY.fut_degree,
+            "model.map_degree": TINY.map_degree,
+            "model.hist_steps": TINY.hist_steps,
+            "model.fut_steps": TINY.fut_steps,
+        },
+    )
     return config_mod.replace(cfg, **changes)
 
 
 def test_manifest_matches_config_or_names_the_field(shard_dir, tmp_path):
     data.ShardDataset(shard_dir, tiny_config())  # matches
-    with pytest.raises(data.ManifestMismatchError,
-                       match=r"manifest\.json.*sizes\.max_agents is 4 in the manifest but 64"):
+    with pytest.raises(
+        data.ManifestMismatchError,
+        match=r"manifest\.json.*sizes\.max_agents is 4 in the manifest but 64",
+    ):
         data.ShardDataset(shard_dir, tiny_config(**{"data.max_agents": 64}))
     with pytest.raises(data.ManifestMismatchError, match=r"sizes\.fut_degree .* Config\.model"):
         data.ShardDataset(shard_dir, tiny_config(**{"model.fut_degree": 5}))
@@ -88,7 +106,7 @@ def test_drop_last_and_epochs(shard_dir):
     batches = list(ds.batches(4, seed=1, num_epochs=3, window=2))
     assert len(batches) == 3 * (N // 4)
     for e in range(3):
-        ids = [s for b in batches[2 * e:2 * e + 2] for s in b.scenario_ids]
+        ids = [s for b in batches[2 * e : 2 * e + 2] for s in b.scenario_ids]
         assert len(set(ids)) == 8 and all(b.arrays["scene_valid"].all() for b in batches)
     assert batches[-1].cursor.epoch == 2  # remainder of 3 scenes not yet skipped
 
@@ -97,8 +115,11 @@ def test_shuffling_is_seeded(shard_dir):
     ds = data.ShardDataset(shard_dir)
 
     def ids(seed, epochs=1, window=1):
-        return [s for b in ds.batches(1, seed=seed, num_epochs=epochs, window=window)
-                for s in b.scenario_ids]
+        return [
+            s
+            for b in ds.batches(1, seed=seed, num_epochs=epochs, window=window)
+            for s in b.scenario_ids
+        ]
 
     assert ids(5) == ids(5)
     assert ids(5) != ids(6)
@@ -122,10 +143,17 @@ def test_cursor_resume_gives_identical_batches(shard_dir, drop_last, window):
     for stop in (1, 3, len(full) // 2, len(full) - 2):
         saved = json.loads(json.dumps(full[stop].cursor.to_dict()))  # as a checkpoint stores it
         fresh = data.ShardDataset(shard_dir)
-        resumed = list(fresh.batches(3, cursor=data.Cursor.from_dict(saved), num_epochs=3,
-                                     window=window, drop_last=drop_last))
+        resumed = list(
+            fresh.batches(
+                3,
+                cursor=data.Cursor.from_dict(saved),
+                num_epochs=3,
+                window=window,
+                drop_last=drop_last,
+            )
+        )
         assert len(resumed) == len(full) - stop - 1
-        for a, b in zip(full[stop + 1:], resumed):
+        for a, b in zip(full[stop + 1 :], resumed):
             assert a.scenario_ids == b.scenario_ids and a.cursor == b.cursor
             for name in a.arrays:
                 np.testing.assert_array_equal(a.arrays[name], b.arrays[name])

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from data_prep import priors as priors_mod, scene
+from data_prep import priors as priors_mod
+from data_prep import scene
 from data_prep.__main__ import main
 from epd_jax import data
 from epd_jax.config import Config, ModelConfig
@@ -29,14 +30,15 @@ def _bernstein(n: int, tau) -> np.ndarray:
     """(T, n + 1) closed-form Bernstein basis, independent of the package's."""
     tau = np.asarray(tau, np.float64)[:, None]
     k = np.arange(n + 1)
-    return np.array([comb(n, i) for i in k], np.float64) * tau ** k * (1.0 - tau) ** (n - k)
+    return np.array([comb(n, i) for i in k], np.float64) * tau**k * (1.0 - tau) ** (n - k)
 
 
 @pytest.fixture(scope="module")
 def built_47():
     """The real scenario at history degree 4, future degree 7, map degree 2."""
-    pr = priors_mod.load_priors(shared_path("data", "priors"), "argoverse2", hist_degree=4,
-                                fut_degree=7)
+    pr = priors_mod.load_priors(
+        shared_path("data", "priors"), "argoverse2", hist_degree=4, fut_degree=7
+    )
     sizes = SceneSizes(hist_degree=4, fut_degree=7, map_degree=2)
     rec, stats = scene.prepare_scenario(_folder(), pr, sizes)
     return rec, stats, sizes
@@ -45,8 +47,8 @@ def built_47():
 def _positions(rec):
     """Scene-frame positions and masks of steps current..end (current first), float64."""
     x, y = rec["agent_x"][..., :2].astype(np.float64), rec["agent_y"][..., :2].astype(np.float64)
-    pos = np.concatenate([x[:, CUR:CUR + 1], y], axis=1)
-    mask = np.concatenate([rec["agent_x_mask"][:, CUR:CUR + 1], rec["agent_y_mask"]], axis=1)
+    pos = np.concatenate([x[:, CUR : CUR + 1], y], axis=1)
+    mask = np.concatenate([rec["agent_x_mask"][:, CUR : CUR + 1], rec["agent_y_mask"]], axis=1)
     return pos, mask
 
 
@@ -83,8 +85,11 @@ def test_degree_7_future_and_degree_4_history_on_real_scene(built_47):
     ts = rec["timestamps"].astype(np.float64)
     b = _bernstein(7, (ts[CUR:] - ts[CUR]) / 6.0)
     cps = rec["agent_cps_fut"].astype(np.float64)
-    full = [i for i in range(int(rec["agent_valid"].sum()))
-            if mask[i].all() and rec["agent_has_future_fit"][i]]
+    full = [
+        i
+        for i in range(int(rec["agent_valid"].sum()))
+        if mask[i].all() and rec["agent_has_future_fit"][i]
+    ]
     assert focal in full and len(full) >= 5
     for i in full:
         rms = np.sqrt(np.mean(np.sum((b @ cps[i] - pos[i]) ** 2, -1)))
@@ -101,9 +106,9 @@ def test_degree_7_future_and_degree_4_history_on_real_scene(built_47):
     cur_obs = rec["agent_x_mask"][:, CUR] & rec["agent_valid"]
     end = np.linalg.norm(rec["agent_cps_hist"][cur_obs, -1] - x[cur_obs, CUR], axis=-1)
     assert end.max() < 0.05, end.max()  # measured 0.011 m
-    bh = _bernstein(4, (ts[:CUR + 1] - ts[CUR]) / 4.9 + 1.0)
+    bh = _bernstein(4, (ts[: CUR + 1] - ts[CUR]) / 4.9 + 1.0)
     hist = bh @ rec["agent_cps_hist"][focal].astype(np.float64)
-    rms_h = np.sqrt(np.mean(np.sum((hist - x[focal, :CUR + 1]) ** 2, -1)))
+    rms_h = np.sqrt(np.mean(np.sum((hist - x[focal, : CUR + 1]) ** 2, -1)))
     assert rms_h < 0.6, rms_h  # measured 0.35 m (0.29 m at degree 5)
     assert stats["map_fit_rms"] < 0.2 and stats["future_rms"] < 0.2
 
@@ -138,9 +143,22 @@ def test_cli_fut_degree_7_manifest(tmp_path, capsys):
     raw = tmp_path / "raw"
     shutil.copytree(_folder(), raw / SCENARIO)
     out = tmp_path / "out"
-    rc = main(["av2", "--raw", str(raw), "--out", str(out), "--priors",
-               str(shared_path("data", "priors")), "--workers", "1", "--no-progress",
-               "--fut-degree", "7"])
+    rc = main(
+        [
+            "av2",
+            "--raw",
+            str(raw),
+            "--out",
+            str(out),
+            "--priors",
+            str(shared_path("data", "priors")),
+            "--workers",
+            "1",
+            "--no-progress",
+            "--fut-degree",
+            "7",
+        ]
+    )
     assert rc == 0, capsys.readouterr()
     m = data.read_manifest(out)
     assert m["degrees"] == {"hist": 5, "fut": 7, "map": 3}
@@ -176,6 +194,18 @@ def test_cli_fut_degree_7_manifest(tmp_path, capsys):
             with pytest.raises(ValueError, match="expected 12 inputs"):
                 den.sample_embed.embed_dims(inputs["x0"][None])
     # A degree the prior files do not hold is refused before any work.
-    rc = main(["av2", "--raw", str(raw), "--out", str(tmp_path / "o9"), "--priors",
-               str(shared_path("data", "priors")), "--no-progress", "--fut-degree", "9"])
+    rc = main(
+        [
+            "av2",
+            "--raw",
+            str(raw),
+            "--out",
+            str(tmp_path / "o9"),
+            "--priors",
+            str(shared_path("data", "priors")),
+            "--no-progress",
+            "--fut-degree",
+            "9",
+        ]
+    )
     assert rc == 2 and "degree 9" in capsys.readouterr().err

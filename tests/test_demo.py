@@ -21,6 +21,7 @@ def test_runner_skips_reruns_and_invalidates(tmp_path):
             calls.append(name)
             (folder / "out.txt").write_text(str(value))
             return {"value": value, "summary": name}
+
         return fn
 
     def run(a_value, b_key):

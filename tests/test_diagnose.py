@@ -8,9 +8,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
-
 from conftest import shared_path
+from flax import nnx
 
 
 def _zero_output_model(scale):
@@ -59,16 +58,18 @@ def test_ddim_table_closed_form():
     assert len(rows) == 5 and t0 == max(r["t"] for r in rows)
     for r in rows:
         np.testing.assert_allclose(r["eps_rms"], 0.0, atol=1e-7)
-        np.testing.assert_allclose(r["x_rms"], rows[0]["x_rms"] * np.sqrt(ab[r["t"]] / ab[t0]),
-                                   rtol=1e-4)
+        np.testing.assert_allclose(
+            r["x_rms"], rows[0]["x_rms"] * np.sqrt(ab[r["t"]] / ab[t0]), rtol=1e-4
+        )
         np.testing.assert_allclose(r["x0_rms"], rows[0]["x_rms"] / np.sqrt(ab[t0]), rtol=1e-4)
     # The final sample is the last x0 estimate, in metres (3 m per unit).
     np.testing.assert_allclose(final["final_x0_rms_m"], 3.0 * rows[-1]["x0_rms"], rtol=1e-3)
     truth = np.asarray(batch["x0"], np.float64)[np.asarray(batch["loss_mask"]).astype(bool)]
-    np.testing.assert_allclose(final["data_x0_rms_m"], np.sqrt((truth ** 2).mean()), rtol=1e-6)
+    np.testing.assert_allclose(final["data_x0_rms_m"], np.sqrt((truth**2).mean()), rtol=1e-6)
 
 
 def _records():
     """The overfit test's two parity scenes, as records (the sampler also needs their frames)."""
     from _scenes import parity_record
+
     return [parity_record("S2"), parity_record("S1", 7, 20)]

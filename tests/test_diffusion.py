@@ -17,10 +17,18 @@ SCHED = diffusion.make_schedule(DiffusionConfig())
 
 # REFERENCE §6.1 table: t, abar_t, sqrt(abar_t), sqrt(1 - abar_t).
 TABLE = [
-    (0, 0.99990, 0.99995, 0.0100), (1, 0.99980, 0.99990, 0.0142), (100, 0.97120, 0.98550, 0.1697),
-    (200, 0.88747, 0.94205, 0.3355), (300, 0.73696, 0.85846, 0.5129), (400, 0.53715, 0.73291, 0.6803),
-    (500, 0.33187, 0.57608, 0.8174), (600, 0.16781, 0.40965, 0.9122), (700, 0.06704, 0.25893, 0.9659),
-    (800, 0.02043, 0.14292, 0.9897), (900, 0.004578, 0.06766, 0.9977), (999, 0.000743, 0.02726, 0.99963),
+    (0, 0.99990, 0.99995, 0.0100),
+    (1, 0.99980, 0.99990, 0.0142),
+    (100, 0.97120, 0.98550, 0.1697),
+    (200, 0.88747, 0.94205, 0.3355),
+    (300, 0.73696, 0.85846, 0.5129),
+    (400, 0.53715, 0.73291, 0.6803),
+    (500, 0.33187, 0.57608, 0.8174),
+    (600, 0.16781, 0.40965, 0.9122),
+    (700, 0.06704, 0.25893, 0.9659),
+    (800, 0.02043, 0.14292, 0.9897),
+    (900, 0.004578, 0.06766, 0.9977),
+    (999, 0.000743, 0.02726, 0.99963),
     (1000, 0.000728, 0.02698, 0.99964),
 ]
 
@@ -56,11 +64,17 @@ def test_paper_linear_schedule():
         diffusion.make_schedule(DiffusionConfig(schedule="cosine"))
 
 
-@pytest.mark.parametrize("k,expected", [
-    (1, [1000]), (2, [1000, 500]), (5, [1000, 800, 600, 400, 200]),
-    (10, list(range(1000, 0, -100))), (20, list(range(1000, 0, -50))),
-    (1000, list(range(1000, 0, -1))),
-])
+@pytest.mark.parametrize(
+    "k,expected",
+    [
+        (1, [1000]),
+        (2, [1000, 500]),
+        (5, [1000, 800, 600, 400, 200]),
+        (10, list(range(1000, 0, -100))),
+        (20, list(range(1000, 0, -50))),
+        (1000, list(range(1000, 0, -1))),
+    ],
+)
 def test_ddim_timesteps(k, expected):
     t, tp = diffusion.ddim_timesteps(k)
     assert t.tolist() == expected
@@ -99,7 +113,9 @@ def test_ddim_oracle_returns_x0(k):
     x_T = jax.random.normal(jax.random.fold_in(key, 1), (4, 6, 12))
     run = jax.jit(lambda x: diffusion.reverse_loop(SCHED, DiffusionConfig(), _oracle_eps(x0), x, k))
     out = run(x_T)
-    e_T = (np.asarray(x_T, np.float64) - np.sqrt(0.000728139) * np.asarray(x0)) / np.sqrt(1 - 0.000728139)
+    e_T = (np.asarray(x_T, np.float64) - np.sqrt(0.000728139) * np.asarray(x0)) / np.sqrt(
+        1 - 0.000728139
+    )
     expected = np.sqrt(0.9999) * np.asarray(x0) + 0.01 * e_T
     np.testing.assert_allclose(out, expected, atol=2e-3)
     assert np.abs(np.asarray(out) - np.asarray(x0)).max() > 1e-3  # the residual is really there
@@ -134,9 +150,15 @@ def test_ddim_oracle_v_predictor_returns_x0(k):
     def v_fn(x, t):  # exact v for the current x_t: v = sqrt(a) eps - sqrt(1 - a) x0
         return diffusion.v_target(SCHED, x0, t, oracle(x, t))
 
-    run = jax.jit(lambda x: diffusion.reverse_loop(
-        SCHED, DiffusionConfig(), lambda y, t: diffusion.output_to_eps(SCHED, y, t, v_fn(y, t), "v"),
-        x, k))
+    run = jax.jit(
+        lambda x: diffusion.reverse_loop(
+            SCHED,
+            DiffusionConfig(),
+            lambda y, t: diffusion.output_to_eps(SCHED, y, t, v_fn(y, t), "v"),
+            x,
+            k,
+        )
+    )
     ref = jax.jit(lambda x: diffusion.reverse_loop(SCHED, DiffusionConfig(), oracle, x, k))
     np.testing.assert_allclose(run(x_T), ref(x_T), atol=2e-3)
     np.testing.assert_allclose(run(x_T), x0, atol=0.2)
@@ -149,8 +171,13 @@ def test_ddim_step_matches_original_trace():
         t_ref, tp_ref = diffusion.ddim_timesteps(k)
         assert t.tolist() == t_ref.tolist() and tp.tolist() == tp_ref.tolist()
         for i in range(k):
-            out = diffusion.ddim_step(SCHED, jnp.asarray(o[f"ddim{k}_trace_x_in"][i]),
-                                      jnp.asarray(o[f"ddim{k}_trace_eps"][i]), int(t[i]), int(tp[i]))
+            out = diffusion.ddim_step(
+                SCHED,
+                jnp.asarray(o[f"ddim{k}_trace_x_in"][i]),
+                jnp.asarray(o[f"ddim{k}_trace_eps"][i]),
+                int(t[i]),
+                int(tp[i]),
+            )
             np.testing.assert_allclose(out, o[f"ddim{k}_trace_x_out"][i], rtol=1e-5, atol=1e-4)
 
 
@@ -165,7 +192,7 @@ def test_ddim_eta_zero_vs_positive():
     a_t, a_p = (float(SCHED.alphas_cumprod[i]) for i in (500, 400))
     sigma = np.sqrt((1 - a_p) / (1 - a_t)) * np.sqrt(1 - a_t / a_p)
     x0 = (np.asarray(x) - np.sqrt(1 - a_t) * np.asarray(eps)) / np.sqrt(a_t)
-    ref = np.sqrt(a_p) * x0 + np.sqrt(1 - a_p - sigma ** 2) * np.asarray(eps) + sigma * np.asarray(z)
+    ref = np.sqrt(a_p) * x0 + np.sqrt(1 - a_p - sigma**2) * np.asarray(eps) + sigma * np.asarray(z)
     np.testing.assert_allclose(sto, ref, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="noise"):
         diffusion.ddim_step(SCHED, x, eps, 500, 400, 1.0)
@@ -191,11 +218,16 @@ def test_ddpm_oracle_recovers_x0():
     cfg = dataclasses.replace(DiffusionConfig(), sampler="ddpm")
     x0 = 5.0 * jax.random.normal(jax.random.key(5), (3, 12))
     x_T = jax.random.normal(jax.random.key(6), (3, 12))
-    out, tr = jax.jit(lambda x: diffusion.reverse_loop(SCHED, cfg, _oracle_eps(x0), x, 0,
-                                                       key=jax.random.key(7), trace=True))(x_T)
+    out, tr = jax.jit(
+        lambda x: diffusion.reverse_loop(
+            SCHED, cfg, _oracle_eps(x0), x, 0, key=jax.random.key(7), trace=True
+        )
+    )(x_T)
     assert tr["t"].shape == (1000,) and int(tr["t"][-1]) == 1 and int(tr["t_prev"][-1]) == 0
     # Last step: mean only; its x0 coefficient and x_t coefficient are known in closed form.
-    b1, a1, a0 = (float(v) for v in (SCHED.betas[1], SCHED.alphas_cumprod[1], SCHED.alphas_cumprod[0]))
+    b1, a1, a0 = (
+        float(v) for v in (SCHED.betas[1], SCHED.alphas_cumprod[1], SCHED.alphas_cumprod[0])
+    )
     xin = np.asarray(tr["x_in"][-1], np.float64)
     ref = np.sqrt(a0) * b1 / (1 - a1) * np.asarray(x0) + np.sqrt(1 - b1) * (1 - a0) / (1 - a1) * xin
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)

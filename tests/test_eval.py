@@ -15,14 +15,27 @@ from experiments import eval as ev
 
 A2_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 SAMPLES = 4  # same R as tests/test_metric_scene.py: the jitted A2 scorer is shared
-AGENT_FIELDS = ("agent_valid", "agent_type", "agent_category", "agent_x", "agent_y",
-                "agent_x_mask", "agent_y_mask", "agent_time_window", "agent_cps_hist",
-                "agent_cps_fut", "agent_has_future_fit", "agent_size", "agent_z")
+AGENT_FIELDS = (
+    "agent_valid",
+    "agent_type",
+    "agent_category",
+    "agent_x",
+    "agent_y",
+    "agent_x_mask",
+    "agent_y_mask",
+    "agent_time_window",
+    "agent_cps_hist",
+    "agent_cps_fut",
+    "agent_has_future_fit",
+    "agent_size",
+    "agent_z",
+)
 
 
 def variant_prepare(folder, priors, sizes):
     """Shard-writer ``prepare``: ``priors`` is a dict name -> record (the variants)."""
     import pathlib
+
     rec = dict(priors[pathlib.Path(folder).name])
     return rec, {"timings": {}}
 
@@ -48,28 +61,58 @@ def shard_dir(tmp_path_factory):
 
     folder = shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID)
     sizes = SceneSizes()
-    rec, _ = prepare_scenario(folder, load_priors(shared_path("data", "priors"), "argoverse2"),
-                              sizes)
+    rec, _ = prepare_scenario(
+        folder, load_priors(shared_path("data", "priors"), "argoverse2"), sizes
+    )
     n = int(np.sum(rec["agent_valid"]))
     perm = np.concatenate([np.random.default_rng(3).permutation(n), np.arange(n, sizes.max_agents)])
     # Translated only: the A2 road-edge merge (bounding-box scaling) is not rotation invariant,
     # so a rotated copy has a different road edge (that is why it is built in the city frame).
     moved = dict(rec, global_origin=rec["global_origin"] + np.array([250.0, -120.0]))
-    variants = {"s0": dict(rec, scenario_id="s0"), "s1": dict(moved, scenario_id="s1"),
-                "s2": dict(_permuted(rec, perm), scenario_id="s2")}
+    variants = {
+        "s0": dict(rec, scenario_id="s0"),
+        "s1": dict(moved, scenario_id="s1"),
+        "s2": dict(_permuted(rec, perm), scenario_id="s2"),
+    }
     root = tmp_path_factory.mktemp("eval")
-    shards.build_dataset([str(root / k) for k in variants], root / "shards", sizes=sizes,
-                         dataset="argoverse2", split="val", priors=variants,
-                         priors_identity={"sha256": "test"}, prepare="test_eval:variant_prepare",
-                         executor=LocalExecutor(1), shard_size=2, strict=True)
+    shards.build_dataset(
+        [str(root / k) for k in variants],
+        root / "shards",
+        sizes=sizes,
+        dataset="argoverse2",
+        split="val",
+        priors=variants,
+        priors_identity={"sha256": "test"},
+        prepare="test_eval:variant_prepare",
+        executor=LocalExecutor(1),
+        shard_size=2,
+        strict=True,
+    )
     return root / "shards"
 
 
 def test_baselines_only_cli(shard_dir, tmp_path):
     out = tmp_path / "out"
-    assert ev.main(["--checkpoint", "none", "--shards", str(shard_dir), "--samples", str(SAMPLES),
-                    "--baselines", "cv,replay", "--out", str(out), "--no-progress",
-                    "--plots", "1"]) == 0
+    assert (
+        ev.main(
+            [
+                "--checkpoint",
+                "none",
+                "--shards",
+                str(shard_dir),
+                "--samples",
+                str(SAMPLES),
+                "--baselines",
+                "cv,replay",
+                "--out",
+                str(out),
+                "--no-progress",
+                "--plots",
+                "1",
+            ]
+        )
+        == 0
+    )
     rows = [json.loads(line) for line in (out / "per_scenario.jsonl").read_text().splitlines()]
     assert len(rows) == 6
     by = {(r["scenario_id"], r["predictor"]): r for r in rows}
@@ -77,7 +120,7 @@ def test_baselines_only_cli(shard_dir, tmp_path):
         rep, cv = by[sid, "logged_replay"], by[sid, "constant_velocity"]
         assert rep["min_average_displacement_error"] == pytest.approx(0.0, abs=2e-3)
         assert rep["min_ade"] == pytest.approx(0.0, abs=2e-3)
-        assert rep["coverage"] == pytest.approx(0.0, abs=1e-6)   # identical samples
+        assert rep["coverage"] == pytest.approx(0.0, abs=1e-6)  # identical samples
         assert rep["realism_meta_metric"] > cv["realism_meta_metric"] + 0.1
         # Conventional minADE over future steps vs the WOSAC one (history in the denominator):
         # for a fully observed agent WOSAC = 60/110 of the future-only ADE; ours is per-agent
@@ -86,10 +129,17 @@ def test_baselines_only_cli(shard_dir, tmp_path):
         assert cv["min_ade"] > cv["min_average_displacement_error"]
     for pred in ("logged_replay", "constant_velocity"):
         a, b, c = by["s0", pred], by["s2", pred], by["s1", pred]
-        for k in ("realism_meta_metric", "kinematic_metrics", "interactive_metrics",
-                  "map_based_metrics", "min_average_displacement_error", "min_ade", "min_fde"):
-            assert b[k] == pytest.approx(a[k], abs=1e-5), (pred, k)     # rows permuted
-            assert c[k] == pytest.approx(a[k], abs=2e-3), (pred, k)     # moved
+        for k in (
+            "realism_meta_metric",
+            "kinematic_metrics",
+            "interactive_metrics",
+            "map_based_metrics",
+            "min_average_displacement_error",
+            "min_ade",
+            "min_fde",
+        ):
+            assert b[k] == pytest.approx(a[k], abs=1e-5), (pred, k)  # rows permuted
+            assert c[k] == pytest.approx(a[k], abs=2e-3), (pred, k)  # moved
     summary = json.loads((out / "summary.json").read_text())
     assert summary["num_scenes"] == 3 and summary["run"]["checkpoint"] == "none"
     vals = [by[s, "constant_velocity"]["realism_meta_metric"] for s in ("s0", "s1", "s2")]
@@ -105,11 +155,37 @@ def test_baselines_only_cli(shard_dir, tmp_path):
 
 
 def test_bad_options_are_errors(shard_dir, tmp_path, capsys):
-    assert ev.main(["--checkpoint", "none", "--shards", str(shard_dir), "--baselines", "zzz",
-                    "--out", str(tmp_path), "--no-progress"]) == 2
+    assert (
+        ev.main(
+            [
+                "--checkpoint",
+                "none",
+                "--shards",
+                str(shard_dir),
+                "--baselines",
+                "zzz",
+                "--out",
+                str(tmp_path),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "unknown ['zzz']" in capsys.readouterr().err
-    assert ev.main(["--checkpoint", str(tmp_path / "nope"), "--shards", str(shard_dir),
-                    "--out", str(tmp_path), "--no-progress"]) == 2
+    assert (
+        ev.main(
+            [
+                "--checkpoint",
+                str(tmp_path / "nope"),
+                "--shards",
+                str(shard_dir),
+                "--out",
+                str(tmp_path),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     assert "not a params checkpoint" in capsys.readouterr().err
 
 
@@ -128,9 +204,18 @@ def test_model_checkpoint_with_c500(shard_dir, tmp_path):
     rng = np.random.default_rng(0)
     params = jax.tree.map(lambda s: rng.normal(0.0, 0.2, s.shape).astype(s.dtype), abstract)
     checkpoint.save_params(ckpt, params, meta={"model_config": dataclasses.asdict(mc)})
-    summary = ev.evaluate(shard_dir, ckpt, subset="C500", samples=SAMPLES, ddim_steps=2,
-                          baselines=("cv",), out=tmp_path / "out", batch_size=2, plots=1,
-                          progress=False)
+    summary = ev.evaluate(
+        shard_dir,
+        ckpt,
+        subset="C500",
+        samples=SAMPLES,
+        ddim_steps=2,
+        baselines=("cv",),
+        out=tmp_path / "out",
+        batch_size=2,
+        plots=1,
+        progress=False,
+    )
     rows = summary["rows"]
     assert sorted({r["scenario_id"] for r in rows}) == ["s0", "s1", "s2"]  # <= 500: all
     model = [r for r in rows if r["predictor"] == "model"]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from data_prep import future_fit
 from data_prep.priors import families_of, load_priors
 from epd_jax import polynomials
@@ -35,9 +35,17 @@ def parity():
 @pytest.fixture(scope="module")
 def fitted(parity, priors):
     d = parity
-    cps, has_fit = future_fit.fit_futures(d["g_pos"], d["g_vel"], d["g_head"], d["valid"],
-                                          d["timestamps_seconds_f64"], CUR, d["families"],
-                                          int(d["av_index"]), priors)
+    cps, has_fit = future_fit.fit_futures(
+        d["g_pos"],
+        d["g_vel"],
+        d["g_head"],
+        d["valid"],
+        d["timestamps_seconds_f64"],
+        CUR,
+        d["families"],
+        int(d["av_index"]),
+        priors,
+    )
     return (cps - d["global_origin"]) @ d["global_R"], has_fit, cps
 
 
@@ -99,7 +107,7 @@ def test_polynomial_futures_recovered(priors):
     err = np.linalg.norm(polynomials.evaluate(cps - true, polynomials.basis(6, taus)), axis=-1)
     # Prior shrinkage leaves a few cm at the ends of the horizon; noise alone is 2 cm per sample.
     assert err.max() < 0.1, err.max()
-    assert np.sqrt((err ** 2).mean()) < 0.025, np.sqrt((err ** 2).mean())
+    assert np.sqrt((err**2).mean()) < 0.025, np.sqrt((err**2).mean())
 
 
 def test_single_sample_closed_form(priors):
@@ -168,8 +176,16 @@ def test_nan_at_unobserved_steps_is_ignored(parity, priors, fitted):
     valid = d["valid"]
     pos = np.where(valid[..., None], d["g_pos"], np.nan)
     vel = np.where(valid[..., None], d["g_vel"], np.nan)
-    cps, has_fit = future_fit.fit_futures(pos, vel, np.where(valid, d["g_head"], np.nan), valid,
-                                          d["timestamps_seconds_f64"], CUR, d["families"],
-                                          int(d["av_index"]), priors)
+    cps, has_fit = future_fit.fit_futures(
+        pos,
+        vel,
+        np.where(valid, d["g_head"], np.nan),
+        valid,
+        d["timestamps_seconds_f64"],
+        CUR,
+        d["families"],
+        int(d["av_index"]),
+        priors,
+    )
     np.testing.assert_array_equal(has_fit, fitted[1])
     np.testing.assert_allclose(cps, fitted[2], atol=1e-9)

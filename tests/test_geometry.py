@@ -16,8 +16,9 @@ def test_wrap_angle_range_and_values():
     a = np.array([0.0, np.pi, -np.pi, 3 * np.pi / 2, -3 * np.pi / 2, 7.0, -7.0])
     w = G.wrap_angle(a)
     assert np.all(w >= -np.pi) and np.all(w < np.pi)
-    np.testing.assert_allclose(w, [0, -np.pi, -np.pi, -np.pi / 2, np.pi / 2,
-                                   7 - 2 * np.pi, -7 + 2 * np.pi], atol=1e-12)
+    np.testing.assert_allclose(
+        w, [0, -np.pi, -np.pi, -np.pi / 2, np.pi / 2, 7 - 2 * np.pi, -7 + 2 * np.pi], atol=1e-12
+    )
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
 
 
@@ -34,8 +35,9 @@ def test_to_frame_hand_case():
     # matches the row-vector form of REFERENCE §0: (p - o) @ R(theta)
     rng = np.random.default_rng(0)
     pts, o, th = rng.normal(size=(9, 2)) * 50, rng.normal(size=2), 0.7
-    np.testing.assert_allclose(G.to_frame(pts, o, th), (pts - o) @ G.rotation_matrix(th),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        G.to_frame(pts, o, th), (pts - o) @ G.rotation_matrix(th), atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("prefix", PREFIXES)
@@ -45,8 +47,9 @@ def test_frame_round_trip_any_prefix(prefix):
     o = rng.normal(size=prefix + (2,)) * 100
     th = rng.uniform(-4, 4, size=prefix)
     np.testing.assert_allclose(G.from_frame(G.to_frame(pts, o, th), o, th), pts, atol=1e-9)
-    out = jax.jit(G.to_frame)(jnp.asarray(pts, jnp.float32), jnp.asarray(o, jnp.float32),
-                              jnp.asarray(th, jnp.float32))
+    out = jax.jit(G.to_frame)(
+        jnp.asarray(pts, jnp.float32), jnp.asarray(o, jnp.float32), jnp.asarray(th, jnp.float32)
+    )
     assert out.shape == prefix + (2,)
     np.testing.assert_allclose(out, G.to_frame(pts, o, th), atol=1e-3)
 
@@ -73,8 +76,9 @@ def test_relative_pose_features_are_se2_invariant_and_dense():
     # independent check of one entry with complex numbers
     i, j = 1, 4
     d = complex(*(pos[j] - pos[i])) * np.exp(-1j * head[i])
-    np.testing.assert_allclose(dense[i, j, :3], [abs(d), d.real / abs(d), d.imag / abs(d)],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        dense[i, j, :3], [abs(d), d.real / abs(d), d.imag / abs(d)], atol=1e-9
+    )
 
 
 def test_element_reference_pose_cubic_closed_form():

@@ -20,7 +20,7 @@ def _torch_keys():
         if not line.strip() or line.startswith("#"):
             continue
         name, rest = line.split(", ", 1)
-        dims = rest[rest.index("[") + 1:rest.index("]")]
+        dims = rest[rest.index("[") + 1 : rest.index("]")]
         keys[name] = tuple(int(d) for d in dims.split(",") if d.strip())
     return keys
 
@@ -38,8 +38,10 @@ def full_model():
 @pytest.fixture(scope="module")
 def tiny_sd():
     rng = np.random.default_rng(1)
-    sd = {k: rng.normal(size=s).astype(np.float32)
-          for k, s in interop.expected_torch_keys(_abstract(TINY)).items()}
+    sd = {
+        k: rng.normal(size=s).astype(np.float32)
+        for k, s in interop.expected_torch_keys(_abstract(TINY)).items()
+    }
     for k in sd:  # ALIAS keys of the self-attention layers
         if "attn_prenorm_x_dst" in k and "pl2a_attn_layers" not in k:
             sd[k] = sd[k.replace("x_dst", "x_src")]
@@ -59,17 +61,30 @@ def test_load_weights_seed0_values(full_model):
     sd = interop.read_state_dict(shared_path("data", "parity", "weights_seed0.npz"))
     interop.load_torch_state_dict(full_model, sd)
     m = full_model
-    np.testing.assert_array_equal(m.encoder.x_pl_emb.w1[4], sd["encoder.x_pl_emb.mlps.4.0.weight"].T)
-    np.testing.assert_array_equal(m.encoder.x_pl_emb.ln_bias[2], sd["encoder.x_pl_emb.mlps.2.1.bias"])
-    np.testing.assert_array_equal(m.encoder.type_a_emb.embedding[...], sd["encoder.type_a_emb.weight"])
-    np.testing.assert_array_equal(m.denoiser.a2a_attn_layers[1].to_g.kernel[...],
-                                  sd["denoiser.a2a_attn_layers.1.to_g.weight"].T)
-    np.testing.assert_array_equal(m.denoiser.pl2a_attn_layers[0].prenorm_dst.scale[...],
-                                  sd["denoiser.pl2a_attn_layers.0.attn_prenorm_x_dst.weight"])
-    np.testing.assert_array_equal(m.encoder.pl2pl_layers[0].prenorm_src.bias[...],
-                                  sd["encoder.pl2pl_layers.0.attn_prenorm_x_dst.bias"])
-    np.testing.assert_array_equal(m.denoiser.output_layer.lin2.kernel[...],
-                                  sd["denoiser.output_layer.mlp.3.weight"].T)
+    np.testing.assert_array_equal(
+        m.encoder.x_pl_emb.w1[4], sd["encoder.x_pl_emb.mlps.4.0.weight"].T
+    )
+    np.testing.assert_array_equal(
+        m.encoder.x_pl_emb.ln_bias[2], sd["encoder.x_pl_emb.mlps.2.1.bias"]
+    )
+    np.testing.assert_array_equal(
+        m.encoder.type_a_emb.embedding[...], sd["encoder.type_a_emb.weight"]
+    )
+    np.testing.assert_array_equal(
+        m.denoiser.a2a_attn_layers[1].to_g.kernel[...],
+        sd["denoiser.a2a_attn_layers.1.to_g.weight"].T,
+    )
+    np.testing.assert_array_equal(
+        m.denoiser.pl2a_attn_layers[0].prenorm_dst.scale[...],
+        sd["denoiser.pl2a_attn_layers.0.attn_prenorm_x_dst.weight"],
+    )
+    np.testing.assert_array_equal(
+        m.encoder.pl2pl_layers[0].prenorm_src.bias[...],
+        sd["encoder.pl2pl_layers.0.attn_prenorm_x_dst.bias"],
+    )
+    np.testing.assert_array_equal(
+        m.denoiser.output_layer.lin2.kernel[...], sd["denoiser.output_layer.mlp.3.weight"].T
+    )
     back = interop.to_torch_state_dict(full_model)
     assert set(back) == set(sd)
     for k in sd:
@@ -153,6 +168,10 @@ def test_cli_writes_restorable_checkpoint(tmp_path, tiny_sd, monkeypatch):
     bad = dict(tiny_sd)
     bad.pop("denoiser.t_embed.mlp.0.bias")
     np.savez(tmp_path / "bad.npz", **bad)
-    assert import_torch.main(["--state-dict", str(tmp_path / "bad.npz"),
-                              "--out", str(tmp_path / "ck2")]) == 2
+    assert (
+        import_torch.main(
+            ["--state-dict", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "ck2")]
+        )
+        == 2
+    )
     assert not (tmp_path / "ck2").exists()

@@ -41,9 +41,10 @@ def np_fourier(m: FourierEmbedding, x, cats):
     freqs = _np(m.freqs)
     total = 0.0
     for i in range(x.shape[-1]):
-        u = x[..., i:i + 1]
-        feat = np.concatenate([np.cos(2 * np.pi * u * freqs[i]), np.sin(2 * np.pi * u * freqs[i]),
-                               u], axis=-1)
+        u = x[..., i : i + 1]
+        feat = np.concatenate(
+            [np.cos(2 * np.pi * u * freqs[i]), np.sin(2 * np.pi * u * freqs[i]), u], axis=-1
+        )
         h = feat @ _np(m.w1)[i] + _np(m.b1)[i]
         h = np.maximum(_np_ln(h, _np(m.ln_scale)[i], _np(m.ln_bias)[i]), 0)
         total = total + h @ _np(m.w2)[i] + _np(m.b2)[i]
@@ -162,11 +163,14 @@ def test_softmax_numerators_match_masked_softmax():
     want = np.asarray(_masked_softmax(jnp.asarray(logits), jnp.asarray(mask)[:, None, None, :]))
     got = np.asarray(e * scale)
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
-    assert np.all(got[1] == 0) and np.all(got[~np.broadcast_to(mask[:, None, None, :], got.shape)] == 0)
+    assert np.all(got[1] == 0) and np.all(
+        got[~np.broadcast_to(mask[:, None, None, :], got.shape)] == 0
+    )
     # Independent check: numpy softmax of the valid entries of one row.
     row = logits[0, 1, 2][mask[0]].astype(np.float64)
-    np.testing.assert_allclose(got[0, 1, 2][mask[0]], np.exp(row - row.max()) / np.exp(row - row.max()).sum(),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        got[0, 1, 2][mask[0]], np.exp(row - row.max()) / np.exp(row - row.max()).sum(), rtol=1e-5
+    )
 
 
 def test_attention_dropout_and_gradients_finite():
@@ -205,10 +209,14 @@ def test_param_counts_released_sizes():
 
     assert count(lambda: FourierEmbedding(5, 128, 64, EPS, rngs=nnx.Rngs(0))) == 33_472 * 5 + 16_768
     assert count(lambda: FourierEmbedding(12, 128, 64, EPS, rngs=nnx.Rngs(0))) == 418_432
-    assert count(lambda: AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=False,
-                                        rngs=nnx.Rngs(0))) == 281_216
-    assert count(lambda: AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=True,
-                                        rngs=nnx.Rngs(0))) == 281_472
+    assert (
+        count(lambda: AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=False, rngs=nnx.Rngs(0)))
+        == 281_216
+    )
+    assert (
+        count(lambda: AttentionLayer(128, 8, 0.1, 4, EPS, bipartite=True, rngs=nnx.Rngs(0)))
+        == 281_472
+    )
     assert count(lambda: MLPLayer(2, 128, 128, EPS, rngs=nnx.Rngs(0))) == 17_152
     assert count(lambda: MLPLayer(128, 128, 12, EPS, rngs=nnx.Rngs(0))) == 18_316
 
@@ -237,7 +245,7 @@ def _autodiff_fourier_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2):
     """Plain-jnp reference of ``fourier_mlp_sum`` (jnp.sin/cos, two-pass LN), left to autodiff."""
     out = 0.0
     for d in range(x.shape[-1]):
-        u = x[:, d:d + 1]
+        u = x[:, d : d + 1]
         ang = 2.0 * math.pi * u * freqs[d][None, :]
         feat = jnp.concatenate([jnp.cos(ang), jnp.sin(ang), u], axis=-1)
         z = feat @ w1[d] + b1[d][None, :]
@@ -258,8 +266,10 @@ def test_fourier_mlp_sum_handwritten_backward_matches_autodiff(rows):
     assert 37 * 3 <= _FOURIER_VECTORISE_ROWS < 2800 * 3
 
     m = _perturb(FourierEmbedding(3, 16, 4, EPS, rngs=nnx.Rngs(0)), 11)
-    params = [jnp.asarray(getattr(m, k)[...]) for k in
-              ("freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")]
+    params = [
+        jnp.asarray(getattr(m, k)[...])
+        for k in ("freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")
+    ]
     params[0] = params[0] * 40.0  # frequencies of a trained model, not the N(0, 0.02) init
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(0, 2.0, (2, rows, 3)), jnp.float32)  # 2 "scenes"
@@ -268,12 +278,14 @@ def test_fourier_mlp_sum_handwritten_backward_matches_autodiff(rows):
     def loss(f):
         return lambda x, *p: jnp.sum(jax.vmap(lambda xs: f(xs, *p))(x) * ct)
 
-    ours = jax.jit(jax.grad(loss(lambda xs, *p: fourier_mlp_sum(xs, *p, EPS)),
-                            argnums=tuple(range(8))))(x, *params)
+    ours = jax.jit(
+        jax.grad(loss(lambda xs, *p: fourier_mlp_sum(xs, *p, EPS)), argnums=tuple(range(8)))
+    )(x, *params)
     ref = jax.jit(jax.grad(loss(_autodiff_fourier_sum), argnums=tuple(range(8))))(x, *params)
     fwd = jax.vmap(lambda xs: fourier_mlp_sum(xs, *params, EPS))(x)
-    np.testing.assert_allclose(fwd, jax.vmap(lambda xs: _autodiff_fourier_sum(xs, *params))(x),
-                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        fwd, jax.vmap(lambda xs: _autodiff_fourier_sum(xs, *params))(x), rtol=1e-4, atol=1e-4
+    )
     names = ("x", "freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")
     for name, a, b in zip(names, ours, ref):
         scale = float(jnp.max(jnp.abs(b)))
@@ -301,8 +313,10 @@ def test_pairwise_embedding_matches_dense_with_gradients():
             mod = nnx.merge(gd, s)
             out = mod.embed_dims_pairwise(xs, (3, 0)) if pairwise else mod.embed_dims(xs)
             return out
-        return lambda s: jnp.sum(jax.vmap(lambda xs: f(s, xs))(x) * ct), \
-            jax.vmap(lambda xs: f(st, xs))(x)
+
+        return lambda s: jnp.sum(jax.vmap(lambda xs: f(s, xs))(x) * ct), jax.vmap(
+            lambda xs: f(st, xs)
+        )(x)
 
     (l_pair, y_pair), (l_dense, y_dense) = loss(True), loss(False)
     np.testing.assert_allclose(np.asarray(y_pair), np.asarray(y_dense), rtol=1e-5, atol=1e-5)
@@ -313,14 +327,19 @@ def test_pairwise_embedding_matches_dense_with_gradients():
         assert float(np.max(np.abs(np.asarray(gp) - np.asarray(gdn)))) <= 1e-4 * scale
     # mirror_pairs by hand: (n(n+1)/2, H) unordered-pair values -> symmetric grid; its custom
     # backward equals autodiff of the plain gather.
-    yp = jnp.asarray(rng.normal(size=(6, 2)), jnp.float32)  # n = 3: (0,0),(0,1),(0,2),(1,1),(1,2),(2,2)
+    yp = jnp.asarray(
+        rng.normal(size=(6, 2)), jnp.float32
+    )  # n = 3: (0,0),(0,1),(0,2),(1,1),(1,2),(2,2)
     grid = np.asarray(mirror_pairs(yp, 3))
     np.testing.assert_array_equal(grid[2, 1], np.asarray(yp)[4])
     np.testing.assert_array_equal(grid[1, 2], np.asarray(yp)[4])
     np.testing.assert_array_equal(grid[1, 1], np.asarray(yp)[3])
     pos = jnp.asarray([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
     w = jnp.asarray(rng.normal(size=(3, 3, 2)), jnp.float32)
-    np.testing.assert_allclose(jax.grad(lambda y: jnp.sum(mirror_pairs(y, 3) * w))(yp),
-                               jax.grad(lambda y: jnp.sum(y[pos] * w))(yp), rtol=1e-6)
+    np.testing.assert_allclose(
+        jax.grad(lambda y: jnp.sum(mirror_pairs(y, 3) * w))(yp),
+        jax.grad(lambda y: jnp.sum(y[pos] * w))(yp),
+        rtol=1e-6,
+    )
     with pytest.raises(ValueError, match="pairwise inputs"):
         m.embed_dims_pairwise(jnp.zeros((3, 4, 5)), (0,))

@@ -19,7 +19,8 @@ SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 @pytest.fixture(scope="module")
 def raw():
     return argoverse2.read_scenario_folder(
-        shared_path("data", "real", "argoverse2", "motion_forecasting", SCENARIO))
+        shared_path("data", "real", "argoverse2", "motion_forecasting", SCENARIO)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +59,7 @@ def _orthogonal_sq_error(cps, pts, num=20001):
 # ------------------------------------------------------------------------------------------
 # Building blocks
 # ------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("deriv", [0, 1])
 def test_bernstein_matches_core(deriv):
@@ -119,8 +121,9 @@ def test_clean_polyline_single_point_left_keeps_raw_ends():
     tiny = np.array([[5, 5], [5.03, 5], [5.06, 5], [5.09, 5]], float)
     np.testing.assert_array_equal(map_fit.clean_polyline(tiny), tiny[[0, -1]])
     plain = map_fit.fit_line(tiny)  # the 9 cm segment, uniformly timed
-    np.testing.assert_allclose(plain, np.stack([np.linspace(5, 5.09, 4), np.full(4, 5.0)], -1),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        plain, np.stack([np.linspace(5, 5.09, 4), np.full(4, 5.0)], -1), atol=1e-6
+    )
     tls = map_fit.fit_line(tiny, tls=True)  # the same segment, possibly re-timed along itself
     np.testing.assert_allclose(tls[:, 1], 5.0, atol=1e-9)
     np.testing.assert_allclose(tls[[0, -1], 0], [5.0, 5.09], atol=1e-6)
@@ -128,8 +131,9 @@ def test_clean_polyline_single_point_left_keeps_raw_ends():
 
 def test_resample_hand_case():
     pts = np.array([[0, 0], [2, 0], [2, 2]], float)
-    np.testing.assert_allclose(map_fit.resample(pts, 5), [[0, 0], [1, 0], [2, 0], [2, 1], [2, 2]],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        map_fit.resample(pts, 5), [[0, 0], [1, 0], [2, 0], [2, 1], [2, 2]], atol=1e-12
+    )
 
 
 def test_straight_uniform_cubic_recovered_exactly():
@@ -236,8 +240,7 @@ def test_batched_equals_single(raw):
     lanes = raw.map.lanes[:12]
     batched = map_fit.fit_lanes([(la.left, la.right, la.centerline) for la in lanes])
     for la, b in zip(lanes, batched):
-        np.testing.assert_allclose(map_fit.fit_lane(la.left, la.right, la.centerline), b,
-                                   atol=1e-9)
+        np.testing.assert_allclose(map_fit.fit_lane(la.left, la.right, la.centerline), b, atol=1e-9)
 
 
 def test_crosswalk_elements_hand_case():
@@ -267,6 +270,7 @@ def test_cache_reuses_fits(raw, elements):
 # ------------------------------------------------------------------------------------------
 # Parity with the original preprocessing
 # ------------------------------------------------------------------------------------------
+
 
 def _tls_used(raw):
     """(M, 3) bool: which fits use TLS (REFERENCE §2.7 rule 5); crosswalks never do."""
@@ -302,10 +306,12 @@ def test_untls_fits_match_original(raw, elements, fixture):
 def test_crosswalk_fits_match_original(elements, fixture):
     """Crosswalk elements are rounded to float32 in the global frame, as the original's array did:
     then they equal the original's to 1e-9 m (without the rounding they would differ by ~6e-5 m)."""
-    np.testing.assert_array_equal(elements.cps[71:],
-                                  elements.cps[71:].astype(np.float32).astype(np.float64))
-    np.testing.assert_allclose(_scene(elements, fixture)[71:], fixture["mapel_cps_f64"][71:],
-                               atol=1e-9)
+    np.testing.assert_array_equal(
+        elements.cps[71:], elements.cps[71:].astype(np.float32).astype(np.float64)
+    )
+    np.testing.assert_allclose(
+        _scene(elements, fixture)[71:], fixture["mapel_cps_f64"][71:], atol=1e-9
+    )
 
 
 def test_all_control_points_within_1mm(raw, elements, fixture):
@@ -323,6 +329,7 @@ def test_all_control_points_within_1mm(raw, elements, fixture):
 # Every intermediate of the original's TLS refinement (tls_a2_0a1e6f0a.npz)
 # ------------------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def tls_trace():
     return np.load(shared_path("data", "parity", "tls_a2_0a1e6f0a.npz"))
@@ -338,8 +345,10 @@ def _rows(tr):
 
 
 def _iters(tr, p):
-    return [{k[len(f"p{p:02d}_it{j}_"):]: tr[k] for k in tr.files if k.startswith(f"p{p:02d}_it{j}_")}
-            for j in range(int(tr[f"p{p:02d}_n_iter"]))]
+    return [
+        {k[len(f"p{p:02d}_it{j}_") :]: tr[k] for k in tr.files if k.startswith(f"p{p:02d}_it{j}_")}
+        for j in range(int(tr[f"p{p:02d}_n_iter"]))
+    ]
 
 
 def test_tls_trace_rows_are_our_tls_rows(raw, tls_trace):
@@ -377,7 +386,9 @@ def test_tls_iteration_pieces_on_the_originals_inputs(tls_trace):
             step_raw = np.linalg.pinv(g[0]) @ rhs[0]
             worst["G"] = max(worst["G"], np.abs(g[0] - it["G"]).max())
             worst["resid"] = max(worst["resid"], np.abs(resid[0] - it["resid"]).max())
-            worst["step_raw"] = max(worst["step_raw"], np.abs(step_raw - it["step_raw"][1:-1]).max())
+            worst["step_raw"] = max(
+                worst["step_raw"], np.abs(step_raw - it["step_raw"][1:-1]).max()
+            )
             assert abs(err[0] - it["err_in"]) <= 1e-9 * it["err_in"], (p, j)
             step, limit, limited = map_fit.limit_step(it["t_in"][None], it["step_raw"][None, 1:-1])
             assert bool(limited[0]) == bool(it["limited"]), (p, j)
@@ -412,8 +423,9 @@ def test_tls_refinement_reproduces_the_original(tls_trace, tls_run):
                 np.testing.assert_allclose(it["ls_trace"][:k, 0], ref["ls_trace"][:k, 0], atol=1e-6)
         np.testing.assert_allclose(tls_run.t[p], tls_trace[f"p{p:02d}_t_final"], atol=1e-6, rtol=0)
         tol = 1e-4 if searched else 1e-9
-        np.testing.assert_allclose(tls_run.cps[p], tls_trace[f"p{p:02d}_cps_final"], atol=tol,
-                                   rtol=0, err_msg=f"row {p}")
+        np.testing.assert_allclose(
+            tls_run.cps[p], tls_trace[f"p{p:02d}_cps_final"], atol=tol, rtol=0, err_msg=f"row {p}"
+        )
     assert n_searches == 50  # the fixture's count: the search is exercised, not bypassed
 
 
@@ -435,11 +447,14 @@ def test_tls_depends_on_frame_orientation_not_origin(tls_trace):
 # Degenerate inputs
 # ------------------------------------------------------------------------------------------
 
+
 def test_tls_all_points_on_one_grid_sample_keeps_uniform_fit():
     """Every point nearest to one sample of the initial curve: the interior tau are all 0, B(tau) has
     rank 2 and the original breaks down; we keep the uniform fit and say so (refined False)."""
     pts = np.stack([np.linspace(0, 10, 12), np.zeros(12)], -1)
-    far = np.array([[-100.0, 0.0], [-100.0, 1e-3], [-100.0, 2e-3], [-100.0, 3e-3]])  # curve far left
+    far = np.array(
+        [[-100.0, 0.0], [-100.0, 1e-3], [-100.0, 2e-3], [-100.0, 3e-3]]
+    )  # curve far left
     res = map_fit.tls_refine(pts[None], far[None])
     assert not res.refined[0] and res.n_iter[0] == 0
     np.testing.assert_array_equal(res.cps[0], far)
@@ -457,8 +472,9 @@ def test_non_finite_coordinates_name_element_and_scenario(raw, bad):
     left[2, 0] = bad
     lanes[3] = dataclasses.replace(lanes[3], left=left)
     broken = dataclasses.replace(raw.map, lanes=lanes)
-    with pytest.raises(RawDataError, match=f"{SCENARIO}: lane {lanes[3].id} left boundary: "
-                                            "non-finite coordinates"):
+    with pytest.raises(
+        RawDataError, match=f"{SCENARIO}: lane {lanes[3].id} left boundary: non-finite coordinates"
+    ):
         map_fit.fit_map(broken, where=SCENARIO)
     with pytest.raises(RawDataError, match=f"{SCENARIO}: lane {lanes[3].id} left boundary"):
         map_fit.fit_map(broken, map_fit.LaneFitCache(), where=SCENARIO)

@@ -11,15 +11,27 @@ from conftest import shared_path
 from matplotlib.path import Path as MplPath
 
 from epd_jax import baselines
-from epd_jax.metrics import scene as ms
 from epd_jax.metrics import StepConfig, SubmissionError, score_scenario
+from epd_jax.metrics import scene as ms
 from epd_jax.schema import SceneSizes
 
 A2_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 R = 4  # rollouts in these tests (the scorer accepts any R; 32 only matters for submissions)
-AGENT_FIELDS = ("agent_valid", "agent_type", "agent_category", "agent_x", "agent_y",
-                "agent_x_mask", "agent_y_mask", "agent_time_window", "agent_cps_hist",
-                "agent_cps_fut", "agent_has_future_fit", "agent_size", "agent_z")
+AGENT_FIELDS = (
+    "agent_valid",
+    "agent_type",
+    "agent_category",
+    "agent_x",
+    "agent_y",
+    "agent_x_mask",
+    "agent_y_mask",
+    "agent_time_window",
+    "agent_cps_hist",
+    "agent_cps_fut",
+    "agent_has_future_fit",
+    "agent_size",
+    "agent_z",
+)
 
 
 @pytest.fixture(scope="module")
@@ -29,8 +41,9 @@ def a2():
     from data_prep.scene import prepare_scenario
 
     folder = shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID)
-    rec, _ = prepare_scenario(folder, load_priors(shared_path("data", "priors"), "argoverse2"),
-                              SceneSizes())
+    rec, _ = prepare_scenario(
+        folder, load_priors(shared_path("data", "priors"), "argoverse2"), SceneSizes()
+    )
     return rec, read_scenario_folder(folder)
 
 
@@ -40,8 +53,9 @@ def womd():
     from data_prep.priors import load_priors
 
     pri = load_priors(shared_path("data", "priors"), "waymo")
-    files = sorted(glob.glob(str(shared_path("data", "real", "womd", "scenario_proto") /
-                                 "*.tfrecord")))
+    files = sorted(
+        glob.glob(str(shared_path("data", "real", "womd", "scenario_proto") / "*.tfrecord"))
+    )
     out = []
     for f in files:
         msg = next(iter(waymo.read_scenarios(f)))[1]
@@ -79,16 +93,18 @@ def score(scene, rec, fut, steps):
 
 # --- A2 ----------------------------------------------------------------------------------------
 
+
 def test_a2_road_edge_is_one_ccw_ring_around_the_traffic(a2):
     rec, raw = a2
     scene = ms.metric_scene_from_record(rec)
     assert scene.road_edge.shape[0] == 1
     ring = scene.road_edge[0][scene.road_edge_valid[0]].astype(np.float64)
-    np.testing.assert_allclose(ring[0], ring[-1], atol=1e-6)          # closed
-    assert shoelace(ring[:-1, :2]) > 1000.0                            # CCW (road on the left)
+    np.testing.assert_allclose(ring[0], ring[-1], atol=1e-6)  # closed
+    assert shoelace(ring[:-1, :2]) > 1000.0  # CCW (road on the left)
     np.testing.assert_array_equal(ring[:, 2], 0.0)
     # The same ring from the raw map's global polygons (the record goes through the scene frame).
     from epd_jax.metrics import a2_road_edges
+
     areas = [f["xy"] for f in raw.map.features if f["kind"] == "drivable_area"]
     assert len(areas) == 2
     ref = a2_road_edges(areas)[0]
@@ -186,6 +202,7 @@ def test_a2_logged_replay_beats_constant_velocity(a2):
 
 # --- homogenized WOMD ----------------------------------------------------------------------------
 
+
 def test_womd_record_scene_matches_the_proto(womd):
     for rec, msg in womd:
         sr = ms.metric_scene_from_record(rec)
@@ -212,8 +229,9 @@ def test_womd_logged_replay_beats_constant_velocity(womd):
     lp = ms.bucket(max(s.lane_xy.shape[1] for s in scenes), 2)
     u = ms.bucket(max(s.signal_lane.shape[0] for s in scenes), 1)
     for (rec, _), scene in zip(womd, scenes):
-        sc = ms.pad_scene(scene, n_agents=64, n_edges=e, edge_points=v, n_lanes=lanes,
-                          lane_points=lp, n_signals=u)
+        sc = ms.pad_scene(
+            scene, n_agents=64, n_edges=e, edge_points=v, n_lanes=lanes, lane_points=lp, n_signals=u
+        )
         rep = score(sc, rec, baselines.logged_replay(rec, 1), steps)
         cv = score(sc, rec, baselines.constant_velocity(rec, 1), steps)
         assert rep["min_average_displacement_error"] == pytest.approx(0.0, abs=1e-3)

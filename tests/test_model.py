@@ -148,8 +148,7 @@ def test_dropout_modes(model, base):
     inp = _inputs(rec)
     with pytest.raises(ValueError, match="needs rngs"):
         model.encode(inp, deterministic=False)
-    d1, d2, d3 = (np.asarray(_train_mode(model, inp, x_t, t, jax.random.key(k)))
-                  for k in (1, 1, 2))
+    d1, d2, d3 = (np.asarray(_train_mode(model, inp, x_t, t, jax.random.key(k))) for k in (1, 1, 2))
     np.testing.assert_array_equal(d1, d2)
     assert not np.allclose(d1, d3) and not np.allclose(d1, eps)
     assert np.all(np.isfinite(d1))
@@ -166,7 +165,7 @@ def _brute_cap(in_radius, mode, cap):
         if mode == "original":
             keep = [j for j in cand[:cap] if j != i]
         else:
-            keep = [j for j in cand if j != i][:cap - 1]
+            keep = [j for j in cand if j != i][: cap - 1]
         out[i, keep] = True
     return out
 
@@ -206,12 +205,18 @@ def test_edge_masks_and_loss_mask_hand_case():
     cps[0, 2] = [[9, 0], [9.5, 0], [10.5, 0], [11, 0]]
     cps[1, 2] = [[199, 0], [199.5, 0], [200.5, 0], [201, 0]]
     rec = {
-        "agent_valid": np.array([1, 1, 1, 1, 0], bool), "agent_type": np.array([0, 1, 2, 3, -1]),
-        "agent_x": x, "agent_y": np.zeros((a, 60, 5), np.float32), "agent_x_mask": xm,
-        "agent_y_mask": ym, "agent_time_window": np.zeros((a, 2), np.float32),
+        "agent_valid": np.array([1, 1, 1, 1, 0], bool),
+        "agent_type": np.array([0, 1, 2, 3, -1]),
+        "agent_x": x,
+        "agent_y": np.zeros((a, 60, 5), np.float32),
+        "agent_x_mask": xm,
+        "agent_y_mask": ym,
+        "agent_time_window": np.zeros((a, 2), np.float32),
         "agent_cps_hist": np.zeros((a, 6, 2), np.float32),
         "agent_cps_fut": np.zeros((a, 7, 2), np.float32),
-        "map_valid": np.array([1, 1], bool), "map_cps": cps, "map_type": np.array([0, 3]),
+        "map_valid": np.array([1, 1], bool),
+        "map_cps": cps,
+        "map_type": np.array([0, 3]),
     }
     inp = features.model_inputs(rec)
     np.testing.assert_array_equal(inp["agent_current"], [1, 1, 0, 1, 0])
@@ -240,5 +245,6 @@ def test_every_attention_form_agrees(model):
     scale = float(np.max(np.abs(eps20)))
     np.testing.assert_allclose(np.asarray(eps20_c), np.asarray(eps20), atol=1e-5 * scale, rtol=0)
     for got in (eps3, eps3_c):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(eps20)[:3], atol=1e-5 * scale,
-                                   rtol=0)
+        np.testing.assert_allclose(
+            np.asarray(got), np.asarray(eps20)[:3], atol=1e-5 * scale, rtol=0
+        )

@@ -52,7 +52,8 @@ def scene_record(name: str, pad_agents: int = 0, pad_map: int = 0) -> dict:
 def model():
     m = nnx.eval_shape(lambda: EPDiffuser(ModelConfig(), nnx.Rngs(0)))
     interop.load_torch_state_dict(
-        m, interop.read_state_dict(shared_path("data", "parity", "weights_seed0.npz")))
+        m, interop.read_state_dict(shared_path("data", "parity", "weights_seed0.npz"))
+    )
     return m
 
 
@@ -63,12 +64,15 @@ def _forward(model, inp, x_t, t):
     edges = features.edge_features(inp, model.cfg)
     enc_mod, den = model.encoder, model.denoiser
     enc = model.encode(inp, deterministic=True)
-    out = {"edges": edges, "enc": enc._asdict(),
-           "x_pl_type_emb": enc_mod.type_pl_emb(inp["map_type"]),
-           "x_a_time_emb": enc_mod.x_a_time_emb(inp["time_window"]),
-           "x_a_type_emb": enc_mod.type_a_emb(inp["agent_type"]),
-           "x_pl_token_pre_attn": enc_mod.map_tokens_pre_attn(inp),
-           "r_pl2pl": enc_mod.r_pl2pl_emb(edges["pl2pl_feat"])}
+    out = {
+        "edges": edges,
+        "enc": enc._asdict(),
+        "x_pl_type_emb": enc_mod.type_pl_emb(inp["map_type"]),
+        "x_a_time_emb": enc_mod.x_a_time_emb(inp["time_window"]),
+        "x_a_type_emb": enc_mod.type_a_emb(inp["agent_type"]),
+        "x_pl_token_pre_attn": enc_mod.map_tokens_pre_attn(inp),
+        "r_pl2pl": enc_mod.r_pl2pl_emb(edges["pl2pl_feat"]),
+    }
     te = den.step_embedding(t)
     se = den.sample_embed(x_t, [te])
     y = se + enc.agent_cond[None]
@@ -141,8 +145,9 @@ def test_node_and_edge_features(case):
         ref = np.zeros_like(mask)
         ref[ei[di], ei[si]] = True
         assert np.array_equal(mask, ref), (
-            f"{g}: {int((mask & ~ref).sum())} extra, {int((ref & ~mask).sum())} missing edges")
-        assert mask[sizes[g][0]:].sum() == 0 and mask[:, sizes[g][1]:].sum() == 0
+            f"{g}: {int((mask & ~ref).sum())} extra, {int((ref & ~mask).sum())} missing edges"
+        )
+        assert mask[sizes[g][0] :].sum() == 0 and mask[:, sizes[g][1] :].sum() == 0
         _close(np.asarray(edges[f"{g}_feat"])[ei[di], ei[si]], o[f"enc_feat_{g}"], f"{g} features")
 
 
@@ -152,8 +157,9 @@ def test_encoder_outputs(case):
     _close(out["x_pl_type_emb"][:m], o["enc_x_pl_type_emb"], "map type embedding")
     _close(out["x_a_time_emb"][:a], o["enc_x_a_time_emb"], "time-window embedding")
     _close(out["x_a_type_emb"][:a], o["enc_x_a_type_emb"], "agent type embedding")
-    _close(out["x_pl_token_pre_attn"][:m], o["enc_x_pl_token_pre_attn"],
-           "map tokens before attention")
+    _close(
+        out["x_pl_token_pre_attn"][:m], o["enc_x_pl_token_pre_attn"], "map tokens before attention"
+    )
     _close(enc["map_tokens"][:m], o["enc_x_pl"], "map tokens")
     _close(enc["agent_cond"][:a], o["enc_x_a"], "agent condition tokens")
     for g, r in (("pl2a", enc["r_pl2a"]), ("a2a", enc["r_a2a"]), ("pl2pl", out["r_pl2pl"])):

@@ -17,8 +17,9 @@ PREFIXES = [(), (1,), (3, 5, 7)]
 
 def test_identities_of_reference_1_1():
     np.testing.assert_allclose(P.basis(6, [0.5])[0] * 64, [1, 6, 15, 20, 15, 6, 1], atol=1e-12)
-    np.testing.assert_allclose(P.basis(6, [1 / 60])[0],
-                               [0.90408, 0.09194, 0.00390, 0.00009, 0, 0, 0], atol=5e-6)
+    np.testing.assert_allclose(
+        P.basis(6, [1 / 60])[0], [0.90408, 0.09194, 0.00390, 0.00009, 0, 0, 0], atol=5e-6
+    )
     d = P.basis(6, [0.0, 1.0], deriv=1, horizon=6.0)
     np.testing.assert_allclose(d[0], [-1, 1, 0, 0, 0, 0, 0], atol=1e-12)
     np.testing.assert_allclose(d[1], [0, 0, 0, 0, 0, -1, 1], atol=1e-12)
@@ -91,8 +92,11 @@ def test_cov_transform_matches_sampling_identity():
     np.testing.assert_allclose(cov_b, t2 @ cov_mono @ t2.T, atol=1e-9)
     # consistency with monomial_to_bernstein on a vector
     a = rng.normal(size=(n + 1, 2))
-    np.testing.assert_allclose(P.flatten_interleaved(P.monomial_to_bernstein(a, h)),
-                               t2 @ P.flatten_interleaved(a), atol=1e-9)
+    np.testing.assert_allclose(
+        P.flatten_interleaved(P.monomial_to_bernstein(a, h)),
+        t2 @ P.flatten_interleaved(a),
+        atol=1e-9,
+    )
 
 
 def test_kron_i2_acts_on_interleaved():
@@ -126,5 +130,6 @@ def test_future_grid_and_kinematics():
     np.testing.assert_allclose(P.velocity(c, taus, 6.0), np.tile([10.0, 0.0], (60, 1)), atol=1e-9)
     np.testing.assert_allclose(P.heading(c, taus, 6.0), 0.0, atol=1e-12)
     cj = jnp.asarray(c[None], jnp.float32)
-    np.testing.assert_allclose(jax.jit(lambda x: P.velocity(x, taus, 6.0))(cj)[0],
-                               P.velocity(c, taus, 6.0), atol=1e-4)
+    np.testing.assert_allclose(
+        jax.jit(lambda x: P.velocity(x, taus, 6.0))(cj)[0], P.velocity(c, taus, 6.0), atol=1e-4
+    )

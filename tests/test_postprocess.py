@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from epd_jax import geometry, polynomials as P
+from epd_jax import geometry
+from epd_jax import polynomials as P
 from epd_jax.postprocess import PostprocessConfig, _hold_heading, postprocess
 
 
@@ -38,8 +39,15 @@ def _line_ctrl(speed, angle=0.0):
 def _run(ctrl, origin, theta, g_origin, g_theta, cfg=PostprocessConfig()):
     ctrl = jnp.asarray(ctrl, jnp.float32)
     traj = P.evaluate(ctrl, P.future_basis())
-    return postprocess(traj, ctrl, jnp.asarray(origin, jnp.float32), jnp.asarray(theta, jnp.float32),
-                       jnp.asarray(g_origin, jnp.float32), jnp.asarray(g_theta, jnp.float32), cfg)
+    return postprocess(
+        traj,
+        ctrl,
+        jnp.asarray(origin, jnp.float32),
+        jnp.asarray(theta, jnp.float32),
+        jnp.asarray(g_origin, jnp.float32),
+        jnp.asarray(g_theta, jnp.float32),
+        cfg,
+    )
 
 
 def test_moving_agent_heading_and_frames():
@@ -49,8 +57,9 @@ def test_moving_agent_heading_and_frames():
     g_origin, g_theta = np.array([500.0, 200.0]), 1.0
     out = _run(ctrl, origin, theta, g_origin, g_theta)
     np.testing.assert_allclose(out.global_heading[0, 0], 1.0, atol=1e-5)
-    np.testing.assert_allclose(out.global_heading[0, 1], geometry.wrap_angle(np.pi / 2 + 1.3),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        out.global_heading[0, 1], geometry.wrap_angle(np.pi / 2 + 1.3), atol=1e-5
+    )
     np.testing.assert_allclose(out.speed[0, 1], 5.0, atol=1e-4)
     # global position of agent 1 at 6 s: its frame -> scene -> global, computed independently
     p_agent = np.array([0.0, 30.0])
@@ -68,8 +77,14 @@ def test_stationary_agent_is_frozen():
     np.testing.assert_allclose(out.agent_xy, 0.0)
     np.testing.assert_allclose(out.scene_xy[0, 0], np.tile([3.0, 4.0], (60, 1)), atol=1e-5)
     np.testing.assert_allclose(out.global_heading, 0.75, atol=1e-6)
-    off = _run(ctrl, [[3.0, 4.0]], [0.5], [0.0, 0.0], 0.25,
-               PostprocessConfig(stationary=False, heading_hold=False))
+    off = _run(
+        ctrl,
+        [[3.0, 4.0]],
+        [0.5],
+        [0.0, 0.0],
+        0.25,
+        PostprocessConfig(stationary=False, heading_hold=False),
+    )
     assert not bool(off.stationary.any())
     assert float(jnp.abs(off.agent_xy).max()) > 0.1
 
@@ -89,8 +104,14 @@ def test_slow_start_keeps_measured_heading():
 def test_finite_difference_headings():
     traj = np.zeros((1, 1, 60, 2))
     traj[0, 0, :, 0] = -np.arange(1, 61) * 0.5  # 5 m/s backwards
-    out = postprocess(jnp.asarray(traj, jnp.float32), None, jnp.zeros((1, 2)), jnp.zeros(1),
-                      jnp.zeros(2), jnp.asarray(0.0),
-                      PostprocessConfig(heading_source="finite_difference"))
+    out = postprocess(
+        jnp.asarray(traj, jnp.float32),
+        None,
+        jnp.zeros((1, 2)),
+        jnp.zeros(1),
+        jnp.zeros(2),
+        jnp.asarray(0.0),
+        PostprocessConfig(heading_source="finite_difference"),
+    )
     np.testing.assert_allclose(np.cos(out.global_heading), -1.0, atol=1e-5)
     np.testing.assert_allclose(out.speed, 5.0, atol=1e-4)

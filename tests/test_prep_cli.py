@@ -11,29 +11,51 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import REPO, shared_path
+from test_shards import FAKE, assert_records_equal, make_raw
+
 from data_prep.__main__ import main
 from epd_jax import data
 from experiments.tools.bench_prep import copy_scenario_as
-from test_shards import FAKE, assert_records_equal, make_raw
 
 TESTS = pathlib.Path(__file__).resolve().parent
 REAL_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 
 
 def _args(raw, out, *extra):
-    return ["av2", "--raw", str(raw), "--out", str(out),
-            "--priors", str(shared_path("data", "priors")), "--prepare", FAKE,
-            "--max-agents", "4", "--max-map-elements", "6", "--shard-size", "2",
-            "--no-progress", *extra]
+    return [
+        "av2",
+        "--raw",
+        str(raw),
+        "--out",
+        str(out),
+        "--priors",
+        str(shared_path("data", "priors")),
+        "--prepare",
+        FAKE,
+        "--max-agents",
+        "4",
+        "--max-map-elements",
+        "6",
+        "--shard-size",
+        "2",
+        "--no-progress",
+        *extra,
+    ]
 
 
 def _cli(args, **kw):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), str(REPO)]))
     env.update(kw.pop("env", {}))
-    return subprocess.Popen([sys.executable, "-m", "data_prep", *args], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "data_prep", *args],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
 
 
 def _tree(d: pathlib.Path) -> dict[str, bytes]:
@@ -53,8 +75,9 @@ def test_bad_scenarios_listed_and_strict_stops(tmp_path, capsys):
     assert m["split"] == "val" and m["num_scenes"] == 3 and m["num_shards"] == 3
     assert {s["scenario_id"] for s in m["skipped"]} == {"s000", "s003"}
     assert "skipped s000: RawDataError" in capsys.readouterr().out
-    rc = main(_args(tmp_path / "raw", tmp_path / "strict", "--split", "val", "--workers", "1",
-                    "--strict"))
+    rc = main(
+        _args(tmp_path / "raw", tmp_path / "strict", "--split", "val", "--workers", "1", "--strict")
+    )
     assert rc == 1
     assert "s000" in capsys.readouterr().err
     assert not (tmp_path / "strict" / "manifest.json").exists()
@@ -64,8 +87,9 @@ def test_interrupted_multiworker_run_resumes_byte_identical(tmp_path, capsys):
     raw = tmp_path / "raw"
     make_raw(raw, 10, bad=(4,))
     out = tmp_path / "out"
-    proc = _cli(_args(raw, out, "--workers", "2"), env={"FAKE_PREPARE_SLEEP": "0.4"},
-                start_new_session=True)
+    proc = _cli(
+        _args(raw, out, "--workers", "2"), env={"FAKE_PREPARE_SLEEP": "0.4"}, start_new_session=True
+    )
     deadline = time.time() + 60
     while not list(out.glob("shard-*.arrow")):
         assert proc.poll() is None, proc.communicate()[0]
@@ -101,6 +125,7 @@ def test_ray_executor_matches_local_pool(tmp_path):
 
 # ------------------------------------------------------------------ real Argoverse 2 scenario
 
+
 def _copy_scenario(src, dst_root, new_id, **alter):
     copy_scenario_as(src, dst_root, new_id, **alter)
 
@@ -121,22 +146,43 @@ def test_real_scenarios_with_bad_copies(tmp_path):
     good = ["real-a", "real-b", "real-c"]
     for sid in good:
         _copy_scenario(src, raw, sid)
-    _copy_scenario(src, raw, "bad-truncated", raw_bytes_fn=lambda b: b[:len(b) // 2])
+    _copy_scenario(src, raw, "bad-truncated", raw_bytes_fn=lambda b: b[: len(b) // 2])
     _copy_scenario(src, raw, "bad-missing-column", table_fn=lambda t: t.drop_columns(["heading"]))
     _copy_scenario(src, raw, "bad-nan", table_fn=_nan_positions)
-    _copy_scenario(src, raw, "bad-empty-map", map_fn=lambda d: {
-        "lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}})
+    _copy_scenario(
+        src,
+        raw,
+        "bad-empty-map",
+        map_fn=lambda d: {"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}},
+    )
     out = tmp_path / "out"
-    rc = main(["av2", "--raw", str(raw), "--out", str(out), "--priors",
-               str(shared_path("data", "priors")), "--workers", "1", "--shard-size", "4",
-               "--no-progress"])
+    rc = main(
+        [
+            "av2",
+            "--raw",
+            str(raw),
+            "--out",
+            str(out),
+            "--priors",
+            str(shared_path("data", "priors")),
+            "--workers",
+            "1",
+            "--shard-size",
+            "4",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     m = data.read_manifest(out)
     assert m["num_scenes"] == 3 and sorted(m["shards"][1]["scene_ids"]) == good
     reasons = {s["scenario_id"]: s["reason"] for s in m["skipped"]}
     assert sorted(reasons) == ["bad-empty-map", "bad-missing-column", "bad-nan", "bad-truncated"]
-    for sid, words in {"bad-truncated": ["parquet"], "bad-missing-column": ["heading"],
-                       "bad-nan": ["finite", "nan"], "bad-empty-map": ["map"]}.items():
+    for sid, words in {
+        "bad-truncated": ["parquet"],
+        "bad-missing-column": ["heading"],
+        "bad-nan": ["finite", "nan"],
+        "bad-empty-map": ["map"],
+    }.items():
         assert sid in reasons[sid] and any(w in reasons[sid].lower() for w in words), reasons[sid]
     assert m["stats"]["future_rms"]["count"] == 3 and m["stats"]["map_fit_rms"]["max"] < 1.0
     recs = list(data.ShardDataset(out).records())
@@ -145,8 +191,10 @@ def test_real_scenarios_with_bad_copies(tmp_path):
     from data_prep.priors import load_priors
     from data_prep.scene import prepare_scenario
     from epd_jax.schema import SceneSizes
-    direct, _ = prepare_scenario(raw / "real-a", load_priors(shared_path("data", "priors"),
-                                                             "argoverse2"), SceneSizes())
+
+    direct, _ = prepare_scenario(
+        raw / "real-a", load_priors(shared_path("data", "priors"), "argoverse2"), SceneSizes()
+    )
     assert_records_equal(recs[0], direct)
     for r in recs[1:]:  # identical copies give identical records
         for name in r:

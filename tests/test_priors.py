@@ -8,8 +8,8 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from data_prep import priors as P
 from epd_jax import polynomials
 
@@ -29,28 +29,43 @@ def _json(priors_dir, family, seconds, dataset="argoverse2"):
 
 
 def test_family_mapping():
-    expect = ["vehicle", "pedestrian", "cyclist", "cyclist", "vehicle", "vehicle", "vehicle",
-              "vehicle", "cyclist", "vehicle"]
+    expect = [
+        "vehicle",
+        "pedestrian",
+        "cyclist",
+        "cyclist",
+        "vehicle",
+        "vehicle",
+        "vehicle",
+        "vehicle",
+        "cyclist",
+        "vehicle",
+    ]
     assert [P.family_of(t, False) for t in range(10)] == expect
     assert all(P.family_of(t, True) == "ego" for t in range(10))
-    np.testing.assert_array_equal(P.families_of(np.array([0, 1, 3, 9, 0]), 4),
-                                  ["vehicle", "pedestrian", "cyclist", "vehicle", "ego"])
+    np.testing.assert_array_equal(
+        P.families_of(np.array([0, 1, 3, 9, 0]), 4),
+        ["vehicle", "pedestrian", "cyclist", "vehicle", "ego"],
+    )
     with pytest.raises(ValueError, match="av_index 5 out of range"):
         P.families_of(np.array([0, 1]), 5)
 
 
 def test_interleave_hand_case():
-    a = np.array([[4.0, 1.0, 0.5, 0.2],
-                  [1.0, 3.0, 0.3, 0.1],
-                  [0.5, 0.3, 2.0, 0.7],
-                  [0.2, 0.1, 0.7, 1.0]])  # [x1, x2, y1, y2]
+    a = np.array(
+        [[4.0, 1.0, 0.5, 0.2], [1.0, 3.0, 0.3, 0.1], [0.5, 0.3, 2.0, 0.7], [0.2, 0.1, 0.7, 1.0]]
+    )  # [x1, x2, y1, y2]
     got = P.interleave_coefficients(a, 1e8)  # [c0x, c0y, x1, y1, x2, y2]
-    expect = np.array([[1e8, 0, 0, 0, 0, 0],
-                       [0, 1e8, 0, 0, 0, 0],
-                       [0, 0, 4.0, 0.5, 1.0, 0.2],
-                       [0, 0, 0.5, 2.0, 0.3, 0.7],
-                       [0, 0, 1.0, 0.3, 3.0, 0.1],
-                       [0, 0, 0.2, 0.7, 0.1, 1.0]])
+    expect = np.array(
+        [
+            [1e8, 0, 0, 0, 0, 0],
+            [0, 1e8, 0, 0, 0, 0],
+            [0, 0, 4.0, 0.5, 1.0, 0.2],
+            [0, 0, 0.5, 2.0, 0.3, 0.7],
+            [0, 0, 1.0, 0.3, 3.0, 0.1],
+            [0, 0, 0.2, 0.7, 0.1, 1.0],
+        ]
+    )
     np.testing.assert_array_equal(got, expect)
 
 
@@ -91,8 +106,10 @@ def test_future_prior_and_noise_read_from_files(a2, priors_dir):
             b = doc["B_list"][deg - 1]
             if fam == "ego":
                 assert noise.kind == "ego"
-                np.testing.assert_array_equal(noise.ego_cov, [[b["B_diag"][0], b["B_by_diag"][0]],
-                                                              [b["B_by_diag"][0], b["B_diag"][0]]])
+                np.testing.assert_array_equal(
+                    noise.ego_cov,
+                    [[b["B_diag"][0], b["B_by_diag"][0]], [b["B_by_diag"][0], b["B_diag"][0]]],
+                )
             else:
                 assert noise.kind == "polar"
                 np.testing.assert_array_equal(noise.range_coeffs, np.ravel(b["B_d"]))
@@ -116,7 +133,9 @@ def tmp_priors(tmp_path, priors_dir):
         (tmp_path / "argoverse2" / fam).mkdir(parents=True)
         for k in (5, 6):
             name = f"{fam}_{k}s.json"
-            shutil.copy(priors_dir / "argoverse2" / fam / name, tmp_path / "argoverse2" / fam / name)
+            shutil.copy(
+                priors_dir / "argoverse2" / fam / name, tmp_path / "argoverse2" / fam / name
+            )
     return tmp_path
 
 
@@ -141,12 +160,19 @@ CORRUPTIONS = {
     "json": (lambda p: p.write_text("{not json"), "not valid JSON"),
     "no_A_list": (lambda p: _edit(p, lambda d: d.pop("A_list")), "key 'A_list' missing"),
     "short": (lambda p: _edit(p, lambda d: d.update(A_list=d["A_list"][:3])), ">= 6 entries"),
-    "shape": (lambda p: _edit(p, lambda d: _set_a(d, [[1.0, 0.0], [0.0, 1.0]])),
-              r"expected \(12, 12\)"),
+    "shape": (
+        lambda p: _edit(p, lambda d: _set_a(d, [[1.0, 0.0], [0.0, 1.0]])),
+        r"expected \(12, 12\)",
+    ),
     "non_pd": (lambda p: _edit(p, _non_pd), "not positive definite"),
-    "nan": (lambda p: p.write_text(p.read_text().replace('"B_theta": [', '"B_theta": [NaN, ')),
-            "B_theta"),
-    "no_B_theta": (lambda p: _edit(p, lambda d: d["B_list"][5].pop("B_theta")), r"lacks \['B_theta'\]"),
+    "nan": (
+        lambda p: p.write_text(p.read_text().replace('"B_theta": [', '"B_theta": [NaN, ')),
+        "B_theta",
+    ),
+    "no_B_theta": (
+        lambda p: _edit(p, lambda d: d["B_list"][5].pop("B_theta")),
+        r"lacks \['B_theta'\]",
+    ),
 }
 
 

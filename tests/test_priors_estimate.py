@@ -12,18 +12,17 @@ import json
 import jax
 import numpy as np
 import pytest
+from conftest import shared_path
 from scipy.stats import multivariate_normal
 
-from conftest import shared_path
 from data_prep import priors_estimate as pe
 from data_prep.noise import polar_cov
 from data_prep.priors import load_priors
 from data_prep.raw import RawMap, RawScene, RawTracks
 
-A_TRUE = np.array([[20.0, 1.0, -2.0, 0.0],
-                   [1.0, 0.5, 0.0, 0.05],
-                   [-2.0, 0.0, 4.0, 0.3],
-                   [0.0, 0.05, 0.3, 0.2]])  # degree 2, [x1, x2, y1, y2], seconds
+A_TRUE = np.array(
+    [[20.0, 1.0, -2.0, 0.0], [1.0, 0.5, 0.0, 0.05], [-2.0, 0.0, 4.0, 0.3], [0.0, 0.05, 0.3, 0.2]]
+)  # degree 2, [x1, x2, y1, y2], seconds
 B_POLAR = {"B_d": [[0.01], [0.001], [1e-4]], "B_theta": [2e-5], "B_const": [0.005]}
 B_EGO = {"B_diag": [0.002], "B_by_diag": [0.0005]}
 
@@ -33,8 +32,7 @@ def _noise_cov(family, B, delta, head):
     if family == "ego":
         c = np.array([[B["B_diag"][0], B["B_by_diag"][0]], [B["B_by_diag"][0], B["B_diag"][0]]])
         return np.broadcast_to(c, delta.shape[:2] + (2, 2))
-    return polar_cov(delta, np.zeros(2), head, np.ravel(B["B_d"]), B["B_theta"][0],
-                     B["B_const"][0])
+    return polar_cov(delta, np.zeros(2), head, np.ravel(B["B_d"]), B["B_theta"][0], B["B_const"][0])
 
 
 def _synthetic(family, A, B, num, horizon, seed):
@@ -56,8 +54,13 @@ def _synthetic(family, A, B, num, horizon, seed):
     cov = _noise_cov(family, B, delta, head)
     e = np.einsum("wtij,wtj->wti", np.linalg.cholesky(cov), rng.standard_normal(traj.shape))
     obs = traj + e
-    return pe.Windows(times=np.repeat(t[None, 1:], num, 0), rel=obs[:, 1:] - obs[:, :1],
-                      ego_delta=delta + e, ego_heading=head, num_tracks=num)
+    return pe.Windows(
+        times=np.repeat(t[None, 1:], num, 0),
+        rel=obs[:, 1:] - obs[:, :1],
+        ego_delta=delta + e,
+        ego_heading=head,
+        num_tracks=num,
+    )
 
 
 def _dense_nll(A, B, family, w):
@@ -67,13 +70,14 @@ def _dense_nll(A, B, family, w):
     for k in range(w.num_windows):
         v = w.times[k][:, None] ** np.arange(1, d + 1)[None]
         phi = np.kron(np.eye(2), v)
-        sig = _noise_cov(family, B, w.ego_delta[k:k + 1], w.ego_heading[k:k + 1])[0]
+        sig = _noise_cov(family, B, w.ego_delta[k : k + 1], w.ego_heading[k : k + 1])[0]
         n = w.num_samples
         noise = np.zeros((2 * n, 2 * n))
         for c in range(2):
             for c2 in range(2):
-                noise[c * n:(c + 1) * n, c2 * n:(c2 + 1) * n] = (
-                    np.diag(sig[1:, c, c2]) + sig[0, c, c2])
+                noise[c * n : (c + 1) * n, c2 * n : (c2 + 1) * n] = (
+                    np.diag(sig[1:, c, c2]) + sig[0, c, c2]
+                )
         z = np.concatenate([w.rel[k, :, 0], w.rel[k, :, 1]])
         out.append(-multivariate_normal(np.zeros(2 * n), phi @ A @ phi.T + noise).logpdf(z))
     return float(np.mean(out))
@@ -91,8 +95,13 @@ def test_woodbury_likelihood_matches_dense(family, B):
         idx = pe._padded_index(2, 5)
         padded = np.zeros((10, 10))
         padded[np.ix_(idx, idx)] = chol
-        nll = pe.window_nll(padded, pe.params_to_noise(p, family), family, 1.5,
-                            *(np.asarray(x) for x in pe._arrays(w)))
+        nll = pe.window_nll(
+            padded,
+            pe.params_to_noise(p, family),
+            family,
+            1.5,
+            *(np.asarray(x) for x in pe._arrays(w)),
+        )
         padded_mean = float(nll.mean())
     assert padded_mean == pytest.approx(got, rel=1e-10)
 
@@ -131,21 +140,38 @@ def _synthetic_scene(seed: int) -> RawScene:
         h0 = rng.uniform(-np.pi, np.pi)
         v = speed[ty] * rng.uniform(0.5, 1.5)
         acc = rng.normal(0, 0.3, 2)
-        p = (rng.uniform(-30, 30, 2)[None] + v * t[:, None] * [np.cos(h0), np.sin(h0)]
-             + 0.5 * acc[None] * t[:, None] ** 2 + rng.normal(0, 0.05, (110, 2)))
+        p = (
+            rng.uniform(-30, 30, 2)[None]
+            + v * t[:, None] * [np.cos(h0), np.sin(h0)]
+            + 0.5 * acc[None] * t[:, None] ** 2
+            + rng.normal(0, 0.05, (110, 2))
+        )
         pos.append(p)
         head.append(np.full(110, h0))
     valid = np.ones((len(types), 110), bool)
     valid[3, :20] = False  # a fragment: shorter windows only
     pos = np.where(valid[..., None], np.stack(pos), 0.0)
-    tracks = RawTracks(ids=["AV"] + [str(i) for i in range(1, len(types))],
-                       object_type=np.array(types, np.int32),
-                       category=np.ones(len(types), np.int32), position=pos,
-                       heading=np.stack(head) * valid, velocity=np.zeros_like(pos), valid=valid,
-                       size=np.full((len(types), 3), np.nan), z=np.zeros((len(types), 110)))
-    return RawScene(scenario_id=f"synthetic{seed}", dataset="synthetic", timestamps=t,
-                    current_index=49, tracks=tracks, av_index=0, focal_index=1,
-                    map=RawMap(lanes=[], crosswalks=[]))
+    tracks = RawTracks(
+        ids=["AV"] + [str(i) for i in range(1, len(types))],
+        object_type=np.array(types, np.int32),
+        category=np.ones(len(types), np.int32),
+        position=pos,
+        heading=np.stack(head) * valid,
+        velocity=np.zeros_like(pos),
+        valid=valid,
+        size=np.full((len(types), 3), np.nan),
+        z=np.zeros((len(types), 110)),
+    )
+    return RawScene(
+        scenario_id=f"synthetic{seed}",
+        dataset="synthetic",
+        timestamps=t,
+        current_index=49,
+        tracks=tracks,
+        av_index=0,
+        focal_index=1,
+        map=RawMap(lanes=[], crosswalks=[]),
+    )
 
 
 def test_scene_windows_cut_and_families():
@@ -158,8 +184,9 @@ def test_scene_windows_cut_and_families():
     sc = _synthetic_scene(0)
     first = w["vehicle"]
     np.testing.assert_allclose(first.rel[0], sc.tracks.position[1, 1:61] - sc.tracks.position[1, 0])
-    np.testing.assert_allclose(first.ego_delta[0], sc.tracks.position[1, :61]
-                               - sc.tracks.position[0, :61])
+    np.testing.assert_allclose(
+        first.ego_delta[0], sc.tracks.position[1, :61] - sc.tracks.position[0, :61]
+    )
     np.testing.assert_allclose(first.times[0], np.arange(1, 61) * 0.1)
 
 
@@ -182,8 +209,9 @@ def test_output_round_trips_through_loader(tmp_path):
         assert docs[fam]["num_windows"] == w.num_windows
     for fam in pe.FAMILIES:
         for h in (5, 6):
-            pe.write_prior_file(docs["ego" if fam == "ego" else "vehicle"], tmp_path / "synthetic",
-                                fam, h)
+            pe.write_prior_file(
+                docs["ego" if fam == "ego" else "vehicle"], tmp_path / "synthetic", fam, h
+            )
     priors = load_priors(tmp_path, "synthetic")
     for fam in pe.FAMILIES:
         doc = docs["ego" if fam == "ego" else "vehicle"]
@@ -198,22 +226,27 @@ def test_output_round_trips_through_loader(tmp_path):
             assert fp.hist_noise.ego_cov[0, 0] == doc["B_list"][4]["B_diag"][0]
         else:
             assert fp.hist_noise.const_var == doc["B_list"][4]["B_const"][0]
-            np.testing.assert_allclose(fp.hist_noise.range_coeffs, np.ravel(doc["B_list"][4]["B_d"]))
+            np.testing.assert_allclose(
+                fp.hist_noise.range_coeffs, np.ravel(doc["B_list"][4]["B_d"])
+            )
         assert doc["aic_scores"][0] == pytest.approx(doc["losses"][0] + pe.num_params(1, fam))
         assert doc["bic_scores"][4] == pytest.approx(
-            doc["losses"][4] + pe.num_params(5, fam) * np.log(50) / 2)
+            doc["losses"][4] + pe.num_params(5, fam) * np.log(50) / 2
+        )
 
 
 def test_published_bookkeeping_conventions():
     """Our aic/bic conventions are the published files' (aic = loss + p, bic = loss + p ln(n)/2)."""
     for fam, k in (("vehicle", 6), ("ego", 6), ("pedestrian", 5)):
-        doc = json.loads(shared_path("data", "priors", "argoverse2", fam,
-                                     f"{fam}_{k}s.json").read_text())
+        doc = json.loads(
+            shared_path("data", "priors", "argoverse2", fam, f"{fam}_{k}s.json").read_text()
+        )
         for i, d in enumerate(doc["degree"]):
             p = pe.num_params(d, fam)
             assert doc["aic_scores"][i] == pytest.approx(doc["losses"][i] + p, abs=1e-6)
             assert doc["bic_scores"][i] == pytest.approx(
-                doc["losses"][i] + p * np.log(10 * k) / 2, abs=1e-6)
+                doc["losses"][i] + p * np.log(10 * k) / 2, abs=1e-6
+            )
 
 
 def test_published_priors_plausible_on_real_scenario():
@@ -224,13 +257,15 @@ def test_published_priors_plausible_on_real_scenario():
     window: c = 10 is slightly more likely here, c = 0.1 and c = 100 are much worse)."""
     from data_prep.argoverse2 import read_scenario_folder
 
-    folder = shared_path("data", "real", "argoverse2", "motion_forecasting",
-                         "0a1e6f0a-1817-4a98-b02e-db8c9327d151")
+    folder = shared_path(
+        "data", "real", "argoverse2", "motion_forecasting", "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+    )
     scene = read_scenario_folder(folder)
     for fam in ("vehicle", "ego"):
         w = pe.scene_windows(scene, 6.0)[fam]
-        doc = json.loads(shared_path("data", "priors", "argoverse2", fam,
-                                     f"{fam}_6s.json").read_text())
+        doc = json.loads(
+            shared_path("data", "priors", "argoverse2", fam, f"{fam}_6s.json").read_text()
+        )
         A, B = np.asarray(doc["A_list"][5]), doc["B_list"][5]
         base = pe.mean_nll(A, B, fam, w, 6.0)
         for f in (10.0, 0.1):

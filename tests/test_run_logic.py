@@ -20,9 +20,16 @@ from experiments import ablate, sample, sweep
 from experiments import eval as ev
 from experiments import train as train_cli
 
-TINY = {"model.hidden": 16, "model.num_heads": 2, "model.num_freq_bands": 4,
-        "model.num_encoder_layers": 0, "model.num_denoiser_layers": 1,
-        "train.batch_size": 2, "train.max_steps": 2, "train.log_every": 1}
+TINY = {
+    "model.hidden": 16,
+    "model.num_heads": 2,
+    "model.num_freq_bands": 4,
+    "model.num_encoder_layers": 0,
+    "model.num_denoiser_layers": 1,
+    "train.batch_size": 2,
+    "train.max_steps": 2,
+    "train.log_every": 1,
+}
 # Non-default settings outside ModelConfig that change what the sampler does.
 DIFFUSION = {"diffusion.beta_end": 0.025, "diffusion.eta": 0.5}
 S, K = 4, 2
@@ -35,8 +42,18 @@ def _sets(d):
 @pytest.fixture(scope="module")
 def run_dir(shard_dir, tmp_path_factory):  # noqa: F811
     work = tmp_path_factory.mktemp("run") / "work"
-    rc = train_cli.main(["--shards", str(shard_dir), "--workdir", str(work), "--config", "smoke",
-                         "--no-progress", *_sets({**TINY, **DIFFUSION, "train.seed": 7})])
+    rc = train_cli.main(
+        [
+            "--shards",
+            str(shard_dir),
+            "--workdir",
+            str(work),
+            "--config",
+            "smoke",
+            "--no-progress",
+            *_sets({**TINY, **DIFFUSION, "train.seed": 7}),
+        ]
+    )
     assert rc == 0
     return work
 
@@ -66,22 +83,74 @@ def _record_futures(monkeypatch):
     return got
 
 
-def test_commands_use_the_saved_diffusion_settings_and_agree(run_dir, shard_dir, tmp_path,
-                                                             monkeypatch):  # noqa: F811
+def test_commands_use_the_saved_diffusion_settings_and_agree(
+    run_dir, shard_dir, tmp_path, monkeypatch
+):  # noqa: F811
     trained = checkpoint.load_model(run_dir).config.diffusion
     assert trained.beta_end == 0.025 and trained.eta == 0.5
     seen = _record_sampler_configs(monkeypatch)
     futures = _record_futures(monkeypatch)
     common = ["--samples", str(S), "--batch-size", "2", "--seed", "3"]
 
-    assert sample.main(["--shards", str(shard_dir), "--checkpoint", str(run_dir), "--out",
-                        str(tmp_path / "s.npz"), "--num-samples", str(S), "--ddim-steps", str(K),
-                        "--batch-size", "2", "--seed", "3"]) == 0
-    assert ev.main(["--checkpoint", str(run_dir), "--shards", str(shard_dir), "--ddim-steps",
-                    str(K), "--baselines", "", "--plots", "0", "--out", str(tmp_path / "e"),
-                    "--no-progress", *common]) == 0
-    assert sweep.main(["--checkpoint", str(run_dir), "--shards", str(shard_dir), "--ddim-steps",
-                       str(K), "--out", str(tmp_path / "w"), "--quiet", *common]) == 0
+    assert (
+        sample.main(
+            [
+                "--shards",
+                str(shard_dir),
+                "--checkpoint",
+                str(run_dir),
+                "--out",
+                str(tmp_path / "s.npz"),
+                "--num-samples",
+                str(S),
+                "--ddim-steps",
+                str(K),
+                "--batch-size",
+                "2",
+                "--seed",
+                "3",
+            ]
+        )
+        == 0
+    )
+    assert (
+        ev.main(
+            [
+                "--checkpoint",
+                str(run_dir),
+                "--shards",
+                str(shard_dir),
+                "--ddim-steps",
+                str(K),
+                "--baselines",
+                "",
+                "--plots",
+                "0",
+                "--out",
+                str(tmp_path / "e"),
+                "--no-progress",
+                *common,
+            ]
+        )
+        == 0
+    )
+    assert (
+        sweep.main(
+            [
+                "--checkpoint",
+                str(run_dir),
+                "--shards",
+                str(shard_dir),
+                "--ddim-steps",
+                str(K),
+                "--out",
+                str(tmp_path / "w"),
+                "--quiet",
+                *common,
+            ]
+        )
+        == 0
+    )
     # Every command built its sampler with the trained diffusion settings (not the defaults).
     assert len(seen) == 3 and all(d == trained and (s, k) == (S, K) for d, s, k in seen)
     # The same futures: sample's npz, and what eval and sweep scored, scene by scene.
@@ -96,10 +165,16 @@ def test_commands_use_the_saved_diffusion_settings_and_agree(run_dir, shard_dir,
 
 
 def test_train_and_ablate_run_the_same_loop(run_dir, shard_dir, tmp_path):  # noqa: F811
-    spec = {"out": "res", "train_shards": str(shard_dir), "eval_shards": str(shard_dir),
-            "config": "smoke", "seed": 7, "set": {**TINY, **DIFFUSION},
-            "eval": {"samples": S, "ddim_steps": K, "batch_size": 3},
-            "variants": [{"name": "v"}]}
+    spec = {
+        "out": "res",
+        "train_shards": str(shard_dir),
+        "eval_shards": str(shard_dir),
+        "config": "smoke",
+        "seed": 7,
+        "set": {**TINY, **DIFFUSION},
+        "eval": {"samples": S, "ddim_steps": K, "batch_size": 3},
+        "variants": [{"name": "v"}],
+    }
     path = tmp_path / "spec.json"
     path.write_text(json.dumps(spec))
     ablate.ablate(path, progress=False)
@@ -120,16 +195,24 @@ def test_scoring_shards_may_log_a_shorter_future_but_not_other_degrees():
     from epd_jax.schema import SCHEMA_VERSION, SceneSizes
 
     def shards(**sizes):
-        return types.SimpleNamespace(manifest={"schema_version": SCHEMA_VERSION, "sizes": {
-            **SceneSizes().to_dict(), **sizes}}, manifest_path="womd/manifest.json")
+        return types.SimpleNamespace(
+            manifest={
+                "schema_version": SCHEMA_VERSION,
+                "sizes": {**SceneSizes().to_dict(), **sizes},
+            },
+            manifest_path="womd/manifest.json",
+        )
 
     ev_lib.check_shards_for_model(shards(fut_steps=41, max_agents=256), ModelConfig())
-    with pytest.raises(data.ManifestMismatchError,
-                       match=r"womd/manifest.json: .*sizes.fut_degree is 5 in the manifest but 6"):
+    with pytest.raises(
+        data.ManifestMismatchError,
+        match=r"womd/manifest.json: .*sizes.fut_degree is 5 in the manifest but 6",
+    ):
         ev_lib.check_shards_for_model(shards(fut_steps=41, fut_degree=5), ModelConfig())
     with pytest.raises(data.ManifestMismatchError, match="sizes.fut_steps is 80 in the manifest"):
         ev_lib.check_shards_for_model(shards(fut_steps=80), ModelConfig())
     # Training shards must match exactly.
     with pytest.raises(data.ManifestMismatchError, match="sizes.fut_steps is 41"):
         from epd_jax.config import Config
+
         data.check_manifest(shards(fut_steps=41).manifest, Config(data=SceneSizes(fut_steps=41)))

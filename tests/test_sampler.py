@@ -57,16 +57,24 @@ def test_ddim_parity_S2(parity_model, k):
 # Tiny model: retrace guard, determinism, frames
 # ---------------------------------------------------------------------------------------------
 
-TINY = replace(Config(), **{"model.hidden": 16, "model.num_heads": 2, "model.num_freq_bands": 4,
-                            "model.num_denoiser_layers": 1})
+TINY = replace(
+    Config(),
+    **{
+        "model.hidden": 16,
+        "model.num_heads": 2,
+        "model.num_freq_bands": 4,
+        "model.num_denoiser_layers": 1,
+    },
+)
 
 
 @pytest.fixture(scope="module")
 def tiny():
     model = model_lib.EPDiffuser(TINY.model, nnx.Rngs(1))
     gd, params, rest = train.split_model(model)
-    batch = train.batch_from_records([parity_record("S2"), parity_record("S1", 7, 20)],
-                                     monitor=False)
+    batch = train.batch_from_records(
+        [parity_record("S2"), parity_record("S1", 7, 20)], monitor=False
+    )
     traces = {"n": 0}
     fn = sampler.make_sample_fn(gd, TINY, 3, 5, jit=False)
 
@@ -95,24 +103,35 @@ def test_output_frames(tiny):
     out = jax.device_get(fn(p, batch, jax.random.key(5)))
     cps = out["cps"]
     np.testing.assert_array_equal(cps[..., 0, :], 0.0)  # c0 pinned to the agent's position
-    np.testing.assert_allclose(np.diff(cps, axis=-2).reshape(cps.shape[:-2] + (12,)), out["x0"],
-                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(
+        np.diff(cps, axis=-2).reshape(cps.shape[:-2] + (12,)), out["x0"], rtol=1e-5, atol=1e-4
+    )
     phi = polynomials.future_basis()
-    np.testing.assert_allclose(out["traj_agent"], np.einsum("tp,...pc->...tc", phi, cps),
-                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(
+        out["traj_agent"], np.einsum("tp,...pc->...tc", phi, cps), rtol=1e-5, atol=1e-4
+    )
     dphi = polynomials.future_basis(deriv=1, horizon=6.0)
     vel = np.einsum("tp,...pc->...tc", dphi, cps)
     np.testing.assert_allclose(out["vel_agent"], vel, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(out["heading_agent"], np.arctan2(vel[..., 1], vel[..., 0]), atol=1e-4)
+    np.testing.assert_allclose(
+        out["heading_agent"], np.arctan2(vel[..., 1], vel[..., 0]), atol=1e-4
+    )
     # scene and global frames, independently with numpy float64
     pos, th = batch["agent_pos"][:, None, :, None, :], batch["agent_heading"][:, None, :, None]
     scene = geometry.from_frame(out["traj_agent"].astype(np.float64), pos, th)
     np.testing.assert_allclose(out["traj_scene"], scene, rtol=1e-5, atol=1e-3)
-    g = geometry.from_frame(scene, batch["global_origin"][:, None, None, None, :],
-                            batch["global_theta"][:, None, None, None])
+    g = geometry.from_frame(
+        scene,
+        batch["global_origin"][:, None, None, None, :],
+        batch["global_theta"][:, None, None, None],
+    )
     np.testing.assert_allclose(out["traj_global"], g, rtol=1e-5, atol=2e-2)
-    dh = geometry.wrap_angle(out["heading_global"].astype(np.float64) - out["heading_agent"]
-                             - th - batch["global_theta"][:, None, None, None])
+    dh = geometry.wrap_angle(
+        out["heading_global"].astype(np.float64)
+        - out["heading_agent"]
+        - th
+        - batch["global_theta"][:, None, None, None]
+    )
     np.testing.assert_allclose(dh, 0.0, atol=1e-4)
 
 
@@ -123,10 +142,12 @@ def test_x0_scale_scales_samples_back(tiny):
     gd = train.split_model(model_lib.EPDiffuser(TINY.model, nnx.Rngs(1)))[0]
     one = fn(p, batch, jax.random.key(5))  # the fixture's compiled unit-scale sampler
     three = sampler.make_sample_fn(gd, replace(TINY, **{"model.x0_scale": 3.0}), 3, 5)(
-        p, batch, jax.random.key(5))
+        p, batch, jax.random.key(5)
+    )
     np.testing.assert_allclose(three["x0"], 3.0 * np.asarray(one["x0"]), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(three["traj_agent"], 3.0 * np.asarray(one["traj_agent"]),
-                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(
+        three["traj_agent"], 3.0 * np.asarray(one["traj_agent"]), rtol=1e-5, atol=1e-4
+    )
 
 
 def test_rejects_bad_step_count():

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from data_prep import argoverse2, priors as priors_mod, scene
-from epd_jax import geometry, polynomials
+from data_prep import argoverse2, scene
+from data_prep import priors as priors_mod
+from epd_jax import geometry
 from epd_jax.schema import SceneSizes, validate_record
 
 SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
@@ -70,8 +71,9 @@ def test_agents_match_original(built, fixture):
     _close_f32(rec["agent_time_window"][:A], fixture["time_window_f64"], 0.0)
     np.testing.assert_allclose(rec["global_origin"], fixture["global_origin"], atol=1e-12)
     np.testing.assert_allclose(rec["global_theta"], fixture["global_theta"], atol=1e-12)
-    np.testing.assert_allclose(geometry.rotation_matrix(rec["global_theta"]), fixture["global_R"],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        geometry.rotation_matrix(rec["global_theta"]), fixture["global_R"], atol=1e-12
+    )
 
 
 def test_history_cps_match_tracker(built, fixture):
@@ -113,7 +115,9 @@ def test_map_features_in_scene_frame(built, fixture):
     feats = rec["map_features"]
     assert [f["kind"] for f in feats].count("drivable_area") == 2
     cws = np.array([f["xy"] for f in feats if f["kind"] == "crosswalk"], np.float64)
-    ref = (fixture["sim_crosswalk_polygons"][:, :, :2] - fixture["global_origin"]) @ fixture["global_R"]
+    ref = (fixture["sim_crosswalk_polygons"][:, :, :2] - fixture["global_origin"]) @ fixture[
+        "global_R"
+    ]
     np.testing.assert_allclose(cws, ref, atol=1e-4)
     assert all(f["xy"].dtype == np.float32 and f["z"].size == 0 for f in feats)
 
@@ -122,8 +126,13 @@ def test_agent_sizes_and_z(built, fixture):
     rec, _ = built
     sizes = rec["agent_size"][:A]
     types = fixture["object_type"]
-    boxes = {0: (4.8, 2.0, 1.0), 1: (0.6, 0.6, 1.7), 5: (0.5, 0.5, 1.0), 6: (0.5, 0.5, 1.0),
-             8: (0.5, 0.5, 1.0)}
+    boxes = {
+        0: (4.8, 2.0, 1.0),
+        1: (0.6, 0.6, 1.7),
+        5: (0.5, 0.5, 1.0),
+        6: (0.5, 0.5, 1.0),
+        8: (0.5, 0.5, 1.0),
+    }
     for a in range(A):
         np.testing.assert_allclose(sizes[a], boxes[int(types[a])], atol=1e-6)
     # The WOSAC conversion's boxes (REFERENCE §9.3) are the fixture's sim track sizes.
@@ -153,8 +162,9 @@ def test_truncation_keeps_focal_av_scored_then_nearest(raw, priors):
     validate_record(rec, sizes)
     tr = raw.tracks
     # Independent expectation: focal, AV, scored; fill with the nearest (last history position).
-    must = [raw.focal_index, raw.av_index] + [i for i in range(tr.num_tracks)
-                                               if tr.category[i] >= 2 and i != raw.focal_index]
+    must = [raw.focal_index, raw.av_index] + [
+        i for i in range(tr.num_tracks) if tr.category[i] >= 2 and i != raw.focal_index
+    ]
     focal_pos = tr.position[raw.focal_index, 49]
     dist = {}
     for i in range(tr.num_tracks):
@@ -175,9 +185,14 @@ def test_truncation_keeps_focal_av_scored_then_nearest(raw, priors):
     full, _ = scene.build_record(raw, priors, SceneSizes())
     pos, _ = geometry.element_reference_pose(full["map_cps"][:83, 2].astype(np.float64))
     dist = np.hypot(*pos.T)
-    rows = [int(np.flatnonzero((full["map_cps"][:83] == c).all(axis=(1, 2, 3))
-                               & (full["map_ids"][:83] == i))[0])
-            for c, i in zip(rec["map_cps"][:20], rec["map_ids"][:20])]
+    rows = [
+        int(
+            np.flatnonzero(
+                (full["map_cps"][:83] == c).all(axis=(1, 2, 3)) & (full["map_ids"][:83] == i)
+            )[0]
+        )
+        for c, i in zip(rec["map_cps"][:20], rec["map_ids"][:20])
+    ]
     assert rows == sorted(set(rows)) and len(rows) == 20
     others = np.setdiff1d(np.arange(83), rows)
     assert dist[rows].max() <= dist[others].min() + 1e-6

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import numpy as np
 
 from data_prep import priors as priors_mod
 from data_prep.scene import prepare_scenario
@@ -19,11 +19,15 @@ def _history_only_copy(src_dir, dst_dir):
     keep = pa.compute.less(table["timestep"], 50)
     table = table.filter(keep)
     n = table.num_rows
-    table = table.set_column(table.schema.get_field_index("num_timestamps"), "num_timestamps",
-                             pa.array(np.full(n, 50, np.int64)))
+    table = table.set_column(
+        table.schema.get_field_index("num_timestamps"),
+        "num_timestamps",
+        pa.array(np.full(n, 50, np.int64)),
+    )
     start = table["start_timestamp"].to_numpy()
-    table = table.set_column(table.schema.get_field_index("end_timestamp"), "end_timestamp",
-                             pa.array(start + 4.9e9))
+    table = table.set_column(
+        table.schema.get_field_index("end_timestamp"), "end_timestamp", pa.array(start + 4.9e9)
+    )
     pq.write_table(table, dst_dir / f"scenario_{SCEN}.parquet")
     for f in src_dir.glob("*.json"):
         (dst_dir / f.name).write_bytes(f.read_bytes())
@@ -42,5 +46,6 @@ def test_test_split_record(shared, tmp_path):
     # the history side is unchanged by dropping the future rows
     np.testing.assert_array_equal(rec["agent_x"], full["agent_x"])
     np.testing.assert_allclose(rec["agent_cps_hist"], full["agent_cps_hist"], atol=1e-6)
-    np.testing.assert_allclose(rec["timestamps"][50:] - rec["timestamps"][49],
-                               np.arange(1, 61) * 0.1, atol=1e-6)
+    np.testing.assert_allclose(
+        rec["timestamps"][50:] - rec["timestamps"][49], np.arange(1, 61) * 0.1, atol=1e-6
+    )

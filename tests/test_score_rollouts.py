@@ -28,8 +28,13 @@ def replay():
     def rep(a):
         return np.broadcast_to(a, (32,) + a.shape).copy()
 
-    arrays = {"object_id": ex.track_ids[sim].astype(np.int64), "x": rep(st[..., 0]),
-              "y": rep(st[..., 1]), "z": rep(st[..., 2]), "heading": rep(st[..., 6])}
+    arrays = {
+        "object_id": ex.track_ids[sim].astype(np.int64),
+        "x": rep(st[..., 0]),
+        "y": rep(st[..., 1]),
+        "z": rep(st[..., 2]),
+        "heading": rep(st[..., 6]),
+    }
     return path, arrays, ex
 
 
@@ -39,17 +44,30 @@ def test_logged_replay_submission(replay, tmp_path):
     # Shuffle the agent order: the scorer must match by object id.
     perm = np.random.default_rng(0).permutation(len(arrays["object_id"]))
     np.savez(npz, **{k: (v[perm] if v.ndim == 1 else v[:, perm]) for k, v in arrays.items()})
-    assert sr.main(["--womd", str(path), "--rollouts", str(npz), "--config", "2024",
-                    "--out", str(out)]) == 0
+    assert (
+        sr.main(
+            ["--womd", str(path), "--rollouts", str(npz), "--config", "2024", "--out", str(out)]
+        )
+        == 0
+    )
     res = json.loads(out.read_text())
     assert res["scenario_id"] == "637f20cafde22ff8" and res["config"] == "2024"
     m = res["metrics"]
-    for field in ("realism_meta_metric", "kinematic_metrics", "interactive_metrics",
-                  "map_based_metrics", "linear_speed_likelihood", "collision_indication_likelihood",
-                  "offroad_indication_likelihood", "time_to_collision_likelihood",
-                  "distance_to_road_edge_likelihood", "min_average_displacement_error",
-                  "average_displacement_error", "simulated_collision_rate",
-                  "simulated_offroad_rate"):
+    for field in (
+        "realism_meta_metric",
+        "kinematic_metrics",
+        "interactive_metrics",
+        "map_based_metrics",
+        "linear_speed_likelihood",
+        "collision_indication_likelihood",
+        "offroad_indication_likelihood",
+        "time_to_collision_likelihood",
+        "distance_to_road_edge_likelihood",
+        "min_average_displacement_error",
+        "average_displacement_error",
+        "simulated_collision_rate",
+        "simulated_offroad_rate",
+    ):
         assert field in m and np.isfinite(m[field]), field
     assert m["average_displacement_error"] == pytest.approx(0.0, abs=1e-6)
     assert m["min_average_displacement_error"] == pytest.approx(0.0, abs=1e-6)
@@ -60,7 +78,8 @@ def test_logged_replay_submission(replay, tmp_path):
     # Bucket definition (WOSAC.md §5.5), from the returned likelihoods.
     w = {"distance_to_road_edge_likelihood": 0.10, "offroad_indication_likelihood": 0.25}
     assert m["map_based_metrics"] == pytest.approx(
-        sum(wk * m[k] for k, wk in w.items()) / 0.35, abs=1e-5)
+        sum(wk * m[k] for k, wk in w.items()) / 0.35, abs=1e-5
+    )
     assert 0.5 < m["realism_meta_metric"] < 1.0
 
 
@@ -95,7 +114,9 @@ def test_extra_missing_and_count_errors(replay, tmp_path, capsys):
     _expect_error(path, dup, tmp_path, capsys, "duplicate object ids")
     # Extra ids: a track that is not valid at step 10 is not a sim agent.
     not_sim = int(ex.track_ids[~ex.valid[:, 10]][0])
-    extra = {k: (np.concatenate([v, v[:1]]) if v.ndim == 1 else np.concatenate([v, v[:, :1]], 1))
-             for k, v in arrays.items()}
+    extra = {
+        k: (np.concatenate([v, v[:1]]) if v.ndim == 1 else np.concatenate([v, v[:, :1]], 1))
+        for k, v in arrays.items()
+    }
     extra["object_id"][-1] = not_sim
     _expect_error(path, extra, tmp_path, capsys, "not sim agents")

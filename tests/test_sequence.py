@@ -35,14 +35,18 @@ def test_parameter_counts():
     out_head = 128 * 128 + 128 + 2 * 128 + 128 * 120 + 120
     assert 3_000_780 - swapped + flat + out_head == 2_158_392
     wide = sum(_flat_embedding_params(d, 1600) for d in (98, 120, 18))
-    assert _count(ModelConfig(representation="sequence", seq_embed_hidden=1600)) == \
-        2_158_392 - flat + wide == 3_084_280
+    assert (
+        _count(ModelConfig(representation="sequence", seq_embed_hidden=1600))
+        == 2_158_392 - flat + wide
+        == 3_084_280
+    )
     assert _count(ModelConfig()) == 3_000_780  # the polynomial model is untouched
 
 
 # ---------------------------------------------------------------------------------------------
 # Features
 # ---------------------------------------------------------------------------------------------
+
 
 def test_sequence_inputs_hand_case():
     rec = parity_record("S2")
@@ -119,10 +123,21 @@ def test_map_input_is_element_frame_displacements():
 # Both representations through the same train step and sampler (tiny configs)
 # ---------------------------------------------------------------------------------------------
 
-TINY = replace(Config(), **{
-    "model.hidden": 16, "model.num_heads": 2, "model.num_freq_bands": 4,
-    "model.num_encoder_layers": 0, "model.num_denoiser_layers": 1, "model.dropout": 0.0,
-    "train.lr": 3e-3, "train.warmup_epochs": 0, "train.epochs": 100, "train.steps_per_epoch": 1})
+TINY = replace(
+    Config(),
+    **{
+        "model.hidden": 16,
+        "model.num_heads": 2,
+        "model.num_freq_bands": 4,
+        "model.num_encoder_layers": 0,
+        "model.num_denoiser_layers": 1,
+        "model.dropout": 0.0,
+        "train.lr": 3e-3,
+        "train.warmup_epochs": 0,
+        "train.epochs": 100,
+        "train.steps_per_epoch": 1,
+    },
+)
 
 
 def _random_model(mcfg, seed=0):
@@ -136,8 +151,9 @@ def _random_model(mcfg, seed=0):
 def _setup(representation):
     cfg = replace(TINY, **{"model.representation": representation})
     recs = [parity_record("S2"), parity_record("S1", 7, 20)]
-    batch = train.batch_from_records(recs, monitor=False, frames=True,
-                                     representation=representation)
+    batch = train.batch_from_records(
+        recs, monitor=False, frames=True, representation=representation
+    )
     model = _random_model(cfg.model)
     gd, _, _ = train.split_model(model)
     tx = train.make_optimizer(cfg.train, 1)
@@ -158,8 +174,10 @@ def test_sequence_trains_and_samples():
         state, m = step(state, train_batch, jax.random.key(0))
         losses.append(float(m["loss"]))
     assert all(np.isfinite(losses)) and float(m["loss_agents"]) == 10.0
-    moved = [np.abs(np.asarray(a) - b).max() for a, b in zip(jax.tree.leaves(state.params),
-                                                             jax.tree.leaves(p0))]
+    moved = [
+        np.abs(np.asarray(a) - b).max()
+        for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(p0))
+    ]
     assert max(moved) > 0
     fn = sampler.make_sample_fn(gd, cfg, num_samples=2, ddim_steps=2)
     out = jax.device_get(fn(state, dev, jax.random.key(1)))
@@ -172,11 +190,21 @@ def test_sequence_trains_and_samples():
     th = batch["agent_heading"][0][None, :, None]
     np.testing.assert_allclose(  # scene frame = R(theta_a) p + o_a
         out["traj_scene"][0, ..., 0],
-        np.cos(th) * traj[0, ..., 0] - np.sin(th) * traj[0, ..., 1]
-        + batch["agent_pos"][0][None, :, None, 0], rtol=1e-4, atol=1e-2)
-    fut = postprocess(out["traj_agent"][0], None, batch["agent_pos"][0], batch["agent_heading"][0],
-                      np.zeros(2, np.float32), np.float32(0),
-                      PostprocessConfig(heading_source="finite_difference"))
+        np.cos(th) * traj[0, ..., 0]
+        - np.sin(th) * traj[0, ..., 1]
+        + batch["agent_pos"][0][None, :, None, 0],
+        rtol=1e-4,
+        atol=1e-2,
+    )
+    fut = postprocess(
+        out["traj_agent"][0],
+        None,
+        batch["agent_pos"][0],
+        batch["agent_heading"][0],
+        np.zeros(2, np.float32),
+        np.float32(0),
+        PostprocessConfig(heading_source="finite_difference"),
+    )
     assert fut.global_xy.shape == (2, 7, 60, 2)
 
 
@@ -188,17 +216,21 @@ def test_same_code_path_shapes(representation):
     x = cfg.model.x_dim
     assert x == {"polynomial": 12, "sequence": 120}[representation]
     train_batch = {k: v for k, v in batch.items() if k not in ("global_origin", "global_theta")}
-    new, m = jax.eval_shape(train.make_train_step(gd, tx, cfg), state, train_batch,
-                            jax.random.key(0))
+    new, m = jax.eval_shape(
+        train.make_train_step(gd, tx, cfg), state, train_batch, jax.random.key(0)
+    )
     assert m["loss"].shape == ()
-    out = jax.eval_shape(sampler.make_sample_fn(gd, cfg, 2, 2, jit=False), state, batch,
-                         jax.random.key(1))
+    out = jax.eval_shape(
+        sampler.make_sample_fn(gd, cfg, 2, 2, jit=False), state, batch, jax.random.key(1)
+    )
     assert out["x0"].shape == (2, 2, 7, x) and out["traj_agent"].shape == (2, 2, 7, 60, 2)
     assert ("cps" in out) == (representation == "polynomial")
-    mon = train.batch_from_records([parity_record("S2")], monitor=True, frames=False,
-                                   representation=representation)
-    res = jax.eval_shape(train.make_eval_step(gd, cfg), state.params, state.rest, mon,
-                         jax.random.key(2))
+    mon = train.batch_from_records(
+        [parity_record("S2")], monitor=True, frames=False, representation=representation
+    )
+    res = jax.eval_shape(
+        train.make_eval_step(gd, cfg), state.params, state.rest, mon, jax.random.key(2)
+    )
     assert res["ade_sum"].shape == ()
 
 
@@ -207,13 +239,15 @@ def test_inputs_of_the_other_representation_are_refused():
     gd, state = nnx.split(nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg, nnx.Rngs(0))))
     poly_inputs = features.model_inputs(parity_record("S2"))
     with pytest.raises(ValueError, match="SequenceEmbedding: expected 18 inputs"):
-        jax.eval_shape(lambda st, inp: nnx.merge(gd, st).encode(inp, deterministic=True), state,
-                       poly_inputs)
+        jax.eval_shape(
+            lambda st, inp: nnx.merge(gd, st).encode(inp, deterministic=True), state, poly_inputs
+        )
 
 
 # ---------------------------------------------------------------------------------------------
 # Degrees: prep sizes -> record -> model input sizes; shard / config mismatch
 # ---------------------------------------------------------------------------------------------
+
 
 def _degree_record(sizes: SceneSizes) -> dict:
     """A record of ``sizes`` from parity scene S2, its history / future / map polynomials refitted
@@ -222,8 +256,15 @@ def _degree_record(sizes: SceneSizes) -> dict:
     src = parity_record("S2")
     rec = empty_record(sizes)
     a, m = src["agent_x"].shape[0], src["map_cps"].shape[0]
-    for k in ("agent_valid", "agent_type", "agent_x", "agent_y", "agent_x_mask", "agent_y_mask",
-              "agent_time_window"):
+    for k in (
+        "agent_valid",
+        "agent_type",
+        "agent_x",
+        "agent_y",
+        "agent_x_mask",
+        "agent_y_mask",
+        "agent_time_window",
+    ):
         rec[k][:a] = src[k]
     for k in ("map_valid", "map_type"):
         rec[k][:m] = src[k]
@@ -246,22 +287,23 @@ def _degree_record(sizes: SceneSizes) -> dict:
 
 
 def test_degree_change_propagates_and_mismatch_is_an_error(tmp_path):
-    sizes = SceneSizes(max_agents=8, max_map_elements=24, hist_degree=4, fut_degree=7,
-                       map_degree=2)
+    sizes = SceneSizes(max_agents=8, max_map_elements=24, hist_degree=4, fut_degree=7, map_degree=2)
     rec = _degree_record(sizes)
     inp = features.model_inputs(rec)
     assert inp["hist_input"].shape == (8, 8) and inp["x0"].shape == (8, 14)
     assert inp["map_input"].shape == (24, 4)
     good = replace(TINY.model, hist_degree=4, fut_degree=7, map_degree=2)
     assert (good.hist_input_dim, good.x_dim, good.map_input_dim) == (8, 14, 4)
+
     def fwd(mcfg, inputs):
         gd, state = nnx.split(nnx.eval_shape(lambda: model_lib.EPDiffuser(mcfg, nnx.Rngs(0))))
 
         def run(st, i):
             mdl = nnx.merge(gd, st)
             enc = mdl.encode(i, deterministic=True)
-            return mdl.denoise(enc, jnp.zeros((2, 8, mcfg.x_dim)), jnp.ones((2, 8), jnp.int32),
-                               deterministic=True)
+            return mdl.denoise(
+                enc, jnp.zeros((2, 8, mcfg.x_dim)), jnp.ones((2, 8), jnp.int32), deterministic=True
+            )
 
         return jax.eval_shape(run, state, inputs)  # traced only: no compile
 

@@ -54,10 +54,20 @@ SCRIPT = textwrap.dedent("""
 
 def test_data_parallel_matches_single_device():
     shared_path("data", "parity", "scene_S2.npz")  # skip cleanly without the shared data
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "")  # conftest's flags too
-                                     + " --xla_force_host_platform_device_count=4").strip(),
-               JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-c", SCRIPT, str(REPO)], env=env, capture_output=True,
-                         text=True, timeout=900)
+    env = dict(
+        os.environ,
+        XLA_FLAGS=(
+            os.environ.get("XLA_FLAGS", "")  # conftest's flags too
+            + " --xla_force_host_platform_device_count=4"
+        ).strip(),
+        JAX_PLATFORMS="cpu",
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(REPO)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "OK" in res.stdout

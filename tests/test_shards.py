@@ -18,8 +18,14 @@ from data_prep import shards
 from data_prep.executor import LocalExecutor
 from data_prep.raw import RawDataError
 from epd_jax import data as shard_format
-from epd_jax.schema import (MAP_FEATURE_KINDS, VARIABLE_FIELDS, RecordError, SceneSizes,
-                            empty_record, fixed_fields)
+from epd_jax.schema import (
+    MAP_FEATURE_KINDS,
+    VARIABLE_FIELDS,
+    RecordError,
+    SceneSizes,
+    empty_record,
+    fixed_fields,
+)
 
 TINY = SceneSizes(max_agents=4, max_map_elements=6, hist_steps=5, fut_steps=6)
 FAKE = "test_shards:fake_prepare"
@@ -36,20 +42,32 @@ def random_record(sizes: SceneSizes, rng: np.random.Generator, scenario_id: str)
         else:
             rec[name] = rng.integers(-1, 2 * sizes.max_agents, size=shape).astype(dtype)
     rec["scenario_id"] = scenario_id
-    rec["agent_ids"] = [("" if rng.random() < 0.3 else f"a{rng.integers(1000)}")
-                        for _ in range(sizes.max_agents)]
+    rec["agent_ids"] = [
+        ("" if rng.random() < 0.3 else f"a{rng.integers(1000)}") for _ in range(sizes.max_agents)
+    ]
     feats = []
     for i in range(int(rng.integers(0, 4))):
         n = int(rng.integers(0, 5))
         z = None if rng.random() < 0.4 else rng.normal(size=(n,)).astype(np.float32)
-        feats.append({"kind": MAP_FEATURE_KINDS[int(rng.integers(len(MAP_FEATURE_KINDS)))],
-                      "id": int(rng.integers(-5, 2**40)),
-                      "xy": rng.normal(size=(n, 2)).astype(np.float32), "z": z})
+        feats.append(
+            {
+                "kind": MAP_FEATURE_KINDS[int(rng.integers(len(MAP_FEATURE_KINDS)))],
+                "id": int(rng.integers(-5, 2**40)),
+                "xy": rng.normal(size=(n, 2)).astype(np.float32),
+                "z": z,
+            }
+        )
     rec["map_features"] = feats
     rec["traffic_signals"] = [
-        {"lane_id": int(rng.integers(0, 99)),
-         "states": rng.integers(-3, 9, size=int(rng.integers(0, sizes.total_steps))).astype(np.int8),
-         "stop_xy": rng.normal(size=2).astype(np.float32)} for _ in range(int(rng.integers(0, 3)))]
+        {
+            "lane_id": int(rng.integers(0, 99)),
+            "states": rng.integers(-3, 9, size=int(rng.integers(0, sizes.total_steps))).astype(
+                np.int8
+            ),
+            "stop_xy": rng.normal(size=2).astype(np.float32),
+        }
+        for _ in range(int(rng.integers(0, 3)))
+    ]
     rec["source"] = {"dataset": "synthetic", "file": f"{scenario_id}.bin"}
     return rec
 
@@ -64,11 +82,16 @@ def fake_prepare(folder, priors, sizes, split="train"):
     rng = np.random.default_rng(zlib.crc32(folder.name.encode()))
     rec = random_record(sizes, rng, folder.name)
     rec["num_agents_total"] = np.asarray(int(rng.integers(0, 2 * sizes.max_agents)), np.int32)
-    rec["num_map_elements_total"] = np.asarray(int(rng.integers(0, 2 * sizes.max_map_elements)),
-                                               np.int32)
-    stats = {"fit_rms": rng.random(3), "num_agents": int(rec["agent_valid"].sum()),
-             "nested": {"err": float(rng.random())}, "scenario_id": folder.name,
-             "timings": {"tracking": 0.01, "future_fit": 0.02, "map_fit": 0.03}}
+    rec["num_map_elements_total"] = np.asarray(
+        int(rng.integers(0, 2 * sizes.max_map_elements)), np.int32
+    )
+    stats = {
+        "fit_rms": rng.random(3),
+        "num_agents": int(rec["agent_valid"].sum()),
+        "nested": {"err": float(rng.random())},
+        "scenario_id": folder.name,
+        "timings": {"tracking": 0.01, "future_fit": 0.02, "map_fit": 0.03},
+    }
     return rec, stats
 
 
@@ -122,8 +145,9 @@ def test_round_trip_exact(tmp_path, compression):
     rng = np.random.default_rng(0)
     records = [random_record(TINY, rng, f"id{i}") for i in range(6)]
     records[0]["map_features"] = []  # an empty variable list
-    records[1]["map_features"] = [{"kind": "crosswalk", "id": 7, "z": None,
-                                   "xy": np.zeros((0, 2), np.float32)}]
+    records[1]["map_features"] = [
+        {"kind": "crosswalk", "id": 7, "z": None, "xy": np.zeros((0, 2), np.float32)}
+    ]
     meta = {"index": 3, "note": "hello"}
     info = shards.write_shard(tmp_path / "s.arrow", records, TINY, meta, compression)
     assert info["bytes"] == (tmp_path / "s.arrow").stat().st_size
@@ -160,12 +184,15 @@ def test_codec_rejects_mismatched_records():
     bad = dict(rec, extra_field=1)
     with pytest.raises(RecordError, match="extra_field"):
         shard_format.records_to_table([bad], TINY)
-    bad = dict(rec, map_features=[{"kind": "lane_center", "id": 1, "z": None,
-                                   "xy": np.zeros((3, 2))}])
+    bad = dict(
+        rec, map_features=[{"kind": "lane_center", "id": 1, "z": None, "xy": np.zeros((3, 2))}]
+    )
     with pytest.raises(RecordError, match=r"map_features\[0\].xy"):
         shard_format.records_to_table([bad], TINY)
-    bad = dict(rec, map_features=[{"kind": "river", "id": 1, "z": None,
-                                   "xy": np.zeros((3, 2), np.float32)}])
+    bad = dict(
+        rec,
+        map_features=[{"kind": "river", "id": 1, "z": None, "xy": np.zeros((3, 2), np.float32)}],
+    )
     with pytest.raises(RecordError, match="river"):
         shard_format.records_to_table([bad], TINY)
 
@@ -186,9 +213,16 @@ def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
 
 
 def _build(raw_folders, out, **kw):
-    args = dict(sizes=TINY, dataset="synthetic", split="train", priors=None,
-                priors_identity={"sha256": "p0"}, prepare=FAKE, executor=LocalExecutor(1),
-                shard_size=3)
+    args = dict(
+        sizes=TINY,
+        dataset="synthetic",
+        split="train",
+        priors=None,
+        priors_identity={"sha256": "p0"},
+        prepare=FAKE,
+        executor=LocalExecutor(1),
+        shard_size=3,
+    )
     args.update(kw)
     return shards.build_dataset(raw_folders, out, **args)
 
@@ -200,8 +234,9 @@ def test_bad_scenarios_are_skipped_and_listed(tmp_path):
     assert m["num_shards"] == 3 and m["num_inputs"] == 7 and m["num_scenes"] == 5
     assert [s["scene_ids"] for s in m["shards"]] == [["s000", "s002"], ["s003", "s004"], ["s006"]]
     assert [s["scenario_id"] for s in m["skipped"]] == ["s001", "s005"]
-    assert all("RawDataError" in s["reason"] and "synthetic failure" in s["reason"]
-               for s in m["skipped"])
+    assert all(
+        "RawDataError" in s["reason"] and "synthetic failure" in s["reason"] for s in m["skipped"]
+    )
     # Independent recomputation of truncation counts and stats from the fake records.
     good = [fake_prepare(f, None, TINY) for f in sorted(folders) if not f.endswith(("1", "5"))]
     n_agents = np.array([int(r["num_agents_total"]) for r, _ in good])
@@ -218,7 +253,10 @@ def test_bad_scenarios_are_skipped_and_listed(tmp_path):
     assert m["code_version"]["source_sha256"]
     recs, meta = shards.read_shard(tmp_path / "out" / m["shards"][1]["file"])
     assert [r["scenario_id"] for r in recs] == ["s003", "s004"] and meta["inputs"] == [
-        "s003", "s004", "s005"]
+        "s003",
+        "s004",
+        "s005",
+    ]
     assert_records_equal(recs[0], good[2][0])
     assert len(summary.timings) == 5 and summary.timings[0]["map_fit"] == 0.03
 
@@ -254,11 +292,14 @@ def test_resume_is_byte_identical_and_refuses_other_runs(tmp_path):
 
 def test_merge_stats_equals_one_pass():
     rng = np.random.default_rng(3)
-    per_scene = [{"a": rng.normal(size=int(rng.integers(0, 4))), "b": {"c": float(rng.random())}}
-                 for _ in range(10)]
+    per_scene = [
+        {"a": rng.normal(size=int(rng.integers(0, 4))), "b": {"c": float(rng.random())}}
+        for _ in range(10)
+    ]
     per_scene[4]["a"] = np.array([np.nan, 1.0])
-    merged = shards.merge_stats([shards.summarize_stats(per_scene[:3]),
-                                 shards.summarize_stats(per_scene[3:])])
+    merged = shards.merge_stats(
+        [shards.summarize_stats(per_scene[:3]), shards.summarize_stats(per_scene[3:])]
+    )
     whole = shards.merge_stats([shards.summarize_stats(per_scene)])
     assert merged.keys() == whole.keys() == {"a", "b.c"}
     for k in merged:
@@ -284,10 +325,16 @@ def test_dead_worker_is_reported_and_the_rest_resumes(tmp_path):
     folders = make_raw(tmp_path / "raw", 4)
     (tmp_path / "raw" / "s003" / "CRASH").write_text("x")
     with pytest.raises(ExecutorError, match="worker process died"):
-        _build(folders, tmp_path / "out", shard_size=2, executor=LocalExecutor(2),
-               prepare="test_shards:crashing_prepare")
+        _build(
+            folders,
+            tmp_path / "out",
+            shard_size=2,
+            executor=LocalExecutor(2),
+            prepare="test_shards:crashing_prepare",
+        )
     assert not (tmp_path / "out" / "manifest.json").exists()
     (tmp_path / "raw" / "s003" / "CRASH").unlink()
-    summary = _build(folders, tmp_path / "out", shard_size=2,
-                     prepare="test_shards:crashing_prepare")
+    summary = _build(
+        folders, tmp_path / "out", shard_size=2, prepare="test_shards:crashing_prepare"
+    )
     assert summary.manifest["num_scenes"] == 4 and not list((tmp_path / "out").glob(".tmp-*"))

@@ -5,12 +5,13 @@ Skipped (with the reason) only when the [sumo] extra (eclipse-sumo, sumolib) is 
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 sumo = pytest.importorskip("sumo", reason="SUMO not installed: pip install 'epd-jax[sumo]'")
-sumolib = pytest.importorskip("sumolib", reason="sumolib not installed: pip install 'epd-jax[sumo]'")
+sumolib = pytest.importorskip(
+    "sumolib", reason="sumolib not installed: pip install 'epd-jax[sumo]'"
+)
 
 from shapely.geometry import Point, Polygon  # noqa: E402
 
@@ -63,8 +64,9 @@ def test_scenes_round_trip_through_a2_reader(generated):
         assert len(lanes) > 20 and len(raw.map.crosswalks) > 0
         assert {MAP_TYPES[l.lane_type] for l in lanes} == {"VEHICLE", "BIKE"}
         normal = [l for l in lanes if l.is_intersection == 1]
-        lengths = np.array([np.linalg.norm(np.diff(l.centerline, axis=0), axis=-1).sum()
-                            for l in normal])
+        lengths = np.array(
+            [np.linalg.norm(np.diff(l.centerline, axis=0), axis=-1).sum() for l in normal]
+        )
         assert np.median(lengths) > 30 and lengths.max() < 60
         for l in lanes:
             d = l.centerline[-1] - l.centerline[0]
@@ -76,8 +78,9 @@ def test_scenes_round_trip_through_a2_reader(generated):
             assert set(l.extra["successors"]) <= ids and set(l.extra["predecessors"]) <= ids
         areas = [Polygon(f["xy"]) for f in raw.map.features if f["kind"] == "drivable_area"]
         assert areas
-        inside = lambda l: any(a.buffer(0.01).contains(Point(l.centerline[len(l.centerline) // 2]))
-                               for a in areas)
+        inside = lambda l: any(
+            a.buffer(0.01).contains(Point(l.centerline[len(l.centerline) // 2])) for a in areas
+        )
         veh = [inside(l) for l in lanes if MAP_TYPES[l.lane_type] == "VEHICLE"]
         bike = [inside(l) for l in normal if MAP_TYPES[l.lane_type] == "BIKE"]
         assert np.mean(veh) > 0.95 and np.mean(bike) < 0.05
@@ -86,6 +89,7 @@ def test_scenes_round_trip_through_a2_reader(generated):
 def test_scenes_prepare_with_published_priors(generated):
     """The full A2 preparation (tracker, future fit, map fit) accepts the generated scenes."""
     from conftest import shared_path
+
     from data_prep.priors import load_priors
     from data_prep.scene import prepare_scenario
     from epd_jax.schema import SceneSizes
@@ -110,8 +114,12 @@ def test_generation_deterministic_per_seed(generated):
 
 def test_pose_conversion_formula():
     # East (navigational 90 deg) -> heading 0; north (0 deg) -> pi/2; south-west (225) -> -3pi/4.
-    cx, cy, h = scenes.sumo_to_a2_pose(np.array([10.0, 0.0, 0.0]), np.array([0.0, 10.0, 0.0]),
-                                       np.array([90.0, 0.0, 225.0]), np.array([4.0, 4.0, 2.0]))
+    cx, cy, h = scenes.sumo_to_a2_pose(
+        np.array([10.0, 0.0, 0.0]),
+        np.array([0.0, 10.0, 0.0]),
+        np.array([90.0, 0.0, 225.0]),
+        np.array([4.0, 4.0, 2.0]),
+    )
     np.testing.assert_allclose(h, [0.0, np.pi / 2, -3 * np.pi / 4], atol=1e-12)
     np.testing.assert_allclose(cx, [8.0, 0.0, np.sqrt(0.5)], atol=1e-12)
     np.testing.assert_allclose(cy, [0.0, 8.0, np.sqrt(0.5)], atol=1e-12)
@@ -121,17 +129,30 @@ def test_vehicle_driving_north_has_heading_pi_2_and_centre_behind_bumper(tmp_pat
     """A real SUMO run on a straight northbound road: heading pi/2, centre = bumper - L/2 in y,
     and the bumper is where SUMO's lane position says (independent of the FCD x, y)."""
     (tmp_path / "n.nod.xml").write_text(
-        '<nodes><node id="a" x="5" y="0"/><node id="b" x="5" y="400"/></nodes>')
+        '<nodes><node id="a" x="5" y="0"/><node id="b" x="5" y="400"/></nodes>'
+    )
     (tmp_path / "e.edg.xml").write_text(
-        '<edges><edge id="e" from="a" to="b" numLanes="1" speed="15"/></edges>')
+        '<edges><edge id="e" from="a" to="b" numLanes="1" speed="15"/></edges>'
+    )
     net = tmp_path / "n.net.xml"
-    network.run_tool([network.binary("netconvert"), "-n", str(tmp_path / "n.nod.xml"), "-e",
-                      str(tmp_path / "e.edg.xml"), "-o", str(net)], "netconvert")
+    network.run_tool(
+        [
+            network.binary("netconvert"),
+            "-n",
+            str(tmp_path / "n.nod.xml"),
+            "-e",
+            str(tmp_path / "e.edg.xml"),
+            "-o",
+            str(net),
+        ],
+        "netconvert",
+    )
     car = simulate.TYPE_BY_ID["car"]
     (tmp_path / "r.rou.xml").write_text(
         f'<routes><vType id="car" length="{car.length}" carFollowModel="EIDM"/>'
         '<trip id="v0" type="car" depart="0" from="e" to="e" departPos="10" departSpeed="5"/>'
-        '</routes>')
+        "</routes>"
+    )
     veh, per = simulate.run_sumo(net, tmp_path / "r.rou.xml", tmp_path, 15.0, 1)
     fcd = simulate.read_fcd(veh, per, 151)
     tr = scenes.convert_window(fcd, 20)  # steps 20..129 (2-13 s: car on the lane throughout)
@@ -141,6 +162,7 @@ def test_vehicle_driving_north_has_heading_pi_2_and_centre_behind_bumper(tmp_pat
     np.testing.assert_allclose(tr.pos[0, :, 0], fcd.x[0, 20:130], atol=1e-6)
     # SUMO's own lane position (front bumper distance from the lane start at y = 0).
     import pyarrow.csv as pacsv
+
     t = pacsv.read_csv(veh, parse_options=pacsv.ParseOptions(delimiter=";"))
     ids = np.asarray(t.column("vehicle_id").to_pylist(), dtype=object)
     sel = ids == "v0"
@@ -149,8 +171,9 @@ def test_vehicle_driving_north_has_heading_pi_2_and_centre_behind_bumper(tmp_pat
     lane_pos = t.column("vehicle_pos").to_numpy()[sel]
     steps = np.rint(time / 0.1).astype(int)
     m = (steps >= 20) & (steps < 130)
-    np.testing.assert_allclose(tr.pos[0, steps[m] - 20, 1], lane_start_y + lane_pos[m] - car.length / 2,
-                               atol=2e-3)
+    np.testing.assert_allclose(
+        tr.pos[0, steps[m] - 20, 1], lane_start_y + lane_pos[m] - car.length / 2, atol=2e-3
+    )
     v = tr.vel[0]
     assert np.all(np.abs(v[:, 0]) < 1e-6) and np.all(v[:, 1] > 0)
 

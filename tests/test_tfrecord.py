@@ -7,21 +7,24 @@ import struct
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from data_prep import tfrecord
 from data_prep.tfrecord import TFRecordError, crc32c, masked_crc32c, read_records, write_records
 
 
 # RFC 3720 (iSCSI) appendix B.4 CRC32C test vectors, plus the usual "123456789" check value.
-@pytest.mark.parametrize("data, expected", [
-    (b"123456789", 0xE3069283),
-    (bytes(32), 0x8A9136AA),
-    (b"\xff" * 32, 0x62A8AB43),
-    (bytes(range(32)), 0x46DD794E),
-    (bytes(range(31, -1, -1)), 0x113FDB5C),
-    (b"", 0x0),
-])
+@pytest.mark.parametrize(
+    "data, expected",
+    [
+        (b"123456789", 0xE3069283),
+        (bytes(32), 0x8A9136AA),
+        (b"\xff" * 32, 0x62A8AB43),
+        (bytes(range(32)), 0x46DD794E),
+        (bytes(range(31, -1, -1)), 0x113FDB5C),
+        (b"", 0x0),
+    ],
+)
 def test_crc32c_known_vectors(data, expected):
     assert crc32c(data) == expected
     assert crc32c(data, pure=True) == expected
@@ -48,8 +51,9 @@ def test_masked_crc_formula():
 
 
 def test_real_womd_file_framing():
-    path = shared_path("data", "real", "womd", "scenario_proto",
-                       "motion_data_one_scenario.tfrecord")
+    path = shared_path(
+        "data", "real", "womd", "scenario_proto", "motion_data_one_scenario.tfrecord"
+    )
     recs = list(read_records(path))
     assert [i for i, _ in recs] == [0]
     # The file is exactly one record: 8 + 4 + payload + 4 bytes.
@@ -103,7 +107,7 @@ def test_truncated_file(three_records):
     path.write_bytes(data[:-3])
     with pytest.raises(TFRecordError, match=r"x\.tfrecord: record 2: truncated payload"):
         list(read_records(path))
-    path.write_bytes(data[:16 + len(payloads[0]) + 5])
+    path.write_bytes(data[: 16 + len(payloads[0]) + 5])
     with pytest.raises(TFRecordError, match=r"record 1: truncated header"):
         list(read_records(path))
     bad = []
@@ -125,16 +129,20 @@ def test_zero_operator_identity():
     # Linearity used by the chunked CRC: R(init, d) = R(0, d) ^ Z_len(d)(init).
     d = os.urandom(333)
     lhs = tfrecord._crc_register_py(0x12345678, d)
-    z = tfrecord._apply_zeros(tfrecord._zeros_byte_tables(len(d)),
-                              np.asarray([0x12345678], np.uint32))[0]
+    z = tfrecord._apply_zeros(
+        tfrecord._zeros_byte_tables(len(d)), np.asarray([0x12345678], np.uint32)
+    )[0]
     assert lhs == tfrecord._crc_register_py(0, d) ^ int(z)
 
 
 def test_offsets_and_read_record_at(three_records):
     path, payloads = three_records
     spans = list(tfrecord.iter_records(path))
-    assert [off for _, off, _ in spans] == [0, 16 + len(payloads[0]),
-                                            32 + len(payloads[0]) + len(payloads[1])]
+    assert [off for _, off, _ in spans] == [
+        0,
+        16 + len(payloads[0]),
+        32 + len(payloads[0]) + len(payloads[1]),
+    ]
     for index, off, payload in spans:
         assert tfrecord.read_record_at(path, off, index) == payload
     # Resuming in the middle keeps the record numbering.

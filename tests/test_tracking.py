@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from data_prep import tracking
 from data_prep.priors import families_of, load_priors
 from epd_jax import polynomials
@@ -34,9 +34,16 @@ def parity():
 @pytest.fixture(scope="module")
 def tracked(parity, priors):
     d = parity
-    cps = tracking.track_histories(d["g_pos"], d["g_vel"], d["g_head"], d["timestep_x_mask"],
-                                   d["timestamps_seconds_f64"][:HIST], d["families"],
-                                   int(d["av_index"]), priors)
+    cps = tracking.track_histories(
+        d["g_pos"],
+        d["g_vel"],
+        d["g_head"],
+        d["timestep_x_mask"],
+        d["timestamps_seconds_f64"][:HIST],
+        d["families"],
+        int(d["av_index"]),
+        priors,
+    )
     return (cps - d["global_origin"]) @ d["global_R"]  # scene frame
 
 
@@ -96,8 +103,13 @@ def test_polynomial_tracks_recovered(priors):
     rng = np.random.default_rng(0)
     ts = np.arange(HIST) * 0.1
     n = 6
-    coef = np.stack([rng.normal(0, [50, 8, 0.5, 0.05], size=(n, 4)),
-                     rng.normal(0, [50, 8, 0.5, 0.05], size=(n, 4))], axis=-1)  # (A, 4, 2)
+    coef = np.stack(
+        [
+            rng.normal(0, [50, 8, 0.5, 0.05], size=(n, 4)),
+            rng.normal(0, [50, 8, 0.5, 0.05], size=(n, 4)),
+        ],
+        axis=-1,
+    )  # (A, 4, 2)
     powers = ts[:, None] ** np.arange(4)
     dpowers = np.concatenate([np.zeros((HIST, 1)), powers[:, :3] * np.arange(1, 4)], axis=1)
     true_pos = np.einsum("tk,akc->atc", powers, coef)
@@ -106,13 +118,15 @@ def test_polynomial_tracks_recovered(priors):
     vel = true_vel + rng.normal(0, 0.05, true_vel.shape)
     head = np.arctan2(true_vel[..., 1], true_vel[..., 0])
     fams = np.array(["vehicle"] * (n - 1) + ["ego"])
-    cps = tracking.track_histories(pos, vel, head, np.ones((n, HIST), bool), ts, fams, n - 1, priors)
+    cps = tracking.track_histories(
+        pos, vel, head, np.ones((n, HIST), bool), ts, fams, n - 1, priors
+    )
     curve = polynomials.evaluate(cps, polynomials.basis(5, ts / ts[-1]))
     speed = polynomials.evaluate(cps, polynomials.basis(5, [1.0], deriv=1, horizon=4.9))[:, 0]
     err = np.linalg.norm(curve - true_pos, axis=-1)
     assert err[:, -1].max() < 0.05, err[:, -1]  # current position
     assert np.sqrt((err[:, -10:] ** 2).mean()) < 0.1  # last second
-    assert np.sqrt((err ** 2).mean()) < 0.5  # whole window (a filter, not a smoother)
+    assert np.sqrt((err**2).mean()) < 0.5  # whole window (a filter, not a smoother)
     assert np.abs(speed - true_vel[:, -1]).max() < 0.5
 
 
@@ -152,11 +166,16 @@ def test_prediction_matrix():
         # Independent formulation: min |B1 F - B2|^2 + 5e-6 |F|^2 as an augmented least squares.
         b1 = polynomials.basis(5, u * (4.9 - delta) / 4.9)
         b2 = polynomials.basis(5, (delta + u * (4.9 - delta)) / 4.9)
-        f_ref = np.linalg.lstsq(np.vstack([b1, np.sqrt(5e-6) * np.eye(6)]),
-                                np.vstack([b2, np.zeros((6, 6))]), rcond=None)[0]
+        f_ref = np.linalg.lstsq(
+            np.vstack([b1, np.sqrt(5e-6) * np.eye(6)]),
+            np.vstack([b2, np.zeros((6, 6))]),
+            rcond=None,
+        )[0]
         np.testing.assert_allclose(f6[0, step], f_ref, atol=1e-9)
         np.testing.assert_allclose(f12[0, step], np.kron(f_ref, np.eye(2)), atol=1e-9)
-        np.testing.assert_allclose(row0[0, step], polynomials.basis(5, [delta / 4.9])[0], atol=1e-12)
+        np.testing.assert_allclose(
+            row0[0, step], polynomials.basis(5, [delta / 4.9])[0], atol=1e-12
+        )
         # A constant-velocity line moves forward by v * Delta (to the ridge's few mm).
         v = np.array([2.0, -1.0])
         line = np.linspace(0, 4.9, 6)[:, None] * v + np.array([100.0, 50.0])
@@ -210,6 +229,14 @@ def test_nan_at_unobserved_steps_is_ignored(parity, priors, tracked):
     pos = np.where(valid[..., None], d["g_pos"], np.nan)
     vel = np.where(valid[..., None], d["g_vel"], np.inf)
     head = np.where(valid, d["g_head"], np.nan)
-    cps = tracking.track_histories(pos, vel, head, valid, d["timestamps_seconds_f64"][:HIST],
-                                   d["families"], int(d["av_index"]), priors)
+    cps = tracking.track_histories(
+        pos,
+        vel,
+        head,
+        valid,
+        d["timestamps_seconds_f64"][:HIST],
+        d["families"],
+        int(d["av_index"]),
+        priors,
+    )
     np.testing.assert_allclose((cps - d["global_origin"]) @ d["global_R"], tracked, atol=1e-9)

@@ -16,14 +16,26 @@ from epd_jax import model as model_lib
 from epd_jax.config import Config, TrainConfig, replace
 from experiments.tools.overfit import TEST_SETTING
 
-
 # ---------------------------------------------------------------------------------------------
 # Pure maths (no network)
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("epoch,lr", [(0, 5e-5), (1, 1e-4), (9, 5e-4), (10, 5.0e-4), (20, 4.59e-4),
-                                      (30, 3.49e-4), (37, 2.50e-4), (50, 7.84e-5), (60, 6.75e-6),
-                                      (63, 4.33e-7)])
+
+@pytest.mark.parametrize(
+    "epoch,lr",
+    [
+        (0, 5e-5),
+        (1, 1e-4),
+        (9, 5e-4),
+        (10, 5.0e-4),
+        (20, 4.59e-4),
+        (30, 3.49e-4),
+        (37, 2.50e-4),
+        (50, 7.84e-5),
+        (60, 6.75e-6),
+        (63, 4.33e-7),
+    ],
+)
 def test_epoch_lr_matches_logged_values(epoch, lr):
     """REFERENCE §7 / §13: warmup lr (e + 1) / 10, then cosine to 1e-8 over 54 epochs."""
     sched = train.make_lr_schedule(TrainConfig(), steps_per_epoch=6248)
@@ -39,8 +51,9 @@ def test_step_granularity_interpolates():
     lrs = np.array([float(sched(c)) for c in range(0, 640)])
     assert lrs.max() <= 5e-4 * (1 + 1e-6)
     np.testing.assert_allclose(lrs[90:101], 5e-4, rtol=1e-5)
-    np.testing.assert_allclose(lrs[::10], [float(train.epoch_lr(e, tcfg)) for e in range(64)],
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        lrs[::10], [float(train.epoch_lr(e, tcfg)) for e in range(64)], rtol=1e-5
+    )
     with pytest.raises(ValueError, match="granularity"):
         train.make_lr_schedule(TrainConfig(schedule_granularity="batch"), 10)
 
@@ -50,8 +63,9 @@ def test_cumulative_noise_sq_equals_matrix_form():
     eps_hat, eps = rng.normal(size=(2, 5, 12)), rng.normal(size=(2, 5, 12))
     l6 = np.kron(np.tril(np.ones((6, 6))), np.eye(2))  # (L6 kron I2) on interleaved vectors
     ref = np.sum(((eps_hat - eps) @ l6.T) ** 2, axis=-1)
-    np.testing.assert_allclose(train.cumulative_noise_sq(jnp.asarray(eps_hat), jnp.asarray(eps)),
-                               ref, rtol=1e-5)
+    np.testing.assert_allclose(
+        train.cumulative_noise_sq(jnp.asarray(eps_hat), jnp.asarray(eps)), ref, rtol=1e-5
+    )
 
 
 def test_reduce_loss_is_over_all_masked_agents():
@@ -100,8 +114,9 @@ def _zero_output_terms(cfg, x0, key):
     sqrt(1 - abar_t), x_t), the last three (A, 1) / (A, X) float64 numpy."""
     sched = diffusion.make_schedule(cfg.diffusion)
     m = _RecordingZeroModel()
-    terms = train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((x0.shape[0],), bool)},
-                                   key, sched, cfg)
+    terms = train.scene_loss_terms(
+        m, {"x0": x0, "loss_mask": jnp.ones((x0.shape[0],), bool)}, key, sched, cfg
+    )
     t = np.asarray(m.t)[0]
     sa = np.asarray(sched.sqrt_alphas_cumprod, np.float64)[t][:, None]
     s1a = np.asarray(sched.sqrt_one_minus_alphas_cumprod, np.float64)[t][:, None]
@@ -137,8 +152,9 @@ def test_noise_draws_share_the_encoder_and_average_the_loss():
             return None
 
     m = Counting()
-    terms = train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((a,), bool)},
-                                   jax.random.key(5), sched, cfg)
+    terms = train.scene_loss_terms(
+        m, {"x0": x0, "loss_mask": jnp.ones((a,), bool)}, jax.random.key(5), sched, cfg
+    )
     assert Counting.encodes == 1 and m.t.shape == (k, a) and m.x_t.shape == (k, a, 12)
     t = np.asarray(m.t)
     assert t.min() >= 1 and t.max() <= 999
@@ -146,7 +162,9 @@ def test_noise_draws_share_the_encoder_and_average_the_loss():
     sa = np.asarray(sched.sqrt_alphas_cumprod, np.float64)[t][..., None]
     s1a = np.asarray(sched.sqrt_one_minus_alphas_cumprod, np.float64)[t][..., None]
     eps = (np.asarray(m.x_t, np.float64) - sa * np.asarray(x0, np.float64)) / s1a
-    assert abs(eps.std() - 1.0) < 0.02 and abs(np.corrcoef(eps[0].ravel(), eps[1].ravel())[0, 1]) < 0.1
+    assert (
+        abs(eps.std() - 1.0) < 0.02 and abs(np.corrcoef(eps[0].ravel(), eps[1].ravel())[0, 1]) < 0.1
+    )
     per_draw = (np.cumsum(eps.reshape(k, a, 6, 2), axis=2) ** 2).sum((2, 3))  # (K, A)
     np.testing.assert_allclose(terms["sq"], per_draw.mean(0), rtol=2e-3, atol=2e-3)
     assert terms["x0_hat"].shape == (a, 12)
@@ -167,11 +185,17 @@ def test_one_noise_draw_is_the_original_draw():
     t = jax.random.randint(k_t, (a,), 1, 1000)
     np.testing.assert_array_equal(np.asarray(m.t), np.asarray(t)[None])
     eps = jax.random.normal(k_eps, (1, a, 12))
-    np.testing.assert_array_equal(np.asarray(m.x_t), np.asarray(diffusion.q_sample(
-        sched, x0[None], t[None], eps)))
+    np.testing.assert_array_equal(
+        np.asarray(m.x_t), np.asarray(diffusion.q_sample(sched, x0[None], t[None], eps))
+    )
     with pytest.raises(ValueError, match="noise_draws"):
-        train.scene_loss_terms(m, {"x0": x0, "loss_mask": jnp.ones((a,), bool)}, key, sched,
-                               replace(cfg, **{"train.noise_draws": 0}))
+        train.scene_loss_terms(
+            m,
+            {"x0": x0, "loss_mask": jnp.ones((a,), bool)},
+            key,
+            sched,
+            replace(cfg, **{"train.noise_draws": 0}),
+        )
 
 
 def test_v_prediction_loss_and_x0_hat():
@@ -184,8 +208,9 @@ def test_v_prediction_loss_and_x0_hat():
     z0 = np.asarray(x0, np.float64) / 2.0
     eps = (x_t - sa * z0) / s1a
     v = (sa * eps - s1a * z0).reshape(a, 6, 2)
-    np.testing.assert_allclose(terms["sq"], (np.cumsum(v, axis=1) ** 2).sum((1, 2)), rtol=2e-3,
-                               atol=2e-3)
+    np.testing.assert_allclose(
+        terms["sq"], (np.cumsum(v, axis=1) ** 2).sum((1, 2)), rtol=2e-3, atol=2e-3
+    )
     np.testing.assert_allclose(terms["x0_hat"], 2.0 * sa * x_t, rtol=1e-3, atol=2e-3)
     with pytest.raises(ValueError, match="prediction"):
         replace(Config(), **{"model.prediction": "x0"})
@@ -205,11 +230,17 @@ def test_one_step_monitor_hand_case():
     tgt[0, 0, :, 0] = 6.0 * np.arange(1, 61) / 60 + 0.5  # constant 0.5 m offset
     mask = np.ones((1, 2, 60), bool)
     mask[0, 0, 40:] = False  # FDE at the last valid step
-    batch = {"fut_target": jnp.asarray(tgt), "fut_mask": jnp.asarray(mask),
-             "is_focal": jnp.asarray([[True, False]])}
+    batch = {
+        "fut_target": jnp.asarray(tgt),
+        "fut_mask": jnp.asarray(mask),
+        "is_focal": jnp.asarray([[True, False]]),
+    }
     out = train.one_step_monitor(jnp.asarray(x0), batch, cfg)
-    np.testing.assert_allclose([float(out["ade_sum"]), float(out["fde_sum"]), float(out["focal"])],
-                               [0.5, 0.5, 1.0], rtol=1e-5)
+    np.testing.assert_allclose(
+        [float(out["ade_sum"]), float(out["fde_sum"]), float(out["focal"])],
+        [0.5, 0.5, 1.0],
+        rtol=1e-5,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -227,8 +258,9 @@ def setup():
     model = model_lib.EPDiffuser(TINY.model, nnx.Rngs(0))
     gd, _, _ = train.split_model(model)
     tx = train.make_optimizer(TINY.train, 1)
-    batch = train.batch_from_records([parity_record("S2"), parity_record("S1", 7, 20)],
-                                     monitor=False, frames=False)
+    batch = train.batch_from_records(
+        [parity_record("S2"), parity_record("S1", 7, 20)], monitor=False, frames=False
+    )
     batch = jax.device_put(batch)
     step = train.make_train_step(gd, tx, TINY)
 
@@ -255,12 +287,15 @@ def test_update_step_runs(setup):
     p0 = jax.tree.map(np.asarray, state.params)
     new, metrics = step(state, batch, jax.random.key(0))
     assert int(new.step) == 1 and int(metrics["step"]) == 0
-    assert all(np.isfinite(float(metrics[k])) for k in ("loss", "l2_grads", "l2_params",
-                                                        "l2_updates"))
+    assert all(
+        np.isfinite(float(metrics[k])) for k in ("loss", "l2_grads", "l2_params", "l2_updates")
+    )
     assert float(metrics["loss_agents"]) == 10.0  # 3 + 7 fully observed, current agents
     np.testing.assert_allclose(float(metrics["lr"]), 5e-3, rtol=1e-4)
-    moved = [np.abs(np.asarray(a) - b).max() for a, b in zip(jax.tree.leaves(new.params),
-                                                             jax.tree.leaves(p0))]
+    moved = [
+        np.abs(np.asarray(a) - b).max()
+        for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(p0))
+    ]
     assert max(moved) > 0
 
 
@@ -345,14 +380,25 @@ def test_micro_batch_accumulation_matches_full_batch(setup):
 # Ahead-of-time lowering at production shape (compiling is opt-in: minutes on a busy 2-core CPU)
 # ---------------------------------------------------------------------------------------------
 
+
 def _abstract_batch(b, a, m, with_frames):
     f32, i32, bl = jnp.float32, jnp.int32, jnp.bool_
-    shapes = {"agent_pos": ((b, a, 2), f32), "agent_heading": ((b, a), f32),
-              "agent_valid": ((b, a), bl), "agent_current": ((b, a), bl),
-              "agent_type": ((b, a), i32), "time_window": ((b, a, 2), f32),
-              "hist_input": ((b, a, 10), f32), "map_pos": ((b, m, 2), f32),
-              "map_heading": ((b, m), f32), "map_valid": ((b, m), bl), "map_type": ((b, m), i32),
-              "map_input": ((b, m, 6), f32), "x0": ((b, a, 12), f32), "loss_mask": ((b, a), bl)}
+    shapes = {
+        "agent_pos": ((b, a, 2), f32),
+        "agent_heading": ((b, a), f32),
+        "agent_valid": ((b, a), bl),
+        "agent_current": ((b, a), bl),
+        "agent_type": ((b, a), i32),
+        "time_window": ((b, a, 2), f32),
+        "hist_input": ((b, a, 10), f32),
+        "map_pos": ((b, m, 2), f32),
+        "map_heading": ((b, m), f32),
+        "map_valid": ((b, m), bl),
+        "map_type": ((b, m), i32),
+        "map_input": ((b, m, 6), f32),
+        "x0": ((b, a, 12), f32),
+        "loss_mask": ((b, a), bl),
+    }
     if with_frames:
         shapes.update(global_origin=((b, 2), f32), global_theta=((b,), f32))
     return {k: jax.ShapeDtypeStruct(s, d) for k, (s, d) in shapes.items()}
@@ -366,8 +412,9 @@ def test_aot_production_shapes():
     tx = train.make_optimizer(cfg.train, 6248)
     abstract_model = nnx.eval_shape(lambda: model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
     gd, _, _ = train.split_model(abstract_model)
-    state = jax.eval_shape(lambda: train.init_state(
-        model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg))
+    state = jax.eval_shape(
+        lambda: train.init_state(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)), tx, cfg)
+    )
     key = jax.eval_shape(lambda: jax.random.key(0))
     step = train.make_train_step(gd, tx, cfg)
     lowered = step.lower(state, _abstract_batch(32, 64, 160, False), key)

@@ -9,8 +9,8 @@ from collections import Counter
 
 import numpy as np
 import pytest
-
 from conftest import shared_path
+
 from data_prep import map_fit, waymo
 from data_prep.raw import RawDataError
 
@@ -26,7 +26,7 @@ def decoded():
     out = {}
     for key in FILES:
         path = _path(key)
-        (index, msg), = list(waymo.read_scenarios(path))
+        ((index, msg),) = list(waymo.read_scenarios(path))
         raw, extras = waymo.decode_scenario(msg, path=str(path), record=index)
         out[key] = (raw, extras, msg)
     return out
@@ -40,6 +40,7 @@ def homogenized(decoded):
 # ------------------------------------------------------------------------------------------
 # An independent decoder of a few fields, straight from the wire format (WOMD_FORMAT.md §2).
 # ------------------------------------------------------------------------------------------
+
 
 def _varint(buf, pos):
     result = shift = 0
@@ -61,12 +62,12 @@ def _fields(buf):
         if wt == 0:
             val, pos = _varint(buf, pos)
         elif wt == 1:
-            val, pos = buf[pos:pos + 8], pos + 8
+            val, pos = buf[pos : pos + 8], pos + 8
         elif wt == 2:
             n, pos = _varint(buf, pos)
-            val, pos = buf[pos:pos + n], pos + n
+            val, pos = buf[pos : pos + n], pos + n
         elif wt == 5:
-            val, pos = buf[pos:pos + 4], pos + 4
+            val, pos = buf[pos : pos + 4], pos + 4
         else:
             raise ValueError(f"wire type {wt}")
         yield num, wt, val
@@ -109,7 +110,8 @@ def _hand_decode(payload):
 def test_matches_independent_wire_decode(decoded, key):
     raw, extras, _ = decoded[key]
     from data_prep.tfrecord import read_records
-    (_, payload), = list(read_records(_path(key)))
+
+    ((_, payload),) = list(read_records(_path(key)))
     sid, sdc, ids, first_x, n_states, kinds = _hand_decode(payload)
     assert raw.scenario_id == sid
     assert raw.av_index == sdc == extras.sdc_track_index
@@ -117,8 +119,15 @@ def test_matches_independent_wire_decode(decoded, key):
     assert raw.tracks.ids == [str(i) for i in ids]
     np.testing.assert_array_equal(extras.states[:, 0, 0], first_x)
     assert set(n_states) == {91}
-    names = {3: "lane_center", 4: "road_line", 5: "road_edge", 7: "stop_sign", 8: "crosswalk",
-             9: "speed_bump", 10: "driveway"}
+    names = {
+        3: "lane_center",
+        4: "road_line",
+        5: "road_edge",
+        7: "stop_sign",
+        8: "crosswalk",
+        9: "speed_bump",
+        10: "driveway",
+    }
     assert Counter(f["kind"] for f in raw.map.features) == {names[k]: v for k, v in kinds.items()}
 
 
@@ -135,8 +144,14 @@ def test_first_scenario_facts(decoded):
     # A2 index: vehicle 0, pedestrian 1, cyclist 3.
     assert Counter(raw.tracks.object_type.tolist()) == {0: 70, 1: 10, 3: 3}
     kinds = Counter(f["kind"] for f in raw.map.features)
-    assert kinds == {"lane_center": 199, "road_line": 59, "road_edge": 28, "stop_sign": 8,
-                     "crosswalk": 4, "speed_bump": 3}
+    assert kinds == {
+        "lane_center": 199,
+        "road_line": 59,
+        "road_edge": 28,
+        "stop_sign": 8,
+        "crosswalk": 4,
+        "speed_bump": 3,
+    }
     assert len(raw.map.lanes) == 199 and len(raw.map.crosswalks) == 4
     # Traffic signals at all 91 steps.
     assert len(msg.dynamic_map_states) == 91 and raw.map.signals
@@ -158,8 +173,14 @@ def test_second_scenario_facts(decoded):
     assert ex.objects_of_interest.size == 2
     assert Counter(raw.tracks.object_type.tolist()) == {0: 189, 1: 68}
     kinds = Counter(f["kind"] for f in raw.map.features)
-    assert kinds == {"lane_center": 114, "road_edge": 75, "road_line": 12, "speed_bump": 6,
-                     "crosswalk": 4, "stop_sign": 4}
+    assert kinds == {
+        "lane_center": 114,
+        "road_edge": 75,
+        "road_line": 12,
+        "speed_bump": 6,
+        "crosswalk": 4,
+        "stop_sign": 4,
+    }
     assert sum(kinds.values()) == 215
     assert raw.map.signals == [] and len(msg.dynamic_map_states) in (0, 91)
 
@@ -180,8 +201,11 @@ def test_homogenized_agents_focal_categories(decoded, homogenized, key):
     assert agents[h.av_index] == ex.sdc_track_index
     cat = h.tracks.category
     assert cat[h.focal_index] == 3 and np.sum(cat == 3) == 1
-    scored = {agents.index(k) for k in ex.tracks_to_predict
-              if k != ex.sdc_track_index and k != focal and k in agents}
+    scored = {
+        agents.index(k)
+        for k in ex.tracks_to_predict
+        if k != ex.sdc_track_index and k != focal and k in agents
+    }
     assert set(np.nonzero(cat == 2)[0].tolist()) == scored
     rest = [r for r in range(len(agents)) if cat[r] < 2]
     full = v[np.asarray(agents)[rest], :50].all(1)
@@ -218,6 +242,7 @@ def test_native_layout(decoded):
 def test_no_focal_is_skipped(decoded):
     raw, ex, _ = decoded["one"]
     import dataclasses
+
     bad = dataclasses.replace(ex, tracks_to_predict=np.asarray([82, 43], np.int32))
     with pytest.raises(waymo.SkipScenario, match="637f20cafde22ff8.*no tracks_to_predict"):
         waymo.homogenize(raw, bad)
@@ -225,6 +250,7 @@ def test_no_focal_is_skipped(decoded):
 
 def test_bad_payload_names_record(tmp_path):
     from data_prep.tfrecord import write_records
+
     p = tmp_path / "junk.tfrecord"
     good = _path("one").read_bytes()[12:-4]
     write_records(p, [good, b"\x0a\xff\xff"])  # field 1 (double) with a wrong wire type and junk
@@ -238,6 +264,7 @@ def test_bad_payload_names_record(tmp_path):
 # ------------------------------------------------------------------------------------------
 # Map elements
 # ------------------------------------------------------------------------------------------
+
 
 def test_crosswalk_edges_pair_opposite_sides():
     # 4-point rectangle whose first side is the long one: edges 0-1 and 3-2.
@@ -287,7 +314,9 @@ def test_split_fit_lane_recursion_rule():
     pieces = map_fit.split_fit_lane(pts, fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)
     assert len(pieces) == 8
     # Short polylines (< 8 points) are never split.
-    assert len(map_fit.split_fit_lane(pts[:7], fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)) == 1
+    assert (
+        len(map_fit.split_fit_lane(pts[:7], fit=lambda p: np.linspace(p[0], p[-1], 4) + 1.0)) == 1
+    )
 
 
 def test_womd_map_elements_real(homogenized):
@@ -296,12 +325,13 @@ def test_womd_map_elements_real(homogenized):
     lanes = [l for l in h.map.lanes if len(l.centerline) >= 2]
     n_lane_el = me.num_elements - 8
     assert n_lane_el >= len(lanes)
-    assert me.ids[:n_lane_el].tolist() == sorted(me.ids[:n_lane_el].tolist(),
-                                                key=[l.id for l in lanes].index)
+    assert me.ids[:n_lane_el].tolist() == sorted(
+        me.ids[:n_lane_el].tolist(), key=[l.id for l in lanes].index
+    )
     # Crosswalks interleaved: cw1, cw1 reversed, cw2, ...; boundaries zero; types and flags.
     cw_ids = [c.id for c in h.map.crosswalks]
     assert me.ids[n_lane_el:].tolist() == [i for c in cw_ids for i in (c, c)]
-    np.testing.assert_array_equal(me.cps[n_lane_el + 1::2, 2], me.cps[n_lane_el::2, 2, ::-1])
+    np.testing.assert_array_equal(me.cps[n_lane_el + 1 :: 2, 2], me.cps[n_lane_el::2, 2, ::-1])
     assert np.all(me.cps[:, :2] == 0)
     assert me.type[n_lane_el:].tolist() == [3] * 8
     assert np.all(me.boundary_type[:n_lane_el] == 0) and np.all(me.boundary_type[n_lane_el:] == 15)
@@ -325,12 +355,21 @@ def test_womd_map_elements_real(homogenized):
 def test_focal_history_fit_ends_at_current_state(homogenized):
     from data_prep.priors import families_of, load_priors
     from data_prep.tracking import track_histories
+
     priors = load_priors(shared_path("data", "priors"), "waymo")
     for h in homogenized.values():
         t = h.tracks
         fam = families_of(t.object_type, h.av_index)
-        cps = track_histories(t.position[:, :50], t.velocity[:, :50], t.heading[:, :50],
-                              t.valid[:, :50], h.timestamps[:50], fam, h.av_index, priors)
+        cps = track_histories(
+            t.position[:, :50],
+            t.velocity[:, :50],
+            t.heading[:, :50],
+            t.valid[:, :50],
+            h.timestamps[:50],
+            fam,
+            h.av_index,
+            priors,
+        )
         f = h.focal_index
         assert np.hypot(*(cps[f, -1] - t.position[f, 49])) < 0.3
 
@@ -339,9 +378,11 @@ def test_focal_history_fit_ends_at_current_state(homogenized):
 # Scene records and the sharded CLI
 # ------------------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def womd_priors():
     from data_prep.priors import load_priors
+
     return load_priors(shared_path("data", "priors"), "waymo")
 
 
@@ -353,6 +394,7 @@ def lane_cache():
 def test_build_womd_record(homogenized, womd_priors, lane_cache):
     from epd_jax import geometry
     from epd_jax.schema import validate_record
+
     h = homogenized["one"]
     sizes = waymo.sizes_for_layout("homogenized")
     rec, stats = waymo.build_womd_record(h, womd_priors, sizes, lane_cache)
@@ -368,8 +410,11 @@ def test_build_womd_record(homogenized, womd_priors, lane_cache):
     assert int(rec["num_map_elements_total"]) == stats["num_map_elements_total"] == 212
     assert rec["map_valid"].sum() == 160 and np.all(rec["map_cps"][:, :2] == 0)
     me = waymo.womd_map_elements(h.map)
-    back = geometry.from_frame(rec["map_cps"][rec["map_valid"], 2].astype(np.float64),
-                               rec["global_origin"], float(rec["global_theta"]))
+    back = geometry.from_frame(
+        rec["map_cps"][rec["map_valid"], 2].astype(np.float64),
+        rec["global_origin"],
+        float(rec["global_theta"]),
+    )
     ids = rec["map_ids"][rec["map_valid"]]
     # Every kept element is one of the fitted global elements with the same id.
     for i in range(0, len(ids), 17):
@@ -383,6 +428,7 @@ def test_build_womd_record(homogenized, womd_priors, lane_cache):
 
 def test_build_native_record(decoded, womd_priors, lane_cache):
     from epd_jax.schema import validate_record
+
     raw, ex, _ = decoded["one"]
     n = waymo.homogenize(raw, ex, "native")
     sizes = waymo.sizes_for_layout("native")
@@ -401,6 +447,7 @@ def test_cli_writes_shards_and_skips_unreadable(tmp_path):
     from data_prep.tfrecord import read_records, write_records
     from data_prep.womd_proto import Scenario
     from epd_jax import data as shard_format
+
     payloads = [p for k in FILES for _, p in read_records(_path(k))]
     raw = tmp_path / "raw"
     raw.mkdir()
@@ -416,8 +463,20 @@ def test_cli_writes_shards_and_skips_unreadable(tmp_path):
     (raw / "bad.tfrecord").write_bytes(bytes(data))
     (raw / "cut.tfrecord").write_bytes(b"\x05\x00\x00")
     out = tmp_path / "out"
-    rc = main(["waymo", "--raw", str(raw), "--out", str(out), "--priors",
-               str(shared_path("data", "priors")), "--workers", "1", "--no-progress"])
+    rc = main(
+        [
+            "waymo",
+            "--raw",
+            str(raw),
+            "--out",
+            str(out),
+            "--priors",
+            str(shared_path("data", "priors")),
+            "--workers",
+            "1",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     m = shard_format.read_manifest(out)
     assert m["num_scenes"] == 2 and m["sizes"]["fut_steps"] == 41
@@ -434,8 +493,12 @@ def test_cli_writes_shards_and_skips_unreadable(tmp_path):
 
 def test_input_spec_roundtrip():
     spec = waymo.input_spec("/a/b#c/x.tfrecord-00001-of-00150", 7, 123456, "637f20cafde22ff8")
-    assert waymo.parse_input_spec(spec) == ("/a/b#c/x.tfrecord-00001-of-00150", 7, 123456,
-                                            "637f20cafde22ff8")
+    assert waymo.parse_input_spec(spec) == (
+        "/a/b#c/x.tfrecord-00001-of-00150",
+        7,
+        123456,
+        "637f20cafde22ff8",
+    )
     with pytest.raises(ValueError, match="not a WOMD input spec"):
         waymo.parse_input_spec("/no/spec/here")
 

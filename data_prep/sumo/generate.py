@@ -41,6 +41,7 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
        "cpu_seconds": this process's + SUMO's CPU time}.
     """
     import os
+
     import sumolib
 
     t0, c0 = time.time(), os.times()
@@ -50,7 +51,7 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
     ids = []
     with tempfile.TemporaryDirectory(prefix=f"sumo_job{job}_") as tmp:
         work = pathlib.Path(tmp)
-        net_file, name = network.build_network(settings.network, work, js % (2 ** 31))
+        net_file, name = network.build_network(settings.network, work, js % (2**31))
         net = sumolib.net.readNet(str(net_file), withInternal=True)
         net_map = map_export.build_net_map(net)
         n_win = settings.windows_per_run
@@ -58,15 +59,20 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
         routes = work / "demand.rou.xml"
         simulate.write_demand(net, routes, rng, duration, settings.demand)
         try:
-            veh, per = simulate.run_sumo(net_file, routes, work, duration, js % (2 ** 31))
+            veh, per = simulate.run_sumo(net_file, routes, work, duration, js % (2**31))
         except network.SumoError as e:
             # SUMO 1.28 occasionally segfaults (sublane model on some OSM networks). The crash is
             # deterministic for the job's inputs, so skipping the job keeps runs seed-determined;
             # ``generate`` reports every skipped job.
             if "exit -" not in str(e):
                 raise
-            return {"job": job, "scenarios": [], "seconds": time.time() - t0,
-                    "cpu_seconds": 0.0, "error": str(e).splitlines()[0]}
+            return {
+                "job": job,
+                "scenarios": [],
+                "seconds": time.time() - t0,
+                "cpu_seconds": 0.0,
+                "error": str(e).splitlines()[0],
+            }
         total_steps = int(round(duration / simulate.STEP)) + 1
         fcd = simulate.read_fcd(veh, per, total_steps)
         warm = int(round(settings.warmup_s / simulate.STEP))
@@ -80,23 +86,43 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
             folder.mkdir(parents=True, exist_ok=True)
             m = settings.scene.map_margin
             path = scene["av_path"]
-            bounds = (path[:, 0].min() - m, path[:, 1].min() - m,
-                      path[:, 0].max() + m, path[:, 1].max() + m)
+            bounds = (
+                path[:, 0].min() - m,
+                path[:, 1].min() - m,
+                path[:, 0].max() + m,
+                path[:, 1].max() + m,
+            )
             scenes.write_scenario_parquet(
-                folder / f"scenario_{sid}.parquet", scene, sid, name,
-                start_time_s=start * simulate.STEP, map_id=js % (2 ** 63),
-                slice_id=f"{name}-s{seed}-j{job}")
+                folder / f"scenario_{sid}.parquet",
+                scene,
+                sid,
+                name,
+                start_time_s=start * simulate.STEP,
+                map_id=js % (2**63),
+                slice_id=f"{name}-s{seed}-j{job}",
+            )
             (folder / f"log_map_archive_{sid}.json").write_text(
-                json.dumps(map_export.crop(net_map, bounds)))
+                json.dumps(map_export.crop(net_map, bounds))
+            )
             ids.append(sid)
     c1 = os.times()
-    cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user - c0.children_user) \
+    cpu = (
+        (c1.user - c0.user)
+        + (c1.system - c0.system)
+        + (c1.children_user - c0.children_user)
         + (c1.children_system - c0.children_system)
+    )
     return {"job": job, "scenarios": ids, "seconds": time.time() - t0, "cpu_seconds": cpu}
 
 
-def generate(out_dir, num_scenes: int, seed: int = 0, workers: int = 1,
-             settings: JobSettings = JobSettings(), progress: bool = True) -> dict:
+def generate(
+    out_dir,
+    num_scenes: int,
+    seed: int = 0,
+    workers: int = 1,
+    settings: JobSettings = JobSettings(),
+    progress: bool = True,
+) -> dict:
     """Generates ``num_scenes`` A2 scenario folders under ``out_dir``.
 
     Returns:
@@ -110,6 +136,7 @@ def generate(out_dir, num_scenes: int, seed: int = 0, workers: int = 1,
     bar = None
     if progress:
         from tqdm import tqdm
+
         bar = tqdm(total=num_scenes, unit="scene", desc=f"sumo {settings.network}")
 
     def have() -> int:
@@ -135,8 +162,11 @@ def generate(out_dir, num_scenes: int, seed: int = 0, workers: int = 1,
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             pending = {}
             while (have() < num_scenes or pending) and next_job <= max_jobs:
-                while (len(pending) < workers and next_job < max_jobs
-                       and have() + sum(settings.windows_per_run for _ in pending) < num_scenes):
+                while (
+                    len(pending) < workers
+                    and next_job < max_jobs
+                    and have() + sum(settings.windows_per_run for _ in pending) < num_scenes
+                ):
                     pending[ex.submit(run_job, seed, next_job, str(out), settings)] = next_job
                     next_job += 1
                 if not pending:
@@ -154,13 +184,19 @@ def generate(out_dir, num_scenes: int, seed: int = 0, workers: int = 1,
     for sid in extra:
         shutil.rmtree(out / sid, ignore_errors=True)
     if len(keep) < num_scenes:
-        raise network.SumoError(f"only {len(keep)} of {num_scenes} scenes after {next_job} runs "
-                                f"on {settings.network!r}: no window had an AV and a focal track")
+        raise network.SumoError(
+            f"only {len(keep)} of {num_scenes} scenes after {next_job} runs "
+            f"on {settings.network!r}: no window had an AV and a focal track"
+        )
     crashed = [r for r in results.values() if "error" in r]
     for r in crashed:
         print(f"sumo: job {r['job']} skipped: {r['error']}")
     cpu = sum(r["cpu_seconds"] for r in results.values())
-    return {"scenarios": keep, "jobs": [results[j] for j in sorted(results)],
-            "skipped_jobs": [r["job"] for r in crashed],
-            "seconds": time.time() - t0, "cpu_seconds": cpu,
-            "scenes_per_cpu_minute": len(keep) / max(cpu / 60.0, 1e-9)}
+    return {
+        "scenarios": keep,
+        "jobs": [results[j] for j in sorted(results)],
+        "skipped_jobs": [r["job"] for r in crashed],
+        "seconds": time.time() - t0,
+        "cpu_seconds": cpu,
+        "scenes_per_cpu_minute": len(keep) / max(cpu / 60.0, 1e-9),
+    }

@@ -144,10 +144,18 @@ def build_net_map(net) -> NetMap:
             for k, piece in enumerate(_pieces(shape, n)):
                 line = LineString(piece)
                 seg_of[(lane.getID(), k)] = len(segments)
-                segments.append(Segment(
-                    id=next_id, lane_type=lt, centre=piece, left=_offset(line, w / 2),
-                    right=_offset(line, -w / 2), left_mark=lm, right_mark=rm,
-                    is_intersection=internal))
+                segments.append(
+                    Segment(
+                        id=next_id,
+                        lane_type=lt,
+                        centre=piece,
+                        left=_offset(line, w / 2),
+                        right=_offset(line, -w / 2),
+                        left_mark=lm,
+                        right_mark=rm,
+                        is_intersection=internal,
+                    )
+                )
                 next_id += 1
         # Neighbours (same edge, same piece).
         for i, lane in enumerate(lanes):
@@ -185,20 +193,23 @@ def build_net_map(net) -> NetMap:
                     link(last, seg_of[(target, 0)])
 
     crossings = []
-    for k, edge in enumerate(e for e in net.getEdges(withInternal=True)
-                             if e.getFunction() == "crossing"):
+    for k, edge in enumerate(
+        e for e in net.getEdges(withInternal=True) if e.getFunction() == "crossing"
+    ):
         lane = edge.getLanes()[0]
         shape = np.asarray(lane.getShape(), dtype=np.float64)[:, :2]
         if len(shape) < 2:
             continue
         line = LineString(shape[[0, -1]])
         w = float(lane.getWidth())
-        crossings.append((900000 + k, _offset(line, w / 2)[[0, -1]],
-                          _offset(line, -w / 2)[[0, -1]]))
+        crossings.append(
+            (900000 + k, _offset(line, w / 2)[[0, -1]], _offset(line, -w / 2)[[0, -1]])
+        )
     for node in net.getNodes():
         shape = node.getShape()
-        if len(shape) >= 3 and any(lane_type_of(c.getFromLane()) in ("VEHICLE", "BUS")
-                                   for c in node.getConnections()):
+        if len(shape) >= 3 and any(
+            lane_type_of(c.getFromLane()) in ("VEHICLE", "BUS") for c in node.getConnections()
+        ):
             poly = Polygon(np.asarray(shape, dtype=np.float64)[:, :2]).buffer(0)
             if not poly.is_empty:
                 surfaces.append(poly)
@@ -215,17 +226,22 @@ def crop(net_map: NetMap, bounds: tuple[float, float, float, float]) -> dict:
     x0, y0, x1, y1 = bounds
 
     def inside(xy: np.ndarray) -> bool:
-        return bool(np.any((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0)
-                           & (xy[:, 1] <= y1)))
+        return bool(
+            np.any((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))
+        )
 
     keep = [s for s in net_map.segments if inside(s.centre)]
     ids = {s.id for s in keep}
     lanes = {}
     for s in keep:
         lanes[str(s.id)] = {
-            "id": s.id, "is_intersection": s.is_intersection, "lane_type": s.lane_type,
-            "left_lane_boundary": _pts(s.left), "right_lane_boundary": _pts(s.right),
-            "left_lane_mark_type": s.left_mark, "right_lane_mark_type": s.right_mark,
+            "id": s.id,
+            "is_intersection": s.is_intersection,
+            "lane_type": s.lane_type,
+            "left_lane_boundary": _pts(s.left),
+            "right_lane_boundary": _pts(s.right),
+            "left_lane_mark_type": s.left_mark,
+            "right_lane_mark_type": s.right_mark,
             "left_neighbor_id": s.left_neighbor if s.left_neighbor in ids else None,
             "right_neighbor_id": s.right_neighbor if s.right_neighbor in ids else None,
             "predecessors": [p for p in s.predecessors if p in ids],

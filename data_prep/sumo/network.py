@@ -33,8 +33,9 @@ def sumo_home() -> pathlib.Path:
     try:
         import sumo  # the eclipse-sumo wheel
     except ImportError as e:
-        raise SumoError("SUMO is not installed: pip install 'epd-jax[sumo]' (eclipse-sumo, "
-                        "sumolib)") from e
+        raise SumoError(
+            "SUMO is not installed: pip install 'epd-jax[sumo]' (eclipse-sumo, sumolib)"
+        ) from e
     return pathlib.Path(sumo.SUMO_HOME)
 
 
@@ -62,18 +63,53 @@ def run_tool(args: list[str], what: str, cwd: pathlib.Path | None = None) -> Non
 
 
 def _netgenerate_args(kind: str, seed: int) -> list[str]:
-    common = ["--default.lanenumber", "2", "--sidewalks.guess", "--crossings.guess",
-              "--bikelanes.guess", "--tls.guess", "--no-turnarounds", "--seed", str(seed),
-              "--default.speed", "13.89", "--junctions.corner-detail", "5"]
+    common = [
+        "--default.lanenumber",
+        "2",
+        "--sidewalks.guess",
+        "--crossings.guess",
+        "--bikelanes.guess",
+        "--tls.guess",
+        "--no-turnarounds",
+        "--seed",
+        str(seed),
+        "--default.speed",
+        "13.89",
+        "--junctions.corner-detail",
+        "5",
+    ]
     if kind == "grid":
-        return ["--grid", "--grid.number", "4", "--grid.length", "150",
-                "--grid.attach-length", "100"] + common
+        return [
+            "--grid",
+            "--grid.number",
+            "4",
+            "--grid.length",
+            "150",
+            "--grid.attach-length",
+            "100",
+        ] + common
     if kind == "spider":
-        return ["--spider", "--spider.arm-number", "6", "--spider.circle-number", "4",
-                "--spider.space-radius", "90", "--spider.omit-center"] + common
+        return [
+            "--spider",
+            "--spider.arm-number",
+            "6",
+            "--spider.circle-number",
+            "4",
+            "--spider.space-radius",
+            "90",
+            "--spider.omit-center",
+        ] + common
     if kind == "random":
-        return ["--rand", "--rand.iterations", "60", "--rand.min-distance", "80",
-                "--rand.max-distance", "200", "--rand.grid"] + common
+        return [
+            "--rand",
+            "--rand.iterations",
+            "60",
+            "--rand.min-distance",
+            "80",
+            "--rand.max-distance",
+            "200",
+            "--rand.grid",
+        ] + common
     raise ValueError(f"unknown generated network {kind!r}; expected one of {GENERATED}")
 
 
@@ -92,8 +128,10 @@ def build_network(spec: str, work_dir: pathlib.Path, seed: int) -> tuple[pathlib
     work_dir.mkdir(parents=True, exist_ok=True)
     if spec in GENERATED:
         out = work_dir / f"{spec}.net.xml"
-        run_tool([binary("netgenerate")] + _netgenerate_args(spec, seed) + ["-o", str(out)],
-                 f"netgenerate --{spec}")
+        run_tool(
+            [binary("netgenerate")] + _netgenerate_args(spec, seed) + ["-o", str(out)],
+            f"netgenerate --{spec}",
+        )
         return out, spec
     if spec in CITIES:
         path = sumo_home() / "tools" / CITIES[spec]
@@ -101,9 +139,13 @@ def build_network(spec: str, work_dir: pathlib.Path, seed: int) -> tuple[pathlib
             raise SumoError(f"city network {spec!r}: {path} is not in this eclipse-sumo wheel")
         return path, spec
     path = pathlib.Path(spec)
-    if not path.is_file() or not (path.name.endswith(".net.xml") or path.name.endswith(".net.xml.gz")):
-        raise ValueError(f"--network {spec!r}: not one of {GENERATED + tuple(CITIES)} and not an "
-                         "existing *.net.xml[.gz] file")
+    if not path.is_file() or not (
+        path.name.endswith(".net.xml") or path.name.endswith(".net.xml.gz")
+    ):
+        raise ValueError(
+            f"--network {spec!r}: not one of {GENERATED + tuple(CITIES)} and not an "
+            "existing *.net.xml[.gz] file"
+        )
     local = work_dir / path.name
     if not local.exists():
         shutil.copyfile(path, local)

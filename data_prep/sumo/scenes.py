@@ -167,8 +167,9 @@ def _travel(pos: np.ndarray) -> float:
     return float(np.sum(np.hypot(*np.diff(pos, axis=0).T)))
 
 
-def build_scene(fcd: Fcd, start: int, rng: np.random.Generator,
-                settings: SceneSettings = SceneSettings()) -> dict | None:
+def build_scene(
+    fcd: Fcd, start: int, rng: np.random.Generator, settings: SceneSettings = SceneSettings()
+) -> dict | None:
     """Chooses AV and focal track, applies perception and noise for the window at ``start``.
 
     Returns:
@@ -179,8 +180,9 @@ def build_scene(fcd: Fcd, start: int, rng: np.random.Generator,
     a2_types = [TYPE_BY_ID[t].a2_type for t in fcd.type_ids]
     vclass = [TYPE_BY_ID[t].vclass for t in fcd.type_ids]
     full = tr.present.all(axis=1)
-    av_cand = [o for o in np.flatnonzero(full)
-               if vclass[o] == "passenger" and _travel(tr.pos[o]) >= 20.0]
+    av_cand = [
+        o for o in np.flatnonzero(full) if vclass[o] == "passenger" and _travel(tr.pos[o]) >= 20.0
+    ]
     if not av_cand:
         return None
     av = int(av_cand[int(rng.integers(len(av_cand)))])
@@ -190,11 +192,14 @@ def build_scene(fcd: Fcd, start: int, rng: np.random.Generator,
     occl = np.zeros_like(visible)
     starts = rng.random(visible.shape) < settings.occlusion_rate
     for o, t in zip(*np.nonzero(starts)):
-        occl[o, t:t + int(rng.integers(5, 31))] = True
+        occl[o, t : t + int(rng.integers(5, 31))] = True
     observed = visible & ~occl
     observed[av] = True
-    focal_cand = [o for o in np.flatnonzero(visible.all(axis=1))
-                  if o != av and a2_types[o] in ("vehicle", "bus") and _travel(tr.pos[o]) >= 10.0]
+    focal_cand = [
+        o
+        for o in np.flatnonzero(visible.all(axis=1))
+        if o != av and a2_types[o] in ("vehicle", "bus") and _travel(tr.pos[o]) >= 10.0
+    ]
     if not focal_cand:
         return None
     focal = int(focal_cand[int(rng.integers(len(focal_cand)))])
@@ -202,11 +207,18 @@ def build_scene(fcd: Fcd, start: int, rng: np.random.Generator,
 
     corr = settings.noise_corr_time / STEP
     O = observed.shape[0]
-    sig_pos = np.where(np.arange(O)[:, None] == av, settings.av_pos_noise,
-                       settings.pos_noise_base + settings.pos_noise_per_m * rng_)
+    sig_pos = np.where(
+        np.arange(O)[:, None] == av,
+        settings.av_pos_noise,
+        settings.pos_noise_base + settings.pos_noise_per_m * rng_,
+    )
     noise_pos = _ar1(rng, (O, 2, NUM_STEPS), 1.0, corr).transpose(0, 2, 1) * sig_pos[..., None]
-    hsig = np.array([settings.ped_heading_noise if t == "pedestrian" else settings.heading_noise
-                     for t in a2_types])[:, None]
+    hsig = np.array(
+        [
+            settings.ped_heading_noise if t == "pedestrian" else settings.heading_noise
+            for t in a2_types
+        ]
+    )[:, None]
     noise_h = _ar1(rng, (O, NUM_STEPS), 1.0, corr) * hsig
     noise_v = _ar1(rng, (O, 2, NUM_STEPS), settings.vel_noise, corr).transpose(0, 2, 1)
     pos = tr.pos + noise_pos
@@ -233,15 +245,35 @@ def build_scene(fcd: Fcd, start: int, rng: np.random.Generator,
                     cat = 2 if (near and a2_types[o] in DYNAMIC_TYPES) else 1
                 else:
                     cat = 0
-            tracks.append({"id": tid, "type": a2_types[o], "category": cat,
-                           "steps": np.arange(a, b), "pos": pos[o, a:b], "heading": head[o, a:b],
-                           "vel": vel[o, a:b], "sumo_id": fcd.ids[o]})
-    return {"tracks": tracks, "av_path": tr.pos[av], "av_sumo_id": fcd.ids[av],
-            "focal_sumo_id": fcd.ids[focal]}
+            tracks.append(
+                {
+                    "id": tid,
+                    "type": a2_types[o],
+                    "category": cat,
+                    "steps": np.arange(a, b),
+                    "pos": pos[o, a:b],
+                    "heading": head[o, a:b],
+                    "vel": vel[o, a:b],
+                    "sumo_id": fcd.ids[o],
+                }
+            )
+    return {
+        "tracks": tracks,
+        "av_path": tr.pos[av],
+        "av_sumo_id": fcd.ids[av],
+        "focal_sumo_id": fcd.ids[focal],
+    }
 
 
-def write_scenario_parquet(path: pathlib.Path, scene: dict, scenario_id: str, city: str,
-                           start_time_s: float, map_id: int, slice_id: str) -> None:
+def write_scenario_parquet(
+    path: pathlib.Path,
+    scene: dict,
+    scenario_id: str,
+    city: str,
+    start_time_s: float,
+    map_id: int,
+    slice_id: str,
+) -> None:
     """Writes the A2 scenario parquet (columns and dtypes of ``A2_SCHEMA``, rows by track)."""
     tracks = scene["tracks"]
     focal = next(t["id"] for t in tracks if t["category"] == 3)
@@ -251,18 +283,25 @@ def write_scenario_parquet(path: pathlib.Path, scene: dict, scenario_id: str, ci
     start_ns = 1.6e18 + start_time_s * 1e9
     cols = {
         "observed": steps <= CURRENT,
-        "track_id": rep("id"), "object_type": rep("type"),
-        "object_category": rep("category").astype(np.int64), "timestep": steps.astype(np.int64),
+        "track_id": rep("id"),
+        "object_type": rep("type"),
+        "object_category": rep("category").astype(np.int64),
+        "timestep": steps.astype(np.int64),
         "position_x": np.concatenate([t["pos"][:, 0] for t in tracks]),
         "position_y": np.concatenate([t["pos"][:, 1] for t in tracks]),
         "heading": np.concatenate([t["heading"] for t in tracks]),
         "velocity_x": np.concatenate([t["vel"][:, 0] for t in tracks]),
         "velocity_y": np.concatenate([t["vel"][:, 1] for t in tracks]),
-        "scenario_id": [scenario_id] * n, "start_timestamp": np.full(n, start_ns),
+        "scenario_id": [scenario_id] * n,
+        "start_timestamp": np.full(n, start_ns),
         "end_timestamp": np.full(n, start_ns + (NUM_STEPS - 1) * STEP * 1e9),
-        "num_timestamps": np.full(n, NUM_STEPS, np.int64), "focal_track_id": [focal] * n,
-        "city": [city] * n, "map_id": np.full(n, map_id, np.uint64), "slice_id": [slice_id] * n,
+        "num_timestamps": np.full(n, NUM_STEPS, np.int64),
+        "focal_track_id": [focal] * n,
+        "city": [city] * n,
+        "map_id": np.full(n, map_id, np.uint64),
+        "slice_id": [slice_id] * n,
     }
-    table = pa.table({k: pa.array(v, type=A2_SCHEMA.field(k).type) for k, v in cols.items()},
-                     schema=A2_SCHEMA)
+    table = pa.table(
+        {k: pa.array(v, type=A2_SCHEMA.field(k).type) for k, v in cols.items()}, schema=A2_SCHEMA
+    )
     pq.write_table(table, path)

@@ -47,8 +47,15 @@ VEHICLE_CLASSES = (
     VehicleClass("van", "delivery", 6.2, 2.1, "vehicle", 0.06),
     VehicleClass("truck", "truck", 9.5, 2.5, "vehicle", 0.04),
     VehicleClass("bus", "bus", 12.0, 2.5, "bus", 0.03),
-    VehicleClass("motorcycle", "motorcycle", 2.2, 0.9, "motorcyclist", 0.06,
-                 'latAlignment="arbitrary" lcSublane="2"'),
+    VehicleClass(
+        "motorcycle",
+        "motorcycle",
+        2.2,
+        0.9,
+        "motorcyclist",
+        0.06,
+        'latAlignment="arbitrary" lcSublane="2"',
+    ),
     VehicleClass("bicycle", "bicycle", 1.8, 0.65, "cyclist", 0.13, 'latAlignment="right"'),
 )
 PEDESTRIAN = VehicleClass("ped", "pedestrian", 0.3, 0.5, "pedestrian", 0.0)
@@ -84,8 +91,13 @@ def _allows(edge, vclass: str) -> bool:
     return any(lane.allows(vclass) for lane in edge.getLanes())
 
 
-def write_demand(net, path: pathlib.Path, rng: np.random.Generator, duration: float,
-                 settings: DemandSettings = DemandSettings()) -> dict:
+def write_demand(
+    net,
+    path: pathlib.Path,
+    rng: np.random.Generator,
+    duration: float,
+    settings: DemandSettings = DemandSettings(),
+) -> dict:
     """Writes a SUMO routes file with vehicle types, vehicle trips and pedestrian trips.
 
     Returns:
@@ -94,14 +106,18 @@ def write_demand(net, path: pathlib.Path, rng: np.random.Generator, duration: fl
     edges, centre = _edges_in_region(net, rng, settings.region_radius)
     if len(edges) < 2:
         raise SumoError(f"network has < 2 usable edges near {centre.tolist()}")
-    lines = ['<routes>']
+    lines = ["<routes>"]
     for c in VEHICLE_CLASSES:
-        lines.append(f'  <vType id="{c.type_id}" vClass="{c.vclass}" length="{c.length}" '
-                     f'width="{c.width}" carFollowModel="EIDM" speedFactor="normc(1,0.1,0.6,1.4)" '
-                     f'{c.extra}/>')
-    lines.append(f'  <vType id="{PEDESTRIAN.type_id}" vClass="pedestrian" '
-                 f'length="{PEDESTRIAN.length}" width="{PEDESTRIAN.width}" '
-                 'speedFactor="normc(1,0.15,0.5,1.5)"/>')
+        lines.append(
+            f'  <vType id="{c.type_id}" vClass="{c.vclass}" length="{c.length}" '
+            f'width="{c.width}" carFollowModel="EIDM" speedFactor="normc(1,0.1,0.6,1.4)" '
+            f"{c.extra}/>"
+        )
+    lines.append(
+        f'  <vType id="{PEDESTRIAN.type_id}" vClass="pedestrian" '
+        f'length="{PEDESTRIAN.length}" width="{PEDESTRIAN.width}" '
+        'speedFactor="normc(1,0.15,0.5,1.5)"/>'
+    )
     per_class = {c.type_id: [e for e in edges if _allows(e, c.vclass)] for c in VEHICLE_CLASSES}
     ped_edges = [e for e in edges if _allows(e, "pedestrian")]
     shares = np.array([c.share if len(per_class[c.type_id]) >= 2 else 0.0 for c in VEHICLE_CLASSES])
@@ -116,16 +132,28 @@ def write_demand(net, path: pathlib.Path, rng: np.random.Generator, duration: fl
         cand = per_class[c.type_id]
         a, b = rng.choice(len(cand), size=2, replace=False)
         dep = float(rng.uniform(0, duration))
-        trips.append((dep, f'  <trip id="v{k}" type="{c.type_id}" depart="{dep:.1f}" '
-                           f'from="{su.escape(cand[a].getID())}" to="{su.escape(cand[b].getID())}" '
-                           'departLane="best" departPos="random_free" departSpeed="max"/>'))
-    n_ped = int(rng.poisson(settings.pedestrian_rate * scale * duration)) if len(ped_edges) >= 2 else 0
+        trips.append(
+            (
+                dep,
+                f'  <trip id="v{k}" type="{c.type_id}" depart="{dep:.1f}" '
+                f'from="{su.escape(cand[a].getID())}" to="{su.escape(cand[b].getID())}" '
+                'departLane="best" departPos="random_free" departSpeed="max"/>',
+            )
+        )
+    n_ped = (
+        int(rng.poisson(settings.pedestrian_rate * scale * duration)) if len(ped_edges) >= 2 else 0
+    )
     for k in range(n_ped):
         a, b = rng.choice(len(ped_edges), size=2, replace=False)
         dep = float(rng.uniform(0, duration))
-        trips.append((dep, f'  <person id="p{k}" type="{PEDESTRIAN.type_id}" depart="{dep:.1f}" '
-                           f'departPos="random"><personTrip from="{su.escape(ped_edges[a].getID())}" '
-                           f'to="{su.escape(ped_edges[b].getID())}" arrivalPos="random"/></person>'))
+        trips.append(
+            (
+                dep,
+                f'  <person id="p{k}" type="{PEDESTRIAN.type_id}" depart="{dep:.1f}" '
+                f'departPos="random"><personTrip from="{su.escape(ped_edges[a].getID())}" '
+                f'to="{su.escape(ped_edges[b].getID())}" arrivalPos="random"/></person>',
+            )
+        )
     trips.sort(key=lambda t: t[0])  # SUMO wants departures sorted
     lines += [t[1] for t in trips] + ["</routes>"]
     path.write_text("\n".join(lines) + "\n")
@@ -152,16 +180,45 @@ class Fcd:
     lane: np.ndarray
 
 
-def run_sumo(net_file: pathlib.Path, routes: pathlib.Path, work: pathlib.Path, end: float,
-             seed: int) -> tuple[pathlib.Path, pathlib.Path]:
+def run_sumo(
+    net_file: pathlib.Path, routes: pathlib.Path, work: pathlib.Path, end: float, seed: int
+) -> tuple[pathlib.Path, pathlib.Path]:
     """Runs SUMO headless; returns the (vehicle, person) FCD CSV paths."""
     veh, per = work / "fcd.csv", work / "person_fcd.csv"
-    run_tool([binary("sumo"), "-n", str(net_file), "-r", str(routes), "--begin", "0",
-              "--end", f"{end:.1f}", "--step-length", f"{STEP}", "--seed", str(seed),
-              "--lateral-resolution", "0.8", "--fcd-output", str(veh),
-              "--person-fcd-output", str(per), "--precision", "3", "--ignore-route-errors",
-              "--no-step-log", "--no-warnings", "--duration-log.disable",
-              "--time-to-teleport", "120", "--collision.action", "warn"], "sumo")
+    run_tool(
+        [
+            binary("sumo"),
+            "-n",
+            str(net_file),
+            "-r",
+            str(routes),
+            "--begin",
+            "0",
+            "--end",
+            f"{end:.1f}",
+            "--step-length",
+            f"{STEP}",
+            "--seed",
+            str(seed),
+            "--lateral-resolution",
+            "0.8",
+            "--fcd-output",
+            str(veh),
+            "--person-fcd-output",
+            str(per),
+            "--precision",
+            "3",
+            "--ignore-route-errors",
+            "--no-step-log",
+            "--no-warnings",
+            "--duration-log.disable",
+            "--time-to-teleport",
+            "120",
+            "--collision.action",
+            "warn",
+        ],
+        "sumo",
+    )
     return veh, per
 
 
@@ -175,16 +232,25 @@ def read_fcd(veh_csv: pathlib.Path, person_csv: pathlib.Path, num_steps: int) ->
     for path, prefix in ((veh_csv, "vehicle"), (person_csv, "person")):
         if not path.exists() or path.stat().st_size == 0:
             continue
-        cols = {f"timestep_time": pa.float64(), f"{prefix}_id": pa.string(),
-                f"{prefix}_x": pa.float64(), f"{prefix}_y": pa.float64(),
-                f"{prefix}_angle": pa.float64(), f"{prefix}_type": pa.string(),
-                f"{prefix}_speed": pa.float64(), f"{prefix}_lane": pa.string(),
-                f"{prefix}_edge": pa.string()}
+        cols = {
+            "timestep_time": pa.float64(),
+            f"{prefix}_id": pa.string(),
+            f"{prefix}_x": pa.float64(),
+            f"{prefix}_y": pa.float64(),
+            f"{prefix}_angle": pa.float64(),
+            f"{prefix}_type": pa.string(),
+            f"{prefix}_speed": pa.float64(),
+            f"{prefix}_lane": pa.string(),
+            f"{prefix}_edge": pa.string(),
+        }
         try:
-            t = pacsv.read_csv(path, parse_options=pacsv.ParseOptions(delimiter=";"),
-                               convert_options=pacsv.ConvertOptions(
-                                   column_types=cols, include_columns=list(cols),
-                                   include_missing_columns=True))
+            t = pacsv.read_csv(
+                path,
+                parse_options=pacsv.ParseOptions(delimiter=";"),
+                convert_options=pacsv.ConvertOptions(
+                    column_types=cols, include_columns=list(cols), include_missing_columns=True
+                ),
+            )
         except pa.ArrowInvalid as e:
             raise SumoError(f"{path}: unreadable FCD CSV ({e})") from e
         # Steps without objects are written as rows with an empty id.
@@ -210,9 +276,17 @@ def read_fcd(veh_csv: pathlib.Path, person_csv: pathlib.Path, num_steps: int) ->
                 ids.append(o)
                 types.append(ty)
             obj[k] = index[o]
-        rows.append((obj, step, t.column(f"{prefix}_x").to_numpy(),
-                     t.column(f"{prefix}_y").to_numpy(), t.column(f"{prefix}_angle").to_numpy(),
-                     t.column(f"{prefix}_speed").to_numpy(), lane))
+        rows.append(
+            (
+                obj,
+                step,
+                t.column(f"{prefix}_x").to_numpy(),
+                t.column(f"{prefix}_y").to_numpy(),
+                t.column(f"{prefix}_angle").to_numpy(),
+                t.column(f"{prefix}_speed").to_numpy(),
+                lane,
+            )
+        )
     n = len(ids)
     x, y, ang, spd = (np.full((n, num_steps), np.nan) for _ in range(4))
     lanes = np.full((n, num_steps), "", dtype=object)

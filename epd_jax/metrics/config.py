@@ -7,20 +7,39 @@ import dataclasses
 import numpy as np
 
 HISTOGRAM_FEATURES = (
-    "linear_speed", "linear_acceleration", "angular_speed", "angular_acceleration",
-    "distance_to_nearest_object", "time_to_collision", "distance_to_road_edge",
+    "linear_speed",
+    "linear_acceleration",
+    "angular_speed",
+    "angular_acceleration",
+    "distance_to_nearest_object",
+    "time_to_collision",
+    "distance_to_road_edge",
 )
 BERNOULLI_FEATURES = ("collision_indication", "offroad_indication", "traffic_light_violation")
 FEATURES = (
-    "linear_speed", "linear_acceleration", "angular_speed", "angular_acceleration",
-    "distance_to_nearest_object", "collision_indication", "time_to_collision",
-    "distance_to_road_edge", "offroad_indication", "traffic_light_violation",
+    "linear_speed",
+    "linear_acceleration",
+    "angular_speed",
+    "angular_acceleration",
+    "distance_to_nearest_object",
+    "collision_indication",
+    "time_to_collision",
+    "distance_to_road_edge",
+    "offroad_indication",
+    "traffic_light_violation",
 )
 BUCKETS = {
-    "kinematic_metrics": ("linear_speed", "linear_acceleration", "angular_speed",
-                          "angular_acceleration"),
-    "interactive_metrics": ("distance_to_nearest_object", "collision_indication",
-                            "time_to_collision"),
+    "kinematic_metrics": (
+        "linear_speed",
+        "linear_acceleration",
+        "angular_speed",
+        "angular_acceleration",
+    ),
+    "interactive_metrics": (
+        "distance_to_nearest_object",
+        "collision_indication",
+        "time_to_collision",
+    ),
     "map_based_metrics": ("distance_to_road_edge", "offroad_indication", "traffic_light_violation"),
 }
 
@@ -39,8 +58,10 @@ class StepConfig:
 
     def __post_init__(self):
         if self.current_index + 1 + self.n_sim != self.n_total:
-            raise ValueError(f"StepConfig: current_index + 1 + n_sim = "
-                             f"{self.current_index + 1 + self.n_sim} != n_total {self.n_total}")
+            raise ValueError(
+                f"StepConfig: current_index + 1 + n_sim = "
+                f"{self.current_index + 1 + self.n_sim} != n_total {self.n_total}"
+            )
 
     @classmethod
     def womd(cls) -> "StepConfig":
@@ -113,21 +134,38 @@ _HIST_2024 = (
 )
 
 CONFIG_2024 = WosacConfig(
-    name="2024", histograms=_HIST_2024,
-    weights=(("linear_speed", 0.05), ("linear_acceleration", 0.05), ("angular_speed", 0.05),
-             ("angular_acceleration", 0.05), ("distance_to_nearest_object", 0.10),
-             ("collision_indication", 0.25), ("time_to_collision", 0.10),
-             ("distance_to_road_edge", 0.10), ("offroad_indication", 0.25)),
+    name="2024",
+    histograms=_HIST_2024,
+    weights=(
+        ("linear_speed", 0.05),
+        ("linear_acceleration", 0.05),
+        ("angular_speed", 0.05),
+        ("angular_acceleration", 0.05),
+        ("distance_to_nearest_object", 0.10),
+        ("collision_indication", 0.25),
+        ("time_to_collision", 0.10),
+        ("distance_to_road_edge", 0.10),
+        ("offroad_indication", 0.25),
+    ),
 )
 
 CONFIG_2025 = WosacConfig(
-    name="2025", histograms=_HIST_2024,
-    weights=(("linear_speed", 0.05), ("linear_acceleration", 0.05), ("angular_speed", 0.05),
-             ("angular_acceleration", 0.05), ("distance_to_nearest_object", 0.10),
-             ("collision_indication", 0.25), ("time_to_collision", 0.10),
-             ("distance_to_road_edge", 0.05), ("offroad_indication", 0.25),
-             ("traffic_light_violation", 0.05)),
-    traffic_light=True, ttc_vehicles_only=True,
+    name="2025",
+    histograms=_HIST_2024,
+    weights=(
+        ("linear_speed", 0.05),
+        ("linear_acceleration", 0.05),
+        ("angular_speed", 0.05),
+        ("angular_acceleration", 0.05),
+        ("distance_to_nearest_object", 0.10),
+        ("collision_indication", 0.25),
+        ("time_to_collision", 0.10),
+        ("distance_to_road_edge", 0.05),
+        ("offroad_indication", 0.25),
+        ("traffic_light_violation", 0.05),
+    ),
+    traffic_light=True,
+    ttc_vehicles_only=True,
 )
 
 CONFIGS = {"2024": CONFIG_2024, "2025": CONFIG_2025}

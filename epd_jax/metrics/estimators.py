@@ -38,12 +38,14 @@ def histogram_log_likelihood(sim, log, spec: HistogramSpec, alpha: float):
     """
     edges = spec.edges()
     k = spec.bins
-    bs = histogram_bins(sim, edges)                                       # (R, M, F)
-    onehot = (bs[..., None] == jnp.arange(k).reshape(1, 1, 1, k)).astype(jnp.float32)  # (R, M, F, K)
-    counts = jnp.sum(onehot, axis=(0, 2))                                   # (M, K)
+    bs = histogram_bins(sim, edges)  # (R, M, F)
+    onehot = (bs[..., None] == jnp.arange(k).reshape(1, 1, 1, k)).astype(
+        jnp.float32
+    )  # (R, M, F, K)
+    counts = jnp.sum(onehot, axis=(0, 2))  # (M, K)
     n = sim.shape[0] * sim.shape[2]
     logp = jnp.log((counts + alpha) / (n + k * alpha))
-    bl = histogram_bins(log, edges)                                       # (M, F)
+    bl = histogram_bins(log, edges)  # (M, F)
     return jnp.take_along_axis(logp, bl, axis=1)
 
 

@@ -72,6 +72,7 @@ def kinematic_masks(valid_f):
     Returns:
       speed_mask S[j] = V[j-1] & V[j+1]; accel_mask A[j] = S[j-1] & S[j+1]; out of range = False.
     """
+
     def both_neighbours(v):
         f = jnp.zeros(v.shape[:-1] + (1,), bool)
         return jnp.concatenate([f, v[..., :-2] & v[..., 2:], f], axis=-1)
@@ -81,6 +82,7 @@ def kinematic_masks(valid_f):
 
 
 # --- boxes --------------------------------------------------------------------------------------
+
 
 def box_corners(xy, heading, length, width):
     """Rectangle corners, CCW in the object frame (+L/2,+W/2), (-L/2,+W/2), (-L/2,-W/2), (+L/2,-W/2).
@@ -122,16 +124,17 @@ def rect_signed_distance(a_xy, a_h, a_half, b_xy, b_h, b_half):
     ca, sa = jnp.cos(a_h), jnp.sin(a_h)
     cb, sb = jnp.cos(b_h), jnp.sin(b_h)
     ddx, ddy = b_xy[..., 0] - a_xy[..., 0], b_xy[..., 1] - a_xy[..., 1]
-    dxa, dya = ca * ddx + sa * ddy, -sa * ddx + ca * ddy          # B's centre in A's frame
-    dxb, dyb = -(cb * ddx + sb * ddy), -(-sb * ddx + cb * ddy)    # A's centre in B's frame
-    c = cb * ca + sb * sa                                          # cos(hb - ha)
-    s = sb * ca - cb * sa                                          # sin(hb - ha)
+    dxa, dya = ca * ddx + sa * ddy, -sa * ddx + ca * ddy  # B's centre in A's frame
+    dxb, dyb = -(cb * ddx + sb * ddy), -(-sb * ddx + cb * ddy)  # A's centre in B's frame
+    c = cb * ca + sb * sa  # cos(hb - ha)
+    s = sb * ca - cb * sa  # sin(hb - ha)
     la, wa = a_half[..., 0], a_half[..., 1]
     lb, wb = b_half[..., 0], b_half[..., 1]
     ac, as_ = jnp.abs(c), jnp.abs(s)
     pen = jnp.minimum(
         jnp.minimum(la + ac * lb + as_ * wb - jnp.abs(dxa), wa + as_ * lb + ac * wb - jnp.abs(dya)),
-        jnp.minimum(lb + ac * la + as_ * wa - jnp.abs(dxb), wb + as_ * la + ac * wa - jnp.abs(dyb)))
+        jnp.minimum(lb + ac * la + as_ * wa - jnp.abs(dxb), wb + as_ * la + ac * wa - jnp.abs(dyb)),
+    )
     best = None
     for su, sv in ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)):
         # a corner of B in A's frame (rotation by hb - ha), and a corner of A in B's frame
@@ -159,6 +162,7 @@ def distance_to_nearest_object(xyzh_e, box_e, self_idx, valid_e, xyzh_all, box_a
     Returns:
       (M, F) distance, BIG where no valid other object exists.
     """
+
     def rounded_core(box):
         r = CORNER_ROUNDING * jnp.minimum(box[:, 0], box[:, 1]) / 2
         return jnp.stack([box[:, 0] / 2 - r, box[:, 1] / 2 - r], -1), r
@@ -166,12 +170,20 @@ def distance_to_nearest_object(xyzh_e, box_e, self_idx, valid_e, xyzh_all, box_a
     half_e, re = rounded_core(box_e)
     half_a, ra = rounded_core(box_all)
     n = xyzh_all.shape[0]
-    sd = rect_signed_distance(xyzh_e[:, None, :, :2], xyzh_e[:, None, :, 3], half_e[:, None, None, :],
-                              xyzh_all[None, :, :, :2], xyzh_all[None, :, :, 3],
-                              half_a[None, :, None, :])                           # (M, N, F)
+    sd = rect_signed_distance(
+        xyzh_e[:, None, :, :2],
+        xyzh_e[:, None, :, 3],
+        half_e[:, None, None, :],
+        xyzh_all[None, :, :, :2],
+        xyzh_all[None, :, :, 3],
+        half_a[None, :, None, :],
+    )  # (M, N, F)
     d = sd - re[:, None, None] - ra[None, :, None]
-    ok = (valid_e[:, None, :] & valid_all[None, :, :]
-          & (self_idx[:, None] != jnp.arange(n)[None, :])[..., None])
+    ok = (
+        valid_e[:, None, :]
+        & valid_all[None, :, :]
+        & (self_idx[:, None] != jnp.arange(n)[None, :])[..., None]
+    )
     return jnp.min(jnp.where(ok, d, BIG), axis=1)
 
 
@@ -189,7 +201,7 @@ def time_to_collision(xyzh_e, box_e, speed_e, xyzh_all, box_all, speed_all, vali
     """
     he = xyzh_e[:, None, :, 3]
     hk = xyzh_all[None, :, :, 3]
-    dpsi = jnp.abs(hk - he)                                   # not wrapped (quirk)
+    dpsi = jnp.abs(hk - he)  # not wrapped (quirk)
     c, s = jnp.abs(jnp.cos(dpsi)), jnp.abs(jnp.sin(dpsi))
     lk = box_all[None, :, None, 0] / 2
     wk = box_all[None, :, None, 1] / 2
@@ -202,10 +214,15 @@ def time_to_collision(xyzh_e, box_e, speed_e, xyzh_all, box_all, speed_all, vali
     dy = -sh * ddx + ch * ddy
     long_gap = dx - box_e[:, None, None, 0] / 2 - lon_k
     lat_gap = jnp.abs(dy) - box_e[:, None, None, 1] / 2 - lat_k
-    cand = (valid_all[None] & (long_gap > 0) & (dpsi <= TTC_MAX_HEADING) & (lat_gap < 0)
-            & ((lat_gap < -TTC_SMALL_OVERLAP) | (dpsi <= TTC_TIGHT_HEADING)))
+    cand = (
+        valid_all[None]
+        & (long_gap > 0)
+        & (dpsi <= TTC_MAX_HEADING)
+        & (lat_gap < 0)
+        & ((lat_gap < -TTC_SMALL_OVERLAP) | (dpsi <= TTC_TIGHT_HEADING))
+    )
     mk = long_gap + jnp.where(cand, jnp.float32(0.0), jnp.float32(BIG))
-    k = jnp.argmin(mk, axis=1)                                # (M, F), first on ties
+    k = jnp.argmin(mk, axis=1)  # (M, F), first on ties
     g = jnp.take_along_axis(mk, k[:, None], axis=1)[:, 0]
     s_k = jnp.take_along_axis(jnp.broadcast_to(speed_all[None], mk.shape), k[:, None], axis=1)[:, 0]
     rel = speed_e - s_k
@@ -214,6 +231,7 @@ def time_to_collision(xyzh_e, box_e, speed_e, xyzh_all, box_all, speed_all, vali
 
 
 # --- road edges ---------------------------------------------------------------------------------
+
 
 def road_edge_segments(road_edge, road_edge_valid):
     """Flattens padded polylines into segments with neighbour links (WOSAC.md §4.4).
@@ -252,8 +270,15 @@ def road_edge_segments(road_edge, road_edge_valid):
 
     convex_prev = cross2(d[jnp.maximum(prev, 0)], d) > 0
     convex_next = cross2(d, d[jnp.maximum(nxt, 0)]) > 0
-    return dict(start=start, end=end, valid=seg_valid.reshape(-1), prev=prev, next=nxt,
-                convex_prev=convex_prev, convex_next=convex_next)
+    return dict(
+        start=start,
+        end=end,
+        valid=seg_valid.reshape(-1),
+        prev=prev,
+        next=nxt,
+        convex_prev=convex_prev,
+        convex_next=convex_next,
+    )
 
 
 _STRETCH = np.array([1.0, 1.0, Z_STRETCH], np.float32)
@@ -272,7 +297,7 @@ def _segment_d3(q, s, e):
 
 def _nearest_brute(q, seg):
     """Index of the segment with the smallest z-stretched distance (first on ties). q: (Q, 3)."""
-    d3 = _segment_d3(q[:, None, :], seg["start"][None], seg["end"][None])       # (Q, S)
+    d3 = _segment_d3(q[:, None, :], seg["start"][None], seg["end"][None])  # (Q, S)
     return jnp.argmin(jnp.where(seg["valid"][None], d3, jnp.inf), axis=1)
 
 
@@ -300,24 +325,24 @@ def _nearest_pruned(q, seg, chunk: int, k: int):
         return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)], 0)
 
     st, en, va = padded(seg["start"], 0.0), padded(seg["end"], 0.0), padded(seg["valid"], False)
-    pts = jnp.stack([st, en], 1) * _STRETCH.reshape(1, 1, 3)                 # (S', 2, 3)
+    pts = jnp.stack([st, en], 1) * _STRETCH.reshape(1, 1, 3)  # (S', 2, 3)
     lo = jnp.min(jnp.where(va[:, None, None], pts, jnp.inf), 1).reshape(n_c, chunk, 3).min(1)
     hi = jnp.max(jnp.where(va[:, None, None], pts, -jnp.inf), 1).reshape(n_c, chunk, 3).max(1)
     qz = q * _STRETCH.reshape(1, 1, 3)
-    glo, ghi = qz.min(1), qz.max(1)                                          # (G, 3)
+    glo, ghi = qz.min(1), qz.max(1)  # (G, 3)
     gap = jnp.maximum(jnp.maximum(lo[None] - ghi[:, None], glo[:, None] - hi[None]), 0.0)
-    lb = jnp.sum(gap * gap, -1)                                              # (G, C)
+    lb = jnp.sum(gap * gap, -1)  # (G, C)
     lb = jnp.where(jnp.isfinite(lo[:, 0])[None], lb, jnp.inf)
     kk = min(k, n_c)
     neg, idx = jax.lax.top_k(-lb, min(kk + 1, n_c))
     next_lb = -neg[:, kk] if kk < n_c else jnp.full(lb.shape[:1], jnp.inf)
-    sel = jnp.sort(idx[:, :kk], axis=1)                                      # (G, kk)
+    sel = jnp.sort(idx[:, :kk], axis=1)  # (G, kk)
     cand = (sel[:, :, None] * chunk + jnp.arange(chunk)[None, None]).reshape(sel.shape[0], -1)
     d3 = _segment_d3(q[:, :, None, :], st[cand][:, None], en[cand][:, None])  # (G, P, kk*chunk)
     d3 = jnp.where(va[cand][:, None], d3, jnp.inf)
     j = jnp.argmin(d3, axis=-1)
     best = jnp.take_along_axis(jnp.broadcast_to(cand[:, None], d3.shape), j[..., None], -1)[..., 0]
-    dmin = jnp.take_along_axis(d3, j[..., None], -1)[..., 0].max(-1)         # (G,)
+    dmin = jnp.take_along_axis(d3, j[..., None], -1)[..., 0].max(-1)  # (G,)
     return best, jnp.all(next_lb > dmin)
 
 
@@ -333,8 +358,9 @@ def _signed_from_best(q, best, seg):
     sk, dk = s[best], d[best]
     a = q - sk
     dxy2 = dk[:, 0] ** 2 + dk[:, 1] ** 2
-    tau = jnp.where(dxy2 > 0, (a[:, 0] * dk[:, 0] + a[:, 1] * dk[:, 1])
-                    / jnp.where(dxy2 > 0, dxy2, 1.0), 0.0)
+    tau = jnp.where(
+        dxy2 > 0, (a[:, 0] * dk[:, 0] + a[:, 1] * dk[:, 1]) / jnp.where(dxy2 > 0, dxy2, 1.0), 0.0
+    )
     tc = jnp.clip(tau, 0.0, 1.0)
     dd = a[:, :2] - tc[:, None] * dk[:, :2]
     d2 = jnp.sqrt(jnp.sum(dd * dd, -1))
@@ -343,8 +369,9 @@ def _signed_from_best(q, best, seg):
     sig_p, sig_n = side(jnp.maximum(prev, 0)), side(jnp.maximum(nxt, 0))
     at_prev = jnp.where(seg["convex_prev"][best], jnp.maximum(sig, sig_p), jnp.minimum(sig, sig_p))
     at_next = jnp.where(seg["convex_next"][best], jnp.maximum(sig, sig_n), jnp.minimum(sig, sig_n))
-    sign = jnp.where((tau < 0) & (prev >= 0), at_prev,
-                     jnp.where((tau > 1) & (nxt >= 0), at_next, sig))
+    sign = jnp.where(
+        (tau < 0) & (prev >= 0), at_prev, jnp.where((tau > 1) & (nxt >= 0), at_next, sig)
+    )
     return sign * d2
 
 
@@ -359,8 +386,17 @@ def _bottom_corners(xyzh, box):
 
 
 @jax.named_scope("wosac_road_edge")
-def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: tuple = (16, 128),
-                          steps_per_group: int = 8, group_batch: int = 256, prune: bool = True):
+def distance_to_road_edge(
+    xyzh,
+    box,
+    valid,
+    seg,
+    chunk: int = 16,
+    k_chunks: tuple = (16, 128),
+    steps_per_group: int = 8,
+    group_batch: int = 256,
+    prune: bool = True,
+):
     """Signed distance to the road edge, max over the 4 bottom corners (WOSAC.md §4.4).
 
     The nearest segment of each corner is the one with the smallest z-stretched 3D distance over
@@ -387,15 +423,16 @@ def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: tupl
     first = jnp.argmax(valid, axis=-1)[..., None, None]
     anchor = jnp.take_along_axis(xyzh, jnp.broadcast_to(first, lead[:-1] + (1, 4)), axis=-2)
     edge_pt = jnp.concatenate([seg["start"][0], jnp.zeros((1,), xyzh.dtype)])
-    anchor = jnp.where(jnp.any(valid, -1)[..., None, None], anchor,
-                       jnp.broadcast_to(edge_pt, anchor.shape))
+    anchor = jnp.where(
+        jnp.any(valid, -1)[..., None, None], anchor, jnp.broadcast_to(edge_pt, anchor.shape)
+    )
     xyzh = jnp.where(valid[..., None], xyzh, anchor)
-    corners = _bottom_corners(xyzh, box).reshape((-1, f, 4, 3))                 # (B, F, 4, 3)
+    corners = _bottom_corners(xyzh, box).reshape((-1, f, 4, 3))  # (B, F, 4, 3)
     w = max(1, min(steps_per_group, f))
     n_w = -(-f // w)
     # pad the step axis by repeating the last step, so groups tile it exactly
     corners = jnp.concatenate([corners, jnp.repeat(corners[:, -1:], n_w * w - f, axis=1)], 1)
-    q = corners.reshape(-1, w * 4, 3)                                          # (G, 4W, 3)
+    q = corners.reshape(-1, w * 4, 3)  # (G, 4W, 3)
     g = q.shape[0]
     nb = -(-g // group_batch)
     qp = jnp.concatenate([q, jnp.broadcast_to(q[:1], (nb * group_batch - g,) + q.shape[1:])], 0)
@@ -409,8 +446,9 @@ def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: tupl
         if level == len(k_chunks):
             return brute()
         best, ok = jax.lax.map(lambda x: _nearest_pruned(x, seg, chunk, k_chunks[level]), qb)
-        return jax.lax.cond(jnp.all(ok), lambda: best.reshape(-1, q.shape[1]),
-                            lambda: pruned(level + 1))
+        return jax.lax.cond(
+            jnp.all(ok), lambda: best.reshape(-1, q.shape[1]), lambda: pruned(level + 1)
+        )
 
     best = pruned(0) if prune else brute()
     dist = _signed_from_best(qp.reshape(-1, 3), best.reshape(-1), seg)
@@ -419,6 +457,7 @@ def distance_to_road_edge(xyzh, box, valid, seg, chunk: int = 16, k_chunks: tupl
 
 
 # --- traffic lights (2025) ----------------------------------------------------------------------
+
 
 def _lane_segments(lane_xy, lane_valid):
     """Reference-style lane segments: zero-padded to the longest lane, a segment counts whenever its
@@ -443,21 +482,23 @@ def _plus_rule_dist(q, s, e):
     wx, wy = e[..., 0] - s[..., 0], e[..., 1] - s[..., 1]
     ax, ay = q[..., 0] - s[..., 0], q[..., 1] - s[..., 1]
     den = wx * wx + wy * wy
-    tau = jnp.where(den > 0, jnp.clip((ax * wx + ay * wy) / jnp.where(den > 0, den, 1.0), 0.0, 1.0),
-                    0.0)
+    tau = jnp.where(
+        den > 0, jnp.clip((ax * wx + ay * wy) / jnp.where(den > 0, den, 1.0), 0.0, 1.0), 0.0
+    )
     vx, vy = ax + tau * wx, ay + tau * wy
     return jnp.sqrt(vx * vx + vy * vy)
 
 
 def _current_lane(q, sf, ef, svf, p1):
     """Lane index of the nearest (plus-rule) segment for points q (K, 2) over flat segments."""
-    d = _plus_rule_dist(q[:, None, :], sf[None], ef[None])                    # (K, L*(P-1))
+    d = _plus_rule_dist(q[:, None, :], sf[None], ef[None])  # (K, L*(P-1))
     return jnp.argmin(jnp.where(svf[None], d, jnp.inf), axis=-1) // p1
 
 
 @jax.named_scope("wosac_traffic_light")
-def traffic_light_violation(xy, valid, lane_xy, lane_valid, signal_lane, signal_state, signal_stop,
-                            max_events: int = 256):
+def traffic_light_violation(
+    xy, valid, lane_xy, lane_valid, signal_lane, signal_state, signal_stop, max_events: int = 256
+):
     """Red-light violations (WOSAC.md §4.5, 2025), over all T steps.
 
     A violation needs a red signal u, a crossing of u's stop line and the object's current lane
@@ -477,37 +518,41 @@ def traffic_light_violation(xy, valid, lane_xy, lane_valid, signal_lane, signal_
     """
     lead = valid.shape
     t = lead[-1]
-    s, e, sv = _lane_segments(lane_xy, lane_valid)           # (L, P-1, 2)
+    s, e, sv = _lane_segments(lane_xy, lane_valid)  # (L, P-1, 2)
     p1 = sv.shape[1]
     sf, ef, svf = s.reshape(-1, 2), e.reshape(-1, 2), sv.reshape(-1)
     has_lane = jnp.any(svf)
     # stop segment of each signal u at each step, searched within its own lane
     lu = jnp.maximum(signal_lane, 0)
-    su, eu, svu = s[lu], e[lu], sv[lu]                        # (U, P-1, 2)
-    ds = _plus_rule_dist(signal_stop[:, :, None, :], su[None], eu[None])          # (T, U, P-1)
-    ks = jnp.argmin(jnp.where(svu[None], ds, jnp.inf), axis=-1)                   # (T, U)
-    ss = jnp.take_along_axis(jnp.broadcast_to(su[None], ds.shape + (2,)), ks[..., None, None],
-                             axis=2)[:, :, 0]                 # (T, U, 2)
-    es = jnp.take_along_axis(jnp.broadcast_to(eu[None], ds.shape + (2,)), ks[..., None, None],
-                             axis=2)[:, :, 0]
+    su, eu, svu = s[lu], e[lu], sv[lu]  # (U, P-1, 2)
+    ds = _plus_rule_dist(signal_stop[:, :, None, :], su[None], eu[None])  # (T, U, P-1)
+    ks = jnp.argmin(jnp.where(svu[None], ds, jnp.inf), axis=-1)  # (T, U)
+    ss = jnp.take_along_axis(
+        jnp.broadcast_to(su[None], ds.shape + (2,)), ks[..., None, None], axis=2
+    )[:, :, 0]  # (T, U, 2)
+    es = jnp.take_along_axis(
+        jnp.broadcast_to(eu[None], ds.shape + (2,)), ks[..., None, None], axis=2
+    )[:, :, 0]
     w = es - ss
     den = jnp.sum(w * w, -1)
     inv = jnp.where(den > 0, 1.0 / jnp.where(den > 0, den, 1.0), 0.0)
-    tau_stop = jnp.sum((signal_stop - ss) * w, -1) * inv      # (T, U)
-    q = xy.reshape(-1, t, 2)                                  # (B, T, 2)
-    tau_obj = jnp.sum((q[:, :, None, :] - ss[None]) * w[None], -1) * inv[None]    # (B, T, U)
+    tau_stop = jnp.sum((signal_stop - ss) * w, -1) * inv  # (T, U)
+    q = xy.reshape(-1, t, 2)  # (B, T, 2)
+    tau_obj = jnp.sum((q[:, :, None, :] - ss[None]) * w[None], -1) * inv[None]  # (B, T, U)
     cross = (tau_obj[:, :-1] < tau_stop[None, :-1]) & (tau_obj[:, 1:] > tau_stop[None, 1:])
-    cross = jnp.concatenate([jnp.zeros_like(cross[:, :1]), cross], axis=1)       # (B, T, U)
-    red = (signal_state == 1) | (signal_state == 4)           # (T, U)
+    cross = jnp.concatenate([jnp.zeros_like(cross[:, :1]), cross], axis=1)  # (B, T, U)
+    red = (signal_state == 1) | (signal_state == 4)  # (T, U)
     active = (signal_lane >= 0) & has_lane
     event = valid.reshape(-1, t)[..., None] & red[None] & cross & active[None, None]  # (B, T, U)
-    ev_flat = event.reshape(-1, event.shape[-1])              # (B*T, U)
+    ev_flat = event.reshape(-1, event.shape[-1])  # (B*T, U)
     cand = jnp.any(ev_flat, -1)
     q_flat = q.reshape(-1, 2)
 
     def full():
-        cur = jax.lax.map(lambda x: _current_lane(x, sf, ef, svf, p1),
-                          _pad_rows_to(q_flat, 1024).reshape(-1, 1024, 2)).reshape(-1)
+        cur = jax.lax.map(
+            lambda x: _current_lane(x, sf, ef, svf, p1),
+            _pad_rows_to(q_flat, 1024).reshape(-1, 1024, 2),
+        ).reshape(-1)
         cur = cur[: q_flat.shape[0]]
         return jnp.any(ev_flat & (cur[:, None] == signal_lane[None]), -1)
 

@@ -11,8 +11,8 @@ from epd_jax.metrics.types import MetricResult, register_metric
 def _future(scene, rollouts, current_index: int):
     """(R, N, F, 2) predictions, (N, F, 2) log, (N, F) validity restricted to evaluated agents."""
     c = current_index
-    valid = scene.valid[:, c + 1:] & scene.eval_mask[:, None]
-    return rollouts[..., :2], scene.xyzh[:, c + 1:, :2], valid
+    valid = scene.valid[:, c + 1 :] & scene.eval_mask[:, None]
+    return rollouts[..., :2], scene.xyzh[:, c + 1 :, :2], valid
 
 
 @register_metric("min_ade")

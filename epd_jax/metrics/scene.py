@@ -45,8 +45,14 @@ import numpy as np
 
 from epd_jax import geometry
 from epd_jax.metrics.config import StepConfig
-from epd_jax.metrics.types import (A2_BOXES, MetricScene, MetricSceneError, SubmissionError,
-                                   a2_road_edges, make_metric_scene)
+from epd_jax.metrics.types import (
+    A2_BOXES,
+    MetricScene,
+    MetricSceneError,
+    SubmissionError,
+    a2_road_edges,
+    make_metric_scene,
+)
 from epd_jax.schema import AGENT_TYPES
 
 SCORED_CATEGORY = 2
@@ -64,6 +70,7 @@ class MetricSceneBuildError(MetricSceneError):
 # Record kinds and ids
 # --------------------------------------------------------------------------------------------
 
+
 def record_kind(record: Mapping[str, Any]) -> str:
     """``"a2"`` or ``"womd_homogenized"`` (raises for anything else, e.g. native-layout WOMD)."""
     sid = record.get("scenario_id", "?")
@@ -72,8 +79,9 @@ def record_kind(record: Mapping[str, Any]) -> str:
     tf = np.shape(record["agent_y"])[1]
     if dataset == "argoverse2":
         if (th, tf) != (50, 60):
-            raise MetricSceneBuildError(f"scenario {sid}: A2 record with {th} + {tf} steps, "
-                                        f"expected 50 + 60")
+            raise MetricSceneBuildError(
+                f"scenario {sid}: A2 record with {th} + {tf} steps, expected 50 + 60"
+            )
         return "a2"
     if dataset == "waymo":
         layout = str(dict(record["source"]).get("layout", "homogenized"))
@@ -81,10 +89,12 @@ def record_kind(record: Mapping[str, Any]) -> str:
             raise MetricSceneBuildError(
                 f"scenario {sid}: WOMD record with layout {layout!r} and {th} + {tf} steps; only "
                 f"the homogenized layout (50 + 41 steps) is evaluated (the model predicts 6 s, "
-                f"WOSAC's native protocol needs 8 s)")
+                f"WOSAC's native protocol needs 8 s)"
+            )
         return "womd_homogenized"
-    raise MetricSceneBuildError(f"scenario {sid}: source.dataset is {dataset!r}, expected "
-                                f"'argoverse2' or 'waymo'")
+    raise MetricSceneBuildError(
+        f"scenario {sid}: source.dataset is {dataset!r}, expected 'argoverse2' or 'waymo'"
+    )
 
 
 def steps_for_record(record: Mapping[str, Any]) -> StepConfig:
@@ -123,8 +133,9 @@ def agent_object_ids(record: Mapping[str, Any]) -> np.ndarray:
             try:
                 out[k] = int(s)
             except ValueError:
-                raise MetricSceneBuildError(f"scenario {sid}: WOMD agent id {s!r} is not an "
-                                            f"integer") from None
+                raise MetricSceneBuildError(
+                    f"scenario {sid}: WOMD agent id {s!r} is not an integer"
+                ) from None
         elif k == av:
             out[k] = 0
         else:
@@ -133,8 +144,9 @@ def agent_object_ids(record: Mapping[str, Any]) -> np.ndarray:
     v = out[valid]
     if len(np.unique(v)) != len(v):
         vals, counts = np.unique(v, return_counts=True)
-        raise MetricSceneBuildError(f"scenario {sid}: duplicate metric object ids "
-                                    f"{vals[counts > 1].tolist()}")
+        raise MetricSceneBuildError(
+            f"scenario {sid}: duplicate metric object ids {vals[counts > 1].tolist()}"
+        )
     if np.any(v > np.iinfo(np.int32).max):
         raise MetricSceneBuildError(f"scenario {sid}: object ids exceed int32")
     return out
@@ -143,6 +155,7 @@ def agent_object_ids(record: Mapping[str, Any]) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Record -> MetricScene
 # --------------------------------------------------------------------------------------------
+
 
 def _global_features(record, kind: str, with_z: bool) -> list[np.ndarray]:
     """Map features of ``kind`` in the global frame: (k, 3) (z = 0 if absent/unwanted) each."""
@@ -163,10 +176,13 @@ def _global_features(record, kind: str, with_z: bool) -> list[np.ndarray]:
 def _logged_tracks(record, kind: str):
     """Global (n, T, 4) xyzh, (n, T) valid of the record's valid agents, zero where unobserved."""
     valid_rows = np.asarray(record["agent_valid"], bool)
-    x = np.concatenate([np.asarray(record["agent_x"], np.float64),
-                        np.asarray(record["agent_y"], np.float64)], axis=1)[valid_rows]
-    valid = np.concatenate([np.asarray(record["agent_x_mask"], bool),
-                            np.asarray(record["agent_y_mask"], bool)], axis=1)[valid_rows]
+    x = np.concatenate(
+        [np.asarray(record["agent_x"], np.float64), np.asarray(record["agent_y"], np.float64)],
+        axis=1,
+    )[valid_rows]
+    valid = np.concatenate(
+        [np.asarray(record["agent_x_mask"], bool), np.asarray(record["agent_y_mask"], bool)], axis=1
+    )[valid_rows]
     origin = np.asarray(record["global_origin"], np.float64)
     theta = float(record["global_theta"])
     xy = geometry.from_frame(x[..., :2], origin, theta)
@@ -179,9 +195,13 @@ def _logged_tracks(record, kind: str):
     return xyzh, valid
 
 
-def metric_scene_from_record(record: Mapping[str, Any], *, n_agents: int | None = None,
-                             edge_points: int | None = None,
-                             n_edges: int | None = None) -> MetricScene:
+def metric_scene_from_record(
+    record: Mapping[str, Any],
+    *,
+    n_agents: int | None = None,
+    edge_points: int | None = None,
+    n_edges: int | None = None,
+) -> MetricScene:
     """The WOSAC metric scene of an A2 or homogenized-WOMD scene record (module docstring).
 
     Args:
@@ -206,24 +226,39 @@ def metric_scene_from_record(record: Mapping[str, Any], *, n_agents: int | None 
     is_av[av] = True
     eval_mask = (is_av[valid_rows] | (cat >= SCORED_CATEGORY)) & valid[:, steps.current_index]
     if not (valid_rows[av] and np.asarray(record["agent_x_mask"], bool)[av, -1]):
-        raise MetricSceneBuildError(f"scenario {sid}: the AV/SDC row {av} is not a sim agent "
-                                    f"(not valid at step {steps.current_index})")
+        raise MetricSceneBuildError(
+            f"scenario {sid}: the AV/SDC row {av} is not a sim agent "
+            f"(not valid at step {steps.current_index})"
+        )
     lanes, lane_ids, signals = (), (), None
     try:
         if kind == "a2":
             areas = _global_features(record, "drivable_area", with_z=False)
             if not areas:
-                raise MetricSceneBuildError(f"scenario {sid}: no drivable_area map features "
-                                            f"(the A2 road edge is built from them)")
+                raise MetricSceneBuildError(
+                    f"scenario {sid}: no drivable_area map features "
+                    f"(the A2 road edge is built from them)"
+                )
             edges = a2_road_edges(areas)
         else:
             edges = _global_features(record, "road_edge", with_z=True)
             lanes, lane_ids, signals = _record_signals(record, steps.n_total)
         return make_metric_scene(
-            xyzh=xyzh, valid=valid, box=box, object_type=WOMD_TYPE_OF_AGENT_TYPE[atype],
-            object_id=ids, eval_mask=eval_mask, current_index=steps.current_index,
-            road_edges=edges, lanes=lanes, lane_ids=lane_ids, signals=signals,
-            n_agents=n_agents, edge_points=edge_points, n_edges=n_edges)
+            xyzh=xyzh,
+            valid=valid,
+            box=box,
+            object_type=WOMD_TYPE_OF_AGENT_TYPE[atype],
+            object_id=ids,
+            eval_mask=eval_mask,
+            current_index=steps.current_index,
+            road_edges=edges,
+            lanes=lanes,
+            lane_ids=lane_ids,
+            signals=signals,
+            n_agents=n_agents,
+            edge_points=edge_points,
+            n_edges=n_edges,
+        )
     except MetricSceneBuildError:
         raise
     except MetricSceneError as e:
@@ -237,8 +272,9 @@ def _record_signals(record, n_steps: int):
     lanes, lane_ids = [], []
     for f in record["map_features"]:
         if f["kind"] == "lane_center":
-            lanes.append(geometry.from_frame(np.asarray(f["xy"], np.float64).reshape(-1, 2),
-                                             origin, theta))
+            lanes.append(
+                geometry.from_frame(np.asarray(f["xy"], np.float64).reshape(-1, 2), origin, theta)
+            )
             lane_ids.append(int(f["id"]))
     sigs = list(record.get("traffic_signals") or [])
     if not sigs:
@@ -247,9 +283,11 @@ def _record_signals(record, n_steps: int):
     for s in sigs:
         states = np.asarray(s["states"], np.int64).reshape(-1)
         if len(states) != n_steps:
-            raise MetricSceneBuildError(f"scenario {record.get('scenario_id', '?')}: signal of "
-                                        f"lane {s['lane_id']} has {len(states)} states, expected "
-                                        f"{n_steps}")
+            raise MetricSceneBuildError(
+                f"scenario {record.get('scenario_id', '?')}: signal of "
+                f"lane {s['lane_id']} has {len(states)} states, expected "
+                f"{n_steps}"
+            )
         stop = geometry.from_frame(np.asarray(s["stop_xy"], np.float64).reshape(2), origin, theta)
         for t in range(n_steps):
             if states[t] != 0:
@@ -264,8 +302,13 @@ def _record_signals(record, n_steps: int):
 SURFACE_STREET = 2
 
 
-def metric_scene_from_scenario(msg, steps: StepConfig = StepConfig.womd(), *,
-                               n_agents: int | None = None, where: str = "scenario") -> MetricScene:
+def metric_scene_from_scenario(
+    msg,
+    steps: StepConfig = StepConfig.womd(),
+    *,
+    n_agents: int | None = None,
+    where: str = "scenario",
+) -> MetricScene:
     """Builds the MetricScene of a WOMD scenario.
 
     Args:
@@ -286,7 +329,16 @@ def metric_scene_from_scenario(msg, steps: StepConfig = StepConfig.womd(), *,
     valid = np.zeros((n, t), bool)
     for i, tr in enumerate(msg.tracks):
         for k, s in enumerate(tr.states):
-            st[i, k] = (s.center_x, s.center_y, s.center_z, s.heading, s.length, s.width, s.height, 0)
+            st[i, k] = (
+                s.center_x,
+                s.center_y,
+                s.center_z,
+                s.heading,
+                s.length,
+                s.width,
+                s.height,
+                0,
+            )
             valid[i, k] = s.valid
     c = steps.current_index
     eval_mask = np.zeros(n, bool)
@@ -298,25 +350,41 @@ def metric_scene_from_scenario(msg, steps: StepConfig = StepConfig.womd(), *,
     for f in msg.map_features:
         kind = f.WhichOneof("feature_data")
         if kind == "road_edge":
-            edges.append(np.asarray([(p.x, p.y, p.z) for p in f.road_edge.polyline],
-                                    np.float32).reshape(-1, 3))
+            edges.append(
+                np.asarray([(p.x, p.y, p.z) for p in f.road_edge.polyline], np.float32).reshape(
+                    -1, 3
+                )
+            )
         elif kind == "lane" and f.lane.type == SURFACE_STREET:
-            lanes.append(np.asarray([(p.x, p.y) for p in f.lane.polyline], np.float32).reshape(-1, 2))
+            lanes.append(
+                np.asarray([(p.x, p.y) for p in f.lane.polyline], np.float32).reshape(-1, 2)
+            )
             lane_ids.append(f.id)
-    signals = [{ls.lane: (ls.state, ls.stop_point.x, ls.stop_point.y) for ls in dms.lane_states}
-               for dms in msg.dynamic_map_states]
+    signals = [
+        {ls.lane: (ls.state, ls.stop_point.x, ls.stop_point.y) for ls in dms.lane_states}
+        for dms in msg.dynamic_map_states
+    ]
     if signals and len(signals) != t:
         raise MetricSceneError(f"{where}: {len(signals)} dynamic map states, expected {t}")
     return make_metric_scene(
-        xyzh=st[..., :4], valid=valid, box=st[:, c, 4:7],
+        xyzh=st[..., :4],
+        valid=valid,
+        box=st[:, c, 4:7],
         object_type=np.array([tr.object_type for tr in msg.tracks], np.int32),
-        object_id=np.array([tr.id for tr in msg.tracks], np.int32), eval_mask=eval_mask,
-        current_index=c, road_edges=edges, lanes=lanes, lane_ids=lane_ids,
-        signals=signals or None, n_agents=n_agents)
+        object_id=np.array([tr.id for tr in msg.tracks], np.int32),
+        eval_mask=eval_mask,
+        current_index=c,
+        road_edges=edges,
+        lanes=lanes,
+        lane_ids=lane_ids,
+        signals=signals or None,
+        n_agents=n_agents,
+    )
 
 
-def metric_scene_from_womd(msg, steps: StepConfig = StepConfig.womd(), *,
-                           where: str = "scenario") -> MetricScene:
+def metric_scene_from_womd(
+    msg, steps: StepConfig = StepConfig.womd(), *, where: str = "scenario"
+) -> MetricScene:
     """The WOSAC metric scene of a WOMD ``Scenario`` message.
 
     ``metric_scene_from_scenario`` (the ``metrics.types`` recipe: all tracks,
@@ -337,12 +405,17 @@ def metric_scene_from_womd(msg, steps: StepConfig = StepConfig.womd(), *,
     c = steps.current_index
     if steps == StepConfig.womd():
         rows = {int(msg.sdc_track_index)} | {int(r.track_index) for r in msg.tracks_to_predict}
-        bad = [int(msg.tracks[k].id) for k in sorted(rows)
-               if k < len(msg.tracks) and len(msg.tracks[k].states) > c
-               and not msg.tracks[k].states[c].valid]
+        bad = [
+            int(msg.tracks[k].id)
+            for k in sorted(rows)
+            if k < len(msg.tracks)
+            and len(msg.tracks[k].states) > c
+            and not msg.tracks[k].states[c].valid
+        ]
         if bad:
-            raise MetricSceneBuildError(f"{where}: evaluated tracks {bad} are not valid at the "
-                                        f"current step {c}")
+            raise MetricSceneBuildError(
+                f"{where}: evaluated tracks {bad} are not valid at the current step {c}"
+            )
     try:
         return metric_scene_from_scenario(msg, steps, where=where)
     except MetricSceneBuildError:
@@ -355,6 +428,7 @@ def metric_scene_from_womd(msg, steps: StepConfig = StepConfig.womd(), *,
 # Padding for batching / compile reuse
 # --------------------------------------------------------------------------------------------
 
+
 def bucket(n: int, minimum: int = 8) -> int:
     """Next power of two >= max(n, minimum): padded sizes that keep recompiles rare."""
     return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
@@ -365,9 +439,16 @@ def round_up(n: int, step: int, minimum: int = 1) -> int:
     return max(minimum, -(-int(n) // step) * step)
 
 
-def pad_scene(scene: MetricScene, *, n_agents: int | None = None, n_edges: int | None = None,
-              edge_points: int | None = None, n_lanes: int | None = None,
-              lane_points: int | None = None, n_signals: int | None = None) -> MetricScene:
+def pad_scene(
+    scene: MetricScene,
+    *,
+    n_agents: int | None = None,
+    n_edges: int | None = None,
+    edge_points: int | None = None,
+    n_lanes: int | None = None,
+    lane_points: int | None = None,
+    n_signals: int | None = None,
+) -> MetricScene:
     """Pads every variable axis of a MetricScene with masked entries (results unchanged).
 
     Sizes left None are rounded up from the scene's own: agents, lanes and signals to powers of
@@ -380,9 +461,14 @@ def pad_scene(scene: MetricScene, *, n_agents: int | None = None, n_edges: int |
     e, v = np.shape(scene.road_edge_valid)
     l, p = np.shape(scene.lane_valid)
     u = np.shape(scene.signal_lane)[0]
-    sizes = dict(n=n_agents or bucket(n), e=n_edges or round_up(e, 8),
-                 v=edge_points or round_up(v, 64), l=n_lanes or bucket(l, 1),
-                 p=lane_points or bucket(p, 2), u=n_signals or bucket(u, 1))
+    sizes = dict(
+        n=n_agents or bucket(n),
+        e=n_edges or round_up(e, 8),
+        v=edge_points or round_up(v, 64),
+        l=n_lanes or bucket(l, 1),
+        p=lane_points or bucket(p, 2),
+        u=n_signals or bucket(u, 1),
+    )
     have = dict(n=n, e=e, v=v, l=l, p=p, u=u)
     for k in sizes:
         if sizes[k] < have[k]:
@@ -394,21 +480,36 @@ def pad_scene(scene: MetricScene, *, n_agents: int | None = None, n_edges: int |
 
     N, E, V, L, P, U = (sizes[k] for k in "nevlpu")
     return MetricScene(
-        xyzh=pad(scene.xyzh, (N, t, 4)), valid=pad(scene.valid, (N, t)),
-        box=pad(scene.box, (N, 3)), object_type=pad(scene.object_type, (N,)),
-        object_id=pad(scene.object_id, (N,), -1), sim_mask=pad(scene.sim_mask, (N,)),
-        eval_mask=pad(scene.eval_mask, (N,)), road_edge=pad(scene.road_edge, (E, V, 3)),
-        road_edge_valid=pad(scene.road_edge_valid, (E, V)), lane_xy=pad(scene.lane_xy, (L, P, 2)),
-        lane_valid=pad(scene.lane_valid, (L, P)), signal_lane=pad(scene.signal_lane, (U,), -1),
-        signal_state=pad(scene.signal_state, (t, U)), signal_stop=pad(scene.signal_stop, (t, U, 2)))
+        xyzh=pad(scene.xyzh, (N, t, 4)),
+        valid=pad(scene.valid, (N, t)),
+        box=pad(scene.box, (N, 3)),
+        object_type=pad(scene.object_type, (N,)),
+        object_id=pad(scene.object_id, (N,), -1),
+        sim_mask=pad(scene.sim_mask, (N,)),
+        eval_mask=pad(scene.eval_mask, (N,)),
+        road_edge=pad(scene.road_edge, (E, V, 3)),
+        road_edge_valid=pad(scene.road_edge_valid, (E, V)),
+        lane_xy=pad(scene.lane_xy, (L, P, 2)),
+        lane_valid=pad(scene.lane_valid, (L, P)),
+        signal_lane=pad(scene.signal_lane, (U,), -1),
+        signal_state=pad(scene.signal_state, (t, U)),
+        signal_stop=pad(scene.signal_stop, (t, U, 2)),
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Futures -> rollouts
 # --------------------------------------------------------------------------------------------
 
-def rollouts_from_futures(record: Mapping[str, Any], global_xy, global_heading, z=None, *,
-                          scene: MetricScene | None = None) -> np.ndarray:
+
+def rollouts_from_futures(
+    record: Mapping[str, Any],
+    global_xy,
+    global_heading,
+    z=None,
+    *,
+    scene: MetricScene | None = None,
+) -> np.ndarray:
     """Aligns global futures on the record's agent rows with a metric scene's track rows, by id.
 
     Args:
@@ -432,13 +533,17 @@ def rollouts_from_futures(record: Mapping[str, Any], global_xy, global_heading, 
     gxy = np.asarray(global_xy, np.float64)
     gh = np.asarray(global_heading, np.float64)
     if gxy.ndim != 4 or gxy.shape[-1] != 2 or gh.shape != gxy.shape[:3]:
-        raise SubmissionError(f"scenario {sid}: futures of shape {gxy.shape} / {gh.shape}, "
-                              f"expected (S, A, T, 2) / (S, A, T)")
+        raise SubmissionError(
+            f"scenario {sid}: futures of shape {gxy.shape} / {gh.shape}, "
+            f"expected (S, A, T, 2) / (S, A, T)"
+        )
     s_dim, a_dim, t_dim = gh.shape
     if a_dim != len(record["agent_ids"]) or t_dim < f:
-        raise SubmissionError(f"scenario {sid}: futures cover {a_dim} agents x {t_dim} steps; the "
-                              f"record has {len(record['agent_ids'])} agent rows and the metric "
-                              f"needs {f} steps")
+        raise SubmissionError(
+            f"scenario {sid}: futures cover {a_dim} agents x {t_dim} steps; the "
+            f"record has {len(record['agent_ids'])} agent rows and the metric "
+            f"needs {f} steps"
+        )
     if z is None:
         if record_kind(record) == "a2":
             z = np.zeros((a_dim, f))
@@ -454,8 +559,9 @@ def rollouts_from_futures(record: Mapping[str, Any], global_xy, global_heading, 
     row_of = {int(i): k for k, i in enumerate(ids) if i >= 0}
     missing = [int(i) for i in scene_ids[sim] if int(i) not in row_of]
     if missing:
-        raise SubmissionError(f"scenario {sid}: sim agents missing from the record's agents: "
-                              f"{missing}")
+        raise SubmissionError(
+            f"scenario {sid}: sim agents missing from the record's agents: {missing}"
+        )
     out = np.zeros((s_dim, len(scene_ids), f, 4), np.float32)
     dst = np.flatnonzero(sim)
     src = np.array([row_of[int(scene_ids[k])] for k in dst], np.int64)

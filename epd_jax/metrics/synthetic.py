@@ -12,29 +12,45 @@ from epd_jax.metrics.config import StepConfig
 from epd_jax.metrics.types import MetricScene, make_metric_scene
 
 
-def _edges(x_min: float, x_max: float, pts_per_poly: int = 30, spacing: float = 2.0, z: float = 0.0,
-           n_side_streets: int = 0):
+def _edges(
+    x_min: float,
+    x_max: float,
+    pts_per_poly: int = 30,
+    spacing: float = 2.0,
+    z: float = 0.0,
+    n_side_streets: int = 0,
+):
     xs = np.arange(x_min, x_max + spacing, spacing)
     polys = []
     # side-street edges perpendicular to the road (clutter like WOMD's many road-edge polylines)
     ys = 10.0 + np.arange(pts_per_poly) * spacing
-    for k, x0 in enumerate(np.linspace(x_min + 30, x_max - 30, max(n_side_streets, 1))[:n_side_streets]):
+    for k, x0 in enumerate(
+        np.linspace(x_min + 30, x_max - 30, max(n_side_streets, 1))[:n_side_streets]
+    ):
         sgn = 1.0 if k % 2 == 0 else -1.0
         polys.append(np.stack([np.full_like(ys, x0), sgn * ys, np.full_like(ys, z)], 1))
     for i in range(0, len(xs) - 1, pts_per_poly - 1):
-        seg = xs[i: i + pts_per_poly]
+        seg = xs[i : i + pts_per_poly]
         if len(seg) < 2:
             continue
-        lower = np.stack([seg, np.full_like(seg, -7.0), np.full_like(seg, z)], 1)   # runs +x
+        lower = np.stack([seg, np.full_like(seg, -7.0), np.full_like(seg, z)], 1)  # runs +x
         upper = np.stack([seg[::-1], np.full_like(seg, 7.0), np.full_like(seg, z)], 1)  # runs -x
         polys += [lower, upper]
     return polys
 
 
-def synthetic_scene(n_agents: int = 50, steps: StepConfig = StepConfig.womd(), n_eval: int = 8,
-                    seed: int = 0, n_pedestrians: int = 4, z: float = 0.0,
-                    n_agents_padded: int | None = None, edge_spacing: float = 2.0,
-                    edge_points: int = 30, n_side_streets: int = 0) -> MetricScene:
+def synthetic_scene(
+    n_agents: int = 50,
+    steps: StepConfig = StepConfig.womd(),
+    n_eval: int = 8,
+    seed: int = 0,
+    n_pedestrians: int = 4,
+    z: float = 0.0,
+    n_agents_padded: int | None = None,
+    edge_spacing: float = 2.0,
+    edge_points: int = 30,
+    n_side_streets: int = 0,
+) -> MetricScene:
     """Builds a realistic-looking synthetic scene.
 
     Args:
@@ -73,7 +89,7 @@ def synthetic_scene(n_agents: int = 50, steps: StepConfig = StepConfig.womd(), n
             # one base speed per lane, so followers keep their gaps (no collisions in the log)
             v = lane_speed[lane] + 0.8 * np.sin(0.3 * t + phase[lane]) + rng.uniform(-0.2, 0.2)
             x = -40.0 + 18.0 * (i // 4) + rng.uniform(-2, 2) + np.cumsum(v) * steps.dt
-            y = y_a + 0.3 * np.sin(0.4 * t + rng.uniform(0, 6))   # lateral wander
+            y = y_a + 0.3 * np.sin(0.4 * t + rng.uniform(0, 6))  # lateral wander
             box[i] = (rng.uniform(4.2, 5.2), rng.uniform(1.8, 2.1), 1.6)
         dx, dy = np.gradient(x), np.gradient(y)
         h = np.arctan2(dy, dx)
@@ -82,31 +98,38 @@ def synthetic_scene(n_agents: int = 50, steps: StepConfig = StepConfig.womd(), n
     c = steps.current_index
     for i in rng.choice(n_agents, size=max(n_agents // 6, 1), replace=False):
         a = rng.integers(c + 1, steps.n_total - 5)
-        valid[i, a: a + rng.integers(2, 8)] = False          # occlusion gap in the future
+        valid[i, a : a + rng.integers(2, 8)] = False  # occlusion gap in the future
     for i in rng.choice(n_agents, size=max(n_agents // 8, 1), replace=False):
-        valid[i, : rng.integers(1, c)] = False                # late appearance
-    xyzh[~valid] = 0.0                                        # WOMD stores invalid states as 0
+        valid[i, : rng.integers(1, c)] = False  # late appearance
+    xyzh[~valid] = 0.0  # WOMD stores invalid states as 0
     ids = rng.permutation(np.arange(100, 100 + 3 * n_agents))[:n_agents]
     eval_mask = np.zeros(n_agents, bool)
     eval_mask[:n_eval] = True
     x_max = float(np.max(np.abs(xyzh[..., 0]))) + 20.0
-    return make_metric_scene(xyzh=xyzh, valid=valid, box=box, object_type=otype, object_id=ids,
-                             eval_mask=eval_mask, current_index=c,
-                             road_edges=_edges(-x_max, x_max, edge_points, edge_spacing, z,
-                                                n_side_streets),
-                             n_agents=n_agents_padded)
+    return make_metric_scene(
+        xyzh=xyzh,
+        valid=valid,
+        box=box,
+        object_type=otype,
+        object_id=ids,
+        eval_mask=eval_mask,
+        current_index=c,
+        road_edges=_edges(-x_max, x_max, edge_points, edge_spacing, z, n_side_streets),
+        n_agents=n_agents_padded,
+    )
 
 
-def logged_rollouts(scene: MetricScene, steps: StepConfig, n_rollouts: int = 32, noise: float = 0.0,
-                    seed: int = 0) -> np.ndarray:
+def logged_rollouts(
+    scene: MetricScene, steps: StepConfig, n_rollouts: int = 32, noise: float = 0.0, seed: int = 0
+) -> np.ndarray:
     """Replays the log (invalid future steps filled by the last valid state) plus optional noise.
 
     Returns:
       (R, N, F, 4) float32.
     """
     c = steps.current_index
-    fut = np.array(scene.xyzh[:, c + 1:], np.float64)
-    v = np.asarray(scene.valid)[:, c + 1:]
+    fut = np.array(scene.xyzh[:, c + 1 :], np.float64)
+    v = np.asarray(scene.valid)[:, c + 1 :]
     prev = np.asarray(scene.xyzh)[:, c]
     for j in range(fut.shape[1]):
         fut[:, j] = np.where(v[:, j, None], fut[:, j], prev)
@@ -117,8 +140,13 @@ def logged_rollouts(scene: MetricScene, steps: StepConfig, n_rollouts: int = 32,
     return out.astype(np.float32)
 
 
-def constant_velocity_rollouts(scene: MetricScene, steps: StepConfig, n_rollouts: int = 32,
-                               speed_noise: float = 0.0, seed: int = 0) -> np.ndarray:
+def constant_velocity_rollouts(
+    scene: MetricScene,
+    steps: StepConfig,
+    n_rollouts: int = 32,
+    speed_noise: float = 0.0,
+    seed: int = 0,
+) -> np.ndarray:
     """Constant-velocity extrapolation from the last two history steps (heading kept).
 
     Returns:

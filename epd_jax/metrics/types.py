@@ -40,7 +40,6 @@ import dataclasses
 from typing import Any, Callable, Mapping, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
@@ -102,9 +101,16 @@ class MetricScene:
         l, p = np.shape(self.lane_valid)
         u = np.shape(self.signal_lane)[0]
         expect = {
-            "xyzh": (n, t, 4), "box": (n, 3), "object_type": (n,), "object_id": (n,),
-            "sim_mask": (n,), "eval_mask": (n,), "road_edge": (e, v, 3), "lane_xy": (l, p, 2),
-            "signal_state": (t, u), "signal_stop": (t, u, 2),
+            "xyzh": (n, t, 4),
+            "box": (n, 3),
+            "object_type": (n,),
+            "object_id": (n,),
+            "sim_mask": (n,),
+            "eval_mask": (n,),
+            "road_edge": (e, v, 3),
+            "lane_xy": (l, p, 2),
+            "signal_state": (t, u),
+            "signal_stop": (t, u, 2),
         }
         for name, shape in expect.items():
             got = tuple(np.shape(getattr(self, name)))
@@ -113,8 +119,10 @@ class MetricScene:
         sim = np.asarray(self.sim_mask, bool)
         ev = np.asarray(self.eval_mask, bool)
         if np.any(ev & ~sim):
-            raise MetricSceneError(f"{where}: evaluated agents must be sim agents "
-                                   f"(ids {np.asarray(self.object_id)[ev & ~sim].tolist()})")
+            raise MetricSceneError(
+                f"{where}: evaluated agents must be sim agents "
+                f"(ids {np.asarray(self.object_id)[ev & ~sim].tolist()})"
+            )
         if not ev.any():
             raise MetricSceneError(f"{where}: no evaluated agent")
         ids = np.asarray(self.object_id)[sim]
@@ -162,6 +170,7 @@ def metric_names() -> list[str]:
 
 
 # --- building scenes and rollouts (numpy, outside jit) -------------------------------------------
+
 
 def _pad_rows(rows: Sequence[np.ndarray], width: int, n_rows: int, dim: int):
     out = np.zeros((n_rows, width, dim), np.float32)
@@ -225,7 +234,9 @@ def make_metric_scene(
     for e in road_edges:
         e = np.asarray(e, np.float32)
         if e.ndim != 2 or e.shape[1] not in (2, 3):
-            raise MetricSceneError(f"make_metric_scene: road edge of shape {e.shape}, expected (k, 2|3)")
+            raise MetricSceneError(
+                f"make_metric_scene: road edge of shape {e.shape}, expected (k, 2|3)"
+            )
         if e.shape[1] == 2:
             e = np.concatenate([e, np.zeros((len(e), 1), np.float32)], 1)
         if len(e) >= 2:
@@ -235,8 +246,10 @@ def make_metric_scene(
     v = max(len(e) for e in edges) if edge_points is None else edge_points
     ne = len(edges) if n_edges is None else n_edges
     if v < max(len(e) for e in edges) or ne < len(edges):
-        raise MetricSceneError(f"make_metric_scene: road edges need ({len(edges)}, "
-                               f"{max(len(e) for e in edges)}), padded sizes are ({ne}, {v})")
+        raise MetricSceneError(
+            f"make_metric_scene: road edges need ({len(edges)}, "
+            f"{max(len(e) for e in edges)}), padded sizes are ({ne}, {v})"
+        )
     road_edge, road_edge_valid = _pad_rows(edges, v, ne, 3)
 
     lane_list, id_list = [], []
@@ -276,18 +289,28 @@ def make_metric_scene(
     if n_signals is not None:
         u = signal_lane.shape[0]
         if n_signals < u:
-            raise MetricSceneError(f"make_metric_scene: {u} signals do not fit n_signals={n_signals}")
+            raise MetricSceneError(
+                f"make_metric_scene: {u} signals do not fit n_signals={n_signals}"
+            )
         signal_lane = np.concatenate([signal_lane, np.full((n_signals - u,), -1, np.int32)])
         signal_state = np.concatenate([signal_state, np.zeros((t, n_signals - u), np.int32)], 1)
         signal_stop = np.concatenate([signal_stop, np.zeros((t, n_signals - u, 2), np.float32)], 1)
     scene = MetricScene(
-        xyzh=pad_agents(xyzh), valid=valid, box=pad_agents(np.asarray(box, np.float32)),
+        xyzh=pad_agents(xyzh),
+        valid=valid,
+        box=pad_agents(np.asarray(box, np.float32)),
         object_type=pad_agents(np.asarray(object_type, np.int32)),
         object_id=pad_agents(np.asarray(object_id, np.int32), fill=-1),
         sim_mask=valid[:, current_index].copy(),
         eval_mask=pad_agents(np.asarray(eval_mask, bool)),
-        road_edge=road_edge, road_edge_valid=road_edge_valid, lane_xy=lane_xy, lane_valid=lane_valid,
-        signal_lane=signal_lane, signal_state=signal_state, signal_stop=signal_stop)
+        road_edge=road_edge,
+        road_edge_valid=road_edge_valid,
+        lane_xy=lane_xy,
+        lane_valid=lane_valid,
+        signal_lane=signal_lane,
+        signal_state=signal_state,
+        signal_stop=signal_stop,
+    )
     scene.validate("make_metric_scene")
     return scene
 
@@ -319,8 +342,10 @@ def rollouts_from_joint_scenes(
     if not scenario_id:
         raise SubmissionError("submission: scenario_id is not set")
     if len(joint_scenes) != n_rollouts:
-        raise SubmissionError(f"submission {scenario_id}: {len(joint_scenes)} joint scenes, "
-                              f"expected exactly {n_rollouts}")
+        raise SubmissionError(
+            f"submission {scenario_id}: {len(joint_scenes)} joint scenes, "
+            f"expected exactly {n_rollouts}"
+        )
     ids = np.asarray(scene.object_id)
     sim = np.asarray(scene.sim_mask, bool)
     row_of = {int(i): k for k, i in enumerate(ids) if sim[k]}
@@ -328,20 +353,27 @@ def rollouts_from_joint_scenes(
     for r, js in enumerate(joint_scenes):
         got = [int(x) for x in np.asarray(js["object_id"]).reshape(-1)]
         if len(set(got)) != len(got):
-            raise SubmissionError(f"submission {scenario_id}, joint scene {r}: duplicate object ids")
+            raise SubmissionError(
+                f"submission {scenario_id}, joint scene {r}: duplicate object ids"
+            )
         missing = sorted(set(row_of) - set(got))
         extra = sorted(set(got) - set(row_of))
         if missing:
-            raise SubmissionError(f"submission {scenario_id}, joint scene {r}: sim agents "
-                                  f"missing: {missing}")
+            raise SubmissionError(
+                f"submission {scenario_id}, joint scene {r}: sim agents missing: {missing}"
+            )
         if extra:
-            raise SubmissionError(f"submission {scenario_id}, joint scene {r}: object ids that are "
-                                  f"not sim agents: {extra}")
+            raise SubmissionError(
+                f"submission {scenario_id}, joint scene {r}: object ids that are "
+                f"not sim agents: {extra}"
+            )
         for c, key in enumerate(("center_x", "center_y", "center_z", "heading")):
             vals = np.asarray(js[key], np.float32)
             if vals.shape != (len(got), n_sim_steps):
-                raise SubmissionError(f"submission {scenario_id}, joint scene {r}: {key} has shape "
-                                      f"{vals.shape}, expected ({len(got)}, {n_sim_steps})")
+                raise SubmissionError(
+                    f"submission {scenario_id}, joint scene {r}: {key} has shape "
+                    f"{vals.shape}, expected ({len(got)}, {n_sim_steps})"
+                )
             for k, oid in enumerate(got):
                 out[r, row_of[oid], :, c] = vals[k]
     return out
@@ -406,8 +438,14 @@ def stack_scenes(scenes: Sequence[MetricScene]) -> MetricScene:
 
 A2_BOXES = {
     # A2 type -> (WOMD object type, length, width, height), REFERENCE §9.3.
-    "vehicle": (1, 4.8, 2.0, 1.0), "bus": (1, 12.0, 2.5, 2.5), "pedestrian": (2, 0.6, 0.6, 1.7),
-    "motorcyclist": (3, 2.0, 0.6, 1.7), "cyclist": (3, 2.0, 0.6, 1.7), "unknown": (0, 0.5, 0.5, 1.0),
-    "static": (4, 0.5, 0.5, 1.0), "background": (4, 0.5, 0.5, 1.0),
-    "construction": (4, 0.5, 0.5, 1.0), "riderless_bicycle": (4, 0.5, 0.5, 1.0),
+    "vehicle": (1, 4.8, 2.0, 1.0),
+    "bus": (1, 12.0, 2.5, 2.5),
+    "pedestrian": (2, 0.6, 0.6, 1.7),
+    "motorcyclist": (3, 2.0, 0.6, 1.7),
+    "cyclist": (3, 2.0, 0.6, 1.7),
+    "unknown": (0, 0.5, 0.5, 1.0),
+    "static": (4, 0.5, 0.5, 1.0),
+    "background": (4, 0.5, 0.5, 1.0),
+    "construction": (4, 0.5, 0.5, 1.0),
+    "riderless_bicycle": (4, 0.5, 0.5, 1.0),
 }

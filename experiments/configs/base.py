@@ -18,11 +18,19 @@ _VARIANTS = {
     "base": {},
     "S": {"model.hidden": 64, "model.num_heads": 4, "model.num_freq_bands": 32},
     "smoke": {
-        "model.hidden": 16, "model.num_heads": 2, "model.num_freq_bands": 4,
+        "model.hidden": 16,
+        "model.num_heads": 2,
+        "model.num_freq_bands": 4,
         "model.num_denoiser_layers": 1,
-        "train.batch_size": 4, "train.epochs": 2, "train.warmup_epochs": 1, "train.max_steps": 20,
-        "train.log_every": 5, "train.checkpoint_every": 10, "train.keep_checkpoints": 2,
-        "eval.num_samples": 4, "eval.ddim_steps": 5,
+        "train.batch_size": 4,
+        "train.epochs": 2,
+        "train.warmup_epochs": 1,
+        "train.max_steps": 20,
+        "train.log_every": 5,
+        "train.checkpoint_every": 10,
+        "train.keep_checkpoints": 2,
+        "eval.num_samples": 4,
+        "eval.ddim_steps": 5,
     },
 }
 

@@ -21,8 +21,9 @@ import pathlib
 import platform
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                                   "intra_op_parallelism_threads=1")
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -36,8 +37,9 @@ R = 32
 
 def womd_like():
     st = StepConfig.womd()
-    sc = synthetic.synthetic_scene(50, st, n_eval=8, seed=0, edge_spacing=0.5, edge_points=726,
-                                   n_side_streets=22)
+    sc = synthetic.synthetic_scene(
+        50, st, n_eval=8, seed=0, edge_spacing=0.5, edge_points=726, n_side_streets=22
+    )
     return "womd", st, sc
 
 
@@ -54,21 +56,36 @@ def a2_like():
     seg = np.linalg.norm(np.diff(ring[:, :2], axis=0), axis=1)
     s = np.r_[0, np.cumsum(seg)]
     u = np.linspace(0, s[-1], int(s[-1]) + 1)
-    dense = np.stack([np.interp(u, s, ring[:, 0]), np.interp(u, s, ring[:, 1]), np.zeros_like(u)], 1)
-    sc = make_metric_scene(xyzh=np.asarray(sc.xyzh) * np.array([1, 1, 0, 1], np.float32),
-                           valid=sc.valid, box=sc.box, object_type=sc.object_type,
-                           object_id=sc.object_id, eval_mask=sc.eval_mask,
-                           current_index=st.current_index, road_edges=[dense])
+    dense = np.stack(
+        [np.interp(u, s, ring[:, 0]), np.interp(u, s, ring[:, 1]), np.zeros_like(u)], 1
+    )
+    sc = make_metric_scene(
+        xyzh=np.asarray(sc.xyzh) * np.array([1, 1, 0, 1], np.float32),
+        valid=sc.valid,
+        box=sc.box,
+        object_type=sc.object_type,
+        object_id=sc.object_id,
+        eval_mask=sc.eval_mask,
+        current_index=st.current_index,
+        road_edges=[dense],
+    )
     return "a2", st, sc
 
 
 def real_womd():
-    paths = sorted(glob.glob(str(pathlib.Path(__file__).resolve().parents[3]
-                                 / "shared/data/real/womd/scenario_proto/*.tfrecord")))
+    paths = sorted(
+        glob.glob(
+            str(
+                pathlib.Path(__file__).resolve().parents[3]
+                / "shared/data/real/womd/scenario_proto/*.tfrecord"
+            )
+        )
+    )
     if not paths:
         return None
     from data_prep import waymo
     from epd_jax.metrics.scene import metric_scene_from_scenario
+
     _, msg = next(waymo.read_scenarios(paths[0]))
     return "real_womd", StepConfig.womd(), metric_scene_from_scenario(msg, StepConfig.womd())
 
@@ -87,17 +104,25 @@ def bench(name, st, sc, cfg, runs):
     inputs = jax.block_until_ready([rolls + jnp.float32(0.01 * i) for i in range(runs)])
     outs = []
 
-    def score_next():                                       # new inputs each run
+    def score_next():  # new inputs each run
         outs.append(compiled(scene, inputs[len(outs)]))
         return outs[-1]
 
     med, _ = median_time(score_next, runs, warmup=0)
     out = outs[-1]
-    res = dict(scene=name, config=cfg, agents=int(np.sum(np.asarray(sc.sim_mask))), evaluated=n_eval,
-               steps=f"{st.current_index}/{st.n_sim}/{st.n_total}",
-               road_edge=list(np.shape(sc.road_edge)), compile_s=round(t_compile, 2),
-               median_s=round(med, 3), scenarios_per_s=round(1 / med, 2),
-               temp_memory_mb=round(temp_mb, 1), meta=round(float(out["realism_meta_metric"]), 4))
+    res = dict(
+        scene=name,
+        config=cfg,
+        agents=int(np.sum(np.asarray(sc.sim_mask))),
+        evaluated=n_eval,
+        steps=f"{st.current_index}/{st.n_sim}/{st.n_total}",
+        road_edge=list(np.shape(sc.road_edge)),
+        compile_s=round(t_compile, 2),
+        median_s=round(med, 3),
+        scenarios_per_s=round(1 / med, 2),
+        temp_memory_mb=round(temp_mb, 1),
+        meta=round(float(out["realism_meta_metric"]), 4),
+    )
     print(json.dumps(res))
     return res
 
@@ -107,9 +132,16 @@ def main():
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--json", default="")
     args = ap.parse_args()
-    print(json.dumps(dict(jax=jax.__version__, device=str(jax.devices()[0]),
-                          cpu=platform.processor() or platform.machine(),
-                          affinity=len(os.sched_getaffinity(0)))))
+    print(
+        json.dumps(
+            dict(
+                jax=jax.__version__,
+                device=str(jax.devices()[0]),
+                cpu=platform.processor() or platform.machine(),
+                affinity=len(os.sched_getaffinity(0)),
+            )
+        )
+    )
     results = []
     name, st, sc = womd_like()
     for cfg in ("2024", "2025"):

@@ -28,13 +28,15 @@ def synthetic_inputs(a: int, m: int, seed: int = 0) -> dict:
     return {
         "agent_pos": rng.uniform(-50, 50, (a, 2)).astype(f32),
         "agent_heading": rng.uniform(-np.pi, np.pi, a).astype(f32),
-        "agent_valid": np.ones(a, bool), "agent_current": np.ones(a, bool),
+        "agent_valid": np.ones(a, bool),
+        "agent_current": np.ones(a, bool),
         "agent_type": rng.integers(0, 10, a).astype(np.int32),
         "time_window": np.tile(np.array([0.0, 4.9], f32), (a, 1)),
         "hist_input": rng.normal(0, 5, (a, 10)).astype(f32),
         "map_pos": rng.uniform(-60, 60, (m, 2)).astype(f32),
         "map_heading": rng.uniform(-np.pi, np.pi, m).astype(f32),
-        "map_valid": np.ones(m, bool), "map_type": rng.integers(0, 4, m).astype(np.int32),
+        "map_valid": np.ones(m, bool),
+        "map_type": rng.integers(0, 4, m).astype(np.int32),
         "map_input": rng.normal(0, 3, (m, 6)).astype(f32),
     }
 
@@ -49,8 +51,9 @@ def main(argv=None) -> None:
     model = EPDiffuser(ModelConfig(), nnx.Rngs(0))
     graphdef, state = nnx.split(model)
     inp = jax.tree.map(jnp.asarray, synthetic_inputs(args.agents, args.map))
-    x_t = jnp.asarray(np.random.default_rng(1).normal(size=(args.samples, args.agents, 12)),
-                      jnp.float32)
+    x_t = jnp.asarray(
+        np.random.default_rng(1).normal(size=(args.samples, args.agents, 12)), jnp.float32
+    )
     t = jnp.full((args.samples, args.agents), 500, jnp.int32)
 
     @jax.jit
@@ -78,15 +81,20 @@ def main(argv=None) -> None:
     cache = jax.block_until_ready(prepare(state, enc))
     jax.block_until_ready(denoise_cached(state, cache, x_t, t))
     t3 = time.perf_counter()
-    print(f"compile+first call: encode {t1 - t0:.1f} s, denoise {t2 - t1:.1f} s, "
-          f"prepare+denoise_cached {t3 - t2:.1f} s")
-    for name, fn in (("encode", lambda: encode(state, inp)),
-                     ("denoise", lambda: denoise(state, enc, x_t, t)),
-                     ("prepare", lambda: prepare(state, enc)),
-                     ("denoise_cached", lambda: denoise_cached(state, cache, x_t, t))):
+    print(
+        f"compile+first call: encode {t1 - t0:.1f} s, denoise {t2 - t1:.1f} s, "
+        f"prepare+denoise_cached {t3 - t2:.1f} s"
+    )
+    for name, fn in (
+        ("encode", lambda: encode(state, inp)),
+        ("denoise", lambda: denoise(state, enc, x_t, t)),
+        ("prepare", lambda: prepare(state, enc)),
+        ("denoise_cached", lambda: denoise_cached(state, cache, x_t, t)),
+    ):
         med, ts = median_time(fn, args.repeats, warmup=0)  # warmed up by the first calls above
-        print(f"{name:15s} median {1e3 * med:8.2f} ms   "
-              f"min {1e3 * min(ts):8.2f} ms   (n={len(ts)})")
+        print(
+            f"{name:15s} median {1e3 * med:8.2f} ms   min {1e3 * min(ts):8.2f} ms   (n={len(ts)})"
+        )
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ def plain_fourier_sum(x, freqs, w1, b1, ln_s, ln_b, w2, b2, eps=1e-5):
     """The same function as ``layers.fourier_mlp_sum`` in plain jnp (left to autodiff)."""
     out = 0.0
     for d in range(x.shape[-1]):
-        u = x[:, d:d + 1]
+        u = x[:, d : d + 1]
         ang = 2.0 * math.pi * u * freqs[d][None, :]
         z = jnp.concatenate([jnp.cos(ang), jnp.sin(ang), u], axis=-1) @ w1[d] + b1[d][None, :]
         mu = jnp.mean(z, axis=-1, keepdims=True)
@@ -51,17 +51,24 @@ def main(argv=None) -> None:
     print(f"2048^2 fp32 matmul: {matmul_gflops(2048, r):.1f} GFLOP/s")
 
     fe = layers.FourierEmbedding(5, 128, 64, 1e-5, rngs=nnx.Rngs(0))
-    p = [jnp.asarray(getattr(fe, k)[...]) for k in
-         ("freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")]
+    p = [
+        jnp.asarray(getattr(fe, k)[...])
+        for k in ("freqs", "w1", "b1", "ln_scale", "ln_bias", "w2", "b2")
+    ]
     x = jnp.asarray(rng.normal(0, 1, (25600, 5)), jnp.float32)
     ct = jnp.asarray(rng.normal(0, 1, (25600, 128)), jnp.float32)
     ours = lambda x, *p: layers.fourier_mlp_sum(x, *p, 1e-5)  # noqa: E731
-    for name, f in (("fourier_mlp_sum (custom VJP)", ours), ("plain jnp + autodiff", plain_fourier_sum)):
+    for name, f in (
+        ("fourier_mlp_sum (custom VJP)", ours),
+        ("plain jnp + autodiff", plain_fourier_sum),
+    ):
         jf = jax.jit(f)
         fwd = 1e3 * median_time(lambda: jf(x, *p), r)[0]
         grad = jax.jit(jax.grad(lambda p, x: jnp.sum(f(x, *p) * ct)))
-        print(f"edge Fourier MLPs, 25,600 x 5: {name:30s} fwd {fwd:7.1f} ms   "
-              f"fwd+bwd {1e3 * median_time(lambda: grad(p, x), r)[0]:7.1f} ms")
+        print(
+            f"edge Fourier MLPs, 25,600 x 5: {name:30s} fwd {fwd:7.1f} ms   "
+            f"fwd+bwd {1e3 * median_time(lambda: grad(p, x), r)[0]:7.1f} ms"
+        )
 
     for bip, nd, ns in ((False, 160, 160), (True, 64, 160)):
         m = layers.AttentionLayer(128, 8, 0.1, 4, 1e-5, bipartite=bip, rngs=nnx.Rngs(0))
@@ -79,14 +86,17 @@ def main(argv=None) -> None:
                 y = mm.attend_edges(xd, k, v, rr, mk, key=key)
             else:
                 y = mm.attend(xd, k, v, *mm.project_edges(rr), mk, key=key)
-            return jnp.sum(y ** 2)
+            return jnp.sum(y**2)
 
         for reassociate in (True, False):
-            g = jax.jit(jax.grad(lambda st, xd, rr, ra=reassociate: loss(st, xd, rr, ra),
-                                 argnums=(0, 2)))
-            print(f"attention {nd}x{ns}, 1 sample, fwd+bwd: "
-                  f"{'reassociated edge terms' if reassociate else 'projected edges':24s} "
-                  f"{1e3 * median_time(lambda: g(st, xd, rr), r)[0]:7.1f} ms")
+            g = jax.jit(
+                jax.grad(lambda st, xd, rr, ra=reassociate: loss(st, xd, rr, ra), argnums=(0, 2))
+            )
+            print(
+                f"attention {nd}x{ns}, 1 sample, fwd+bwd: "
+                f"{'reassociated edge terms' if reassociate else 'projected edges':24s} "
+                f"{1e3 * median_time(lambda: g(st, xd, rr), r)[0]:7.1f} ms"
+            )
 
     mask = jnp.asarray(rng.random((50, 150)) < 0.9)
     for s in (6, 32):
@@ -99,19 +109,25 @@ def main(argv=None) -> None:
             return jnp.transpose(jnp.sum(al[..., None] * kf[:, :, None], axis=-2), (2, 0, 1, 3))
 
         def gemm(q, kf):  # normalised weights, messages einsum'd straight into (S, i, h, d)
-            al = layers._masked_softmax(jnp.einsum("sihd,ihjd->ihsj", q, kf),
-                                        mask[:, None, None, :])
+            al = layers._masked_softmax(
+                jnp.einsum("sihd,ihjd->ihsj", q, kf), mask[:, None, None, :]
+            )
             return jnp.einsum("ihsj,ihjd->sihd", al, kf)
 
         def deferred(q, kf):  # the sampler's form: unnormalised weights, natural dot order
             e, scale = layers._softmax_numerators(layers._edge_logits(q, kf), mask)
             return layers._sample_major(layers._edge_messages(e, kf) * scale)
 
-        for name, f in (("broadcast-reduce", bcast), ("batched matmul", gemm),
-                        ("deferred softmax", deferred)):
+        for name, f in (
+            ("broadcast-reduce", bcast),
+            ("batched matmul", gemm),
+            ("deferred softmax", deferred),
+        ):
             jf = jax.jit(f)
-            print(f"cached pl2a logits + softmax + messages, {s:2d} samples: {name:18s} "
-                  f"{1e3 * median_time(lambda: jf(q, kf), r)[0]:7.2f} ms")
+            print(
+                f"cached pl2a logits + softmax + messages, {s:2d} samples: {name:18s} "
+                f"{1e3 * median_time(lambda: jf(q, kf), r)[0]:7.2f} ms"
+            )
 
 
 if __name__ == "__main__":

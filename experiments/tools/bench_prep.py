@@ -39,9 +39,14 @@ REAL = REPO.parent / "shared" / "data" / "real" / "argoverse2" / "motion_forecas
 PRIORS = REPO.parent / "shared" / "data" / "priors"
 
 
-def copy_scenario_as(src: pathlib.Path, dst_root: pathlib.Path, new_id: str,
-                     table_fn: Callable | None = None, map_fn: Callable | None = None,
-                     raw_bytes_fn: Callable | None = None) -> pathlib.Path:
+def copy_scenario_as(
+    src: pathlib.Path,
+    dst_root: pathlib.Path,
+    new_id: str,
+    table_fn: Callable | None = None,
+    map_fn: Callable | None = None,
+    raw_bytes_fn: Callable | None = None,
+) -> pathlib.Path:
     """Copies an A2 scenario folder under ``new_id`` (files renamed, ``scenario_id`` column
     rewritten), optionally altering the table, the map JSON or the parquet bytes.
 
@@ -57,8 +62,9 @@ def copy_scenario_as(src: pathlib.Path, dst_root: pathlib.Path, new_id: str,
     d.mkdir(parents=True)
     table = pq.read_table(parquet)
     idx = table.schema.get_field_index("scenario_id")
-    table = table.set_column(idx, "scenario_id",
-                             pa.array([new_id] * len(table), table.schema.field(idx).type))
+    table = table.set_column(
+        idx, "scenario_id", pa.array([new_id] * len(table), table.schema.field(idx).type)
+    )
     if table_fn:
         table = table_fn(table)
     out = d / f"scenario_{new_id}.parquet"
@@ -92,8 +98,9 @@ def _line_search_timer() -> list[float] | None:
     return spent
 
 
-def one_run(folders: list[str], out: pathlib.Path, workers: int, priors,
-            compression: str | None = None) -> dict:
+def one_run(
+    folders: list[str], out: pathlib.Path, workers: int, priors, compression: str | None = None
+) -> dict:
     from data_prep import shards
     from data_prep.executor import LocalExecutor
     from epd_jax.schema import SceneSizes
@@ -101,10 +108,19 @@ def one_run(folders: list[str], out: pathlib.Path, workers: int, priors,
     spent = _line_search_timer()
     t0 = time.perf_counter()
     summary = shards.build_dataset(
-        folders, out, sizes=SceneSizes(), dataset="argoverse2", split="train", priors=priors,
-        priors_identity=priors.identity(), prepare="data_prep.scene:prepare_scenario",
-        executor=LocalExecutor(workers), shard_size=max(1, len(folders) // max(workers, 1)),
-        compression=compression, overwrite=True)
+        folders,
+        out,
+        sizes=SceneSizes(),
+        dataset="argoverse2",
+        split="train",
+        priors=priors,
+        priors_identity=priors.identity(),
+        prepare="data_prep.scene:prepare_scenario",
+        executor=LocalExecutor(workers),
+        shard_size=max(1, len(folders) // max(workers, 1)),
+        compression=compression,
+        overwrite=True,
+    )
     wall = time.perf_counter() - t0
     if summary.manifest["num_skipped"]:
         raise RuntimeError(f"benchmark scenes were skipped: {summary.manifest['skipped'][:2]}")
@@ -113,10 +129,14 @@ def one_run(folders: list[str], out: pathlib.Path, workers: int, priors,
         for k, v in t.items():
             phases[k] = phases.get(k, 0.0) + v
     per_scene = [sum(t.values()) for t in summary.timings]
-    return {"wall_s": wall, "phases_s": phases, "prepare_s": sum(per_scene),
-            "per_scene_median_s": statistics.median(per_scene),
-            "line_search_s": spent[0] if spent is not None and workers <= 1 else None,
-            "bytes": sum(s["bytes"] for s in summary.manifest["shards"])}
+    return {
+        "wall_s": wall,
+        "phases_s": phases,
+        "prepare_s": sum(per_scene),
+        "per_scene_median_s": statistics.median(per_scene),
+        "line_search_s": spent[0] if spent is not None and workers <= 1 else None,
+        "bytes": sum(s["bytes"] for s in summary.manifest["shards"]),
+    }
 
 
 def _rounds(args, count: int) -> list[dict]:
@@ -127,8 +147,9 @@ def _rounds(args, count: int) -> list[dict]:
     priors = load_priors(PRIORS, "argoverse2")
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_prep_"))
     try:
-        folders = [str(copy_scenario_as(src, tmp / "raw", f"bench-{i:05d}"))
-                   for i in range(args.scenes)]
+        folders = [
+            str(copy_scenario_as(src, tmp / "raw", f"bench-{i:05d}")) for i in range(args.scenes)
+        ]
         comp = None if args.compression == "none" else args.compression
         return [one_run(folders, tmp / "out", args.workers, priors, comp) for _ in range(count)]
     finally:
@@ -137,9 +158,17 @@ def _rounds(args, count: int) -> list[dict]:
 
 def _subprocess_round(args, tree: pathlib.Path | None) -> dict:
     """One round in a fresh interpreter, importing ``data_prep`` from ``tree`` (None: this one)."""
-    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--one-round",
-           "--scenes", str(args.scenes), "--workers", str(args.workers),
-           "--compression", args.compression]
+    cmd = [
+        sys.executable,
+        str(pathlib.Path(__file__).resolve()),
+        "--one-round",
+        "--scenes",
+        str(args.scenes),
+        "--workers",
+        str(args.workers),
+        "--compression",
+        args.compression,
+    ]
     env = dict(__import__("os").environ)
     root = tree if tree is not None else REPO
     env["PYTHONPATH"] = str(root) + (":" + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -164,12 +193,14 @@ def _summary(args, runs: list[dict]) -> dict:
         "time_share": {k: round(v, 3) for k, v in shares.items()},
         "bytes_per_scene": med["bytes"] // args.scenes,
         f"projection_{args.target}_scenes_{args.cores}_cores_h": round(hours, 2),
-        f"projection_{args.target}_scenes_disk_GB": round(med["bytes"] / args.scenes
-                                                          * args.target / 1e9, 1),
+        f"projection_{args.target}_scenes_disk_GB": round(
+            med["bytes"] / args.scenes * args.target / 1e9, 1
+        ),
     }
     if med.get("line_search_s") is not None:
         out["line_search_share_of_map_fit"] = round(
-            med["line_search_s"] / max(med["phases_s"].get("map_fit", 0.0), 1e-12), 3)
+            med["line_search_s"] / max(med["phases_s"].get("map_fit", 0.0), 1e-12), 3
+        )
         out["line_search_share_of_run"] = round(med["line_search_s"] / med["wall_s"], 3)
     return out
 
@@ -182,17 +213,26 @@ def main() -> None:
     ap.add_argument("--target", type=int, default=200_000)
     ap.add_argument("--cores", type=int, default=16)
     ap.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
-    ap.add_argument("--against", type=pathlib.Path, default=None,
-                    help="another checkout: alternate rounds with its data_prep (before/after)")
+    ap.add_argument(
+        "--against",
+        type=pathlib.Path,
+        default=None,
+        help="another checkout: alternate rounds with its data_prep (before/after)",
+    )
     ap.add_argument("--one-round", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
 
     if args.one_round:  # a subprocess of --against: one run, raw numbers as one JSON line
         print(json.dumps(_rounds(args, 1)[0]))
         return
-    report = {"host": platform.node(), "python": platform.python_version(),
-              "scenes": args.scenes, "runs": args.runs, "workers": args.workers,
-              "compression": args.compression}
+    report = {
+        "host": platform.node(),
+        "python": platform.python_version(),
+        "scenes": args.scenes,
+        "runs": args.runs,
+        "workers": args.workers,
+        "compression": args.compression,
+    }
     if args.against is None:
         report.update(_summary(args, _rounds(args, args.runs)))
     else:
@@ -201,10 +241,13 @@ def main() -> None:
         here, there = [], []
         for i in range(args.runs):  # alternated, this tree first on even rounds
             order = [(here, None), (there, args.against)]
-            for runs, tree in (order if i % 2 == 0 else order[::-1]):
+            for runs, tree in order if i % 2 == 0 else order[::-1]:
                 runs.append(_subprocess_round(args, tree))
-                print(f"round {i + 1}/{args.runs} {'this' if tree is None else tree}: "
-                      f"{runs[-1]['wall_s']:.3f} s", file=sys.stderr)
+                print(
+                    f"round {i + 1}/{args.runs} {'this' if tree is None else tree}: "
+                    f"{runs[-1]['wall_s']:.3f} s",
+                    file=sys.stderr,
+                )
         report["this_tree"] = _summary(args, here)
         report["against"] = {"tree": str(args.against), **_summary(args, there)}
     print(json.dumps(report, indent=1))

@@ -33,8 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from epd_jax import model as model_lib
 from epd_jax import layers, sampler, train
+from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
 from epd_jax.schema import SceneSizes, empty_record
 from epd_jax.timing import matmul_gflops, median_time
@@ -56,9 +56,16 @@ def _compile(fn, *args):
     info = {"lower_s": t1 - t0, "compile_s": t2 - t1}
     try:
         ma = compiled.memory_analysis()
-        info["memory_bytes"] = {k: int(getattr(ma, k)) for k in (
-            "argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
-            "generated_code_size_in_bytes") if hasattr(ma, k)}
+        info["memory_bytes"] = {
+            k: int(getattr(ma, k))
+            for k in (
+                "argument_size_in_bytes",
+                "output_size_in_bytes",
+                "temp_size_in_bytes",
+                "generated_code_size_in_bytes",
+            )
+            if hasattr(ma, k)
+        }
     except Exception as e:  # memory analysis is backend dependent
         info["memory_bytes"] = f"unavailable: {e}"
     try:
@@ -79,17 +86,20 @@ def parity_scene_record(sizes: SceneSizes):
         if v.ndim == 0 or k.startswith("global"):
             rec[k] = v.astype(rec[k].dtype)
         else:
-            rec[k][:v.shape[0]] = v.astype(rec[k].dtype)
+            rec[k][: v.shape[0]] = v.astype(rec[k].dtype)
     return src, rec
 
 
 def encode_prepare_fn(gd, rest):
     """``(params, batch) -> DenoiserCache`` of every scene: encode + prepare, vmapped (not jitted)."""
+
     def enc_fn(p, b):
         def one(inp):
             m = nnx.merge(gd, p, rest)
             return m.prepare(m.encode(inp, deterministic=True))
+
         return jax.vmap(one)(b)
+
     return enc_fn
 
 
@@ -139,14 +149,22 @@ def bench_sampler(cfg, reps, out):
         total = enc_flops + k * step_flops
         info["flops_as_compiled"] = info.pop("flops")  # loops counted once: not the work done
         out[f"sample_S{s}_K{k}"] = {
-            "median_ms": 1e3 * t, "runs_ms": [1e3 * x for x in ts],
-            "ddim_loop_ms": 1e3 * (t - t_enc), **info,
-            "gflop_encode_prepare": enc_flops / 1e9, "gflop_per_step": step_flops / 1e9,
-            "gflop_total": total / 1e9, "gflops_per_s": total / t / 1e9}
-        print(f"sample S={s} K={k}: {1e3 * t:.1f} ms (encoder {1e3 * t_enc:.1f} ms, loop "
-              f"{1e3 * (t - t_enc):.1f} ms), compile {info['compile_s']:.1f} s; "
-              f"{total / 1e9:.1f} GFLOP (encode + prepare {enc_flops / 1e9:.2f}, step "
-              f"{step_flops / 1e9:.2f}) = {total / t / 1e9:.0f} GFLOP/s", flush=True)
+            "median_ms": 1e3 * t,
+            "runs_ms": [1e3 * x for x in ts],
+            "ddim_loop_ms": 1e3 * (t - t_enc),
+            **info,
+            "gflop_encode_prepare": enc_flops / 1e9,
+            "gflop_per_step": step_flops / 1e9,
+            "gflop_total": total / 1e9,
+            "gflops_per_s": total / t / 1e9,
+        }
+        print(
+            f"sample S={s} K={k}: {1e3 * t:.1f} ms (encoder {1e3 * t_enc:.1f} ms, loop "
+            f"{1e3 * (t - t_enc):.1f} ms), compile {info['compile_s']:.1f} s; "
+            f"{total / 1e9:.1f} GFLOP (encode + prepare {enc_flops / 1e9:.2f}, step "
+            f"{step_flops / 1e9:.2f}) = {total / t / 1e9:.0f} GFLOP/s",
+            flush=True,
+        )
 
 
 def bench_train(cfg, reps, out, micro_batch):
@@ -171,9 +189,15 @@ def bench_train(cfg, reps, out, micro_batch):
     # counted once by XLA's cost analysis, so no FLOP rate is derived from it.
     info["flops_as_compiled"] = info.pop("flops")
     out[f"train_step_B{bs}_micro{micro_batch}"] = {
-        "median_s": t, "runs_s": ts, "scenes_per_s": bs / t, **info}
-    print(f"train step B={bs}: {t:.2f} s ({bs / t:.1f} scenes/s), compile {info['compile_s']:.1f} s",
-          flush=True)
+        "median_s": t,
+        "runs_s": ts,
+        "scenes_per_s": bs / t,
+        **info,
+    }
+    print(
+        f"train step B={bs}: {t:.2f} s ({bs / t:.1f} scenes/s), compile {info['compile_s']:.1f} s",
+        flush=True,
+    )
 
 
 def main(argv=None) -> int:
@@ -183,8 +207,13 @@ def main(argv=None) -> int:
     p.add_argument("--skip-sampler", action="store_true")
     p.add_argument("--json", default=None)
     p.add_argument("--micro-batch", type=int, default=4, help="train step gradient chunk (scenes)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override on the released config, e.g. train.noise_draws=8")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override on the released config, e.g. train.noise_draws=8",
+    )
     args = p.parse_args(argv)
     import flax
     import optax
@@ -193,10 +222,19 @@ def main(argv=None) -> int:
 
     overrides = _overrides(args.set)
     cfg = replace(Config(), **overrides)
-    out = {"overrides": {k: repr(v) for k, v in overrides.items()}, "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "cpu_count": os.cpu_count(), "device": str(jax.devices()[0]),
-                       "jax": jax.__version__, "flax": flax.__version__, "optax": optax.__version__,
-                       "load_avg_start": os.getloadavg()}}
+    out = {
+        "overrides": {k: repr(v) for k, v in overrides.items()},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
+            "device": str(jax.devices()[0]),
+            "jax": jax.__version__,
+            "flax": flax.__version__,
+            "optax": optax.__version__,
+            "load_avg_start": os.getloadavg(),
+        },
+    }
     gflops = matmul_gflops(2048, args.reps)
     out["matmul_2048_fp32_gflops"] = gflops
     print(f"2048^2 fp32 matmul: {gflops:.1f} GFLOP/s", flush=True)
@@ -204,7 +242,7 @@ def main(argv=None) -> int:
         bench_sampler(cfg, args.reps, out)
     if not args.skip_train:
         bench_train(cfg, args.reps, out, args.micro_batch)
-    out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+    out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     out["machine"]["load_avg_end"] = os.getloadavg()
     for v in out.values():
         if isinstance(v, dict) and isinstance(v.get("gflops_per_s"), float):

@@ -25,9 +25,7 @@ import sys
 from typing import Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-
 
 
 def load(args):
@@ -47,8 +45,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     src.add_argument("--checkpoint", help="params checkpoint (save_params / export/step_<N>)")
     src.add_argument("--workdir", help="training run directory (train-state checkpoints)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
-    p.add_argument("--weights", choices=("raw", "ema"), default="ema",
-                   help="with --workdir: the EMA weights (when the run kept them) or the raw ones")
+    p.add_argument(
+        "--weights",
+        choices=("raw", "ema"),
+        default="ema",
+        help="with --workdir: the EMA weights (when the run kept them) or the raw ones",
+    )
     p.add_argument("--scenes", type=int, default=16)
     p.add_argument("--samples", type=int, default=8)
     p.add_argument("--ddim-steps", type=int, default=10)
@@ -65,8 +67,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         gd, weights, cfg, where = load(args)
         ds = data.ShardDataset(args.shards)
         check_shards_for_model(ds, cfg.model)
-    except (CheckpointError, data.ManifestMismatchError, data.ShardFormatError,
-            FileNotFoundError) as e:
+    except (
+        CheckpointError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+        FileNotFoundError,
+    ) as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
     recs = []
@@ -76,30 +82,51 @@ def main(argv: Sequence[str] | None = None) -> int:
             break
     if not recs:
         raise SystemExit(f"{args.shards}: no scenes")
-    batch = train.batch_from_records(recs, monitor=False,
-                                     representation=cfg.model.representation,
-                                     seq_map_points=cfg.model.seq_map_points)
+    batch = train.batch_from_records(
+        recs,
+        monitor=False,
+        representation=cfg.model.representation,
+        seq_map_points=cfg.model.seq_map_points,
+    )
     key = jax.random.key(args.seed)
     m = cfg.model
-    print(f"{where}: prediction {m.prediction}, x0_scale {m.x0_scale:g} m, {len(recs)} scenes of "
-          f"{args.shards}, {int(np.asarray(batch['loss_mask']).sum())} loss-masked agents")
+    print(
+        f"{where}: prediction {m.prediction}, x0_scale {m.x0_scale:g} m, {len(recs)} scenes of "
+        f"{args.shards}, {int(np.asarray(batch['loss_mask']).sum())} loss-masked agents"
+    )
     per_t = per_t_table(gd, weights, cfg, batch, key)
     print("\n| t | loss | one-step x0 RMS error (m) |\n|---|---|---|")
     for r in per_t:
         print(f"| {r['t']} | {r['loss']:.4f} | {r['x0_rms_err_m']:.3f} |")
-    rows, final = ddim_table(gd, weights, cfg, batch, jax.random.fold_in(key, 1), args.samples,
-                             args.ddim_steps)
-    print(f"\nDDIM, {args.samples} samples x {args.ddim_steps} steps (diffusion units):\n"
-          "| t | RMS x_t | RMS eps | RMS x0 estimate | x0 spread over samples |\n|---|---|---|---|---|")
+    rows, final = ddim_table(
+        gd, weights, cfg, batch, jax.random.fold_in(key, 1), args.samples, args.ddim_steps
+    )
+    print(
+        f"\nDDIM, {args.samples} samples x {args.ddim_steps} steps (diffusion units):\n"
+        "| t | RMS x_t | RMS eps | RMS x0 estimate | x0 spread over samples |\n|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['t']} | {r['x_rms']:.3f} | {r['eps_rms']:.3f} | {r['x0_rms']:.3f} | "
-              f"{r['x0_spread']:.3f} |")
-    print(f"\nsampled x0 RMS {final['final_x0_rms_m']:.3f} m; data x0 RMS "
-          f"{final['data_x0_rms_m']:.3f} m")
+        print(
+            f"| {r['t']} | {r['x_rms']:.3f} | {r['eps_rms']:.3f} | {r['x0_rms']:.3f} | "
+            f"{r['x0_spread']:.3f} |"
+        )
+    print(
+        f"\nsampled x0 RMS {final['final_x0_rms_m']:.3f} m; data x0 RMS "
+        f"{final['data_x0_rms_m']:.3f} m"
+    )
     if args.json:
-        pathlib.Path(args.json).write_text(json.dumps(
-            {"source": where, "config": dataclasses.asdict(m), "per_t": per_t, "ddim": rows,
-             **final}, indent=2))
+        pathlib.Path(args.json).write_text(
+            json.dumps(
+                {
+                    "source": where,
+                    "config": dataclasses.asdict(m),
+                    "per_t": per_t,
+                    "ddim": rows,
+                    **final,
+                },
+                indent=2,
+            )
+        )
     return 0
 
 

@@ -23,10 +23,16 @@ import jax
 import numpy as np
 
 TEST_SETTING = {
-    "model.hidden": 64, "model.num_heads": 2, "model.num_freq_bands": 4,
-    "model.num_denoiser_layers": 1, "model.dropout": 0.0,
-    "train.lr": 5e-3, "train.b2": 0.99, "train.noise_draws": 64,
-    "train.warmup_epochs": 0, "train.steps_per_epoch": 1,
+    "model.hidden": 64,
+    "model.num_heads": 2,
+    "model.num_freq_bands": 4,
+    "model.num_denoiser_layers": 1,
+    "model.dropout": 0.0,
+    "train.lr": 5e-3,
+    "train.b2": 0.99,
+    "train.noise_draws": 64,
+    "train.warmup_epochs": 0,
+    "train.steps_per_epoch": 1,
 }
 T_GRID = tuple(range(1, 1000, 37))
 # Noise draws per fixed t: 10 loss agents per draw, so 32 draws keep the per-t means within a few %.
@@ -37,8 +43,10 @@ def two_scenes():
     """The parity scenes S2 and S1 (truncated to 7 agents / 20 map elements) as one batch."""
     from epd_jax import train
     from epd_jax.parity import parity_record
-    return train.batch_from_records([parity_record("S2"), parity_record("S1", 7, 20)],
-                                    monitor=False, frames=False)
+
+    return train.batch_from_records(
+        [parity_record("S2"), parity_record("S1", 7, 20)], monitor=False, frames=False
+    )
 
 
 def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
@@ -66,15 +74,21 @@ def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
     losses = np.asarray(jax.device_get(losses))
     seconds = time.perf_counter() - t0
 
-    rows = per_t_table(gd, (state.params, state.rest), cfg, batch, jax.random.key(100), T_GRID,
-                       draws=DRAWS)
+    rows = per_t_table(
+        gd, (state.params, state.rest), cfg, batch, jax.random.key(100), T_GRID, draws=DRAWS
+    )
     per_t = [r["loss"] for r in rows]
     ab = np.asarray(diffusion.make_schedule(cfg.diffusion).alphas_cumprod, np.float64)
     weight = ab[list(T_GRID)] if cfg.model.prediction == "v" else np.ones(len(T_GRID))
     eps_equiv = [w * v for w, v in zip(weight, per_t)]
-    return {"first10": float(losses[:10].mean()), "last100": float(losses[-100:].mean()),
-            "uniform_t": float(np.mean(per_t)), "uniform_t_eps": float(np.mean(eps_equiv)),
-            "per_t_eps": dict(zip(T_GRID, eps_equiv)), "seconds": seconds}
+    return {
+        "first10": float(losses[:10].mean()),
+        "last100": float(losses[-100:].mean()),
+        "uniform_t": float(np.mean(per_t)),
+        "uniform_t_eps": float(np.mean(eps_equiv)),
+        "per_t_eps": dict(zip(T_GRID, eps_equiv)),
+        "seconds": seconds,
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -84,8 +98,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--variant", action="append", default=[], metavar="K=V,K=V")
-    p.add_argument("--seed", type=int, action="append", default=[],
-                   help="init seed (repeatable; default 0, the test's): one row per seed and variant")
+    p.add_argument(
+        "--seed",
+        type=int,
+        action="append",
+        default=[],
+        help="init seed (repeatable; default 0, the test's): one row per seed and variant",
+    )
     args = p.parse_args(argv)
     base = _overrides(args.set)
     variants = args.variant or [""]
@@ -95,17 +114,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"overfit: {e}", file=sys.stderr)
         return 2
     seeds = args.seed or [0]
-    print("| variant | seed | first 10 | last 100 | uniform-t loss | eps-equivalent | "
-          + " | ".join(f"t={t}" for t in T_GRID[::3]) + " | s |")
+    print(
+        "| variant | seed | first 10 | last 100 | uniform-t loss | eps-equivalent | "
+        + " | ".join(f"t={t}" for t in T_GRID[::3])
+        + " | s |"
+    )
     print("|---" * (7 + len(T_GRID[::3])) + "|")
     for v in variants:
         over = {**base, **_overrides([x for x in v.split(",") if x])}
         for seed in seeds:
             r = run(over, args.steps, batch, seed)
             cells = " | ".join(f"{r['per_t_eps'][t]:.2f}" for t in T_GRID[::3])
-            print(f"| {v or 'test setting'} | {seed} | {r['first10']:.3f} | {r['last100']:.3f} | "
-                  f"{r['uniform_t']:.3f} | {r['uniform_t_eps']:.3f} | {cells} | "
-                  f"{r['seconds']:.0f} |", flush=True)
+            print(
+                f"| {v or 'test setting'} | {seed} | {r['first10']:.3f} | {r['last100']:.3f} | "
+                f"{r['uniform_t']:.3f} | {r['uniform_t_eps']:.3f} | {cells} | "
+                f"{r['seconds']:.0f} |",
+                flush=True,
+            )
     return 0
 
 

@@ -95,16 +95,20 @@ def main(argv=None) -> int:
         src = table.get(name, ("", "(runtime: " + name + ")"))[1]
         by_source[re.sub(r"^jit\([^)]*\)/", "", src) or name] += ms
     total = sum(per_op.values())
-    print(f"{args.what} (samples {args.samples if args.what == 'step' else '-'}): "
-          f"{total:.2f} ms of ops per call")
+    print(
+        f"{args.what} (samples {args.samples if args.what == 'step' else '-'}): "
+        f"{total:.2f} ms of ops per call"
+    )
     print("by source operation:")
     for src, ms in by_source.most_common(25):
         print(f"  {ms:8.2f} ms {100 * ms / total:5.1f} %  {src[:100]}")
     print(f"top {args.top} ops:")
     for name, ms in per_op.most_common(args.top):
         shape, src = table.get(name, ("", ""))
-        print(f"  {ms:8.2f} ms x{count[name] // args.calls:<3d} {name:28s} {shape:34s} "
-              f"{re.sub(r'^jit[(][^)]*[)]/', '', src)[-60:]}")
+        print(
+            f"  {ms:8.2f} ms x{count[name] // args.calls:<3d} {name:28s} {shape:34s} "
+            f"{re.sub(r'^jit[(][^)]*[)]/', '', src)[-60:]}"
+        )
     return 0
 
 
