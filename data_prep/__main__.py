@@ -151,7 +151,7 @@ def _no_priors_message() -> str:
         f"the published EP-Diffuser priors are in {_SHARED_PRIORS}"
         if _SHARED_PRIORS.is_dir()
         else "the published EP-Diffuser priors ship as <priors>/argoverse2/<family>/"
-        "<family>_<k>s.json (see REFERENCE.md §2.3)"
+        "<family>_<k>s.json (see reference-notes §2.3)"
     )
     return (
         "error: --priors DIR is required (trajectory priors for tracking and the future fit). "

@@ -4,7 +4,7 @@ A folder holds ``scenario_<id>.parquet`` (one row per observed (track, timestep)
 ``log_map_archive_<id>.json`` (the local vector map). Both are read with pyarrow / json only (no
 av2, no pandas). Column and map schemas: ``shared/data/real/README.md``.
 
-Agent selection and order follow REFERENCE.md §2.1: every track with at least one observed row in
+Agent selection and order follow reference-notes §2.1: every track with at least one observed row in
 the history (timestep <= current index 49), in order of first appearance in the history rows; tracks
 that only appear in the future are dropped. Lane centrelines are derived from the two boundaries
 exactly as the av2 map API does (``get_lane_segment_centerline``: both boundaries resampled to 10
@@ -152,7 +152,7 @@ def read_scenario_parquet(path) -> RawScene:
     """Reads ``scenario_<id>.parquet`` into a ``RawScene`` with an empty map.
 
     Returns:
-      RawScene whose ``tracks`` are the selected agents (REFERENCE §2.1), positions (N, T, 2),
+      RawScene whose ``tracks`` are the selected agents (reference-notes §2.1), positions (N, T, 2),
       headings (N, T), velocities (N, T, 2), valid (N, T); ``size`` NaN (A2 has no box sizes);
       ``z`` zeros.
     """
@@ -249,7 +249,7 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     if AV_ID not in ids:
         raise RawDataError(f"no {AV_ID!r} track in the history")
 
-    # av2: timestamps_ns = linspace(start, end, num). REFERENCE §2.1 converts to seconds *before*
+    # av2: timestamps_ns = linspace(start, end, num). reference-notes §2.1 converts to seconds *before*
     # subtracting the first (ns / 1e9 - first), which rounds by ~4e-8 s at 3e8 s epochs; we do the
     # same so the tracker and future fit see the original's exact times.
     seconds = np.linspace(start_ns, end_ns, num_t) / 1e9

@@ -1,4 +1,4 @@
-"""Future fitting: Bayesian linear regression of degree-6 futures (REFERENCE §2.6), train/val only.
+"""Future fitting: Bayesian linear regression of degree-6 futures (reference-notes §2.6), train/val only.
 
 The degree (6 by default) is that of the priors' future precisions (``load_priors(...,
 fut_degree=d)``); everything below holds for any degree d with P = d + 1 coefficients.
@@ -20,7 +20,7 @@ Vectorised over agents: samples are padded to the T - current future steps with 
 Dimension letters: A agents, T scenario steps, F = T - current_index fitted steps, P = d + 1
 coefficients (7 at the default degree 6).
 
-References: REFERENCE.md §2.6 and pitfall §12.24.
+References: reference-notes §2.6 and pitfall §12.24.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def fit_futures(
       av_index: row of the AV.
       priors: ``load_priors`` output of the dataset; the size of its future precisions sets the
         degree (``load_priors(..., fut_degree=d)``).
-      horizon: seconds mapped to tau in [0, 1] (6.0 for A2 and homogenized WOMD, REFERENCE §1.2;
+      horizon: seconds mapped to tau in [0, 1] (6.0 for A2 and homogenized WOMD, reference-notes §1.2;
         8.0 for the native WOMD layout, whose logged future is 8 s long).
       degree: expected degree (None: the priors'); a mismatch with the priors is an error.
 

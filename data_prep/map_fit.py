@@ -1,4 +1,4 @@
-"""Cubic Bernstein fits of map polylines (REFERENCE.md §2.7, §2.8): lanes and crosswalks -> map elements.
+"""Cubic Bernstein fits of map polylines (reference-notes §2.7, §2.8): lanes and crosswalks -> map elements.
 
 ``fit_line`` is the original's polyline fit: cleaning, arc-length resampling, ridge least squares on
 uniform parameters, optional total-least-squares (TLS) refinement of the parameters after Borges &
@@ -65,7 +65,7 @@ INTERSECTION_NONE = 2
 
 
 def clean_polyline(points: np.ndarray) -> np.ndarray:
-    """Drops near-duplicate and backward points, as the original does (REFERENCE §2.7 step 1).
+    """Drops near-duplicate and backward points, as the original does (reference-notes §2.7 step 1).
 
     Two single passes, in this order:
 
@@ -79,7 +79,7 @@ def clean_polyline(points: np.ndarray) -> np.ndarray:
 
     Polylines of exactly 2 points are returned unchanged (the original does not clean them).
     Where (a) leaves a single point the original raises and loses the scenario; here the raw first
-    and last points are kept instead (our definition, REFERENCE §2.7 1c).
+    and last points are kept instead (our definition, reference-notes §2.7 1c).
 
     Args:
       points: (K, 2), K >= 2.
@@ -170,7 +170,7 @@ def _ridge_cps(b: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# Total-least-squares refinement (REFERENCE §2.7 step 4), with the original's deviations
+# Total-least-squares refinement (reference-notes §2.7 step 4), with the original's deviations
 # --------------------------------------------------------------------------------------------
 
 
@@ -347,7 +347,7 @@ def tls_refine(
 ) -> TLSResult:
     """The original's total-least-squares refinement of Bernstein fits, batched over polylines.
 
-    After Borges & Pastva (2002), with the original's deviations reproduced (REFERENCE §2.7 4):
+    After Borges & Pastva (2002), with the original's deviations reproduced (reference-notes §2.7 4):
     start parameters from ``tls_start``; up to ``max_iter`` Gauss-Newton iterations on the interior
     parameters, the first always run (no test before it); each solves ``tls_system`` for the
     minimum-norm step, limits it by ``limit_step``, and takes tau + s if that is strictly better,
@@ -504,7 +504,7 @@ def fit_line(
     clean: bool = True,
     degree: int = MAP_DEGREE,
 ) -> np.ndarray:
-    """Fits a polyline with a Bernstein curve (REFERENCE §2.7 ``fit_line``).
+    """Fits a polyline with a Bernstein curve (reference-notes §2.7 ``fit_line``).
 
     Steps: cleaning (unless ``clean`` is False or the polyline has exactly 2 points), resampling to
     ``num_samples`` equidistant arc-length points, ridge (1e-8) least squares on uniform
@@ -659,7 +659,7 @@ class LaneFitCache:
 
 
 # --------------------------------------------------------------------------------------------
-# WOMD lane centres: recursive splitting (REFERENCE §2.8), always with TLS
+# WOMD lane centres: recursive splitting (reference-notes §2.8), always with TLS
 # --------------------------------------------------------------------------------------------
 
 LANE_SPLIT_TOL = 0.1  # metres between raw end points and end control points before splitting
@@ -696,7 +696,7 @@ def split_fit_lane(
     fit: Callable[..., np.ndarray] | None = None,
     degree: int = 3,
 ) -> list[np.ndarray]:
-    """Recursive lane-centre fit of REFERENCE §2.8.
+    """Recursive lane-centre fit of reference-notes §2.8.
 
     Fits (cleaning + 12-point resampling + TLS); if an end control point is more than 0.1 m from
     the matching raw end point and the polyline has >= 8 points, splits it into halves sharing the
@@ -798,7 +798,7 @@ class MapElements:
 def fit_map(
     raw_map: RawMap, cache: LaneFitCache | None = None, degree: int = MAP_DEGREE, where: str = "map"
 ) -> MapElements:
-    """Fits every lane segment and crosswalk of an A2 map (element order of REFERENCE §2.7).
+    """Fits every lane segment and crosswalk of an A2 map (element order of reference-notes §2.7).
 
     Lanes are fitted in the global frame, as in the original (the TLS refinement depends on the
     frame's orientation, see ``tls_system``). Crosswalk control points are rounded to float32 in

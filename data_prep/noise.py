@@ -1,4 +1,4 @@
-"""Observation-noise models of positions and velocities (REFERENCE §2.4-2.6), vectorised, float64.
+"""Observation-noise models of positions and velocities (reference-notes §2.4-2.6), vectorised, float64.
 
 * AV / ego: a constant 2x2 position covariance (``B_diag``, ``B_by_diag``).
 * Other agents: a lidar-like polar model relative to the AV's pose at the same time step: range
@@ -9,7 +9,7 @@
 
 Dimension letters: A agents, T time steps.
 
-References: REFERENCE.md §2.4 (position), §2.5 step 3 and §2.6 (velocity).
+References: reference-notes §2.4 (position), §2.5 step 3 and §2.6 (velocity).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def heading_aligned_cov(heading, var_lon, var_lat) -> np.ndarray:
 
 
 def polar_cov(obj_pos, ego_pos, ego_heading, range_coeffs, bearing_var, const_var) -> np.ndarray:
-    """Polar position covariance of an object seen from the AV, in the global frame (REFERENCE §2.4).
+    """Polar position covariance of an object seen from the AV, in the global frame (reference-notes §2.4).
 
     With ``d = obj - ego``, ``r = |d|``, bearing ``alpha = atan2(d_y, d_x) - psi_ego``: the ego-frame
     covariance has ``lon,lon = s_r cos^2 a + s_a r^2 sin^2 a``,

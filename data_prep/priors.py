@@ -1,4 +1,4 @@
-"""Published trajectory priors: loading, validation and the derived matrices (REFERENCE §2.2-2.4).
+"""Published trajectory priors: loading, validation and the derived matrices (reference-notes §2.2-2.4).
 
 The priors are the results of an empirical-Bayes analysis of monomial trajectory models, one JSON file
 per (dataset, family, horizon): ``<priors_dir>/<dataset>/<family>/<family>_<k>s.json``. Only the 5 s
@@ -15,7 +15,7 @@ Derived quantities:
 
 Dimension letters: d polynomial degree, P = d + 1 control points.
 
-References: REFERENCE.md §2.2-2.4; Yao et al., "EP-Diffuser", IEEE RA-L 2025.
+References: reference-notes §2.2-2.4; Yao et al., "EP-Diffuser", IEEE RA-L 2025.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np
 
 from epd_jax import polynomials
 
-# REFERENCE §2.2. Index order is used by the vectorised fitters (family index arrays).
+# reference-notes §2.2. Index order is used by the vectorised fitters (family index arrays).
 FAMILIES = ("vehicle", "pedestrian", "cyclist", "ego")
 HIST_PRIOR_SECONDS = 5  # <family>_5s.json, degree-5 entry
 FUT_PRIOR_SECONDS = 6  # <family>_6s.json, degree-6 entry
@@ -55,7 +55,7 @@ class PriorsError(ValueError):
 
 
 def family_of(object_type: int, is_av: bool) -> str:
-    """Prior family of an agent (REFERENCE §2.2).
+    """Prior family of an agent (reference-notes §2.2).
 
     Args:
       object_type: index into ``epd_jax.schema.AGENT_TYPES``.
@@ -93,7 +93,7 @@ def families_of(object_type, av_index: int) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class NoiseModel:
-    """Position observation-noise parameters of one family at one degree (REFERENCE §2.4).
+    """Position observation-noise parameters of one family at one degree (reference-notes §2.4).
 
     Attributes:
       kind: ``"ego"`` (constant covariance) or ``"polar"`` (range/bearing model relative to the AV).
@@ -197,7 +197,7 @@ def interleave_coefficients(a_matrix: np.ndarray, intercept_var: float) -> np.nd
 def monomial_prior(
     a_matrix: np.ndarray, intercept_var: float = FUT_PRIOR_INTERCEPT_VAR
 ) -> np.ndarray:
-    """Monomial regression prior (REFERENCE §2.3): interleaved, intercept ``intercept_var * I``.
+    """Monomial regression prior (reference-notes §2.3): interleaved, intercept ``intercept_var * I``.
 
     Returns:
       (2(d+1), 2(d+1)) float64, for coefficients of time in seconds.
@@ -217,7 +217,7 @@ def bernstein_history_prior(
     horizon: float = polynomials.HIST_HORIZON,
     intercept_var: float = HIST_PRIOR_INTERCEPT_VAR,
 ) -> np.ndarray:
-    """Bernstein control-point prior of the history tracker (REFERENCE §2.3).
+    """Bernstein control-point prior of the history tracker (reference-notes §2.3).
 
     Monomial prior in seconds (intercept ``intercept_var``) -> coefficients of tau = t / horizon
     (coefficient k scaled by horizon^k) -> Bernstein control points -> reversed cp order.
@@ -358,7 +358,7 @@ def load_priors(
       priors_dir: folder holding ``<dataset>/<family>/<family>_<k>s.json``.
       dataset: ``argoverse2`` | ``waymo`` (or any folder written by ``data_prep priors``).
       hist_degree: degree of the history tracker: entry ``hist_degree - 1`` of the 5 s files
-        (5, REFERENCE §2.3; other values for degree ablations).
+        (5, reference-notes §2.3; other values for degree ablations).
       fut_degree: degree of the future fit: entry ``fut_degree - 1`` of the 6 s files (6).
 
     Returns:

@@ -1,4 +1,4 @@
-"""Empirical-Bayes estimation of trajectory priors and observation-noise parameters (REFERENCE §2.3-2.4).
+"""Empirical-Bayes estimation of trajectory priors and observation-noise parameters (reference-notes §2.3-2.4).
 
 For one agent family and one horizon k seconds, a *window* is a stretch of n = round(k / dt) + 1
 consecutive observed steps of one track. Relative to its first observed position p_0 the positions
@@ -155,7 +155,7 @@ def _window_starts(ok: np.ndarray, length: int, stride: int) -> list[int]:
 
 
 def polar_noise_cov(delta, ego_heading, beta, b_theta, b_const):
-    """REFERENCE §2.4 polar (lidar-like) position covariance in the global frame.
+    """reference-notes §2.4 polar (lidar-like) position covariance in the global frame.
 
     Args:
       delta: (..., 2) object minus AV position.
@@ -181,7 +181,7 @@ def polar_noise_cov(delta, ego_heading, beta, b_theta, b_const):
 
 
 def ego_noise_cov(b_diag, b_by_diag, shape):
-    """REFERENCE §2.4 ego covariance [[B_diag, B_by_diag], [B_by_diag, B_diag]] broadcast to
+    """reference-notes §2.4 ego covariance [[B_diag, B_by_diag], [B_by_diag, B_diag]] broadcast to
     ``shape + (2, 2)``."""
     m = jnp.stack([jnp.stack([b_diag, b_by_diag]), jnp.stack([b_by_diag, b_diag])])
     return jnp.broadcast_to(m, tuple(shape) + (2, 2))
@@ -693,7 +693,7 @@ def add_cli(subparsers) -> None:
     """Register ``python -m data_prep priors``."""
     p = subparsers.add_parser(
         "priors",
-        help="estimate trajectory priors (REFERENCE §2.3) from a "
+        help="estimate trajectory priors (reference-notes §2.3) from a "
         "dataset's own tracks by empirical Bayes",
     )
     p.add_argument("--raw", required=True, type=pathlib.Path, help="folder of A2-format scenarios")

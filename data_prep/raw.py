@@ -33,7 +33,7 @@ class RawTracks:
       velocity: (N, T, 2) float64 m/s, 0 where not valid.
       valid: (N, T) bool observed / valid.
       size: (N, 3) float64 length, width, height at the current step (NaN if the dataset has none,
-        e.g. A2; the scene builder then uses the per-type boxes of REFERENCE §9.3).
+        e.g. A2; the scene builder then uses the per-type boxes of reference-notes §9.3).
       z: (N, T) float64 elevation (0 for A2).
     """
 

@@ -1,6 +1,6 @@
 """RawScene -> padded scene record (``epd_jax.schema``): fits, scene frame, truncation, padding.
 
-``build_record`` runs the history tracker (REFERENCE.md §2.5), the future fit (§2.6) and the map fit
+``build_record`` runs the history tracker (reference-notes §2.5), the future fit (§2.6) and the map fit
 (§2.7) on a ``RawScene`` (global frame, float64), expresses everything in the scene frame (§0:
 origin = focal position at the current step, x-axis = focal heading), truncates scenes larger than
 the record's caps and pads to ``SceneSizes``. ``prepare_scenario`` does this for one A2 folder.
@@ -29,7 +29,7 @@ from epd_jax.metrics.types import A2_BOXES
 from epd_jax.schema import AGENT_TYPES, SceneSizes, empty_record
 
 SCORED_CATEGORY = 2
-# REFERENCE §9.3 boxes (length, width, height) by A2 type: the one table, metrics.A2_BOXES.
+# reference-notes §9.3 boxes (length, width, height) by A2 type: the one table, metrics.A2_BOXES.
 TYPE_BOX_SIZES = np.array([A2_BOXES[name][1:] for name in AGENT_TYPES], np.float64)  # (10, 3)
 
 
@@ -41,7 +41,7 @@ TYPE_BOX_SIZES = np.array([A2_BOXES[name][1:] for name in AGENT_TYPES], np.float
 def select_agents(raw: RawScene, max_agents: int) -> np.ndarray:
     """Rows of ``raw.tracks`` that become agents, in their original order.
 
-    Agents are tracks with >= 1 valid history step (REFERENCE §2.1). If more than ``max_agents``,
+    Agents are tracks with >= 1 valid history step (reference-notes §2.1). If more than ``max_agents``,
     keeps focal, AV, scored tracks (in that priority, nearest first within scored), then the
     tracks nearest the focal agent.
 
@@ -90,7 +90,7 @@ def select_map_elements(ref_pos_scene: np.ndarray, max_elements: int) -> np.ndar
 
 
 def future_horizon(timestamps: np.ndarray, current_index: int) -> float:
-    """Seconds of the future polynomial: 6 s (REFERENCE §1.2: A2, and homogenized WOMD whose 4.1 s of
+    """Seconds of the future polynomial: 6 s (reference-notes §1.2: A2, and homogenized WOMD whose 4.1 s of
     ground truth still use the 6 s horizon), or the logged span when it is longer (native WOMD:
     8 s), so the fit never extrapolates past tau = 1."""
     span = float(timestamps[-1] - timestamps[current_index])
@@ -251,7 +251,7 @@ def build_record(
     t0 = time.perf_counter()
     rec = empty_record(sizes)
     a = n_agents
-    # Scene-frame agent states; zeros where unobserved (REFERENCE §2.1).
+    # Scene-frame agent states; zeros where unobserved (reference-notes §2.1).
     xy = geometry.to_frame(pos, origin, theta)
     v_s = geometry.unrotate(vel, theta)
     states = np.concatenate([xy, (head - theta)[..., None], v_s], axis=-1) * valid[..., None]

@@ -1,4 +1,4 @@
-"""History tracking: the polynomial Kalman tracker of REFERENCE §2.5 ("trajectories as Markov states").
+"""History tracking: the polynomial Kalman tracker of reference-notes §2.5 ("trajectories as Markov states").
 
 Each agent's state is the 12-vector of interleaved degree-5 Bernstein control points of its trajectory
 over a sliding 4.9 s window that ends at the agent's latest processed time, with a 12x12 covariance, in
@@ -12,13 +12,13 @@ global coordinates. Steps t = 0..T-1 are processed for all agents at once:
 3. Kalman update of those observed with position and velocity at the window end (R_pos / 9 at the last
    step).
 
-Everything is float64, including the prediction bases (REFERENCE §2.5 numerical note: the original's
+Everything is float64, including the prediction bases (reference-notes §2.5 numerical note: the original's
 float32 bases move its control points by up to ~1 cm; float64 results are reproducible to ~1e-10 m).
 
 Only the loop over time steps is Python: births, transition matrices and noise covariances are computed
 for all (agent, step) pairs up front and each step is a handful of batched array operations.
 
-Degree: 5 (P = 6, REFERENCE §1.2) by default; the tracker takes it from the priors' history
+Degree: 5 (P = 6, reference-notes §1.2) by default; the tracker takes it from the priors' history
 covariances (``load_priors(..., hist_degree=d)``), so degree ablations run the same algorithm with
 P = d + 1 control points. Two constants of the reference are per control point and are generalised
 for other degrees (the default degree gives the reference values bit for bit): the birth prior mean
@@ -29,7 +29,7 @@ control points and 0 on the older ones (``process_std``).
 Dimension letters: A agents, T history steps (the last is the current step), P = d + 1 control points
 (6 at the default degree 5).
 
-References: REFERENCE.md §2.5 and pitfall §12.23.
+References: reference-notes §2.5 and pitfall §12.23.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ DEGREE = polynomials.HIST_DEGREE  # 5 (default; the priors' history covariances 
 HORIZON = polynomials.HIST_HORIZON  # 4.9 s
 NUM_CPS = DEGREE + 1
 
-# Birth (synthetic observation) noise, REFERENCE §2.5 step 1.
+# Birth (synthetic observation) noise, reference-notes §2.5 step 1.
 BIRTH_VEL_STD = 3.0
 BIRTH_VEL_STD_EGO = 0.5
 BIRTH_POS_STD = 0.1
@@ -62,7 +62,7 @@ LAST_STEP_POS_DIVISOR = 9.0
 def process_std(degree: int = DEGREE) -> np.ndarray:
     """(P,) process-noise standard deviations (m) on the control points, oldest -> newest.
 
-    ``PROCESS_STD`` at degree 5 (REFERENCE §2.5); for other degrees the same (0.3, 0.2, 0.1) on the
+    ``PROCESS_STD`` at degree 5 (reference-notes §2.5); for other degrees the same (0.3, 0.2, 0.1) on the
     three newest control points (the part of the window the shift extrapolates) and 0 on the older
     ones (degrees 1 and 2 keep the newest 2 / 3 of those values).
     """
@@ -148,7 +148,7 @@ def _check_inputs(position, velocity, heading, valid, timestamps, families, av_i
 
 
 def birth_states(position0, velocity0, is_ego, prior_cov):
-    """Initial states of agents at their first observation (REFERENCE §2.5 step 1).
+    """Initial states of agents at their first observation (reference-notes §2.5 step 1).
 
     Args:
       position0: (A, 2) first observed positions.
@@ -238,7 +238,7 @@ def track_histories(
     priors: Priors,
     degree: int | None = None,
 ) -> np.ndarray:
-    """Runs the polynomial Kalman tracker over the history steps (REFERENCE §2.5).
+    """Runs the polynomial Kalman tracker over the history steps (reference-notes §2.5).
 
     Args:
       position: (A, T, 2) global positions (any value where not valid).

@@ -7,7 +7,7 @@ Three steps, each usable alone:
 2. ``decode_scenario(msg)``: the whole scenario as read (all tracks, all 91 steps, native current
    index 10, every map feature) -> ``(RawScene, WomdExtras)``; ``WomdExtras`` keeps what the WOSAC
    metrics need beyond ``RawScene`` (per-step boxes as stored, ids, tracks_to_predict, ...).
-3. ``homogenize(raw, extras, layout)``: REFERENCE.md §2.8 -> a RawScene laid out like A2
+3. ``homogenize(raw, extras, layout)``: reference-notes §2.8 -> a RawScene laid out like A2
    (agents, focal agent, categories, current row 49) ready for the scene builder; the map elements
    of §2.8 (split lane centres + crosswalks) come from ``womd_map_elements``.
 
@@ -33,7 +33,7 @@ from data_prep import map_fit, tfrecord
 from data_prep.raw import Crosswalk, LaneSegment, RawDataError, RawMap, RawScene, RawTracks
 from data_prep.womd_proto import Scenario
 
-# REFERENCE §2.8: WOMD Track.ObjectType -> AGENT_TYPES index (unset 9, vehicle 0, pedestrian 1,
+# reference-notes §2.8: WOMD Track.ObjectType -> AGENT_TYPES index (unset 9, vehicle 0, pedestrian 1,
 # cyclist 3, other 9).
 AGENT_TYPE_FROM_WOMD = {0: 9, 1: 0, 2: 1, 3: 3, 4: 9}
 # LaneCenter.LaneType -> MAP_TYPES index: undefined / freeway / surface street -> VEHICLE,
@@ -366,7 +366,7 @@ def _sizes_at(states: np.ndarray, valid: np.ndarray, step: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# 3. Homogenization (REFERENCE §2.8)
+# 3. Homogenization (reference-notes §2.8)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -393,7 +393,7 @@ def _take_rows(arr: np.ndarray, first: int, rows: int) -> np.ndarray:
 
 
 def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -> RawScene:
-    """REFERENCE §2.8: agents, focal agent, categories and step layout of a decoded scenario.
+    """reference-notes §2.8: agents, focal agent, categories and step layout of a decoded scenario.
 
     * rows: see the module docstring; current row 49, history rows 0..49.
     * agents: tracks with >= 1 valid state in the history rows, in scenario track order.
@@ -506,12 +506,12 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
 
 
 # ----------------------------------------------------------------------------------------------
-# 4. Map elements of the homogenized model input (REFERENCE §2.8)
+# 4. Map elements of the homogenized model input (reference-notes §2.8)
 # ----------------------------------------------------------------------------------------------
 
 
 def crosswalk_edges(polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The two long opposite sides of a crosswalk polygon, oriented the same way (REFERENCE §2.8).
+    """The two long opposite sides of a crosswalk polygon, oriented the same way (reference-notes §2.8).
 
     A polygon of other than 4 points is replaced by its minimum rotated rectangle. Of the two pairs
     of opposite sides (0-1 with 2-3, 1-2 with 3-0) the pair with the larger total length is taken,
@@ -720,7 +720,7 @@ def prepare_file(
 
     Bad records (CRC, protobuf) and unusable scenarios (no focal agent, ...) are skipped and
     appended to ``skipped`` as ``{"path", "record", "scenario_id", "reason"}``; they never cost
-    the rest of the file (REFERENCE §2.8's file-level loss is a reference bug).
+    the rest of the file (reference-notes §2.8's file-level loss is a reference bug).
 
     Yields:
       (record, stats) per usable scenario; stats has ``timings`` incl. ``read`` (decode +
@@ -889,7 +889,7 @@ def add_cli(subparsers) -> None:
 
     p = subparsers.add_parser(
         "waymo",
-        help="WOMD Scenario TFRecords -> shards (REFERENCE §2.8 homogenization)",
+        help="WOMD Scenario TFRecords -> shards (reference-notes §2.8 homogenization)",
         description="Prepare Waymo Open Motion scenario TFRecords (no TensorFlow needed) into "
         "Arrow shards with a manifest. Reruns resume: complete shards are kept.",
     )

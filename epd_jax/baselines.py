@@ -1,6 +1,6 @@
 """Reference predictors run through the same post-processing-free path as the model's futures.
 
-Each returns global-frame rollouts for one scene record (REFERENCE §9, issue "Evaluation" item 7):
+Each returns global-frame rollouts for one scene record (reference-notes §9, issue "Evaluation" item 7):
   * ``constant_velocity``: every agent keeps its current velocity (scene frame ``agent_x[:, -1, 3:5]``)
     and heading;
   * ``logged_replay``: the logged future, S identical copies (the ceiling of the realism metric);

@@ -18,7 +18,7 @@ PREDICTIONS = ("eps", "v")  # meanings of the network output (ModelConfig.predic
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """EP-Diffuser network (REFERENCE §3-5, §8). Defaults = the released model (3,000,780 params)."""
+    """EP-Diffuser network (reference-notes §3-5, §8). Defaults = the released model (3,000,780 params)."""
 
     hidden: int = 128
     num_heads: int = 8
@@ -33,18 +33,20 @@ class ModelConfig:
     fut_degree: int = 6
     map_degree: int = 3
     radius: float = 150.0  # graph radius (m) for pl2a, a2a, pl2pl
-    pl2pl_max_neighbors: int = 151  # cap incl. self, then self dropped (REFERENCE §4 item 5)
+    pl2pl_max_neighbors: int = 151  # cap incl. self, then self dropped (reference-notes §4 item 5)
     pl2pl_cap_mode: str = "original"  # "original" (151 incl. self) | "fixed" (exactly 150)
     layer_norm_eps: float = 1e-5
-    representation: str = "polynomial"  # "polynomial" | "sequence" (Seq-Diffuser, REFERENCE §11)
+    representation: str = (
+        "polynomial"  # "polynomial" | "sequence" (Seq-Diffuser, reference-notes §11)
+    )
     fut_steps: int = 60  # steps of the predicted trajectory (0.1 .. 6.0 s)
     hist_steps: int = 50
-    # Sequence representation only (REFERENCE §11): centreline points per map element, and the
+    # Sequence representation only (reference-notes §11): centreline points per map element, and the
     # width of the first hidden layer of the three flat sequence input embeddings (None: hidden).
     seq_map_points: int = 10
     seq_embed_hidden: int | None = None
     # Units of the diffused variable: the network diffuses x0 / x0_scale and every sample is scaled
-    # back. 1.0 = the original (metres, no normalisation anywhere, REFERENCE §1.3). The schedule is
+    # back. 1.0 = the original (metres, no normalisation anywhere, reference-notes §1.3). The schedule is
     # designed for unit-variance data; a scale near the data's displacement RMS (3.1 m on SUMO)
     # puts it there (EDM's sigma_data). An option of ours; it lives here because it is part of what the trained
     # weights mean (checkpoint metadata carries the model config).
@@ -92,7 +94,7 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DiffusionConfig:
-    """Noise schedule and sampler (REFERENCE §6)."""
+    """Noise schedule and sampler (reference-notes §6)."""
 
     num_train_timesteps: int = 1000  # schedule has num_train_timesteps + 1 entries, indexed by t
     beta_start: float = 1e-4
@@ -106,7 +108,7 @@ class DiffusionConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation (REFERENCE §7)."""
+    """Optimisation (reference-notes §7)."""
 
     batch_size: int = 32
     epochs: int = 64
@@ -137,12 +139,12 @@ BASELINE_NAMES = ("cv", "replay", "noise")  # epd_jax.baselines: constant veloci
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Sampling and scoring settings of evaluation, sweeps, ablations and the demo (REFERENCE §9).
+    """Sampling and scoring settings of evaluation, sweeps, ablations and the demo (reference-notes §9).
 
     Attributes:
       num_samples: S futures per scene (WOSAC scores 32).
       ddim_steps: K reverse steps (a divisor of ``num_train_timesteps``).
-      postprocess: REFERENCE §9.2 post-processing of the model's samples.
+      postprocess: reference-notes §9.2 post-processing of the model's samples.
       wosac_config: realism metric configuration, "2024" (the paper's) or "2025".
       subset: "all", "R20P", "C500" or an id-list file.
       baselines: reference predictors scored beside the model (names of ``BASELINE_NAMES``).

@@ -1,4 +1,4 @@
-"""EP-Diffuser denoiser (REFERENCE §5): step + sample embedding fused with the agent condition token,
+"""EP-Diffuser denoiser (reference-notes §5): step + sample embedding fused with the agent condition token,
 then ``num_denoiser_layers`` x (map->agent, agent->agent) attention, then the output MLP.
 
 S samples of one scene share the map tokens, edge embeddings and masks (leading sample axis).
@@ -40,7 +40,7 @@ class Denoiser(nnx.Module):
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         h, eps = cfg.hidden, cfg.layer_norm_eps
-        self.num_train_timesteps = 1000.0  # t is fed as t / 1000 (REFERENCE §5 item 1)
+        self.num_train_timesteps = 1000.0  # t is fed as t / 1000 (reference-notes §5 item 1)
         self.t_embed = MLPLayer(1, h, h, eps, rngs=rngs)
         self.sample_embed = input_embedding(cfg.x_dim, cfg, rngs=rngs)  # Fourier or flat MLP
 

@@ -1,6 +1,6 @@
 """Diffusion maths: the noise schedule as a frozen pytree of arrays plus pure functions (no network).
 
-Indexing follows the original code (REFERENCE.md §6): the schedule has ``num_train_timesteps + 1``
+Indexing follows the original code (reference-notes §6): the schedule has ``num_train_timesteps + 1``
 (1001) entries, is indexed directly by the integer step t (no t - 1 shift), and its cumulative
 product **includes index 0**, so ``alphas_cumprod[0] = 0.9999`` and never 1. Training draws t in
 [1, 999]; DDIM starts at t = 1000 and ends at the target index 0.
@@ -53,8 +53,8 @@ class Schedule:
 def schedule_betas(cfg: DiffusionConfig) -> np.ndarray:
     """The beta table (T + 1,) as float32, exactly as the reference builds it.
 
-    * ``scaled_linear`` (the code, REFERENCE §6.1): ``linspace(sqrt(b0), sqrt(b1), T + 1, float32)**2``.
-    * ``paper_linear`` (the paper's table, REFERENCE §10.1): ``beta_s = s (0.2 - 1e-5) / T + 1e-5``
+    * ``scaled_linear`` (the code, reference-notes §6.1): ``linspace(sqrt(b0), sqrt(b1), T + 1, float32)**2``.
+    * ``paper_linear`` (the paper's table, reference-notes §10.1): ``beta_s = s (0.2 - 1e-5) / T + 1e-5``
       for s = 0..T (same indexing as the code so that t keeps its meaning).
     """
     n = cfg.num_train_timesteps + 1
@@ -153,7 +153,7 @@ def ddim_timesteps(
     """The reference's DDIM visits: t = T, T - T/K, ..., T/K, each stepping to t_prev = t - T/K.
 
     Args:
-      num_steps: K, a divisor of T (the reference loop misbehaves otherwise: REFERENCE §6.5).
+      num_steps: K, a divisor of T (the reference loop misbehaves otherwise: reference-notes §6.5).
       num_train_timesteps: T (1000).
 
     Returns:
@@ -204,7 +204,7 @@ def ddim_step(sched: Schedule, x_t, eps, t, t_prev, eta: float = 0.0, noise=None
 
 
 def ddpm_step(sched: Schedule, x_t, eps, t, noise):
-    """One ancestral DDPM step t -> t - 1 with sigma_t^2 = beta_t (REFERENCE §6.5), no clipping.
+    """One ancestral DDPM step t -> t - 1 with sigma_t^2 = beta_t (reference-notes §6.5), no clipping.
 
     Posterior mean ``mu = c0 x0_hat + ct x_t`` with ``c0 = sqrt(abar_{t-1}) beta_t / (1 - abar_t)`` and
     ``ct = sqrt(alpha_t) (1 - abar_{t-1}) / (1 - abar_t)``; noise is added for t > 1 only (the step

@@ -1,8 +1,8 @@
-"""EP-Diffuser encoder (REFERENCE §4): map tokens with one map-map attention layer, agent condition
+"""EP-Diffuser encoder (reference-notes §4): map tokens with one map-map attention layer, agent condition
 tokens (plain embeddings, no attention) and the three relative-pose edge embeddings.
 
 The node-input embeddings follow ``cfg.representation`` (``layers.input_embedding``): Fourier for
-the polynomial model, flat MLPs for the Seq-Diffuser ablation (REFERENCE §11); all else is shared.
+the polynomial model, flat MLPs for the Seq-Diffuser ablation (reference-notes §11); all else is shared.
 
 Dense form for ONE scene: edges are (N_dst, N_src) masks with (N_dst, N_src, D) embeddings.
 """

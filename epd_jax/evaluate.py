@@ -1,4 +1,4 @@
-"""The evaluation driver: records -> sampled futures -> post-processing -> scores (REFERENCE §9).
+"""The evaluation driver: records -> sampled futures -> post-processing -> scores (reference-notes §9).
 
 One path from scene records to scored futures, used by ``experiments.sample``, ``eval``, ``sweep``,
 ``ablate`` and the demo:
@@ -82,7 +82,7 @@ def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -
 
 
 def postprocess_config(model_cfg: ModelConfig, enabled: bool) -> PostprocessConfig:
-    """REFERENCE §9.2, with the headings of the representation (Seq-Diffuser samples have no
+    """reference-notes §9.2, with the headings of the representation (Seq-Diffuser samples have no
     control points: finite differences)."""
     return PostprocessConfig(
         enabled=enabled, heading_source=representation.of(model_cfg).heading_source
@@ -144,7 +144,7 @@ class ModelSampler:
       num_samples, ddim_steps: S and K.
       batch_size: scenes per call.
       seed: batch i uses ``fold_in(key(seed), i)``.
-      postprocess: REFERENCE §9.2 post-processing in ``futures``.
+      postprocess: reference-notes §9.2 post-processing in ``futures``.
     """
 
     def __init__(
@@ -228,7 +228,7 @@ def prepare_scene(record: Mapping[str, Any]):
 
 
 def displacement_metrics(scene, rollouts, steps) -> dict[str, float]:
-    """The registered displacement metrics (REFERENCE §9.6), each the mean over its valid entries:
+    """The registered displacement metrics (reference-notes §9.6), each the mean over its valid entries:
     minADE / minFDE over the future steps per evaluated agent with a valid future (min over
     samples), and coverage."""
     out: dict[str, float] = {}
@@ -557,9 +557,9 @@ def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
     lines += [
         "",
         "minADE (WOSAC): scene-level min over samples of the mean ADE over evaluated "
-        "agents, history steps in the denominator (REFERENCE §9.5). minADE / minFDE: future "
+        "agents, history steps in the denominator (reference-notes §9.5). minADE / minFDE: future "
         "steps only, per-agent min over samples. Coverage: mean pairwise distance of the "
-        "samples' final positions (REFERENCE §9.6).",
+        "samples' final positions (reference-notes §9.6).",
         "",
     ]
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""Load-time transform and network input features of one scene record (REFERENCE §1.3, §2.10, §4).
+"""Load-time transform and network input features of one scene record (reference-notes §1.3, §2.10, §4).
 
 Every function takes the fields of ONE scene record (``epd_jax/schema.py``; padded, with masks) and
 works in numpy or ``jax.numpy``, whichever its inputs are (``_xp.array_namespace``). Callers ``vmap``
@@ -6,7 +6,7 @@ over scenes.
 
 Frames: the *agent frame* is the agent's measured pose at the current step (last history step),
 ``agent_x[:, -1, :3]`` in the scene frame; an agent not observed there has a zero state, so its frame is
-the scene frame (REFERENCE §2.1). The *element frame* of a map element is its centreline point and
+the scene frame (reference-notes §2.1). The *element frame* of a map element is its centreline point and
 tangent at tau = 0.5 (``geometry.element_reference_pose``).
 """
 
@@ -60,7 +60,7 @@ def reference_pose(ctrl):
 
 
 def target_builder(record: Mapping[str, Any]) -> dict:
-    """The reference's load-time ``TargetBuilder`` (REFERENCE §2.10).
+    """The reference's load-time ``TargetBuilder`` (reference-notes §2.10).
 
     Args:
       record: a scene record (fields agent_x (A,TH,5), agent_y (A,TF,5), agent_cps_hist (A,PH,2),
@@ -97,10 +97,10 @@ def target_builder(record: Mapping[str, Any]) -> dict:
 def model_inputs(
     record: Mapping[str, Any], representation: str = "polynomial", *, seq_map_points: int = 10
 ) -> dict:
-    """Per-node network inputs and diffusion targets of one scene (REFERENCE §1.3, §4, §6.3).
+    """Per-node network inputs and diffusion targets of one scene (reference-notes §1.3, §4, §6.3).
 
     ``representation="sequence"`` gives the Seq-Diffuser inputs instead (``sequence_inputs``,
-    REFERENCE §11; same keys, other sizes and map reference poses).
+    reference-notes §11; same keys, other sizes and map reference poses).
 
     Args:
       record: a scene record (schema fields agent_x, agent_x_mask, agent_y_mask, agent_cps_hist,
@@ -159,7 +159,7 @@ def polynomial_inputs(record: Mapping[str, Any]) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# Sequence representation (Seq-Diffuser ablation, REFERENCE §11)
+# Sequence representation (Seq-Diffuser ablation, reference-notes §11)
 # ----------------------------------------------------------------------------------------------
 
 ARC_DENSE = 257  # dense tau samples of a map cubic for the arc-length resampling
@@ -204,7 +204,7 @@ def resample_centreline(ctrl, num_points: int = 10, dense: int = ARC_DENSE):
     polylines, so the curve is evaluated densely (``dense`` uniform tau values), its arc length
     accumulated along that polyline and the ``num_points`` points interpolated at equal arc length
     (first and last points are the curve's ends). The reference pose is the curve's point and
-    tangent at half arc length (REFERENCE §11): the point on the dense polyline, the tangent the
+    tangent at half arc length (reference-notes §11): the point on the dense polyline, the tangent the
     curve's exact derivative at the tau interpolated on the dense grid.
 
     Args:
@@ -243,7 +243,7 @@ def polynomials_point(ctrl, tau):
 
 
 def sequence_inputs(record: Mapping[str, Any], seq_map_points: int = 10) -> dict:
-    """Seq-Diffuser inputs of one scene (REFERENCE §11): ``model_inputs`` keys, sequence sizes.
+    """Seq-Diffuser inputs of one scene (reference-notes §11): ``model_inputs`` keys, sequence sizes.
 
     * hist_input (A, 2 (TH-1)): agent-frame measured positions at steps 0..TH-1, the TH-1
       per-step displacements (interleaved), 0 where either step is unobserved (98-d for TH = 50).
@@ -326,7 +326,7 @@ def _expand(x, ndim: int):
 
 
 def pl2pl_cap_mask(in_radius, mode: str = "original", max_neighbors: int = 151):
-    """Neighbour cap of the map-map graph (REFERENCE §4 item 5), dense form.
+    """Neighbour cap of the map-map graph (reference-notes §4 item 5), dense form.
 
     Args:
       in_radius: (M, M) bool [dst i, src j], self pairs included (True for valid i == j).
@@ -354,7 +354,7 @@ def pl2pl_cap_mask(in_radius, mode: str = "original", max_neighbors: int = 151):
 
 
 def edge_features(inputs: Mapping[str, Any], cfg: ModelConfig) -> dict:
-    """Dense relative-pose edge features and masks of the three graphs (REFERENCE §4 items 3-5).
+    """Dense relative-pose edge features and masks of the three graphs (reference-notes §4 items 3-5).
 
     Features are ``[|d|, cos phi, sin phi, cos dpsi, sin dpsi]`` of the source seen from the
     destination (``geometry.relative_pose_features``). Masks: distance < radius, both ends exist;

@@ -1,6 +1,6 @@
 """Planar geometry: angle wrapping, SE(2) frames and relative pose features, for any leading shape.
 
-Conventions (REFERENCE.md §0):
+Conventions (reference-notes §0):
   * ``R(theta) = [[cos, -sin], [sin, cos]]``.
   * Expressing a point p in the frame (o, theta): ``p' = R(theta)^T (p - o)``; inverse
     ``p = R(theta) p' + o``.
@@ -89,7 +89,7 @@ def relative_pose_features(pos_dst, head_dst, pos_src, head_src):
     """Edge features ``[|d|, cos phi, sin phi, cos dpsi, sin dpsi]`` of a source seen from a destination.
 
     ``d = pos_src - pos_dst``; ``phi`` is the signed angle from the destination's heading vector to
-    ``d`` (``atan2(cross, dot)``); ``dpsi = wrap(head_src - head_dst)`` (REFERENCE §4 items 3-5).
+    ``d`` (``atan2(cross, dot)``); ``dpsi = wrap(head_src - head_dst)`` (reference-notes §4 items 3-5).
     For dense graphs pass ``pos_dst[:, None]`` and ``pos_src[None, :]``.
 
     Args:
@@ -116,7 +116,7 @@ def relative_pose_features(pos_dst, head_dst, pos_src, head_src):
 
 
 def element_reference_pose(ctrl, tau: float = polynomials.MAP_REFERENCE_TAU):
-    """Reference pose of a map element from its centreline control points (REFERENCE §2.10).
+    """Reference pose of a map element from its centreline control points (reference-notes §2.10).
 
     For the cubic of the released model this is ``pos = (c0 + 3 c1 + 3 c2 + c3) / 8`` and
     ``heading = atan2`` of ``c2 + c3 - c0 - c1``.

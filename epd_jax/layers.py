@@ -1,4 +1,4 @@
-"""Building blocks of EP-Diffuser in Flax NNX (REFERENCE §3): FourierEmbedding, MLPLayer and the
+"""Building blocks of EP-Diffuser in Flax NNX (reference-notes §3): FourierEmbedding, MLPLayer and the
 QCNet-style AttentionLayer, in a dense, masked form.
 
 Initialisation follows the PyTorch reference (§3.4), not the Flax defaults: Xavier-uniform Linear
@@ -10,7 +10,7 @@ model stays a pure function of (params, inputs, key) under ``jit``/``vmap``.
 
 Attention is dense: destination tokens (..., N_dst, D) attend to source tokens (..., N_src, D) (or a
 shared (N_src, D) set) through edge embeddings (N_dst, N_src, D) and a boolean mask (N_dst, N_src)
-[dst, src]. Leading axes ``...`` are samples (REFERENCE §5): edges and masks are shared by them.
+[dst, src]. Leading axes ``...`` are samples (reference-notes §5): edges and masks are shared by them.
 """
 
 from __future__ import annotations
@@ -290,7 +290,7 @@ def _expand_to(x, ndim: int):
 class _EmbeddingHead:
     """What the input embeddings share: per-dimension (or flat) features from ``embed_dims``, plus
     the categorical embeddings, through the head LayerNorm -> ReLU -> Linear (``out_norm``,
-    ``out_proj``; REFERENCE §3.1)."""
+    ``out_proj``; reference-notes §3.1)."""
 
     def head(self, z):
         """Output head LayerNorm -> ReLU -> Linear on (..., H)."""
@@ -310,7 +310,7 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
     For each input scalar u_i: ``[cos(2 pi u_i F_i), sin(2 pi u_i F_i), u_i]`` (129) -> Linear(129->H)
     -> LayerNorm -> ReLU -> Linear(H->H). The D per-dimension MLPs have separate weights, stored
     stacked along a leading D axis and applied one dimension at a time (the (..., 129) features of one
-    dimension are the memory peak for dense edge tensors, REFERENCE §14).
+    dimension are the memory peak for dense edge tensors, reference-notes §14).
     Parameters: 33,472 D + 16,768 for H = 128, 64 bands.
     """
 
@@ -400,7 +400,7 @@ class FourierEmbedding(_EmbeddingHead, nnx.Module):
 
 
 class SequenceEmbedding(_EmbeddingHead, nnx.Module):
-    """Flat MLP input embedding of a whole sequence vector (Seq-Diffuser proposal, REFERENCE §11).
+    """Flat MLP input embedding of a whole sequence vector (Seq-Diffuser proposal, reference-notes §11).
 
     ``FourierEmbedding`` with its per-dimension Fourier MLPs swapped for ONE MLP of the whole
     vector: Linear(D->H1) -> LayerNorm -> ReLU -> Linear(H1->H), plus categorical embeddings, then

@@ -1,4 +1,4 @@
-"""The EP-Diffuser network (REFERENCE §3-5, §8): ``EPDiffuser(cfg, rngs)`` with ``encode`` /
+"""The EP-Diffuser network (reference-notes §3-5, §8): ``EPDiffuser(cfg, rngs)`` with ``encode`` /
 ``denoise`` for one scene, and ``prepare`` / ``denoise_cached`` for the fast sampler.
 
 Callers vmap over scenes and jit (train.py, sampler.py). Dropout keys: pass a PRNG key (one per

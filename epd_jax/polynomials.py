@@ -1,6 +1,6 @@
 """Bernstein polynomial core shared by data prep (numpy float64) and the model (jnp float32).
 
-Conventions (REFERENCE.md §1):
+Conventions (reference-notes §1):
   * A curve of degree n on normalised time tau in [0, 1] is ``p(tau) = sum_k b_{k,n}(tau) c_k`` with
     ``b_{k,n}(tau) = C(n,k) tau^k (1-tau)^(n-k)`` and control points ``c_k`` in R^2.
   * Basis rows are built as (monomial row ``[1, tau, ..., tau^n]``) @ ``bernstein_matrix(n)``.
@@ -25,7 +25,7 @@ import numpy as np
 
 from epd_jax._xp import array_namespace, matmul_kwargs
 
-# Degrees and horizons of the released model (REFERENCE §1.2).
+# Degrees and horizons of the released model (reference-notes §1.2).
 HIST_DEGREE = 5
 HIST_HORIZON = 4.9  # seconds: (50 - 1) / 10
 FUT_DEGREE = 6
@@ -200,7 +200,7 @@ def bernstein_to_monomial(ctrl, horizon: float = 1.0):
 def monomial_to_bernstein(coeffs, horizon: float = 1.0):
     """Monomial coefficients in physical time -> Bernstein control points on tau = t / horizon.
 
-    Scales coefficient k by ``horizon**k`` (REFERENCE §2.3, §2.6) and applies the inverse of
+    Scales coefficient k by ``horizon**k`` (reference-notes §2.3, §2.6) and applies the inverse of
     ``bernstein_matrix``.
 
     Args:

@@ -1,4 +1,4 @@
-"""Post-processing of sampled futures between the sampler and the metrics (REFERENCE §9.2).
+"""Post-processing of sampled futures between the sampler and the metrics (reference-notes §9.2).
 
 Steps, per (sample, agent), all switchable:
   1. velocities and headings from the polynomial derivative (horizon 6 s) at tau_k = k / 60;

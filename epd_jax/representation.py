@@ -3,10 +3,10 @@
 ``of(model_cfg)`` returns the object for ``ModelConfig.representation``; everything that differs
 between the two lives on it:
 
-* ``Polynomial`` (EP-Diffuser, REFERENCE §1): Bernstein control points; the network diffuses the
+* ``Polynomial`` (EP-Diffuser, reference-notes §1): Bernstein control points; the network diffuses the
   differences of the agent-frame future control points (12 numbers per agent at degree 6);
   trajectories and velocities come from the polynomial and its derivative (6 s horizon).
-* ``Sequence`` (Seq-Diffuser, REFERENCE §11): per-step displacements; trajectories are their
+* ``Sequence`` (Seq-Diffuser, reference-notes §11): per-step displacements; trajectories are their
   cumulative sums and velocities finite differences over 0.1 s steps.
 
 Per representation: the sizes of the network's inputs (``x_dim``, ``hist_input_dim``,
@@ -75,7 +75,7 @@ class Polynomial:
 
 
 class Sequence:
-    """Per-step displacements (Seq-Diffuser, REFERENCE §11)."""
+    """Per-step displacements (Seq-Diffuser, reference-notes §11)."""
 
     name = "sequence"
     has_control_points = False

@@ -1,5 +1,5 @@
 """The compiled sampler: encode once, DDIM (or DDPM) as one ``lax.scan``, vmapped over scenes
-(REFERENCE.md §6.5).
+(reference-notes §6.5).
 
 ``make_sample_fn(graphdef, cfg, num_samples, ddim_steps)`` returns ONE jitted
 ``sample(state_or_params, batch, key, x_T=None)``; it compiles once per (batch shapes, S, K).
@@ -51,7 +51,7 @@ def future_outputs(x0, agent_pos, agent_heading, global_origin, global_theta, cf
       dict: cps (..., A, P, 2) agent frame with c0 = 0; traj_agent / vel_agent (..., A, T, 2),
       heading_agent (..., A, T); the same with suffixes ``_scene`` and ``_global``. Velocities and
       headings come from the polynomial derivative (horizon 6 s). Sequence representation
-      (REFERENCE §11): no ``cps``; trajectories are the cumulative sums of the per-step
+      (reference-notes §11): no ``cps``; trajectories are the cumulative sums of the per-step
       displacements, velocities / headings finite differences over 0.1 s steps.
     """
     dec = representation.of(cfg.model).decode(x0)

@@ -2,7 +2,7 @@
 
 A *scene record* is a ``dict`` with the fields below, for one scenario, padded to fixed sizes with
 validity masks. Geometry is in the **scene frame** (origin = focal agent's position at the current
-step, x-axis = its heading; REFERENCE.md §0) unless a field says otherwise; ``global_origin`` and
+step, x-axis = its heading; reference-notes §0) unless a field says otherwise; ``global_origin`` and
 ``global_theta`` map it back (``p_global = R(global_theta) p_scene + global_origin``).
 
 Dimension letters: A agents (``max_agents``), M map elements (``max_map_elements``), TH history steps
@@ -25,7 +25,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 
-# REFERENCE §2.1: object_type index.
+# reference-notes §2.1: object_type index.
 AGENT_TYPES = (
     "vehicle",
     "pedestrian",
@@ -38,9 +38,9 @@ AGENT_TYPES = (
     "riderless_bicycle",
     "unknown",
 )
-# A2 object_category / REFERENCE §2.1 track_category.
+# A2 object_category / reference-notes §2.1 track_category.
 TRACK_CATEGORIES = ("TRACK_FRAGMENT", "UNSCORED_TRACK", "SCORED_TRACK", "FOCAL_TRACK")
-# REFERENCE §2.7.
+# reference-notes §2.7.
 MAP_TYPES = ("VEHICLE", "BIKE", "BUS", "PEDESTRIAN")
 BOUNDARY_TYPES = (
     "DASH_SOLID_YELLOW",

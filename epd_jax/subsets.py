@@ -1,4 +1,4 @@
-"""Evaluation subsets (REFERENCE §9.4): id lists, the seeded R20P sample, the C500 construction.
+"""Evaluation subsets (reference-notes §9.4): id lists, the seeded R20P sample, the C500 construction.
 
 * ``read_id_list(path)``: one scenario id per line (the format of ``shared/data/subsets/*.txt``).
 * ``r20p(ids, seed, fraction=0.2)``: a seeded random 20 % sample (sorted input -> same output).

@@ -1,5 +1,5 @@
 """Training: cumulative-noise loss, AdamW with the original groups and schedule, the jitted update step,
-validation and data-parallel placement (REFERENCE.md §6.2-6.3, §7, §9.7).
+validation and data-parallel placement (reference-notes §6.2-6.3, §7, §9.7).
 
 The update step is built once by ``make_train_step(graphdef, tx, cfg)`` and has the big_vision form
 ``update(state, batch, base_key) -> (state, metrics)``: jitted, the state donated, randomness from
@@ -55,7 +55,7 @@ class TrainState:
 
 
 # ----------------------------------------------------------------------------------------------
-# Learning-rate schedule and optimizer (REFERENCE §7)
+# Learning-rate schedule and optimizer (reference-notes §7)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -92,7 +92,7 @@ def make_lr_schedule(tcfg: TrainConfig, steps_per_epoch: int) -> Callable:
 
 # Parameter names in the decay group: nnx.Linear kernels, and the stacked per-dimension Linear weights
 # of layers.FourierEmbedding (torch Linear weights there too). Frequencies ("freqs"), embeddings,
-# LayerNorm scales and all biases are in the no-decay group (REFERENCE §7).
+# LayerNorm scales and all biases are in the no-decay group (reference-notes §7).
 DECAY_NAMES = ("kernel", "w1", "w2")
 
 
@@ -124,7 +124,7 @@ def make_optimizer(tcfg: TrainConfig, steps_per_epoch: int) -> optax.GradientTra
 
 
 # ----------------------------------------------------------------------------------------------
-# Loss (REFERENCE §6.2-6.3)
+# Loss (reference-notes §6.2-6.3)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -150,7 +150,7 @@ def scene_loss_terms(
     deterministic: bool = False,
     t=None,
 ):
-    """Denoising terms of ONE scene (the reference's training forward, REFERENCE §6.2).
+    """Denoising terms of ONE scene (the reference's training forward, reference-notes §6.2).
 
     Args:
       model: an ``EPDiffuser``.
@@ -346,7 +346,7 @@ def make_eval_step(graphdef, cfg: Config) -> Callable:
     """Jitted validation ``evaluate(params, rest, batch, key) -> metrics`` (dropout off).
 
     Metrics (sums, so batches can be accumulated exactly): sq_sum, elements (12 x masked agents);
-    and the one-step monitor of REFERENCE §9.7 when the batch has ``fut_target`` (B, A, TF, 2),
+    and the one-step monitor of reference-notes §9.7 when the batch has ``fut_target`` (B, A, TF, 2),
     ``fut_mask`` (B, A, TF) and ``is_focal`` (B, A): every agent at t = T, x0_hat -> control points
     -> trajectory; ade_sum, fde_sum, focal (count).
     """
@@ -371,7 +371,7 @@ def make_eval_step(graphdef, cfg: Config) -> Callable:
 
 
 def one_step_monitor(x0_hat, batch, cfg: Config):
-    """minADE_1 / minFDE_1 sums over focal agents from the one-step estimate (REFERENCE §9.7).
+    """minADE_1 / minFDE_1 sums over focal agents from the one-step estimate (reference-notes §9.7).
 
     Args:
       x0_hat: (B, A, X) one-step estimates.
@@ -426,7 +426,7 @@ def batch_from_records(
         is_focal (A,) for the validation monitor.
       frames: add global_origin (2,) and global_theta () (float32) for the sampler's global output.
       representation, seq_map_points: ``ModelConfig`` fields passed to ``features.model_inputs``
-        ("sequence": Seq-Diffuser inputs, REFERENCE §11).
+        ("sequence": Seq-Diffuser inputs, reference-notes §11).
 
     Returns:
       dict of (B, ...) arrays; float64 inputs are cast to float32.

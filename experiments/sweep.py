@@ -1,4 +1,4 @@
-"""DDIM step sweep: realism metrics and sampling time per scene as functions of K (REFERENCE §6.5).
+"""DDIM step sweep: realism metrics and sampling time per scene as functions of K (reference-notes §6.5).
 
     python -m experiments.sweep --checkpoint PATH --shards DIR --ddim-steps 1,2,5,10,20,50,100
         [--samples S] [--subset all|R20P|C500|FILE] [--batch-size B] [--wosac-config 2024|2025]

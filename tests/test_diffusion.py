@@ -15,7 +15,7 @@ from epd_jax.config import DiffusionConfig
 
 SCHED = diffusion.make_schedule(DiffusionConfig())
 
-# REFERENCE §6.1 table: t, abar_t, sqrt(abar_t), sqrt(1 - abar_t).
+# reference-notes §6.1 table: t, abar_t, sqrt(abar_t), sqrt(1 - abar_t).
 TABLE = [
     (0, 0.99990, 0.99995, 0.0100),
     (1, 0.99980, 0.99990, 0.0142),
@@ -56,7 +56,7 @@ def test_schedule_matches_original():
 def test_paper_linear_schedule():
     s = diffusion.make_schedule(DiffusionConfig(schedule="paper_linear"))
     ac = np.asarray(s.alphas_cumprod, np.float64)
-    # REFERENCE §10.1: abar ~ 0.36 at s = 100, ~0.017 at s = 200, ~5e-12 at s = 500.
+    # reference-notes §10.1: abar ~ 0.36 at s = 100, ~0.017 at s = 200, ~5e-12 at s = 500.
     np.testing.assert_allclose(ac[100], 0.36, rtol=0.03)
     np.testing.assert_allclose(ac[200], 0.017, rtol=0.1)
     assert 1e-12 < ac[500] < 2e-11
@@ -125,7 +125,7 @@ def test_ddim_oracle_returns_x0(k):
 
 def test_v_prediction_conversions_hand_case():
     """v = sqrt(a) eps - sqrt(1 - a) x0 and eps = sqrt(1 - a) x_t + sqrt(a) v, by hand at t = 500
-    (abar = 0.33187 from the REFERENCE table) in float64."""
+    (abar = 0.33187 from the reference schedule table) in float64."""
     x0, eps, t = np.array([[2.0, -1.0]]), np.array([[0.5, 0.25]]), 500
     sa, s1 = np.sqrt(0.33187), np.sqrt(1 - 0.33187)
     v = diffusion.v_target(SCHED, jnp.asarray(x0), t, jnp.asarray(eps))

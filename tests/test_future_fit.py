@@ -1,4 +1,4 @@
-"""Tests of the Bayesian future regression (data_prep.future_fit, REFERENCE §2.6)."""
+"""Tests of the Bayesian future regression (data_prep.future_fit, reference-notes §2.6)."""
 
 from __future__ import annotations
 

@@ -32,7 +32,7 @@ def test_to_frame_hand_case():
     # frame at (10, 5) facing +y: a point 2 m ahead of it is (10, 7) globally
     p = G.to_frame(np.array([10.0, 7.0]), np.array([10.0, 5.0]), np.pi / 2)
     np.testing.assert_allclose(p, [2.0, 0.0], atol=1e-12)
-    # matches the row-vector form of REFERENCE §0: (p - o) @ R(theta)
+    # matches the row-vector form of reference-notes §0: (p - o) @ R(theta)
     rng = np.random.default_rng(0)
     pts, o, th = rng.normal(size=(9, 2)) * 50, rng.normal(size=2), 0.7
     np.testing.assert_allclose(

@@ -77,7 +77,7 @@ def test_mlp_layer_matches_numpy():
 
 
 def np_attention(m: AttentionLayer, x_dst, x_src, r, edges):
-    """Sparse per-edge reference (REFERENCE §3.3) for one sample: edges = list of (src j, dst i)."""
+    """Sparse per-edge reference (reference-notes §3.3) for one sample: edges = list of (src j, dst i)."""
     hcount, hd = m.num_heads, m.head_dim
 
     def lin(mod, x):

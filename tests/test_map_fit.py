@@ -273,7 +273,7 @@ def test_cache_reuses_fits(raw, elements):
 
 
 def _tls_used(raw):
-    """(M, 3) bool: which fits use TLS (REFERENCE §2.7 rule 5); crosswalks never do."""
+    """(M, 3) bool: which fits use TLS (reference-notes §2.7 rule 5); crosswalks never do."""
     out = np.zeros((83, 3), bool)
     for i, lane in enumerate(raw.map.lanes):
         tl, tr = len(lane.left) > 6, len(lane.right) > 6
@@ -430,7 +430,7 @@ def test_tls_refinement_reproduces_the_original(tls_trace, tls_run):
 
 
 def test_tls_depends_on_frame_orientation_not_origin(tls_trace):
-    """The deviation makes the refinement orientation-dependent (REFERENCE §2.7 4): a rotation of
+    """The deviation makes the refinement orientation-dependent (reference-notes §2.7 4): a rotation of
     the data by 0.7 rad moves control points by far more than a translation does."""
     x, c0 = tls_trace["all_resampled"][:8], tls_trace["all_cps_init"][:8]
     base = map_fit.tls_refine(x, c0).cps

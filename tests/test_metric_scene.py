@@ -138,7 +138,7 @@ def test_a2_fields_match_the_raw_scenario(a2):
         np.testing.assert_array_equal(scene.xyzh[k, :, 2], 0.0)
         want_eval = tid == "AV" or tr.category[i] >= 2
         assert bool(scene.eval_mask[k]) == want_eval
-    # Boxes / WOMD types of REFERENCE §9.3 (vehicle 4.8 x 2.0 x 1.0 -> type 1; pedestrian 2).
+    # Boxes / WOMD types of reference-notes §9.3 (vehicle 4.8 x 2.0 x 1.0 -> type 1; pedestrian 2).
     atype = rec["agent_type"][:n]
     veh, ped = atype == 0, atype == 1
     np.testing.assert_allclose(scene.box[veh], np.tile([4.8, 2.0, 1.0], (veh.sum(), 1)))

@@ -117,7 +117,7 @@ def _transform_record(rec, theta, offset):
 def test_rigid_motion_invariance(model, base):
     """Agent-frame outputs do not change when the whole scene is rotated and translated. (Agents
     not observed at the current step keep the scene frame as their frame, so their inputs do
-    change; REFERENCE §2.1. They are excluded here.)"""
+    change; reference-notes §2.1. They are excluded here.)"""
     rec, x_t, t, _, eps, _ = base
     moved = _transform_record(rec, 0.7, np.array([35.0, -12.0]))
     cur = rec["agent_x_mask"][:, -1]

@@ -1,4 +1,4 @@
-"""Tests of the observation-noise models (data_prep.noise, REFERENCE §2.4)."""
+"""Tests of the observation-noise models (data_prep.noise, reference-notes §2.4)."""
 
 from __future__ import annotations
 

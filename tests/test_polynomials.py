@@ -1,4 +1,4 @@
-"""Bernstein core: REFERENCE §1.1 identities, round trips, and an independent implementation (scipy)."""
+"""Bernstein core: reference-notes §1.1 identities, round trips, and an independent implementation (scipy)."""
 
 from __future__ import annotations
 

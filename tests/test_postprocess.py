@@ -1,4 +1,4 @@
-"""Post-processing (REFERENCE §9.2): derivative headings, heading hold, stationary correction, frames."""
+"""Post-processing (reference-notes §9.2): derivative headings, heading hold, stationary correction, frames."""
 
 from __future__ import annotations
 

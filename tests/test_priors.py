@@ -1,4 +1,4 @@
-"""Tests of prior loading, validation and derived matrices (data_prep.priors, REFERENCE §2.2-2.3)."""
+"""Tests of prior loading, validation and derived matrices (data_prep.priors, reference-notes §2.2-2.3)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Empirical-Bayes prior estimation (data_prep.priors_estimate): likelihood, recovery, file round trip.
 
 Independent references: the dense Gaussian marginal built with numpy/scipy and ``data_prep.noise``'s
-polar model (another implementation of REFERENCE §2.4); synthetic windows drawn from a known prior and
+polar model (another implementation of reference-notes §2.4); synthetic windows drawn from a known prior and
 known noise; the published A2 prior files.
 """
 

@@ -38,7 +38,7 @@ def parity_model():
 @pytest.mark.parametrize("k", [10, 5])
 def test_ddim_parity_S2(parity_model, k):
     """With the imported weights and the oracle's initial noise, every DDIM step and the final
-    control points / trajectories match the original (REFERENCE §6.5, parity README)."""
+    control points / trajectories match the original (reference-notes §6.5, parity README)."""
     cfg, gd, params, rest = parity_model
     o = np.load(shared_path("data", "parity", "oracle_S2.npz"))
     batch = train.batch_from_records([parity_record("S2")], monitor=False)

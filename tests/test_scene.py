@@ -135,7 +135,7 @@ def test_agent_sizes_and_z(built, fixture):
     }
     for a in range(A):
         np.testing.assert_allclose(sizes[a], boxes[int(types[a])], atol=1e-6)
-    # The WOSAC conversion's boxes (REFERENCE §9.3) are the fixture's sim track sizes.
+    # The WOSAC conversion's boxes (reference-notes §9.3) are the fixture's sim track sizes.
     np.testing.assert_allclose(sizes, fixture["sim_track_states"][:, 49, 3:6], atol=1e-6)
     assert np.all(rec["agent_size"][A:] == 0) and np.all(rec["agent_z"] == 0)
 

@@ -1,4 +1,4 @@
-"""Seq-Diffuser (REFERENCE §11): sequence inputs against hand computations, parameter counts,
+"""Seq-Diffuser (reference-notes §11): sequence inputs against hand computations, parameter counts,
 both representations through the same train step and sampler, degree propagation and manifest
 mismatch errors."""
 
@@ -29,7 +29,7 @@ def _count(cfg: ModelConfig) -> int:
 
 def test_parameter_counts():
     assert _count(ModelConfig(representation="sequence")) == 2_158_392
-    # REFERENCE §8/§11: the polynomial total minus the four swapped modules plus their replacements
+    # reference-notes §8/§11: the polynomial total minus the four swapped modules plus their replacements
     swapped = 351_488 + 418_432 + 217_600 + 18_316
     flat = sum(_flat_embedding_params(d, 128) for d in (98, 120, 18))
     out_head = 128 * 128 + 128 + 2 * 128 + 128 * 120 + 120

@@ -1,4 +1,4 @@
-"""Tests of the polynomial Kalman history tracker (data_prep.tracking, REFERENCE §2.5)."""
+"""Tests of the polynomial Kalman history tracker (data_prep.tracking, reference-notes §2.5)."""
 
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ def test_parity_float64_bases(parity, tracked):
 
 
 def test_parity_original(parity, tracked):
-    """And with the original's published float32-basis output to ~1 cm (REFERENCE §2.5 note)."""
+    """And with the original's published float32-basis output to ~1 cm (reference-notes §2.5 note)."""
     err = np.linalg.norm(tracked - parity["cps_mean_f64"], axis=-1)
     assert err.max() < 0.02, err.max()
 
@@ -78,7 +78,7 @@ def _line_scene(speed=10.0):
 
 
 def test_straight_line_sanity(priors):
-    """REFERENCE §2.5: a 10 m/s line gives cps ~ [-0.04, 9.74, 19.54, 29.48, 39.17, 49.00]
+    """reference-notes §2.5: a 10 m/s line gives cps ~ [-0.04, 9.74, 19.54, 29.48, 39.17, 49.00]
     relative to its start."""
     pos, vel, head, valid, ts, fams = _line_scene()
     cps = tracking.track_histories(pos, vel, head, valid, ts, fams, 1, priors)

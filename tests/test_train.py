@@ -37,7 +37,7 @@ from experiments.tools.overfit import TEST_SETTING
     ],
 )
 def test_epoch_lr_matches_logged_values(epoch, lr):
-    """REFERENCE §7 / §13: warmup lr (e + 1) / 10, then cosine to 1e-8 over 54 epochs."""
+    """reference-notes §7 / §13: warmup lr (e + 1) / 10, then cosine to 1e-8 over 54 epochs."""
     sched = train.make_lr_schedule(TrainConfig(), steps_per_epoch=6248)
     for step in (epoch * 6248, epoch * 6248 + 6247):  # constant within the epoch
         np.testing.assert_allclose(float(sched(step)), lr, rtol=5e-3)

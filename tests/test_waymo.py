@@ -523,7 +523,7 @@ def test_batched_lane_splitting_equals_recursive(shared):
 
 def test_womd_lanes_use_the_originals_tls_fit(shared):
     """WOMD lane centres go through the same fit as A2 boundaries: cleaning, 12 samples and the
-    original's TLS refinement (REFERENCE §2.8), in the global frame."""
+    original's TLS refinement (reference-notes §2.8), in the global frame."""
     path = shared("data", "real", "womd", "scenario_proto", "motion_data_one_scenario.tfrecord")
     _, msg = next(iter(waymo.read_scenarios(path)))
     raw, _ = waymo.decode_scenario(msg, path=str(path), record=0)

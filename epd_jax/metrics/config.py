@@ -1,4 +1,4 @@
-"""WOSAC metric configurations (WOSAC.md §8, §9) and step layouts (WOSAC.md §12, REFERENCE §9.4)."""
+"""WOSAC metric configurations (WOSAC.md §8, §9) and step layouts (WOSAC.md §12, reference-notes §9.4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Conventional displacement metrics and coverage (REFERENCE §9.6), future steps only."""
+"""Conventional displacement metrics and coverage (reference-notes §9.6), future steps only."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Registers the conventional displacement metrics by name (REFERENCE §9.6)."""
+"""Registers the conventional displacement metrics by name (reference-notes §9.6)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Scene records / WOMD protos -> WOSAC ``MetricScene``s, and sampled futures -> aligned rollouts.
 
-Three sources (REFERENCE §9.3-§9.4, WOSAC.md §2-§4, §12):
+Three sources (reference-notes §9.3-§9.4, WOSAC.md §2-§4, §12):
 
 * ``metric_scene_from_record`` on an **A2** record (``source["dataset"] == "argoverse2"``): tracks =
   the record's valid agents (the actors observed at least once in steps 0..49; agents dropped by the
@@ -56,7 +56,7 @@ from epd_jax.metrics.types import (
 from epd_jax.schema import AGENT_TYPES
 
 SCORED_CATEGORY = 2
-# AGENT_TYPES index -> WOMD object type (A2: via the A2 type name, REFERENCE §9.3; WOMD records
+# AGENT_TYPES index -> WOMD object type (A2: via the A2 type name, reference-notes §9.3; WOMD records
 # map unset/other to index 9 "unknown" -> 0 UNSET: only "vehicle" matters to the metrics).
 WOMD_TYPE_OF_AGENT_TYPE = np.array([A2_BOXES[name][0] for name in AGENT_TYPES], np.int32)
 _HASH_BASE = 1 << 30
@@ -518,7 +518,7 @@ def rollouts_from_futures(
         first F are kept: 41 of the model's 60 for homogenized WOMD).
       global_heading: (S, A, T') global headings.
       z: (S, A, T') or (A, T') elevations, or None: A2 -> 0, homogenized WOMD -> the logged future
-        z of the record (``agent_z`` steps 50..90; REFERENCE §9.2 item 5: z is not predicted).
+        z of the record (``agent_z`` steps 50..90; reference-notes §9.2 item 5: z is not predicted).
       scene: target metric scene (default: ``metric_scene_from_record(record)``'s row order).
 
     Returns:

@@ -22,8 +22,8 @@ How to build a ``MetricScene``:
   not one; ``signal_state[t, u]`` = its ``state`` at t (0 if absent); ``signal_stop[t, u]`` = its
   ``stop_point`` (x, y) ((0, 0) if absent). With no signals use U = 1, ``signal_lane = [-1]``.
   Steps: ``StepConfig.womd()`` (10 / 80 / 91), or ``StepConfig.womd_homogenized()`` (49 / 41 / 91,
-  REFERENCE §9.4), in which case sim agents are the tracks valid at 49.
-* From an A2 scene record (REFERENCE §9.3, WOSAC.md §12.1): tracks = actors observed at least once
+  reference-notes §9.4), in which case sim agents are the tracks valid at 49.
+* From an A2 scene record (reference-notes §9.3, WOSAC.md §12.1): tracks = actors observed at least once
   in steps 0..49, ``xyzh = (x, y, 0, heading)`` (x = y = heading = 0 where not observed),
   ``valid`` = observed, ``object_id`` = int(track_id) with the AV as 0, box and type from
   ``A2_BOXES`` (vehicle 4.8 x 2.0 x 1.0 etc.), ``eval_mask`` = AV + category >= 2 (SCORED, FOCAL),
@@ -390,7 +390,7 @@ def _scale_bbox(g, delta: float):
 
 
 def a2_road_edges(drivable_polygons: Sequence[np.ndarray], grow: float = 1.0) -> list[np.ndarray]:
-    """Argoverse 2 road edge as WOSAC sees it (REFERENCE §9.3, WOSAC.md §12.1), outside jit.
+    """Argoverse 2 road edge as WOSAC sees it (reference-notes §9.3, WOSAC.md §12.1), outside jit.
 
     Drivable areas are merged pairwise: ``merged = shrink(union(expand(merged), expand(area)))``,
     where expand / shrink scale about the centroid so the bounding box grows / shrinks by ``grow``
@@ -437,7 +437,7 @@ def stack_scenes(scenes: Sequence[MetricScene]) -> MetricScene:
 
 
 A2_BOXES = {
-    # A2 type -> (WOMD object type, length, width, height), REFERENCE §9.3.
+    # A2 type -> (WOMD object type, length, width, height), reference-notes §9.3.
     "vehicle": (1, 4.8, 2.0, 1.0),
     "bus": (1, 12.0, 2.5, 2.5),
     "pedestrian": (2, 0.6, 0.6, 1.7),

@@ -1,6 +1,6 @@
 """Named configurations: ``get_config(name)`` -> ``epd_jax.config.Config``.
 
-* ``base``: the paper's / released model as trained (REFERENCE §7): width 128, 8 heads, 64 bands,
+* ``base``: the paper's / released model as trained (reference-notes §7): width 128, 8 heads, 64 bands,
   1 encoder + 2 denoiser layers (3,000,780 parameters), batch 32, 64 epochs, AdamW 5e-4 with the
   per-epoch warmup + cosine schedule, dropout 0.1, no EMA.
 * ``S``: a small variant (width 64, 4 heads, 32 bands) for quick experiments.

@@ -1,5 +1,5 @@
 """Times the encoder and one denoiser call of the released model at the paper's benchmark shape
-(50 agents, 150 map elements, 6 samples; REFERENCE §13) under jit, on the default JAX device.
+(50 agents, 150 map elements, 6 samples; reference-notes §13) under jit, on the default JAX device.
 
     python -m experiments.tools.bench_model [--repeats 7] [--agents 50] [--map 150] [--samples 6]
 
