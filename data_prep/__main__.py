@@ -5,7 +5,7 @@ Subcommands come from modules that expose ``add_cli(subparsers)`` (registering a
 subcommand runs, so ``--help`` stays fast and the list grows as readers land:
   av2     Argoverse 2 scenario folders -> shards (this file)
   priors  ``data_prep.priors_estimate``;  waymo  ``data_prep.waymo``;  sumo  ``data_prep.sumo``
-  av2-sensor  ``data_prep.av2_sensor`` (AV2 sensor logs -> A2 scenario folders)
+  av2-sensor  ``data_prep.readers.av2_sensor`` (AV2 sensor logs -> A2 scenario folders)
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ _PLUGINS = {
     "priors": "data_prep.priors_estimate",
     "waymo": "data_prep.waymo",
     "sumo": "data_prep.sumo",
-    "av2-sensor": "data_prep.av2_sensor",
+    "av2-sensor": "data_prep.readers.av2_sensor",
 }
 _DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
 _SHARED_PRIORS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "priors"

@@ -782,6 +782,7 @@ class MapElements:
       type: (M,) int32 MAP_TYPES index.
       boundary_type: (M, 2) int32 BOUNDARY_TYPES index (left, right).
       is_intersection: (M,) int32 INTERSECTION_FLAGS index.
+      has_boundaries: False when ``cps[:, :2]`` are zero-filled dummies (WOMD: centrelines only).
     """
 
     cps: np.ndarray
@@ -789,6 +790,7 @@ class MapElements:
     type: np.ndarray
     boundary_type: np.ndarray
     is_intersection: np.ndarray
+    has_boundaries: bool = True
 
     @property
     def num_elements(self) -> int:

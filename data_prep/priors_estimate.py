@@ -661,7 +661,7 @@ def estimate_dataset(
     progress: bool = True,
 ) -> list[pathlib.Path]:
     """Read A2-format scenario folders, cut windows, fit every family/horizon, write the JSONs."""
-    from data_prep.argoverse2 import read_scenario_folder
+    from data_prep.readers.argoverse2 import read_scenario_folder
 
     folders = _scenario_folders(pathlib.Path(raw))[:max_scenarios]
     per = {h: {} for h in horizons}

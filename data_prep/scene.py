@@ -21,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from data_prep import argoverse2, future_fit, map_fit, tracking
+from data_prep import future_fit, map_fit, tracking
 from data_prep import priors as priors_mod
 from data_prep.raw import RawDataError, RawScene
+from data_prep.readers import argoverse2
 from epd_jax import geometry, polynomials
 from epd_jax.metrics.types import A2_BOXES
 from epd_jax.schema import AGENT_TYPES, SceneSizes, empty_record
@@ -167,6 +168,7 @@ def build_record(
     sizes: SceneSizes,
     map_cache: map_fit.LaneFitCache | None = None,
     split: str = "train",
+    elements: map_fit.MapElements | None = None,
 ) -> tuple[dict[str, Any], dict]:
     """Fits a raw scene and assembles its padded scene record.
 
@@ -180,6 +182,9 @@ def build_record(
       map_cache: optional lane-fit memo shared across scenarios.
       split: "train" | "val" | "test". The test split has no ground-truth future: a history-only
         scene is padded with never-valid future steps and no future is fitted.
+      elements: map elements fitted by the caller (global frame; WOMD: ``waymo.womd_map_elements``);
+        None fits the A2 map of ``raw`` (``map_fit.fit_map``). With given elements the caller
+        times the fit and sets ``stats["map_fit_rms"]`` (None here).
 
     Returns:
       record: dict of the fields of ``epd_jax.schema`` (validated shapes/dtypes).
@@ -245,7 +250,11 @@ def build_record(
         )
     t_fut = time.perf_counter() - t0
     t0 = time.perf_counter()
-    elements = map_fit.fit_map(raw.map, map_cache, degree=sizes.map_degree, where=raw.scenario_id)
+    fitted_here = elements is None
+    if fitted_here:
+        elements = map_fit.fit_map(
+            raw.map, map_cache, degree=sizes.map_degree, where=raw.scenario_id
+        )
     t_map = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -280,6 +289,8 @@ def build_record(
 
     # Map elements, scene frame, truncated by distance of the reference point.
     mcps = geometry.to_frame(elements.cps, origin, theta)  # (M, 3, Q, 2)
+    if not elements.has_boundaries:  # zero-filled dummies (WOMD) stay zero in the scene frame
+        mcps[:, :2] = 0.0
     ref_pos, _ = geometry.element_reference_pose(mcps[:, 2])
     keep_m = select_map_elements(ref_pos, sizes.max_map_elements)
     m = len(keep_m)
@@ -344,7 +355,7 @@ def build_record(
         "hist_end_error_max": float(end_err.max()) if end_err.size else 0.0,
         "hist_end_error_mean": float(end_err.mean()) if end_err.size else 0.0,
         "future_rms": fut_rms,
-        "map_fit_rms": _map_fit_rms(raw.map, elements.cps[:n_lanes]),
+        "map_fit_rms": _map_fit_rms(raw.map, elements.cps[:n_lanes]) if fitted_here else None,
     }
     t_rest += time.perf_counter() - t0
     stats["timings"] = {"tracking": t_track, "future_fit": t_fut, "map_fit": t_map, "rest": t_rest}

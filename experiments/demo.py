@@ -8,7 +8,7 @@ configuration, 2-3 CPU-minutes, nearly all of it XLA compiles):
   1. sumo-train / sumo-val  SUMO traffic simulations -> A2 scenario folders (``data_prep.sumo``);
                             training and validation on different networks (grid / spider) and seeds.
   2. sensor                 the AV2 sensor logs of ``shared/data/real`` -> A2 scenario folders
-                            (``data_prep.av2_sensor``); skipped when the shared data is absent.
+                            (``data_prep.readers.av2_sensor``); skipped when the shared data is absent.
   3. priors                 trajectory priors estimated from the training scenes
                             (``data_prep.priors_estimate``), or ``--priors DIR`` as given.
   4. shards                 every split prepared into shards with the ``python -m data_prep av2``
@@ -291,7 +291,7 @@ def stage_sensor(s: DemoSettings) -> tuple[dict, Callable]:
     key = {"logs": _jsonable(s.sensor_logs), "stride": s.sensor_stride, "limit": s.sensor_limit}
 
     def run(folder: pathlib.Path) -> dict:
-        from data_prep import av2_sensor
+        from data_prep.readers import av2_sensor
 
         raw = folder / "raw"
         summ = av2_sensor.convert_logs(

@@ -13,8 +13,8 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import shared_path
 
-from data_prep import argoverse2
 from data_prep.raw import RawDataError
+from data_prep.readers import argoverse2
 
 SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 

@@ -15,10 +15,11 @@ import pytest
 from conftest import shared_path
 from scipy.spatial.transform import Rotation
 
-from data_prep import argoverse2, av2_sensor, scene
+from data_prep import scene
 from data_prep.__main__ import main as prep_main
 from data_prep.priors import load_priors
 from data_prep.raw import RawDataError
+from data_prep.readers import argoverse2, av2_sensor
 from epd_jax.schema import AGENT_TYPES, SceneSizes, validate_record
 
 LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"  # Pittsburgh, 16 pedestrians, bicycles, bollards

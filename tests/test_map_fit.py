@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from data_prep import argoverse2, map_fit
+from data_prep import map_fit
 from data_prep.raw import RawDataError
+from data_prep.readers import argoverse2
 from epd_jax import polynomials
 
 SCENARIO = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"

@@ -36,8 +36,8 @@ AGENT_FIELDS = (
 
 @pytest.fixture(scope="module")
 def a2():
-    from data_prep.argoverse2 import read_scenario_folder
     from data_prep.priors import load_priors
+    from data_prep.readers.argoverse2 import read_scenario_folder
     from data_prep.scene import prepare_scenario
 
     folder = shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID)

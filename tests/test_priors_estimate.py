@@ -255,7 +255,7 @@ def test_published_priors_plausible_on_real_scenario():
     same likelihood: noise 10x larger or smaller is clearly worse, and the most likely scale c of
     c * A on this scene lies between 1 and 10 (this scene's traffic is faster than the average A2
     window: c = 10 is slightly more likely here, c = 0.1 and c = 100 are much worse)."""
-    from data_prep.argoverse2 import read_scenario_folder
+    from data_prep.readers.argoverse2 import read_scenario_folder
 
     folder = shared_path(
         "data", "real", "argoverse2", "motion_forecasting", "0a1e6f0a-1817-4a98-b02e-db8c9327d151"

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from data_prep import argoverse2, scene
 from data_prep import priors as priors_mod
+from data_prep import scene
+from data_prep.readers import argoverse2
 from epd_jax import geometry
 from epd_jax.schema import SceneSizes, validate_record
 

@@ -15,7 +15,7 @@ sumolib = pytest.importorskip(
 
 from shapely.geometry import Point, Polygon  # noqa: E402
 
-from data_prep.argoverse2 import read_scenario_folder  # noqa: E402
+from data_prep.readers.argoverse2 import read_scenario_folder  # noqa: E402
 from data_prep.sumo import generate, network, scenes, simulate  # noqa: E402
 from epd_jax.schema import AGENT_TYPES, MAP_TYPES  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""TFRecord framing and CRC32C (data_prep.tfrecord)."""
+"""TFRecord framing and CRC32C (data_prep.readers.tfrecord)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from data_prep import tfrecord
-from data_prep.tfrecord import TFRecordError, crc32c, masked_crc32c, read_records, write_records
+from data_prep.readers import tfrecord
+from data_prep.readers.tfrecord import (
+    TFRecordError,
+    crc32c,
+    masked_crc32c,
+    read_records,
+    write_records,
+)
 
 
 # RFC 3720 (iSCSI) appendix B.4 CRC32C test vectors, plus the usual "123456789" check value.

@@ -1,4 +1,4 @@
-"""WOMD Scenario reader, decoder and homogenization (data_prep.womd_proto / waymo) on the two real
+"""WOMD Scenario reader, decoder and homogenization (data_prep.readers.womd_proto / readers.womd / waymo) on the two real
 scenario records, checked against the facts of shared/data/real/README.md and WOMD_FORMAT.md and
 against an independent hand-written wire-format decode."""
 
@@ -109,7 +109,7 @@ def _hand_decode(payload):
 @pytest.mark.parametrize("key", list(FILES))
 def test_matches_independent_wire_decode(decoded, key):
     raw, extras, _ = decoded[key]
-    from data_prep.tfrecord import read_records
+    from data_prep.readers.tfrecord import read_records
 
     ((_, payload),) = list(read_records(_path(key)))
     sid, sdc, ids, first_x, n_states, kinds = _hand_decode(payload)
@@ -249,7 +249,7 @@ def test_no_focal_is_skipped(decoded):
 
 
 def test_bad_payload_names_record(tmp_path):
-    from data_prep.tfrecord import write_records
+    from data_prep.readers.tfrecord import write_records
 
     p = tmp_path / "junk.tfrecord"
     good = _path("one").read_bytes()[12:-4]
@@ -444,8 +444,8 @@ def test_build_native_record(decoded, womd_priors, lane_cache):
 
 def test_cli_writes_shards_and_skips_unreadable(tmp_path):
     from data_prep.__main__ import main
-    from data_prep.tfrecord import read_records, write_records
-    from data_prep.womd_proto import Scenario
+    from data_prep.readers.tfrecord import read_records, write_records
+    from data_prep.readers.womd_proto import Scenario
     from epd_jax import data as shard_format
 
     payloads = [p for k in FILES for _, p in read_records(_path(k))]

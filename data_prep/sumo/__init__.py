@@ -3,7 +3,7 @@
 ``python -m data_prep sumo --out DIR --scenes N [--network grid|spider|random|<city>|FILE.net.xml]
 [--seed S] [--workers N]`` writes ``DIR/<scenario_id>/scenario_<id>.parquet`` and
 ``log_map_archive_<id>.json`` in the exact A2 schema (shared/data/real/README.md), readable by
-``data_prep.argoverse2.read_scenario_folder``. Modules: ``network`` (nets), ``simulate`` (demand,
+``data_prep.readers.argoverse2.read_scenario_folder``. Modules: ``network`` (nets), ``simulate`` (demand,
 SUMO run, FCD), ``scenes`` (AV, perception, focal, noise, parquet), ``map_export`` (map JSON),
 ``generate`` (jobs, workers, determinism).
 

@@ -34,7 +34,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from data_prep.argoverse2 import A2_PARQUET_SCHEMA
+from data_prep.readers.argoverse2 import A2_PARQUET_SCHEMA
 from data_prep.sumo.simulate import STEP, TYPE_BY_ID, Fcd
 
 NUM_STEPS = 110

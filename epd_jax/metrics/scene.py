@@ -395,7 +395,7 @@ def metric_scene_from_womd(
     evaluated, which is the homogenized protocol.
 
     Args:
-      msg: a parsed ``data_prep.womd_proto.Scenario``.
+      msg: a parsed ``data_prep.readers.womd_proto.Scenario``.
       steps: ``StepConfig.womd()`` (10 / 80 / 91) or ``.womd_homogenized()`` (49 / 41 / 91).
       where: provenance for error messages (file and record).
 

@@ -4,7 +4,7 @@ A sensor log (``<log>/annotations*.feather`` 3-D cuboid labels in the EGO frame 
 ``city_SE3_egovehicle.feather`` ego poses in the city frame at ~200 Hz,
 ``map/log_map_archive_*.json``; schemas in ``shared/data/real/README.md``) becomes 110-step
 scenario windows written in the exact A2 layout (``<id>/scenario_<id>.parquet`` +
-``<id>/log_map_archive_<id>.json``), so ``data_prep.argoverse2.read_scenario_folder`` and
+``<id>/log_map_archive_<id>.json``), so ``data_prep.readers.argoverse2.read_scenario_folder`` and
 ``data_prep.scene.prepare_scenario`` read them like real A2 scenarios. Conversion rules:
 
 Time grid. Sweeps come at a nominal 10 Hz with dt 0.0964-0.1033 s. The log is resampled onto an
@@ -78,9 +78,9 @@ import pyarrow as pa
 import pyarrow.feather as feather
 import pyarrow.parquet as pq
 
-from data_prep import argoverse2
-from data_prep.argoverse2 import A2_PARQUET_SCHEMA
 from data_prep.raw import RawDataError
+from data_prep.readers import argoverse2
+from data_prep.readers.argoverse2 import A2_PARQUET_SCHEMA
 
 NUM_STEPS = 110
 CURRENT_INDEX = argoverse2.CURRENT_INDEX  # 49
@@ -336,7 +336,7 @@ def read_log(log_dir) -> SensorLog:
     if unknown:
         raise RawDataError(
             f"{ann_path}: category(ies) {unknown} not in the sensor -> A2 type "
-            f"table (data_prep.av2_sensor.SENSOR_TO_A2)"
+            f"table (data_prep.readers.av2_sensor.SENSOR_TO_A2)"
         )
 
     p_order = np.argsort(pose["timestamp_ns"], kind="stable")
@@ -776,7 +776,7 @@ def add_cli(subparsers) -> None:
         help="Argoverse 2 sensor-dataset logs -> A2 scenario folders",
         description="Convert AV2 sensor logs (annotations*.feather, city_SE3_egovehicle.feather, "
         "map/) into 110-step Argoverse 2 motion-forecasting scenario folders on the "
-        "0.1 s grid (rules: data_prep/av2_sensor.py). Prepare them afterwards with "
+        "0.1 s grid (rules: data_prep/readers/av2_sensor.py). Prepare them afterwards with "
         "`python -m data_prep av2 --raw OUT ...`.",
     )
     p.add_argument(

@@ -10,7 +10,7 @@ values that a newer dataset release may add instead of moving them to unknown fi
 
 Usage::
 
-    from data_prep.womd_proto import Scenario
+    from data_prep.readers.womd_proto import Scenario
     msg = Scenario.FromString(payload)
 """
 
