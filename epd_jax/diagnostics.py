@@ -7,14 +7,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from epd_jax import diffusion, sampler, train
+from epd_jax import diffusion, features, sampler, train
 
 T_GRID = (1, 10, 50, 100, 200, 400, 600, 800, 900, 950, 999, 1000)
 
 
-def per_t_table(gd, weights, cfg, batch, key, t_grid=T_GRID, draws: int = 1) -> list[dict]:
+def per_t_table(gd, weights, cfg, fields, key, t_grid=T_GRID, draws: int = 1) -> list[dict]:
     """Loss and one-step x0 RMS error (m) at each t of ``t_grid``, means over ``draws`` noise draws
-    (draw r uses ``fold_in(key, r)``; one jitted function, t traced)."""
+    (draw r uses ``fold_in(key, r)``; one jitted function, t traced). ``fields``: the batch's
+    ``features.stack_fields``."""
+    batch = features.host_inputs(fields, cfg.model)
     sched = diffusion.make_schedule(cfg.diffusion)
     params, rest = weights
     fn = jax.jit(lambda b, t, k: train.batched_terms(gd, params, rest, b, k, sched, cfg, True, t=t))
@@ -41,11 +43,13 @@ def per_t_table(gd, weights, cfg, batch, key, t_grid=T_GRID, draws: int = 1) -> 
     return rows
 
 
-def ddim_table(gd, weights, cfg, batch, key, samples: int, steps: int) -> tuple[list[dict], dict]:
-    """Per DDIM step: RMS of x_in and eps, RMS of the x0 estimate and its spread over samples."""
+def ddim_table(gd, weights, cfg, fields, key, samples: int, steps: int) -> tuple[list[dict], dict]:
+    """Per DDIM step: RMS of x_in and eps, RMS of the x0 estimate and its spread over samples.
+    ``fields``: the batch's ``features.stack_fields`` (with frames)."""
     sched = diffusion.make_schedule(cfg.diffusion)
+    batch = features.host_inputs(fields, cfg.model)
     out = jax.device_get(
-        sampler.make_sample_fn(gd, cfg, samples, steps, trace=True)(weights, batch, key)
+        sampler.make_sample_fn(gd, cfg, samples, steps, trace=True)(weights, fields, key)
     )
     tr = out["trace"]
     mask = np.asarray(batch["loss_mask"]).astype(bool)  # (B, A)

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from epd_jax import baselines as baselines_mod
-from epd_jax import data, features, geometry, representation, sampler, schema, timing, train
+from epd_jax import data, features, geometry, representation, sampler, schema, timing
 from epd_jax import subsets as subsets_mod
 from epd_jax.checkpoint import LoadedModel
 from epd_jax.config import EvalConfig, ModelConfig
@@ -173,14 +173,12 @@ class ModelSampler:
         self.fn: Callable = self.jitted
 
     def host_batch(self, records: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
-        """Model inputs of ``records`` padded to the batch size by repeating the last record."""
+        """The sampler's host batch (``features.stack_fields``) of ``records``, padded to the batch
+        size by repeating the last record."""
         if not 0 < len(records) <= self.batch_size:
             raise ValueError(f"{len(records)} records for a batch of {self.batch_size}")
         recs = list(records) + [records[-1]] * (self.batch_size - len(records))
-        mc = self.model.config.model
-        return train.batch_from_records(
-            recs, monitor=False, representation=mc.representation, seq_map_points=mc.seq_map_points
-        )
+        return features.stack_fields(recs)
 
     def batch_key(self, index: int):
         return jax.random.fold_in(self.key, index)

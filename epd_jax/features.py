@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any, Mapping
 
+import jax
 import numpy as np
 
 from epd_jax import geometry, polynomials
@@ -77,7 +78,10 @@ def target_builder(record: Mapping[str, Any]) -> dict:
     y = record["agent_y"]
     fut_pos = geometry.to_frame(y[..., :2], origin[:, None, :], theta[:, None])
     fut_head = geometry.wrap_angle(y[..., 2] - theta[:, None])
-    ref_pos, ref_head = reference_pose(record["map_cps"][:, CENTRELINE])
+    if "map_ref_pos" in record:  # computed on the host by ``stack_fields`` (see there)
+        ref_pos, ref_head = record["map_ref_pos"], record["map_ref_heading"]
+    else:
+        ref_pos, ref_head = reference_pose(record["map_cps"][:, CENTRELINE])
     return {
         "agent_origin": origin,
         "agent_theta": theta,
@@ -393,3 +397,105 @@ def edge_features(inputs: Mapping[str, Any], cfg: ModelConfig) -> dict:
         ),
         "pl2pl_mask": pl2pl_mask,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Batches: record fields on the host, model inputs inside the compiled functions
+# --------------------------------------------------------------------------------------------
+
+# Record fields the network inputs are built from (``polynomial_inputs`` / ``sequence_inputs``).
+INPUT_FIELDS = (
+    "agent_valid",
+    "agent_type",
+    "agent_x",
+    "agent_y",
+    "agent_x_mask",
+    "agent_y_mask",
+    "agent_time_window",
+    "agent_cps_hist",
+    "agent_cps_fut",
+    "map_valid",
+    "map_cps",
+    "map_type",
+)
+MONITOR_FIELDS = ("agent_category",)  # the validation monitor's focal agents
+FRAME_FIELDS = ("global_origin", "global_theta")  # scene -> global, for the sampler's outputs
+HOST_FIELDS = ("map_ref_pos", "map_ref_heading")  # computed by ``stack_fields`` on the host
+FOCAL_CATEGORY = 3  # schema.TRACK_CATEGORIES index of FOCAL_TRACK
+
+
+def stack_fields(records, *, monitor: bool = False, frames: bool = True) -> dict:
+    """The host batch the compiled builders take: the record fields they read, stacked.
+
+    Args:
+      records: a sequence of scene records, or loader arrays (``data.Batch.arrays``: the fields
+        already stacked over B).
+      monitor: include ``MONITOR_FIELDS`` (the eval step then adds the one-step monitor).
+      frames: include ``FRAME_FIELDS``.
+
+    Returns:
+      dict of (B, ...) numpy arrays; float64 fields (the frames) cast to float32, the device's
+      precision (the float64 step to the global frame is ``evaluate.futures_of``, on the host);
+      plus ``HOST_FIELDS``, the map elements' reference poses (B, M, 2) / (B, M).
+    """
+    names = INPUT_FIELDS + (MONITOR_FIELDS if monitor else ()) + (FRAME_FIELDS if frames else ())
+    if isinstance(records, Mapping):
+        out = {k: np.asarray(records[k]) for k in names}
+    else:
+        out = {k: np.stack([np.asarray(r[k]) for r in records]) for k in names}
+    out = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in out.items()}
+    # Element reference poses on the host, in numpy float32 with the fixed summation order of the
+    # original: for coincident elements (a crosswalk and its reversed twin) the direction between
+    # them is float32 rounding noise that the edge features see, and XLA's fused arithmetic gives
+    # different noise (DDIM parity moved by 2.6e-2 m with them computed on the device).
+    out["map_ref_pos"], out["map_ref_heading"] = reference_pose(
+        out["map_cps"][..., CENTRELINE, :, :]
+    )
+    return out
+
+
+def batch_inputs(fields: Mapping[str, Any], model_cfg: ModelConfig) -> dict:
+    """Model inputs of a stacked batch of record fields, vmapped over scenes (run inside jit).
+
+    Args:
+      fields: ``stack_fields`` output (device arrays inside the compiled functions).
+      model_cfg: chooses the representation (``epd_jax.representation``).
+
+    Returns:
+      dict of (B, ...) ``model_inputs`` keys; with ``agent_category`` also fut_target (B, A, TF, 2)
+      agent-frame future positions, fut_mask (B, A, TF) and is_focal (B, A) for the one-step
+      monitor; global_origin / global_theta passed through when present.
+    """
+    from epd_jax import representation  # here, not at the top: it imports this module
+
+    rep = representation.of(model_cfg)
+    scene_fields = {k: fields[k] for k in INPUT_FIELDS + HOST_FIELDS if k in fields}
+
+    def one(rec, category):
+        out = dict(rep.inputs(rec))
+        if category is not None:
+            out["fut_target"] = target_builder(rec)["target"][..., :2]
+            out["fut_mask"] = (
+                rec["agent_y_mask"].astype(bool) & rec["agent_valid"].astype(bool)[:, None]
+            )
+            out["is_focal"] = category == FOCAL_CATEGORY
+        return out
+
+    category = fields.get("agent_category")
+    if category is None:
+        out = jax.vmap(lambda r: one(r, None))(scene_fields)
+    else:
+        out = jax.vmap(one)(scene_fields, category)
+    for k in FRAME_FIELDS:
+        if k in fields:
+            out[k] = fields[k]
+    return out
+
+
+_batch_inputs_jit = jax.jit(batch_inputs, static_argnums=(1,))
+
+
+def host_inputs(fields: Mapping[str, Any], model_cfg: ModelConfig) -> dict:
+    """``batch_inputs`` compiled and fetched to the host as numpy (diagnostics and tests that
+    inspect the model inputs the compiled functions build)."""
+    return jax.device_get(_batch_inputs_jit(dict(fields), model_cfg))

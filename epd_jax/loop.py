@@ -32,7 +32,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from epd_jax import checkpoint, data, train
+from epd_jax import checkpoint, data, features, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config
 
@@ -93,19 +93,6 @@ def steps_for(cfg: Config, num_scenes: int, where: str) -> tuple[int, int]:
     return steps_per_epoch, total
 
 
-def host_batch(arrays, model_cfg, monitor: bool = False) -> dict[str, np.ndarray]:
-    """Data-loader arrays (stacked schema fields) -> numpy model-input batch (host)."""
-    n = next(iter(arrays.values())).shape[0]
-    records = [{k: v[i] for k, v in arrays.items()} for i in range(n)]
-    return train.batch_from_records(
-        records,
-        monitor=monitor,
-        frames=False,
-        representation=model_cfg.representation,
-        seq_map_points=model_cfg.seq_map_points,
-    )
-
-
 def validate(
     eval_step,
     state,
@@ -122,7 +109,7 @@ def validate(
     ):
         if max_batches is not None and i >= max_batches:
             break
-        dev = train.shard_batch(host_batch(b.arrays, cfg.model, monitor=True), mesh)
+        dev = train.shard_batch(features.stack_fields(b.arrays, monitor=True, frames=False), mesh)
         out = jax.device_get(eval_step(state.params, state.rest, dev, key))
         for k, v in out.items():
             tot[k] = tot.get(k, 0.0) + float(v)
@@ -339,7 +326,7 @@ def _loop(
     try:
         while step < total_steps:
             b = next(batches)
-            dev = train.shard_batch(host_batch(b.arrays, cfg.model), mesh)
+            dev = train.shard_batch(features.stack_fields(b.arrays, frames=False), mesh)
             state, metrics = update(state, dev, base_key)
             step += 1
             if step == start + 1:  # the first update of this call: compile + run, timed apart

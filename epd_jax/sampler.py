@@ -2,7 +2,7 @@
 (reference-notes §6.5).
 
 ``make_sample_fn(graphdef, cfg, num_samples, ddim_steps)`` returns ONE jitted
-``sample(state_or_params, batch, key, x_T=None)``; it compiles once per (batch shapes, S, K).
+``sample(state_or_params, fields, key, x_T=None)``; it compiles once per (batch shapes, S, K).
 Per scene: ``model.encode`` (evaluation mode) once, ``model.prepare`` hoists everything that is
 constant over samples and steps (edge projections, map keys/values), then the reverse loop runs
 over precomputed (t, t_prev) pairs with all S samples batched. Outputs are raw network futures
@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from epd_jax import diffusion, geometry, representation
+from epd_jax import diffusion, features, geometry, representation
 from epd_jax.config import Config
 
 
@@ -96,7 +96,7 @@ def make_sample_fn(
     use_ema: bool = True,
     jit: bool = True,
 ) -> Callable:
-    """Builds ``sample(state_or_params, batch, key, x_T=None) -> dict``.
+    """Builds ``sample(state_or_params, fields, key, x_T=None) -> dict``.
 
     Args:
       graphdef: from ``train.split_model(model)`` (or ``nnx.split``).
@@ -109,8 +109,9 @@ def make_sample_fn(
 
     The returned function takes:
       state_or_params: a TrainState, a (params, rest) pair, or a params nnx.State.
-      batch: dict of (B, ...) ``features.model_inputs`` arrays plus global_origin (B, 2) and
-        global_theta (B,) (see ``train.batch_from_records``).
+      fields: the record fields the network reads, stacked over B scenes, with global_origin
+        (B, 2) and global_theta (B,) (``features.stack_fields``); the model inputs are built from
+        them inside (``features.batch_inputs``).
       key: PRNG key; scene b uses ``fold_in(key, b)``, its initial noise ``fold_in(., 0)`` and
         per-step noise (eta > 0 / DDPM) ``fold_in(fold_in(., 1), i)``.
       x_T: optional (B, S, A, X) initial noise (parity with fixed noise).
@@ -158,8 +159,9 @@ def make_sample_fn(
             out["trace"] = tr
         return out
 
-    def sample(state_or_params, batch, key, x_T=None):
+    def sample(state_or_params, fields, key, x_T=None):
         params, rest = _params_of(state_or_params, use_ema)
+        batch = features.batch_inputs(fields, cfg.model)  # model inputs, built on the device
         num_scenes = batch["agent_pos"].shape[0]
         keys = jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(num_scenes))
 

@@ -3,8 +3,11 @@ validation and data-parallel placement (reference-notes §6.2-6.3, §7, §9.7).
 
 The update step is built once by ``make_train_step(graphdef, tx, cfg)`` and has the big_vision form
 ``update(state, batch, base_key) -> (state, metrics)``: jitted, the state donated, randomness from
-``fold_in(base_key, state.step)`` so nothing rng-related is carried. ``batch`` is a dict of per-scene
-model inputs stacked over B scenes (``features.model_inputs`` keys, see ``batch_from_records``).
+``fold_in(base_key, state.step)`` so nothing rng-related is carried. ``batch`` is the record fields
+the network reads, stacked over B scenes (``features.stack_fields``: what the loader yields); the
+model inputs are built from them inside the compiled step (``features.batch_inputs``), so a batch
+crosses to the device once, as the loader stacked it. ``scene_loss_terms`` / ``batched_terms`` take
+model inputs (``features.model_inputs`` keys).
 
 Dimension names: B scenes, A agents, X diffused size (12), TF future steps.
 
@@ -14,7 +17,7 @@ References: Yao et al., "EP-Diffuser", IEEE RA-L 2025.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import flax.struct
 import jax
@@ -26,11 +29,10 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from epd_jax import diffusion, features, polynomials
-from epd_jax.config import Config, ModelConfig, TrainConfig
+from epd_jax.config import Config, TrainConfig
 from epd_jax.representation import of as representation_of
 
 DATA_AXIS = "data"
-FOCAL_CATEGORY = 3  # schema.TRACK_CATEGORIES index of FOCAL_TRACK
 
 
 @flax.struct.dataclass
@@ -299,7 +301,8 @@ def make_train_step(
         (loss, grads), _ = jax.lax.scan(body, (jnp.zeros((), jnp.float32), zeros), chunks)
         return loss, n_mask, grads
 
-    def update(state: TrainState, batch, base_key):
+    def update(state: TrainState, fields, base_key):
+        batch = features.batch_inputs(fields, cfg.model)  # model inputs, built on the device
         key = jax.random.fold_in(base_key, state.step)
         if micro_batch is None or micro_batch >= batch["x0"].shape[0]:
             loss, n_mask, grads = grads_full(state, batch, key)
@@ -343,18 +346,20 @@ class _WithSchedule(optax.GradientTransformation):
 
 
 def make_eval_step(graphdef, cfg: Config) -> Callable:
-    """Jitted validation ``evaluate(params, rest, batch, key) -> metrics`` (dropout off).
+    """Jitted validation ``evaluate(params, rest, fields, key) -> metrics`` (dropout off).
 
+    ``fields``: ``features.stack_fields`` of the validation records (model inputs are built inside).
     Metrics (sums, so batches can be accumulated exactly): sq_sum, elements (12 x masked agents);
-    and the one-step monitor of reference-notes §9.7 when the batch has ``fut_target`` (B, A, TF, 2),
-    ``fut_mask`` (B, A, TF) and ``is_focal`` (B, A): every agent at t = T, x0_hat -> control points
-    -> trajectory; ade_sum, fde_sum, focal (count).
+    and the one-step monitor of reference-notes §9.7 when the fields include ``agent_category``
+    (``stack_fields(..., monitor=True)``): every agent at t = T, x0_hat -> control points ->
+    trajectory; ade_sum, fde_sum, focal (count).
     """
     sched = diffusion.make_schedule(cfg.diffusion)
     x_dim = cfg.model.x_dim
     t_max = cfg.diffusion.num_train_timesteps
 
-    def evaluate(params, rest, batch, key):
+    def evaluate(params, rest, fields, key):
+        batch = features.batch_inputs(fields, cfg.model)  # model inputs, built on the device
         terms = batched_terms(graphdef, params, rest, batch, key, sched, cfg, True)
         out = {
             "sq_sum": jnp.sum(terms["sq"] * terms["mask"]),
@@ -409,51 +414,6 @@ def check_finite(metrics: Mapping[str, Any]) -> None:
 # ----------------------------------------------------------------------------------------------
 # Batches from scene records
 # ----------------------------------------------------------------------------------------------
-
-
-def batch_from_records(
-    records: Sequence[Mapping[str, Any]],
-    monitor: bool = True,
-    frames: bool = True,
-    representation: str = "polynomial",
-    seq_map_points: int = 10,
-) -> dict[str, np.ndarray]:
-    """Stacks per-scene ``features.model_inputs`` of scene records into a numpy batch (host side).
-
-    Args:
-      records: scene records (``epd_jax.schema``).
-      monitor: add fut_target (A, TF, 2) agent-frame future positions, fut_mask (A, TF) and
-        is_focal (A,) for the validation monitor.
-      frames: add global_origin (2,) and global_theta () (float32) for the sampler's global output.
-      representation, seq_map_points: ``ModelConfig`` fields passed to ``features.model_inputs``
-        ("sequence": Seq-Diffuser inputs, reference-notes §11).
-
-    Returns:
-      dict of (B, ...) arrays; float64 inputs are cast to float32.
-    """
-    rep = representation_of(
-        ModelConfig(representation=representation, seq_map_points=seq_map_points)
-    )
-    rows = []
-    for rec in records:
-        row = dict(rep.inputs(rec))
-        if monitor:
-            tb = features.target_builder(rec)
-            row["fut_target"] = tb["target"][..., :2]
-            row["fut_mask"] = (
-                np.asarray(rec["agent_y_mask"], bool)
-                & np.asarray(rec["agent_valid"], bool)[:, None]
-            )
-            row["is_focal"] = np.asarray(rec["agent_category"]) == FOCAL_CATEGORY
-        if frames:
-            row["global_origin"] = np.asarray(rec["global_origin"])
-            row["global_theta"] = np.asarray(rec["global_theta"])
-        rows.append(row)
-    out = {}
-    for k in rows[0]:
-        arr = np.stack([np.asarray(r[k]) for r in rows])
-        out[k] = arr.astype(np.float32) if arr.dtype == np.float64 else arr
-    return out
 
 
 # ----------------------------------------------------------------------------------------------

@@ -6,7 +6,7 @@ import numpy as np
 from _scenes import parity_record
 from flax import nnx
 
-from epd_jax import layers, train
+from epd_jax import features, layers, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
 from experiments.tools.bench_train_sample import compiled_flops, encode_prepare_fn, loop_free_flops
@@ -24,7 +24,7 @@ def test_loop_free_flops_counts_every_dimension_and_scales_with_samples(monkeypa
     )
     gd, params, rest = train.split_model(model_lib.EPDiffuser(cfg.model, nnx.Rngs(0)))
     batch = jax.device_put(
-        train.batch_from_records([parity_record("S2")], monitor=False, frames=False)
+        features.host_inputs(features.stack_fields([parity_record("S2")], frames=False), cfg.model)
     )
 
     enc_fn = encode_prepare_fn(gd, rest)

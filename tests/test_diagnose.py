@@ -46,12 +46,14 @@ def test_per_t_table_closed_form():
 
 
 def test_ddim_table_closed_form():
-    from epd_jax import diffusion, train
+    from _scenes import fields_with_inputs
+
+    from epd_jax import diffusion
     from epd_jax.diagnostics import ddim_table
 
     shared_path("data", "parity", "scene_S2.npz")
     gd, w, cfg = _zero_output_model(3.0)
-    batch = train.batch_from_records(_records(), monitor=False, frames=True)
+    batch = fields_with_inputs(_records(), cfg.model)
     rows, final = ddim_table(gd, w, cfg, batch, jax.random.key(1), samples=4, steps=5)
     ab = np.asarray(diffusion.make_schedule(cfg.diffusion).alphas_cumprod, np.float64)
     t0 = rows[0]["t"]

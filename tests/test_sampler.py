@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _scenes import parity_record
+from _scenes import fields_with_inputs, parity_record
 from conftest import shared_path
 from flax import nnx
 
@@ -41,7 +41,7 @@ def test_ddim_parity_S2(parity_model, k):
     control points / trajectories match the original (reference-notes §6.5, parity README)."""
     cfg, gd, params, rest = parity_model
     o = np.load(shared_path("data", "parity", "oracle_S2.npz"))
-    batch = train.batch_from_records([parity_record("S2")], monitor=False)
+    batch = fields_with_inputs([parity_record("S2")])
     fn = sampler.make_sample_fn(gd, cfg, 4, k, trace=True)
     out = fn((params, rest), batch, jax.random.key(0), jnp.asarray(o["ddim_x_T"])[None])
     tr = out["trace"]
@@ -72,9 +72,7 @@ TINY = replace(
 def tiny():
     model = model_lib.EPDiffuser(TINY.model, nnx.Rngs(1))
     gd, params, rest = train.split_model(model)
-    batch = train.batch_from_records(
-        [parity_record("S2"), parity_record("S1", 7, 20)], monitor=False
-    )
+    batch = fields_with_inputs([parity_record("S2"), parity_record("S1", 7, 20)], TINY.model)
     traces = {"n": 0}
     fn = sampler.make_sample_fn(gd, TINY, 3, 5, jit=False)
 

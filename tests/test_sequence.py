@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _scenes import parity_record
+from _scenes import fields_with_inputs, parity_record
 from flax import nnx
 
 from epd_jax import data, features, geometry, polynomials, sampler, train
@@ -151,9 +151,7 @@ def _random_model(mcfg, seed=0):
 def _setup(representation):
     cfg = replace(TINY, **{"model.representation": representation})
     recs = [parity_record("S2"), parity_record("S1", 7, 20)]
-    batch = train.batch_from_records(
-        recs, monitor=False, frames=True, representation=representation
-    )
+    batch = fields_with_inputs(recs, cfg.model)
     model = _random_model(cfg.model)
     gd, _, _ = train.split_model(model)
     tx = train.make_optimizer(cfg.train, 1)
@@ -225,9 +223,7 @@ def test_same_code_path_shapes(representation):
     )
     assert out["x0"].shape == (2, 2, 7, x) and out["traj_agent"].shape == (2, 2, 7, 60, 2)
     assert ("cps" in out) == (representation == "polynomial")
-    mon = train.batch_from_records(
-        [parity_record("S2")], monitor=True, frames=False, representation=representation
-    )
+    mon = features.stack_fields([parity_record("S2")], monitor=True, frames=False)
     res = jax.eval_shape(
         train.make_eval_step(gd, cfg), state.params, state.rest, mon, jax.random.key(2)
     )

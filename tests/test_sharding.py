@@ -15,7 +15,7 @@ SCRIPT = textwrap.dedent("""
     sys.path.insert(0, os.path.join(sys.argv[1], "tests"))
     import jax, jax.numpy as jnp, numpy as np
     from flax import nnx
-    from _scenes import parity_record
+    from _scenes import fields_with_inputs, parity_record
     from epd_jax import train, model as model_lib
     from epd_jax.config import Config, replace
     assert len(jax.devices()) == 4, jax.devices()
@@ -28,7 +28,7 @@ SCRIPT = textwrap.dedent("""
             parity_record("S2")]
     recs[2]["agent_x"] = recs[2]["agent_x"] * 1.01  # four different scenes
     recs[3]["agent_cps_fut"] = recs[3]["agent_cps_fut"] * 0.99
-    host = train.batch_from_records(recs, monitor=False, frames=False)
+    host = fields_with_inputs(recs, cfg.model, frames=False)
     step = train.make_train_step(gd, tx, cfg)
     key = jax.random.key(0)
     s1, m1 = step(jax.device_put(fresh(), jax.devices()[0]),

@@ -11,7 +11,7 @@ import pytest
 from _scenes import parity_record
 from flax import nnx
 
-from epd_jax import checkpoint, diffusion, train
+from epd_jax import checkpoint, diffusion, features, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, TrainConfig, replace
 from experiments.tools.overfit import TEST_SETTING
@@ -258,9 +258,7 @@ def setup():
     model = model_lib.EPDiffuser(TINY.model, nnx.Rngs(0))
     gd, _, _ = train.split_model(model)
     tx = train.make_optimizer(TINY.train, 1)
-    batch = train.batch_from_records(
-        [parity_record("S2"), parity_record("S1", 7, 20)], monitor=False, frames=False
-    )
+    batch = features.stack_fields([parity_record("S2"), parity_record("S1", 7, 20)], frames=False)
     batch = jax.device_put(batch)
     step = train.make_train_step(gd, tx, TINY)
 
@@ -382,26 +380,18 @@ def test_micro_batch_accumulation_matches_full_batch(setup):
 
 
 def _abstract_batch(b, a, m, with_frames):
-    f32, i32, bl = jnp.float32, jnp.int32, jnp.bool_
-    shapes = {
-        "agent_pos": ((b, a, 2), f32),
-        "agent_heading": ((b, a), f32),
-        "agent_valid": ((b, a), bl),
-        "agent_current": ((b, a), bl),
-        "agent_type": ((b, a), i32),
-        "time_window": ((b, a, 2), f32),
-        "hist_input": ((b, a, 10), f32),
-        "map_pos": ((b, m, 2), f32),
-        "map_heading": ((b, m), f32),
-        "map_valid": ((b, m), bl),
-        "map_type": ((b, m), i32),
-        "map_input": ((b, m, 6), f32),
-        "x0": ((b, a, 12), f32),
-        "loss_mask": ((b, a), bl),
-    }
-    if with_frames:
-        shapes.update(global_origin=((b, 2), f32), global_theta=((b,), f32))
-    return {k: jax.ShapeDtypeStruct(s, d) for k, (s, d) in shapes.items()}
+    """Abstract host batch (``features.stack_fields``) of b scenes at caps a agents / m elements."""
+    from epd_jax.schema import SceneSizes, fixed_fields
+
+    spec = fixed_fields(SceneSizes(max_agents=a, max_map_elements=m))
+    names = features.INPUT_FIELDS + (features.FRAME_FIELDS if with_frames else ())
+    out = {}
+    for k in names:
+        dtype, shape = spec[k]
+        out[k] = jax.ShapeDtypeStruct((b,) + shape, jnp.float32 if dtype == np.float64 else dtype)
+    out["map_ref_pos"] = jax.ShapeDtypeStruct((b, m, 2), jnp.float32)
+    out["map_ref_heading"] = jax.ShapeDtypeStruct((b, m), jnp.float32)
+    return out
 
 
 def test_aot_production_shapes():

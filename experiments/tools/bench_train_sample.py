@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from epd_jax import layers, sampler, train
+from epd_jax import features, layers, sampler, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, replace
 from epd_jax.schema import SceneSizes, empty_record
@@ -133,7 +133,8 @@ def bench_sampler(cfg, reps, out):
     src, _ = parity_scene_record(cfg.data)
     model = model_lib.EPDiffuser(cfg.model, nnx.Rngs(0))
     gd, params, rest = train.split_model(model)
-    batch = jax.device_put(train.batch_from_records([src], monitor=False, frames=True))
+    fields = jax.device_put(features.stack_fields([src]))  # what the sampler takes
+    batch = jax.device_put(features.host_inputs(fields, cfg.model))  # model inputs: the encoder's
     key = jax.random.key(0)
 
     enc_fn = encode_prepare_fn(gd, rest)
@@ -143,8 +144,8 @@ def bench_sampler(cfg, reps, out):
     print(f"encoder: {1e3 * t_enc:.1f} ms, compile {enc_info['compile_s']:.1f} s", flush=True)
     for s, k in ((6, 5), (32, 10)):
         fn = sampler.make_sample_fn(gd, cfg, s, k)
-        c, info = _compile(fn, (params, rest), batch, key)
-        t, ts = median_time(lambda: c((params, rest), batch, key), reps)
+        c, info = _compile(fn, (params, rest), fields, key)
+        t, ts = median_time(lambda: c((params, rest), fields, key), reps)
         enc_flops, step_flops = loop_free_flops(gd, params, rest, batch, s)
         total = enc_flops + k * step_flops
         info["flops_as_compiled"] = info.pop("flops")  # loops counted once: not the work done
@@ -174,7 +175,7 @@ def bench_train(cfg, reps, out, micro_batch):
     tx = train.make_optimizer(cfg.train, 6248)
     state = train.init_state(model, tx, cfg)
     bs = cfg.train.batch_size
-    batch = jax.device_put(train.batch_from_records([rec] * bs, monitor=False, frames=False))
+    batch = jax.device_put(features.stack_fields([rec] * bs, frames=False))
     key = jax.random.key(0)
     step = train.make_train_step(gd, tx, cfg, micro_batch=micro_batch)
     c, info = _compile(step, state, batch, key)

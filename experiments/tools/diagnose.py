@@ -58,7 +58,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="also write the tables to this file")
     args = p.parse_args(argv)
 
-    from epd_jax import data, train
+    from epd_jax import data, features
     from epd_jax.checkpoint import CheckpointError
     from epd_jax.diagnostics import ddim_table, per_t_table
     from epd_jax.evaluate import check_shards_for_model
@@ -82,17 +82,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             break
     if not recs:
         raise SystemExit(f"{args.shards}: no scenes")
-    batch = train.batch_from_records(
-        recs,
-        monitor=False,
-        representation=cfg.model.representation,
-        seq_map_points=cfg.model.seq_map_points,
-    )
+    batch = features.stack_fields(recs)
     key = jax.random.key(args.seed)
     m = cfg.model
     print(
         f"{where}: prediction {m.prediction}, x0_scale {m.x0_scale:g} m, {len(recs)} scenes of "
-        f"{args.shards}, {int(np.asarray(batch['loss_mask']).sum())} loss-masked agents"
+        f"{args.shards}, {int(np.asarray(features.host_inputs(batch, cfg.model)['loss_mask']).sum())} loss-masked agents"
     )
     per_t = per_t_table(gd, weights, cfg, batch, key)
     print("\n| t | loss | one-step x0 RMS error (m) |\n|---|---|---|")

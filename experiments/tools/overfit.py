@@ -40,13 +40,12 @@ DRAWS = 32
 
 
 def two_scenes():
-    """The parity scenes S2 and S1 (truncated to 7 agents / 20 map elements) as one batch."""
-    from epd_jax import train
+    """The parity scenes S2 and S1 (truncated to 7 agents / 20 map elements) as one batch of record
+    fields (``features.stack_fields``: what the compiled train step takes)."""
+    from epd_jax import features
     from epd_jax.parity import parity_record
 
-    return train.batch_from_records(
-        [parity_record("S2"), parity_record("S1", 7, 20)], monitor=False, frames=False
-    )
+    return features.stack_fields([parity_record("S2"), parity_record("S1", 7, 20)], frames=False)
 
 
 def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
