@@ -292,3 +292,26 @@ def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
         except (ValueError, SyntaxError):
             out[k.strip()] = v
     return out
+
+
+def eval_overrides(flags: Mapping[str, Any], set_items: Iterable[str]) -> dict[str, Any]:
+    """EvalConfig field overrides of a command: its flags (``None``: not given) and its
+    ``--set eval.KEY=VALUE`` items. Anything but ``eval.*`` is refused: a loaded model keeps the
+    settings it was trained with.
+
+    Returns:
+      {field: value} (without the ``eval.`` prefix), flags first, ``--set`` last.
+
+    Raises:
+      ConfigError: a ``--set`` key outside ``eval``.
+    """
+    extra = parse_overrides(set_items)
+    bad = sorted(k for k in extra if not k.startswith("eval."))
+    if bad:
+        raise ConfigError(
+            f"--set {bad}: evaluation overrides only (eval.*); the model's other settings are "
+            "those it was trained with"
+        )
+    out = {k: v for k, v in flags.items() if v is not None}
+    out.update({k.split(".", 1)[1]: v for k, v in extra.items()})
+    return out

@@ -32,10 +32,11 @@ import numpy as np
 from epd_jax import baselines as baselines_mod
 from epd_jax import data, features, geometry, representation, sampler, schema, timing
 from epd_jax import subsets as subsets_mod
-from epd_jax.checkpoint import LoadedModel
-from epd_jax.config import EvalConfig, ModelConfig
+from epd_jax.checkpoint import CheckpointError, LoadedModel
+from epd_jax.config import ConfigError, EvalConfig, ModelConfig
 from epd_jax.metrics import get_metric, score_scenario
 from epd_jax.metrics import scene as ms
+from epd_jax.metrics.types import MetricSceneError
 from epd_jax.postprocess import PostprocessConfig, postprocess
 
 MODEL = "model"
@@ -45,6 +46,20 @@ DISPLACEMENT_METRICS = ("min_ade", "min_fde", "coverage")  # registry names (met
 
 class EvalError(RuntimeError):
     """Bad evaluation input (checkpoint, shards, subset, options); the message names it."""
+
+
+def input_errors() -> tuple[type[BaseException], ...]:
+    """The known bad-input errors of loading a model, reading shards and scoring them: the
+    commands print these in one line (exit 2); anything else is a bug and keeps its traceback."""
+    return (
+        EvalError,
+        CheckpointError,
+        ConfigError,
+        MetricSceneError,
+        data.ManifestMismatchError,
+        data.ShardFormatError,
+        FileNotFoundError,
+    )
 
 
 # --------------------------------------------------------------------------------------------

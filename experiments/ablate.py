@@ -348,10 +348,7 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from epd_jax import data
-    from epd_jax.checkpoint import CheckpointError
-    from epd_jax.config import ConfigError
-    from epd_jax.evaluate import EvalError
+    from epd_jax import evaluate as ev_lib
     from epd_jax.loop import TrainError
 
     ap = argparse.ArgumentParser(
@@ -364,16 +361,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     try:
         summary = ablate(args.spec, only, progress=not args.quiet)
-    except (
-        AblationError,
-        EvalError,
-        CheckpointError,
-        ConfigError,
-        TrainError,
-        FileNotFoundError,
-        data.ManifestMismatchError,
-        data.ShardFormatError,
-    ) as e:
+    except (AblationError, TrainError, *ev_lib.input_errors()) as e:
         print(f"ablate: {e}", file=sys.stderr)
         return 2
     print(markdown(summary))

@@ -73,27 +73,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def eval_overrides(args) -> dict:
-    """Dotted ``eval.*`` overrides of the flags and ``--set`` (only what was given)."""
-    from epd_jax.config import ConfigError, parse_overrides
-
-    out = {
-        f"eval.{field}": getattr(args, dest)
-        for dest, field in FLAG_FIELDS.items()
-        if getattr(args, dest) is not None
-    }
-    if args.no_postprocess:
-        out["eval.postprocess"] = False
-    extra = parse_overrides(args.set)
-    bad = sorted(k for k in extra if not k.startswith("eval."))
-    if bad:
-        raise ConfigError(
-            f"--set {bad}: evaluation overrides only (eval.*); the model's other "
-            "settings are those it was trained with"
-        )
-    return {**out, **extra}
-
-
 def evaluate(
     shards, checkpoint=None, *, out=None, progress: bool = True, weights: str = "ema", **eval_fields
 ) -> dict:
@@ -124,14 +103,13 @@ def evaluate(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data
     from epd_jax import evaluate as ev_lib
-    from epd_jax.checkpoint import CheckpointError
-    from epd_jax.config import ConfigError
-    from epd_jax.metrics import scene as metric_scene
+    from epd_jax.config import eval_overrides
 
+    flags = {field: getattr(args, dest) for dest, field in FLAG_FIELDS.items()}
+    flags["postprocess"] = False if args.no_postprocess else None
     try:
-        over = {k.split(".", 1)[1]: v for k, v in eval_overrides(args).items()}
+        over = eval_overrides(flags, args.set)
         if over:
             print(
                 "eval: overriding the saved evaluation settings: "
@@ -146,15 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             weights=args.weights,
             **over,
         )
-    except (
-        ev_lib.EvalError,
-        CheckpointError,
-        ConfigError,
-        metric_scene.MetricSceneError,
-        data.ManifestMismatchError,
-        data.ShardFormatError,
-        FileNotFoundError,
-    ) as e:
+    except ev_lib.input_errors() as e:
         print(f"eval: {e}", file=sys.stderr)
         return 2
     print(ev_lib.markdown(summary))

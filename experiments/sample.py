@@ -142,10 +142,8 @@ def sample(
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data
     from epd_jax import evaluate as ev_lib
-    from epd_jax.checkpoint import CheckpointError
-    from epd_jax.config import ConfigError
+    from epd_jax.config import eval_overrides
 
     flags = {
         "num_samples": args.num_samples,
@@ -154,14 +152,14 @@ def main(argv=None) -> int:
         "seed": args.seed,
         "postprocess": False if args.no_postprocess else None,
     }
-    over = {k: v for k, v in flags.items() if v is not None}
-    if over:
-        print(
-            "sample: overriding the saved evaluation settings: "
-            + ", ".join(f"{k}={v!r}" for k, v in over.items()),
-            file=sys.stderr,
-        )
     try:
+        over = eval_overrides(flags, [])
+        if over:
+            print(
+                "sample: overriding the saved evaluation settings: "
+                + ", ".join(f"{k}={v!r}" for k, v in over.items()),
+                file=sys.stderr,
+            )
         meta = sample(
             args.shards,
             args.checkpoint,
@@ -172,14 +170,7 @@ def main(argv=None) -> int:
             subset_file=args.subset,
             **over,
         )
-    except (
-        ev_lib.EvalError,
-        CheckpointError,
-        ConfigError,
-        data.ManifestMismatchError,
-        data.ShardFormatError,
-        FileNotFoundError,
-    ) as e:
+    except ev_lib.input_errors() as e:
         print(f"sample: {e}", file=sys.stderr)
         return 2
     print(

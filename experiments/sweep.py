@@ -187,11 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import data
     from epd_jax import evaluate as ev_lib
-    from epd_jax.checkpoint import CheckpointError
-    from epd_jax.config import ConfigError, parse_overrides
-    from epd_jax.metrics import scene as metric_scene
+    from epd_jax.config import eval_overrides
 
     try:
         ks = [int(s) for s in args.ddim_steps.split(",") if s.strip()]
@@ -210,14 +207,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         "postprocess": False if args.no_postprocess else None,
     }
     try:
-        extra = parse_overrides(args.set)
-        bad = sorted(k for k in extra if not k.startswith("eval."))
-        if bad:
-            raise ConfigError(f"--set {bad}: evaluation overrides only (eval.*)")
-        fields = {
-            **{k: v for k, v in flags.items() if v is not None},
-            **{k.split(".", 1)[1]: v for k, v in extra.items()},
-        }
         summary = sweep(
             args.checkpoint,
             args.shards,
@@ -225,17 +214,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             out=args.out,
             progress=not args.quiet,
             weights=args.weights,
-            **fields,
+            **eval_overrides(flags, args.set),
         )
-    except (
-        ev_lib.EvalError,
-        CheckpointError,
-        ConfigError,
-        metric_scene.MetricSceneError,
-        data.ManifestMismatchError,
-        data.ShardFormatError,
-        FileNotFoundError,
-    ) as e:
+    except ev_lib.input_errors() as e:
         print(f"sweep: {e}", file=sys.stderr)
         return 2
     print(markdown(summary))

@@ -216,3 +216,22 @@ def test_scoring_shards_may_log_a_shorter_future_but_not_other_degrees():
         from epd_jax.config import Config
 
         data.check_manifest(shards(fut_steps=41).manifest, Config(data=SceneSizes(fut_steps=41)))
+
+
+def test_model_input_checks_name_the_key():
+    """The compiled builders check the model inputs they build (chex, at trace time): inputs of
+    the polynomial representation are refused for a sequence model, naming the key."""
+    from _scenes import parity_record
+
+    from epd_jax import features
+    from epd_jax.config import ModelConfig
+
+    fields = features.stack_fields([parity_record("S2")])
+    inputs = features.host_inputs(fields, ModelConfig())
+    features.check_inputs(inputs, ModelConfig())  # what the polynomial model is built for
+    with pytest.raises(AssertionError, match="model input 'hist_input'"):
+        features.check_inputs(inputs, ModelConfig(representation="sequence"))
+    with pytest.raises(AssertionError, match="model input 'x0'"):
+        features.check_inputs(inputs, ModelConfig(fut_degree=5))
+    with pytest.raises(KeyError, match="missing 'loss_mask'"):
+        features.check_inputs({k: v for k, v in inputs.items() if k != "loss_mask"}, ModelConfig())
