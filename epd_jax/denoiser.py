@@ -36,7 +36,7 @@ class DenoiserCache(NamedTuple):
 
 
 class Denoiser(nnx.Module):
-    """Module names mirror the PyTorch reference (``denoiser.*`` in TORCH_LAYOUT.md)."""
+    """Module names mirror the PyTorch reference (``denoiser.*`` in metrics-and-formats-notes torch layout)."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         h, eps = cfg.hidden, cfg.layer_norm_eps

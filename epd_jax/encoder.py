@@ -35,7 +35,7 @@ class EncoderOutput(NamedTuple):
 
 
 class Encoder(nnx.Module):
-    """Module names mirror the PyTorch reference (``encoder.*`` in TORCH_LAYOUT.md)."""
+    """Module names mirror the PyTorch reference (``encoder.*`` in metrics-and-formats-notes torch layout)."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
         h, f, eps = cfg.hidden, cfg.num_freq_bands, cfg.layer_norm_eps

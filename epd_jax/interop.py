@@ -1,4 +1,4 @@
-"""Importer of the original PyTorch ``state_dict`` (TORCH_LAYOUT.md, TORCH_KEYS.txt) into the NNX model.
+"""Importer of the original PyTorch ``state_dict`` (metrics-and-formats-notes torch layout, TORCH_KEYS.txt) into the NNX model.
 
 The mapping is derived from the model itself: every NNX parameter path is translated to the PyTorch
 key(s) it corresponds to, so the set of expected keys (and their shapes) is exact for any config, and a
@@ -26,7 +26,7 @@ class InteropError(ValueError):
     """A state dict does not match the model."""
 
 
-# NNX module attribute -> PyTorch sub-module name (TORCH_LAYOUT.md "Sub-module naming").
+# NNX module attribute -> PyTorch sub-module name (metrics-and-formats-notes torch layout, "Sub-module naming").
 _MODULE_NAMES = {
     "lin1": "mlp.0",
     "norm": "mlp.1",

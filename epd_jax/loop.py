@@ -204,6 +204,8 @@ def train_and_evaluate(
             cursor = data.Cursor.from_dict(cur)
             log(f"resumed from {ckpt.directory}/{ckpt.latest_step()} (cursor {cur})")
         else:
+            if resume:  # said, not silent: a resumed run that finds nothing starts over
+                log(f"resume: no complete checkpoint in {ckpt.directory}; starting from scratch")
             state = jax.jit(init, out_shardings=rep)()
             if init_from is not None:
                 loaded = checkpoint.load_model(init_from)

@@ -8,11 +8,11 @@ F = 80 (native WOMD: current step 10) or 41 (``--layout homogenized``: EP-Diffus
 protocol), and optionally ``scenario_id`` (a string; required when the file holds several
 scenarios). The metric scene is built from the Scenario proto itself
 (``epd_jax.metrics.scene.metric_scene_from_womd``), the rollouts are validated and matched by
-object id (WOSAC.md §7), and the result is printed / written as JSON with the WOSAC field names:
+object id (metrics-and-formats-notes WOSAC §7), and the result is printed / written as JSON with the WOSAC field names:
 
     {"scenario_id": ..., "config": "2024", "layout": "native", "metrics": {<field>: value, ...}}
 
-An invalid submission gives exit code 2 and ``{"scenario_id": ..., "error": "<WOSAC.md §7
+An invalid submission gives exit code 2 and ``{"scenario_id": ..., "error": "<metrics-and-formats-notes WOSAC §7
 message>"}`` (missing / extra / duplicate object ids, wrong rollout count or step count).
 """
 

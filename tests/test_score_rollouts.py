@@ -1,5 +1,5 @@
 """experiments.score_rollouts on the real WOMD scenario: logged-replay submission scores, invalid
-submissions give the WOSAC.md §7 errors."""
+submissions give the metrics-and-formats-notes WOSAC §7 errors."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def test_logged_replay_submission(replay, tmp_path):
     # 32 agreeing samples = 1 - alpha-smoothing (> 0.999).
     assert m["collision_indication_likelihood"] > 0.999
     assert m["offroad_indication_likelihood"] > 0.999
-    # Bucket definition (WOSAC.md §5.5), from the returned likelihoods.
+    # Bucket definition (metrics-and-formats-notes WOSAC §5.5), from the returned likelihoods.
     w = {"distance_to_road_edge_likelihood": 0.10, "offroad_indication_likelihood": 0.25}
     assert m["map_based_metrics"] == pytest.approx(
         sum(wk * m[k] for k, wk in w.items()) / 0.35, abs=1e-5

@@ -1,5 +1,5 @@
 """WOMD Scenario reader, decoder and homogenization (data_prep.readers.womd_proto / readers.womd / waymo) on the two real
-scenario records, checked against the facts of shared/data/real/README.md and WOMD_FORMAT.md and
+scenario records, checked against the facts of shared/data/real/README.md and metrics-and-formats-notes WOMD format and
 against an independent hand-written wire-format decode."""
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def homogenized(decoded):
 
 
 # ------------------------------------------------------------------------------------------
-# An independent decoder of a few fields, straight from the wire format (WOMD_FORMAT.md §2).
+# An independent decoder of a few fields, straight from the wire format (metrics-and-formats-notes WOMD format §2).
 # ------------------------------------------------------------------------------------------
 
 

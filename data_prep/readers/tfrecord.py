@@ -1,6 +1,6 @@
 """TFRecord framing reader with CRC32C checks, in pure Python + numpy (no TensorFlow).
 
-Record layout (``design/WOMD_FORMAT.md`` §1)::
+Record layout (metrics-and-formats-notes WOMD format §1)::
 
     uint64 LE length | uint32 LE masked_crc32c(length bytes) | payload
     | uint32 LE masked_crc32c(payload)

@@ -1,6 +1,6 @@
 """Our own protobuf schema for the WOMD ``Scenario`` message, built in Python at import time.
 
-Written from the field tables of ``design/WOMD_FORMAT.md`` §3 (field numbers and types are interface
+Written from the field tables of metrics-and-formats-notes WOMD format §3 (field numbers and types are interface
 facts); no ``.proto`` file is copied and no ``protoc`` step is needed: the descriptors are assembled
 as a ``FileDescriptorProto`` and turned into message classes with ``message_factory``. Only the
 fields this project reads are declared; the parser skips the rest (LiDAR / camera fields 12, 13).

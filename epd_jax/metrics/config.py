@@ -1,4 +1,4 @@
-"""WOSAC metric configurations (WOSAC.md §8, §9) and step layouts (WOSAC.md §12, reference-notes §9.4)."""
+"""WOSAC metric configurations (metrics-and-formats-notes WOSAC §8, §9) and step layouts (metrics-and-formats-notes WOSAC §12, reference-notes §9.4)."""
 
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ class HistogramSpec:
     bins: int
 
     def edges(self) -> np.ndarray:
-        """(bins + 1,) float32 edges as the reference builds them (WOSAC.md §5.1, §8): the step is
+        """(bins + 1,) float32 edges as the reference builds them (metrics-and-formats-notes WOSAC §5.1, §8): the step is
         (f32(max) - f32(min)) / K in float32, which reproduces the listed edge values bit for bit."""
         step = (np.float32(self.max) - np.float32(self.min)) / np.float32(self.bins)
         e = np.float32(self.min) + np.arange(self.bins, dtype=np.float32) * step
@@ -173,7 +173,7 @@ CONFIGS = {"2024": CONFIG_2024, "2025": CONFIG_2025}
 
 def get_config(name: str) -> WosacConfig:
     """Returns the named configuration. The 2023 (legacy) config is not implemented: its kinematics,
-    box and road-edge rules differ (WOSAC.md §9) and the paper uses 2024."""
+    box and road-edge rules differ (metrics-and-formats-notes WOSAC §9) and the paper uses 2024."""
     if name not in CONFIGS:
         raise KeyError(f"unknown WOSAC config {name!r}; available: {sorted(CONFIGS)}")
     return CONFIGS[name]

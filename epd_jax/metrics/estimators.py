@@ -1,4 +1,4 @@
-"""Histogram and Bernoulli log-likelihood estimators (WOSAC.md §5.1, §5.2)."""
+"""Histogram and Bernoulli log-likelihood estimators (metrics-and-formats-notes WOSAC §5.1, §5.2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Per-step WOSAC features (WOSAC.md §4), float32, pure jnp, any leading shape where noted.
+"""Per-step WOSAC features (metrics-and-formats-notes WOSAC §4), float32, pure jnp, any leading shape where noted.
 
 All functions take full T-step trajectories (history + simulated), so finite differences reach into
 the history, exactly like the reference; callers cut to the simulated steps afterwards.
@@ -39,7 +39,7 @@ def _wrapped_central_diff(h):
 
 @jax.named_scope("wosac_kinematics")
 def kinematics(xyzh, dt: float):
-    """Linear / angular speed and acceleration (WOSAC.md §4.1, 2024+ central differences).
+    """Linear / angular speed and acceleration (metrics-and-formats-notes WOSAC §4.1, 2024+ central differences).
 
     Args:
       xyzh: (..., T, 4) x, y, z, heading.
@@ -64,7 +64,7 @@ def speed_2d(xyzh, dt: float):
 
 
 def kinematic_masks(valid_f):
-    """Scoring masks from future-only validity (WOSAC.md §4.1).
+    """Scoring masks from future-only validity (metrics-and-formats-notes WOSAC §4.1).
 
     Args:
       valid_f: (..., F) bool logged validity of the simulated steps.
@@ -105,7 +105,7 @@ def box_corners(xy, heading, length, width):
 
 
 def rect_signed_distance(a_xy, a_h, a_half, b_xy, b_h, b_half):
-    """Signed distance between two rectangles (WOSAC.md §4.2), in closed form per pair.
+    """Signed distance between two rectangles (metrics-and-formats-notes WOSAC §4.2), in closed form per pair.
 
     Disjoint: the smallest distance from a corner of one rectangle to the other (for convex
     polygons the minimum is always attained at a vertex), computed in the other's frame as
@@ -189,7 +189,7 @@ def distance_to_nearest_object(xyzh_e, box_e, self_idx, valid_e, xyzh_all, box_a
 
 @jax.named_scope("wosac_ttc")
 def time_to_collision(xyzh_e, box_e, speed_e, xyzh_all, box_all, speed_all, valid_all):
-    """Time to collision with the closest object ahead (WOSAC.md §4.3, with its quirks).
+    """Time to collision with the closest object ahead (metrics-and-formats-notes WOSAC §4.3, with its quirks).
 
     Args:
       xyzh_e: (M, F, 4); box_e: (M, 3); speed_e: (M, F) 2D speed of the evaluated objects.
@@ -234,7 +234,7 @@ def time_to_collision(xyzh_e, box_e, speed_e, xyzh_all, box_all, speed_all, vali
 
 
 def road_edge_segments(road_edge, road_edge_valid):
-    """Flattens padded polylines into segments with neighbour links (WOSAC.md §4.4).
+    """Flattens padded polylines into segments with neighbour links (metrics-and-formats-notes WOSAC §4.4).
 
     Closed polylines (|first - last|^2 < 1 m^2 in 3D) wrap first <-> last segment, but only when
     they have as many points as the longest road-edge polyline (reference quirk 8).
@@ -348,7 +348,7 @@ def _nearest_pruned(q, seg, chunk: int, k: int):
 
 def _signed_from_best(q, best, seg):
     """Signed 2D distance of q (Q, 3) given its nearest segment index best (Q,), with the
-    convexity rule at segment ends (WOSAC.md §4.4)."""
+    convexity rule at segment ends (metrics-and-formats-notes WOSAC §4.4)."""
     s, d = seg["start"], seg["end"] - seg["start"]
 
     def side(k):
@@ -397,7 +397,7 @@ def distance_to_road_edge(
     group_batch: int = 256,
     prune: bool = True,
 ):
-    """Signed distance to the road edge, max over the 4 bottom corners (WOSAC.md §4.4).
+    """Signed distance to the road edge, max over the 4 bottom corners (metrics-and-formats-notes WOSAC §4.4).
 
     The nearest segment of each corner is the one with the smallest z-stretched 3D distance over
     all segments (first on ties); the value is the signed 2D distance. With ``prune`` the search
@@ -499,7 +499,7 @@ def _current_lane(q, sf, ef, svf, p1):
 def traffic_light_violation(
     xy, valid, lane_xy, lane_valid, signal_lane, signal_state, signal_stop, max_events: int = 256
 ):
-    """Red-light violations (WOSAC.md §4.5, 2025), over all T steps.
+    """Red-light violations (metrics-and-formats-notes WOSAC §4.5, 2025), over all T steps.
 
     A violation needs a red signal u, a crossing of u's stop line and the object's current lane
     being u's lane. Crossings of red stop lines are cheap to find; the expensive current-lane search

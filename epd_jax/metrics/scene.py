@@ -1,6 +1,6 @@
 """Scene records / WOMD protos -> WOSAC ``MetricScene``s, and sampled futures -> aligned rollouts.
 
-Three sources (reference-notes §9.3-§9.4, WOSAC.md §2-§4, §12):
+Three sources (reference-notes §9.3-§9.4, metrics-and-formats-notes WOSAC §2-§4, §12):
 
 * ``metric_scene_from_record`` on an **A2** record (``source["dataset"] == "argoverse2"``): tracks =
   the record's valid agents (the actors observed at least once in steps 0..49; agents dropped by the

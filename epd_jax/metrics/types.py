@@ -6,7 +6,7 @@ L surface-street lanes, P points per lane, U traffic signals, M evaluated agents
 
 How to build a ``MetricScene``:
 
-* From a WOMD ``Scenario`` (WOSAC.md §2-§4): one row per track in proto order (pad N with
+* From a WOMD ``Scenario`` (metrics-and-formats-notes WOSAC §2-§4): one row per track in proto order (pad N with
   ``valid = False`` rows). ``xyzh[n, t] = (center_x, center_y, center_z, heading)`` of
   ``tracks[n].states[t]`` cast to float32, **as stored even where invalid** (the log "rollout" copies
   invalid states verbatim, §3 and quirk 13); ``valid[n, t]`` = ``states[t].valid``;
@@ -23,7 +23,7 @@ How to build a ``MetricScene``:
   ``stop_point`` (x, y) ((0, 0) if absent). With no signals use U = 1, ``signal_lane = [-1]``.
   Steps: ``StepConfig.womd()`` (10 / 80 / 91), or ``StepConfig.womd_homogenized()`` (49 / 41 / 91,
   reference-notes §9.4), in which case sim agents are the tracks valid at 49.
-* From an A2 scene record (reference-notes §9.3, WOSAC.md §12.1): tracks = actors observed at least once
+* From an A2 scene record (reference-notes §9.3, metrics-and-formats-notes WOSAC §12.1): tracks = actors observed at least once
   in steps 0..49, ``xyzh = (x, y, 0, heading)`` (x = y = heading = 0 where not observed),
   ``valid`` = observed, ``object_id`` = int(track_id) with the AV as 0, box and type from
   ``A2_BOXES`` (vehicle 4.8 x 2.0 x 1.0 etc.), ``eval_mask`` = AV + category >= 2 (SCORED, FOCAL),
@@ -44,7 +44,7 @@ import numpy as np
 
 
 class SubmissionError(ValueError):
-    """A rollout submission violates WOSAC.md §7 (ids, counts or shapes); the message says which."""
+    """A rollout submission violates metrics-and-formats-notes WOSAC §7 (ids, counts or shapes); the message says which."""
 
 
 class MetricSceneError(ValueError):
@@ -130,19 +130,21 @@ class MetricScene:
             raise MetricSceneError(f"{where}: duplicate sim-agent object ids")
         npts = np.asarray(self.road_edge_valid, bool).sum(-1)
         if not np.any(npts >= 2):
-            raise MetricSceneError(f"{where}: the scenario has no road edge (WOSAC.md §4.4)")
+            raise MetricSceneError(
+                f"{where}: the scenario has no road edge (metrics-and-formats-notes WOSAC §4.4)"
+            )
 
 
 @_register
 @dataclasses.dataclass(frozen=True)
 class MetricResult:
-    """A metric value with its validity (STYLE.md): ``value`` is meaningless where not ``valid``."""
+    """A metric value with its validity (metrics-and-formats-notes style): ``value`` is meaningless where not ``valid``."""
 
     value: Any
     valid: Any
 
 
-# --- metric registry (STYLE.md "metrics registered by name") -------------------------------------
+# --- metric registry (metrics-and-formats-notes style "metrics registered by name") -------------------------------------
 
 _METRICS: dict[str, Callable[..., MetricResult]] = {}
 
@@ -242,7 +244,9 @@ def make_metric_scene(
         if len(e) >= 2:
             edges.append(e)
     if not edges:
-        raise MetricSceneError("make_metric_scene: the scenario has no road edge (WOSAC.md §4.4)")
+        raise MetricSceneError(
+            "make_metric_scene: the scenario has no road edge (metrics-and-formats-notes WOSAC §4.4)"
+        )
     v = max(len(e) for e in edges) if edge_points is None else edge_points
     ne = len(edges) if n_edges is None else n_edges
     if v < max(len(e) for e in edges) or ne < len(edges):
@@ -322,7 +326,7 @@ def rollouts_from_joint_scenes(
     n_sim_steps: int,
     n_rollouts: int = 32,
 ) -> np.ndarray:
-    """Validates a submission (WOSAC.md §7) and aligns it by object id with the scene's agent axis.
+    """Validates a submission (metrics-and-formats-notes WOSAC §7) and aligns it by object id with the scene's agent axis.
 
     Args:
       scene: the (un-batched) MetricScene.
@@ -390,7 +394,7 @@ def _scale_bbox(g, delta: float):
 
 
 def a2_road_edges(drivable_polygons: Sequence[np.ndarray], grow: float = 1.0) -> list[np.ndarray]:
-    """Argoverse 2 road edge as WOSAC sees it (reference-notes §9.3, WOSAC.md §12.1), outside jit.
+    """Argoverse 2 road edge as WOSAC sees it (reference-notes §9.3, metrics-and-formats-notes WOSAC §12.1), outside jit.
 
     Drivable areas are merged pairwise: ``merged = shrink(union(expand(merged), expand(area)))``,
     where expand / shrink scale about the centroid so the bounding box grows / shrinks by ``grow``
