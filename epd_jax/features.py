@@ -12,15 +12,14 @@ tangent at tau = 0.5 (``geometry.element_reference_pose``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Mapping
 
-import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from epd_jax import geometry, polynomials
+from epd_jax import containers, geometry, polynomials
 from epd_jax._xp import array_namespace
 from epd_jax.config import ModelConfig
 
@@ -464,9 +463,9 @@ def batch_inputs(fields: Mapping[str, Any], model_cfg: ModelConfig) -> dict:
       model_cfg: chooses the representation (``epd_jax.representation``).
 
     Returns:
-      dict of (B, ...) ``model_inputs`` keys; with ``agent_category`` also fut_target (B, A, TF, 2)
-      agent-frame future positions, fut_mask (B, A, TF) and is_focal (B, A) for the one-step
-      monitor; global_origin / global_theta passed through when present.
+      ``containers.ModelInputs`` (B, ...), checked; with ``agent_category`` also fut_target
+      (B, A, TF, 2) agent-frame future positions, fut_mask (B, A, TF) and is_focal (B, A) for the
+      one-step monitor; global_origin / global_theta passed through when present.
     """
     from epd_jax import representation  # here, not at the top: it imports this module
 
@@ -491,52 +490,28 @@ def batch_inputs(fields: Mapping[str, Any], model_cfg: ModelConfig) -> dict:
     for k in FRAME_FIELDS:
         if k in fields:
             out[k] = fields[k]
-    check_inputs(out, model_cfg)
-    return out
+    return check_inputs(out, model_cfg)
 
 
-def input_spec(model_cfg: ModelConfig) -> dict[str, tuple[tuple, Any]]:
-    """Key -> (shape after the scene axis, dtype) of the model inputs; "A" agents, "M" elements.
+def check_inputs(inputs: Mapping[str, Any], model_cfg: ModelConfig) -> containers.ModelInputs:
+    """The typed ``containers.ModelInputs`` of a batch of model inputs, its shapes and dtypes
+    checked against the model (chex, at trace time inside jit: free at run time).
 
-    The shapes the network relies on: agent_pos (A, 2), agent_heading (A,), agent_valid /
-    agent_current (A,) bool, agent_type (A,) int32, time_window (A, 2), hist_input
-    (A, hist_input_dim), map_pos (M, 2), map_heading (M,), map_valid (M,) bool, map_type (M,)
-    int32, map_input (M, map_input_dim), x0 (A, x_dim), loss_mask (A,) bool.
+    Raises:
+      KeyError: a missing input, named; AssertionError: a shape or dtype mismatch, naming the key.
     """
-    f32, i32, b = jnp.float32, jnp.int32, jnp.bool_
-    return {
-        "agent_pos": (("A", 2), f32),
-        "agent_heading": (("A",), f32),
-        "agent_valid": (("A",), b),
-        "agent_current": (("A",), b),
-        "agent_type": (("A",), i32),
-        "time_window": (("A", 2), f32),
-        "hist_input": (("A", model_cfg.hist_input_dim), f32),
-        "map_pos": (("M", 2), f32),
-        "map_heading": (("M",), f32),
-        "map_valid": (("M",), b),
-        "map_type": (("M",), i32),
-        "map_input": (("M", model_cfg.map_input_dim), f32),
-        "x0": (("A", model_cfg.x_dim), f32),
-        "loss_mask": (("A",), b),
-    }
-
-
-def check_inputs(inputs: Mapping[str, Any], model_cfg: ModelConfig) -> None:
-    """chex shape and dtype assertions of a batch of model inputs (B, ...) against
-    ``input_spec`` (at trace time inside jit: free at run time). A mismatch (inputs built for
-    another representation or degree, a missing key) raises naming the key."""
-    first = inputs["agent_pos"]
-    sizes = {"B": first.shape[0], "A": first.shape[1], "M": inputs["map_pos"].shape[1]}
-    for key, (shape, dtype) in input_spec(model_cfg).items():
-        if key not in inputs:
-            raise KeyError(f"model inputs: missing {key!r}")
-        want = (sizes["B"],) + tuple(sizes.get(d, d) for d in shape)
-        try:
-            chex.assert_shape(inputs[key], want)
-            chex.assert_type(inputs[key], dtype)
-        except AssertionError as e:
-            raise AssertionError(f"model input {key!r}: {e}") from None
+    if not isinstance(inputs, containers.ModelInputs):
+        missing = [
+            f.name
+            for f in dataclasses.fields(containers.ModelInputs)
+            if f.default is dataclasses.MISSING and f.name not in inputs
+        ]
+        if missing:
+            raise KeyError(f"model inputs: missing {missing[0]!r}")
+        names = set(containers.ModelInputs.names())
+        inputs = containers.ModelInputs(**{k: v for k, v in inputs.items() if k in names})
+    inputs.check(model_cfg)
+    return inputs
 
 
 _batch_inputs_jit = jax.jit(batch_inputs, static_argnums=(1,))

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from epd_jax import diffusion, features, geometry, representation
+from epd_jax import containers, diffusion, features, geometry, representation
 from epd_jax.config import Config
 
 
@@ -117,7 +117,8 @@ def make_sample_fn(
       x_T: optional (B, S, A, X) initial noise (parity with fixed noise).
 
     Returns:
-      dict of ``future_outputs`` arrays with leading (B, S) plus x0 (B, S, A, X) (and ``trace``).
+      ``containers.SampleOutputs``: the ``future_outputs`` arrays with leading (B, S), x0
+      (B, S, A, X) (and ``trace``).
     """
     dcfg = cfg.diffusion
     sched = diffusion.make_schedule(dcfg)
@@ -157,7 +158,7 @@ def make_sample_fn(
         out["x0"] = x0
         if trace:
             out["trace"] = tr
-        return out
+        return containers.SampleOutputs(**out)
 
     def sample(state_or_params, fields, key, x_T=None):
         params, rest = _params_of(state_or_params, use_ema)

@@ -22,4 +22,4 @@ def fields_with_inputs(records, model_cfg=None, *, monitor: bool = False, frames
     from epd_jax.config import ModelConfig
 
     fields = features.stack_fields(records, monitor=monitor, frames=frames)
-    return {**fields, **features.host_inputs(fields, model_cfg or ModelConfig())}
+    return {**fields, **features.host_inputs(fields, model_cfg or ModelConfig()).to_dict()}
