@@ -3,11 +3,13 @@
 Each returns global-frame rollouts for one scene record (reference-notes §9, issue "Evaluation" item 7):
   * ``constant_velocity``: every agent keeps its current velocity (scene frame ``agent_x[:, -1, 3:5]``)
     and heading;
-  * ``logged_replay``: the logged future, S identical copies (the ceiling of the realism metric);
+  * ``logged_replay``: the logged future, S identical copies: a reference (the log scored as if it
+    were a simulation), not a ceiling; the log's gaps are filled without creating contacts;
   * ``logged_with_noise``: the logged future plus i.i.d. Gaussian position noise per sample.
 
 Shapes: S samples, A agents (padded), T future steps. Outputs are numpy float64 dicts with
-``global_xy (S, A, T, 2)`` and ``global_heading (S, A, T)``; invalid agents hold their current pose.
+``global_xy (S, A, T, 2)`` and ``global_heading (S, A, T)``; padded agents hold their current pose
+(constant velocity); the logged ones fill the log's gaps as ``_logged_future`` says.
 """
 
 from __future__ import annotations
@@ -54,9 +56,23 @@ def constant_velocity(
     }
 
 
+# Where the log has no pose, replayed context agents are moved this far from the scene (metres,
+# scene frame), each to its own spot: a held pose would be a box standing where the logged agent is
+# not (WOSAC simulates every agent at every step), colliding with the others.
+AWAY_M = 2.0e3  # far beyond any interaction radius, still exact to ~1e-4 m in float32
+AWAY_SPACING_M = 100.0
+SCORED_CATEGORY = 2  # schema.TRACK_CATEGORIES: SCORED 2, FOCAL 3 (evaluated with the AV)
+
+
 def _logged_future(record: Mapping[str, Any]):
-    """Logged future (A, T, 2) / (A, T) in the scene frame, holding the last valid pose where the log
-    has gaps (those steps are not evaluated; holding keeps the arrays finite and plausible)."""
+    """Logged future (A, T, 2) / (A, T) in the scene frame, with the log's gaps filled so that they
+    create no contacts the log does not have.
+
+    At a gap, an evaluated agent (the AV and categories >= SCORED) holds its last valid pose: its
+    own features at every step are scored, and a pose far away would read as off-road and
+    teleporting. A context agent is moved out of the scene (``AWAY_M`` plus its own spot): held, it
+    stands as a parked box in the others' way (WOMD 637f20cafde22ff8: collision likelihood 0.126
+    and realism 0.602 held, 1.0 and 0.848 moved; ``tests/test_baselines_subsets.py``)."""
     x = np.asarray(record["agent_x"], np.float64)
     y = np.asarray(record["agent_y"], np.float64)
     mask = np.asarray(record["agent_y_mask"], bool)
@@ -65,7 +81,12 @@ def _logged_future(record: Mapping[str, Any]):
     idx = np.where(valid, np.arange(valid.shape[1])[None, :], 0)
     idx = np.maximum.accumulate(idx, axis=1)
     held = np.take_along_axis(poses, idx[..., None], axis=1)[:, 1:]
-    return held[..., :2], held[..., 2]
+    a = x.shape[0]
+    evaluated = np.asarray(record["agent_category"]) >= SCORED_CATEGORY
+    evaluated[int(record["av_index"])] = True
+    away = np.stack([AWAY_M + AWAY_SPACING_M * np.arange(a), np.full(a, AWAY_M)], -1)
+    move = ~mask & ~evaluated[:, None]
+    return np.where(move[..., None], away[:, None, :], held[..., :2]), held[..., 2]
 
 
 def logged_replay(record: Mapping[str, Any], num_samples: int) -> dict[str, np.ndarray]:

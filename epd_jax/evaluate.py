@@ -574,5 +574,11 @@ def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
         "steps only, per-agent min over samples. Coverage: mean pairwise distance of the "
         "samples' final positions (reference-notes §9.6).",
         "",
+        "Baselines are references, not bounds: constant_velocity keeps each agent's current "
+        "velocity; logged_replay scores the log as if it were a simulation (where the log has "
+        "gaps, evaluated agents hold their last pose and context agents leave the scene, so the "
+        "gaps create no contacts); logged_with_noise adds 0.5 m Gaussian noise to it. A model can "
+        "score above logged replay.",
+        "",
     ]
     return "\n".join(lines)

@@ -673,7 +673,7 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
         f" (`{pri['root']}`, sha256 {pri['sha256'][:12]}).",
         f"- Evaluation: {s.num_samples} DDIM samples ({s.ddim_steps} steps) per scene, "
         f"post-processed, WOSAC 2024 metric; baselines constant velocity and logged replay "
-        f"(the replay is the realism ceiling).",
+        f"(references, not bounds: a model can score above the replay).",
         "",
     ]
     if tr.get("last_val"):

@@ -21,6 +21,8 @@ def _record():
     rec["agent_y"][1, :, 1] = [0.1, 0.2, 0.0, 0.4, 0.5]
     rec["agent_y"][1, :, 2] = np.pi / 2
     rec["agent_y_mask"][1] = [True, True, False, True, True]
+    rec["agent_category"][:2] = [3, 2]  # focal, scored: both evaluated
+    rec["av_index"] = np.asarray(0, np.int32)
     rec["global_origin"] = np.array([100.0, 50.0])
     rec["global_theta"] = np.asarray(np.pi / 2)
     return rec
@@ -43,6 +45,20 @@ def test_logged_replay_holds_gaps():
     back = np.stack([y_scene[:, 1], -y_scene[:, 0]], -1)
     np.testing.assert_allclose(back[:, 1], [0.1, 0.2, 0.2, 0.4, 0.5], atol=1e-9)
     np.testing.assert_array_equal(out["global_xy"][0], out["global_xy"][1])
+
+
+def test_logged_replay_moves_context_agents_out_of_gaps():
+    """A context agent (not evaluated) leaves the scene where its log has a gap, each to its own
+    spot, so it cannot stand in the way; its valid steps are the log's."""
+    rec = _record()
+    rec["agent_category"][1] = 1  # context
+    out = baselines.logged_replay(rec, num_samples=1)
+    y_scene = out["global_xy"][0, 1] - [100.0, 50.0]
+    back = np.stack([y_scene[:, 1], -y_scene[:, 0]], -1)  # scene frame
+    np.testing.assert_allclose(back[[0, 1, 3, 4], 1], [0.1, 0.2, 0.4, 0.5], atol=1e-9)
+    assert np.all(np.abs(back[2]) >= baselines.AWAY_M - 1.0)  # far from everything at the gap
+    other = baselines.logged_replay(rec, 1)["global_xy"][0, 0]
+    assert np.linalg.norm(out["global_xy"][0, 1, 2] - other[2]) > baselines.AWAY_M
 
 
 def test_logged_with_noise_statistics():

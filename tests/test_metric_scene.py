@@ -239,6 +239,27 @@ def test_womd_logged_replay_beats_constant_velocity(womd):
         assert rep["kinematic_metrics"] > cv["kinematic_metrics"], rec["scenario_id"]
 
 
+def test_womd_logged_replay_creates_no_contacts(womd):
+    """Logged replay fills the log's gaps without parking boxes in the scene: its collision
+    likelihood is ~1 (the log has no collision; 0.999 is the estimator's smoothing at one sample)
+    on both real scenes. Holding the last pose of the context agents that leave the log scored
+    0.126 (realism 0.602) on 637f20cafde22ff8 (32 samples)."""
+    steps = StepConfig.womd_homogenized()
+    scenes = [ms.metric_scene_from_record(rec) for rec, _ in womd]
+    e = ms.round_up(max(s.road_edge.shape[0] for s in scenes), 8)  # the padding of the test above
+    v = ms.round_up(max(s.road_edge.shape[1] for s in scenes), 64)
+    lanes = ms.bucket(max(s.lane_xy.shape[0] for s in scenes), 1)
+    lp = ms.bucket(max(s.lane_xy.shape[1] for s in scenes), 2)
+    u = ms.bucket(max(s.signal_lane.shape[0] for s in scenes), 1)
+    for (rec, _), scene in zip(womd, scenes):
+        sc = ms.pad_scene(
+            scene, n_agents=64, n_edges=e, edge_points=v, n_lanes=lanes, lane_points=lp, n_signals=u
+        )
+        rep = score(sc, rec, baselines.logged_replay(rec, 1), steps)
+        assert rep["collision_indication_likelihood"] > 0.99, rec["scenario_id"]
+        assert rep["realism_meta_metric"] > 0.8, (rec["scenario_id"], rep["realism_meta_metric"])
+
+
 def test_pad_scene_is_neutral(a2, womd):
     """Padding keeps every real entry, masks the rest, and leaves the road-edge segment graph
     (closed-ring wrap-around included) unchanged."""
