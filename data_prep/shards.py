@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 
 from epd_jax import data as shard_format
+from epd_jax.data import sha256_file
 from epd_jax.schema import SCHEMA_VERSION, SceneSizes, validate_record
 
 SHARD_PATTERN = "shard-{:05d}.arrow"
@@ -81,14 +82,6 @@ def remove_stale_temporaries(out_dir: pathlib.Path) -> list[pathlib.Path]:
     for p in stale:
         p.unlink()
     return stale
-
-
-def sha256_file(path: str | pathlib.Path, chunk: int = 1 << 24) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import json
 import pathlib
 from typing import Any, Iterable, Iterator, Mapping, Sequence
@@ -339,6 +340,15 @@ def table_to_records(table: pa.Table, sizes: SceneSizes) -> list[dict[str, Any]]
 # --------------------------------------------------------------------------------------------
 
 
+def sha256_file(path: str | pathlib.Path, chunk: int = 1 << 24) -> str:
+    """Hex sha256 of a file, read in chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def open_shard_table(path: str | pathlib.Path) -> pa.Table:
     """Reads a shard file memory-mapped (zero-copy when uncompressed)."""
     try:
@@ -489,6 +499,9 @@ class ShardDataset:
       config: an ``epd_jax.config.Config``; if given, the manifest is checked against it.
       subset: scenario ids to keep (evaluation subsets); others are ignored.
       missing_ok: with ``subset``, ignore ids that are not in the shards (default: raise).
+      verify: check each shard file's sha256 against the manifest the first time it is read (one
+        extra sequential read of the file); a mismatch raises ``ShardFormatError`` naming the file.
+        False (the commands' ``--no-verify``) reads unchecked.
     """
 
     def __init__(
@@ -499,8 +512,11 @@ class ShardDataset:
         subset: Iterable[str] | None = None,
         missing_ok: bool = False,
         cache_shards: int = 4,
+        verify: bool = True,
     ):
         self.path = pathlib.Path(shard_dir)
+        self.verify = verify
+        self._verified: set[int] = set()
         self.manifest = read_manifest(self.path)
         self.manifest_path = self.path / MANIFEST_NAME
         if config is not None:
@@ -544,12 +560,31 @@ class ShardDataset:
         return [self._ids[k][i] for k in range(self.num_shards) for i in self._rows[k]]
 
     def _table(self, k: int) -> pa.Table:
+        if self.verify and k not in self._verified:
+            self._check_sha256(k)
         table = open_shard_table(self.shard_files[k])
         if len(table) != len(self._ids[k]):
             raise ShardFormatError(
                 f"{self.shard_files[k]}: {len(table)} rows, the manifest says {len(self._ids[k])}"
             )
         return table
+
+    def _check_sha256(self, k: int) -> None:
+        path = self.shard_files[k]
+        want = self.manifest["shards"][k].get("sha256")
+        if not want:
+            raise ShardFormatError(
+                f"{path}: the manifest records no sha256 for it (--no-verify reads it unchecked)"
+            )
+        if not path.is_file():
+            raise ShardFormatError(f"{path}: shard file missing")
+        got = sha256_file(path)
+        if got != want:
+            raise ShardFormatError(
+                f"{path}: sha256 {got[:16]}... does not match the manifest's {want[:16]}... (the "
+                "file changed or is corrupt; --no-verify reads it anyway)"
+            )
+        self._verified.add(k)
 
     def _fixed(self, k: int) -> dict[str, np.ndarray]:
         if k in self._cache:

@@ -318,15 +318,15 @@ def progress_bar(it, total, enabled: bool, desc: str):
 
 
 def select_scenes(
-    shards, ecfg: EvalConfig, progress: bool = False
+    shards, ecfg: EvalConfig, progress: bool = False, verify: bool = True
 ) -> tuple[list[str], int, dict[str, dict]]:
     """(scenario ids, number of listed ids missing, cached constant-velocity rows) of
     ``ecfg.subset``. C500 scores constant velocity with ``ecfg.num_samples`` copies first (the
     cached rows equal the main pass's exactly)."""
-    avail = data.ShardDataset(shards).scenario_ids
+    avail = data.ShardDataset(shards, verify=verify).scenario_ids
     cv_cache: dict[str, dict] = {}
     if ecfg.subset.upper() == "C500":
-        ds = data.ShardDataset(shards)
+        ds = data.ShardDataset(shards, verify=verify)
         scores = {}
         for rec in progress_bar(ds.records(), ds.num_scenes, progress, "C500: constant velocity"):
             res = score_futures(
@@ -343,11 +343,16 @@ def select_scenes(
 
 
 def open_scenes(
-    shards, ecfg: EvalConfig, model_cfg: ModelConfig | None = None, progress: bool = False
+    shards,
+    ecfg: EvalConfig,
+    model_cfg: ModelConfig | None = None,
+    progress: bool = False,
+    verify: bool = True,
 ) -> tuple[data.ShardDataset, int, dict[str, dict]]:
-    """The selected scenes of a shard directory, checked against the model when there is one."""
-    ids, missing, cv_cache = select_scenes(shards, ecfg, progress)
-    ds = data.ShardDataset(shards, subset=ids, missing_ok=True)
+    """The selected scenes of a shard directory, checked against the model when there is one
+    (and the shard files against their manifest checksums unless ``verify`` is False)."""
+    ids, missing, cv_cache = select_scenes(shards, ecfg, progress, verify)
+    ds = data.ShardDataset(shards, subset=ids, missing_ok=True, verify=verify)
     if model_cfg is not None:
         check_shards_for_model(ds, model_cfg)
     return ds, missing, cv_cache
@@ -362,6 +367,7 @@ def evaluate(
     progress: bool = True,
     plot: Callable[[Mapping, Mapping, pathlib.Path], None] | None = None,
     checkpoint_name: str | None = None,
+    verify: bool = True,
 ) -> dict:
     """Samples, post-processes and scores every selected scene; the baselines beside the model.
 
@@ -374,6 +380,7 @@ def evaluate(
       progress: tqdm bar on stderr.
       plot: ``plot(record, predictions, folder)`` for the first ``ecfg.plots`` scenes.
       checkpoint_name: how the report names the model (default its ``source``).
+      verify: check the shard files against their manifest checksums.
 
     Returns:
       dict with the run settings, num_scenes, predictors -> field -> {mean, std, n}, rows.
@@ -382,7 +389,7 @@ def evaluate(
     if model is None and not ecfg.baselines:
         raise EvalError("nothing to evaluate: no model and no baselines")
     ds, missing, cv_cache = open_scenes(
-        shards, ecfg, model.config.model if model else None, progress
+        shards, ecfg, model.config.model if model else None, progress, verify=verify
     )
     batch_size = max(1, min(ecfg.batch_size, ds.num_scenes))  # larger: only repeated scenes
     msampler = None
@@ -458,8 +465,8 @@ class SceneSet:
     """Selected scenes, their metric scenes and host batches (padded as ``ModelSampler`` pads),
     built once and shared by every K of a sweep."""
 
-    def __init__(self, shards, ecfg: EvalConfig, model_cfg: ModelConfig):
-        ds, self.missing, _ = open_scenes(shards, ecfg, model_cfg)
+    def __init__(self, shards, ecfg: EvalConfig, model_cfg: ModelConfig, verify: bool = True):
+        ds, self.missing, _ = open_scenes(shards, ecfg, model_cfg, verify=verify)
         self.records = list(ds.records())
         if not self.records:
             raise EvalError(f"{shards}: no scenes selected (subset {ecfg.subset!r})")

@@ -120,8 +120,8 @@ def validate(
     return res
 
 
-def _open_dataset(src, cfg: Config) -> data.ShardDataset:
-    return src if isinstance(src, data.ShardDataset) else data.ShardDataset(src, cfg)
+def _open_dataset(src, cfg: Config, verify: bool = True) -> data.ShardDataset:
+    return src if isinstance(src, data.ShardDataset) else data.ShardDataset(src, cfg, verify=verify)
 
 
 def train_and_evaluate(
@@ -138,6 +138,7 @@ def train_and_evaluate(
     export_to: str | pathlib.Path | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    verify: bool = True,
 ) -> TrainResult:
     """Trains ``cfg`` on ``train_data`` (a shard directory or ``data.ShardDataset``).
 
@@ -154,6 +155,7 @@ def train_and_evaluate(
       export: export the weights at the end (``export_weights``).
       export_to: where (default ``workdir/export/step_<N>``).
       progress: a tqdm bar (else one log line per ``cfg.train.log_every`` steps).
+      verify: check the shard files against their manifest checksums (``--no-verify``: False).
       log: where status lines go.
 
     Returns:
@@ -170,9 +172,9 @@ def train_and_evaluate(
         raise TrainError(f"batch_size {cfg.train.batch_size} is not divisible by {n_dev} devices")
 
     # --- data ---
-    dataset = _open_dataset(train_data, cfg)
+    dataset = _open_dataset(train_data, cfg, verify)
     steps_per_epoch, total_steps = steps_for(cfg, dataset.num_scenes, str(dataset.path))
-    val = _open_dataset(val_data, cfg) if val_data is not None else None
+    val = _open_dataset(val_data, cfg, verify) if val_data is not None else None
 
     # --- model + optimizer: eval_shape first, then a placed init ---
     tx = train.make_optimizer(cfg.train, steps_per_epoch)

@@ -69,12 +69,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="any EvalConfig field (repeatable)",
     )
     ap.add_argument("--out", default="eval_out")
+    ap.add_argument(
+        "--no-verify", action="store_true", help="read shards without checking their sha256"
+    )
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
 
 def evaluate(
-    shards, checkpoint=None, *, out=None, progress: bool = True, weights: str = "ema", **eval_fields
+    shards,
+    checkpoint=None,
+    *,
+    out=None,
+    progress: bool = True,
+    weights: str = "ema",
+    verify: bool = True,
+    **eval_fields,
 ) -> dict:
     """``epd_jax.evaluate.evaluate`` with the model at ``checkpoint`` (None/"none": baselines only),
     its saved eval settings overridden by ``eval_fields`` (EvalConfig fields; ``samples`` and
@@ -94,7 +104,7 @@ def evaluate(
     base = model.config if model is not None else Config()
     ecfg = replace(base, **{f"eval.{k}": v for k, v in fields.items()}).eval
     summary = ev_lib.evaluate(
-        shards, model, ecfg, out=out, progress=progress, plot=plots.plot_predictions
+        shards, model, ecfg, out=out, progress=progress, plot=plots.plot_predictions, verify=verify
     )
     if out is not None:
         (pathlib.Path(out) / "report.md").write_text(ev_lib.markdown(summary))
@@ -122,6 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             out=args.out,
             progress=not args.no_progress,
             weights=args.weights,
+            verify=not args.no_verify,
             **over,
         )
     except ev_lib.input_errors() as e:

@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--no-postprocess", action="store_true")
     p.add_argument("--fields", default=",".join(DEFAULT_FIELDS))
+    p.add_argument(
+        "--no-verify", action="store_true", help="read shards without checking their sha256"
+    )
     p.add_argument("--subset", default=None, help="text file of scenario ids to keep")
     return p
 
@@ -67,6 +70,7 @@ def sample(
     fields=DEFAULT_FIELDS,
     max_scenes: int | None = None,
     subset_file: str | None = None,
+    verify: bool = True,
     **eval_fields,
 ) -> dict:
     """Samples every (selected) scene and writes ``out`` (npz); returns its meta dict."""
@@ -82,7 +86,7 @@ def sample(
     subset = None
     if subset_file:
         subset = [line.strip() for line in open(subset_file) if line.strip()]
-    ds = data.ShardDataset(shards, subset=subset)
+    ds = data.ShardDataset(shards, subset=subset, verify=verify)
     ev_lib.check_shards_for_model(ds, model.config.model)
     n_total = ds.num_scenes if max_scenes is None else min(ds.num_scenes, max_scenes)
     if n_total == 0:
@@ -168,6 +172,7 @@ def main(argv=None) -> int:
             fields=[f for f in args.fields.split(",") if f],
             max_scenes=args.max_scenes,
             subset_file=args.subset,
+            verify=not args.no_verify,
             **over,
         )
     except ev_lib.input_errors() as e:

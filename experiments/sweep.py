@@ -44,6 +44,7 @@ def sweep(
     out=None,
     progress: bool = True,
     weights: str = "ema",
+    verify: bool = True,
     **eval_fields,
 ) -> dict:
     """Runs the sweep (module docstring); returns {"run": ..., "results": [timed_pass dicts]}."""
@@ -59,7 +60,7 @@ def sweep(
         except ValueError as e:
             raise ev_lib.EvalError(f"--ddim-steps {k}: {e}") from e
     ecfg = replace(model.config, **{f"eval.{k}": v for k, v in eval_fields.items()}).eval
-    scenes = ev_lib.SceneSet(shards, ecfg, model.config.model)
+    scenes = ev_lib.SceneSet(shards, ecfg, model.config.model, verify=verify)
     results = []
     for k in ddim_steps:
         res = ev_lib.timed_pass(model, scenes, replace(ecfg, ddim_steps=k))
@@ -180,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-postprocess", action="store_true")
     ap.add_argument("--weights", default="ema", choices=("ema", "raw"))
     ap.add_argument("--set", action="append", default=[], metavar="eval.KEY=VALUE")
+    ap.add_argument(
+        "--no-verify", action="store_true", help="read shards without checking their sha256"
+    )
     ap.add_argument("--out", default="sweep_out")
     ap.add_argument("--quiet", action="store_true")
     return ap
@@ -214,6 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             out=args.out,
             progress=not args.quiet,
             weights=args.weights,
+            verify=not args.no_verify,
             **eval_overrides(flags, args.set),
         )
     except ev_lib.input_errors() as e:

@@ -42,6 +42,9 @@ def parse_args(argv=None):
         default=None,
         help="scenes per gradient chunk (lax.scan accumulation; bounds memory)",
     )
+    p.add_argument(
+        "--no-verify", action="store_true", help="read shards without checking their sha256"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if not args.dry_run and (args.shards is None or args.workdir is None):
@@ -87,6 +90,7 @@ def main(argv=None) -> int:
             micro_batch=args.micro_batch,
             val_batches=args.val_batches,
             progress=not args.no_progress,
+            verify=not args.no_verify,
         )
     except (
         ConfigError,

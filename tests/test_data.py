@@ -184,3 +184,24 @@ def test_stack_records_matches_batches(originals):
     for name, (dtype, shape) in fixed_fields(TINY).items():
         assert stacked[name].shape == (2,) + shape and stacked[name].dtype == dtype
         np.testing.assert_array_equal(stacked[name][1], recs[1][name])
+
+
+def test_shard_checksums_are_verified(shard_dir, tmp_path):
+    """One flipped byte in a shard is refused by name before it is used (the manifest's sha256);
+    ``verify=False`` (the commands' ``--no-verify``) reads the file as it is."""
+    bad = tmp_path / "bad"
+    shutil.copytree(shard_dir, bad)
+    target = sorted(bad.glob("shard-*.arrow"))[1]
+    blob = bytearray(target.read_bytes())
+    blob[len(blob) // 2] ^= 0x01  # inside the record batch, not the footer: Arrow still reads it
+    target.write_bytes(bytes(blob))
+    ds = data.ShardDataset(bad)
+    with pytest.raises(data.ShardFormatError, match=rf"{target.name}: sha256 .* does not match"):
+        list(ds.records())
+    with pytest.raises(data.ShardFormatError, match=target.name):
+        for _ in ds.batches(2, seed=0, num_epochs=1):
+            pass
+    unchecked = data.ShardDataset(bad, verify=False)
+    assert len(list(unchecked.records())) == N
+    good = data.ShardDataset(shard_dir)  # the untouched copy verifies
+    assert len(list(good.records())) == N
