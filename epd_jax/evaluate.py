@@ -19,7 +19,6 @@ Dimension names: S samples, A agents, T future steps (60), N scenes.
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
 import sys
@@ -30,7 +29,7 @@ import jax
 import numpy as np
 
 from epd_jax import baselines as baselines_mod
-from epd_jax import data, features, geometry, representation, sampler, schema, timing
+from epd_jax import data, features, geometry, outputs, representation, sampler, schema, timing
 from epd_jax import subsets as subsets_mod
 from epd_jax.checkpoint import CheckpointError, LoadedModel
 from epd_jax.config import ConfigError, EvalConfig, ModelConfig
@@ -56,6 +55,7 @@ def input_errors() -> tuple[type[BaseException], ...]:
         CheckpointError,
         ConfigError,
         MetricSceneError,
+        outputs.OutputError,
         data.ManifestMismatchError,
         data.ShardFormatError,
         FileNotFoundError,
@@ -376,7 +376,8 @@ def evaluate(
       model: the model, or None for baselines only.
       ecfg: samples, steps, post-processing, WOSAC config, subset, baselines, batch size, seed,
         plots.
-      out: output folder (``per_scenario.jsonl`` and ``summary.json``; None: nothing written).
+      out: output folder (``per_scenario.jsonl`` and ``summary.json``, each written whole under a
+        temporary name and renamed; the folder is checked for writing first; None: nothing).
       progress: tqdm bar on stderr.
       plot: ``plot(record, predictions, folder)`` for the first ``ecfg.plots`` scenes.
       checkpoint_name: how the report names the model (default its ``source``).
@@ -386,6 +387,7 @@ def evaluate(
       dict with the run settings, num_scenes, predictors -> field -> {mean, std, n}, rows.
     """
     t_start = time.perf_counter()
+    out_dir = outputs.check_writable(out) if out is not None else None  # before any work
     if model is None and not ecfg.baselines:
         raise EvalError("nothing to evaluate: no model and no baselines")
     ds, missing, cv_cache = open_scenes(
@@ -397,11 +399,7 @@ def evaluate(
         msampler = ModelSampler(
             model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed, ecfg.postprocess
         )
-    out_dir = pathlib.Path(out) if out is not None else None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
-    jsonl = open(out_dir / "per_scenario.jsonl", "w") if out_dir is not None else None
     n_plotted = 0
     bar = progress_bar(None, ds.num_scenes, progress, "eval") if progress else None
     try:
@@ -418,10 +416,7 @@ def evaluate(
                         res = dict(cv_cache[sid])  # deterministic: identical samples
                     else:
                         res = score_futures(rec, fut, ecfg.wosac_config, prepared)
-                    row = {"scenario_id": sid, "predictor": name, **res}
-                    rows.append(row)
-                    if jsonl is not None:
-                        jsonl.write(json.dumps(row, sort_keys=True) + "\n")
+                    rows.append({"scenario_id": sid, "predictor": name, **res})
                 if plot is not None and out_dir is not None and n_plotted < ecfg.plots:
                     plot(rec, preds, out_dir / "plots")
                     n_plotted += 1
@@ -430,8 +425,6 @@ def evaluate(
     finally:
         if bar is not None:
             bar.close()
-        if jsonl is not None:
-            jsonl.close()
     summary = {
         "run": {
             "shards": str(shards),
@@ -450,8 +443,9 @@ def evaluate(
         "num_scenes": len({r["scenario_id"] for r in rows}),
         "predictors": summarize(rows),
     }
-    if out_dir is not None:
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    if out_dir is not None:  # written whole at the end: an interrupted run leaves none of them
+        outputs.write_jsonl(out_dir / "per_scenario.jsonl", rows)
+        outputs.write_json(out_dir / "summary.json", summary)
     summary["rows"] = rows
     return summary
 

@@ -32,7 +32,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from epd_jax import checkpoint, data, features, train
+from epd_jax import checkpoint, data, features, outputs, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config
 
@@ -234,7 +234,7 @@ def train_and_evaluate(
                     state = state.replace(ema_params=params)
                 log(f"initialised weights from {loaded.source}")
         workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        outputs.write_json(workdir / "config.json", cfg.to_dict(), sort_keys=False)
         base_key = jax.device_put(jax.random.key(cfg.train.seed), rep)
         with jax.transfer_guard("disallow"):
             result = _loop(
@@ -321,7 +321,7 @@ def _loop(
         if force or s % cfg.train.log_every == 0:
             m["step"] = s
             m["wall_s"] = time.perf_counter() - t0
-            metrics_log.write(json.dumps(m) + "\n")
+            metrics_log.write(json.dumps(outputs.json_clean(m)) + "\n")  # no Infinity
             metrics_log.flush()
             if bar is None:
                 log(f"step {s + 1}/{total_steps}: loss {m['loss']:.4f}")
@@ -349,7 +349,7 @@ def _loop(
                 )
             if val is not None and step % eval_every == 0:
                 last_val = validate(eval_step, state, val, cfg, mesh, base_key, val_batches)
-                metrics_log.write(json.dumps({"step": step, **last_val}) + "\n")
+                metrics_log.write(json.dumps(outputs.json_clean({"step": step, **last_val})) + "\n")
                 metrics_log.flush()
                 log(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in last_val.items()))
         if pending is not None:

@@ -33,7 +33,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from epd_jax import geometry, polynomials  # noqa: E402
+from epd_jax import geometry, outputs, polynomials  # noqa: E402
 
 AGGRESSIVE_BANDS = {
     "lon_accel": (-4.05, 2.40),  # m/s^2, nuPlan ego_is_comfortable
@@ -250,9 +250,7 @@ def plot_kinematics(
 
 def _finish(fig, path):
     if path is not None:
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path)
+        outputs.write_with(path, fig.savefig)  # temporary name, then rename
         plt.close(fig)
     return fig
 

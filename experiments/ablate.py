@@ -137,7 +137,7 @@ def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
 def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: bool) -> dict:
     """Trains (``epd_jax.loop``), exports and evaluates (``epd_jax.evaluate``) one variant; writes
     and returns its result."""
-    from epd_jax import checkpoint, data, loop
+    from epd_jax import checkpoint, data, loop, outputs
     from epd_jax import evaluate as ev_lib
     from epd_jax.config import replace
     from epd_jax.schema import SceneSizes
@@ -180,9 +180,7 @@ def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: b
             file=sys.stderr,
         )
     res = ev_lib.timed_pass(model, ev_lib.SceneSet(eval_shards, ecfg, cfg.model), ecfg)
-    with (workdir / "eval_rows.jsonl").open("w") as f:
-        for r in res["rows"]:
-            f.write(json.dumps(r, sort_keys=True) + "\n")
+    outputs.write_jsonl(workdir / "eval_rows.jsonl", res["rows"])
     metrics = {
         f: res["predictors"][ev_lib.MODEL].get(f, {"mean": math.nan, "std": math.nan})
         for f, _, _ in COLUMNS
@@ -213,11 +211,9 @@ def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: b
         "ddim_steps": ecfg.ddim_steps,
         "metrics": metrics,
     }
-    (workdir / "eval.json").write_text(
-        json.dumps({k2: v for k2, v in res.items() if k2 != "rows"}, indent=2, sort_keys=True)
-    )
-    # result.json last: its presence marks the variant finished.
-    (workdir / "result.json").write_text(json.dumps(result, indent=2, sort_keys=True))
+    outputs.write_json(workdir / "eval.json", {k2: v for k2, v in res.items() if k2 != "rows"})
+    # result.json last (whole, renamed into place): its presence marks the variant finished.
+    outputs.write_json(workdir / "result.json", result)
     return result
 
 
@@ -240,6 +236,8 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
     Returns:
       {"spec": path, "results": [result per variant, spec order], "ran": [names run now]}.
     """
+    from epd_jax import outputs
+
     spec = load_spec(spec_path)
     out = pathlib.Path(spec["out"])
     out.mkdir(parents=True, exist_ok=True)
@@ -268,8 +266,8 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
         "results": results,
         "ran": ran,
     }
-    (out / "comparison.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
-    (out / "comparison.md").write_text(markdown(summary))
+    outputs.write_json(out / "comparison.json", summary)
+    outputs.write_text(out / "comparison.md", markdown(summary))
     if results:
         plot(summary, out / "comparison.png")
     return summary
@@ -316,6 +314,8 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
     """Bar panels per variant: realism meta, minADE, train time, sampling time."""
     import matplotlib
 
+    from epd_jax import outputs
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -343,7 +343,7 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
         ax.set_title(title)
         ax.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    outputs.write_with(path, lambda p: fig.savefig(p, dpi=120))
     plt.close(fig)
 
 

@@ -571,7 +571,7 @@ def stage_eval(
     key = {"num_samples": s.num_samples, "ddim_steps": s.ddim_steps, "splits": sorted(shard_dirs)}
 
     def run(folder: pathlib.Path) -> dict:
-        from epd_jax import checkpoint, plots
+        from epd_jax import checkpoint, outputs, plots
         from epd_jax import evaluate as ev_lib
         from epd_jax.config import replace
 
@@ -594,7 +594,7 @@ def stage_eval(
                 progress=s.progress,
                 plot=plots.plot_predictions,
             )
-            (folder / name / "report.md").write_text(ev_lib.markdown(summary))
+            outputs.write_text(folder / name / "report.md", ev_lib.markdown(summary))
             summary.pop("rows", None)
             info[name] = {
                 "dir": str(folder / name),
@@ -632,6 +632,8 @@ SPLIT_TITLES = {
 
 def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.Path:
     """``folder/report.md``: settings, stages, training, one results table per split, plots."""
+    from epd_jax import outputs
+
     res = r.results
     tr, ev = res["train"].info, res["eval"].info
     lines = [
@@ -723,7 +725,7 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
         "",
     ]
     path = folder / "report.md"
-    path.write_text("\n".join(lines))
+    outputs.write_text(path, "\n".join(lines))
     return path
 
 

@@ -93,7 +93,7 @@ def evaluate(
 
     from epd_jax import checkpoint as ckpt_lib
     from epd_jax import evaluate as ev_lib
-    from epd_jax import plots
+    from epd_jax import outputs, plots
     from epd_jax.config import Config, replace
 
     aliases = {"samples": "num_samples", "config": "wosac_config"}
@@ -107,7 +107,7 @@ def evaluate(
         shards, model, ecfg, out=out, progress=progress, plot=plots.plot_predictions, verify=verify
     )
     if out is not None:
-        (pathlib.Path(out) / "report.md").write_text(ev_lib.markdown(summary))
+        outputs.write_text(pathlib.Path(out) / "report.md", ev_lib.markdown(summary))
     return summary
 
 

@@ -77,10 +77,12 @@ def sample(
     import numpy as np
 
     from epd_jax import checkpoint as ckpt_lib
-    from epd_jax import data
+    from epd_jax import data, outputs
     from epd_jax import evaluate as ev_lib
     from epd_jax.config import replace
 
+    out = pathlib.Path(out)
+    outputs.check_writable(out.parent)  # before any work
     model = ckpt_lib.load_model(checkpoint, weights=weights)
     ecfg = replace(model.config, **{f"eval.{k}": v for k, v in eval_fields.items()}).eval
     subset = None
@@ -128,10 +130,7 @@ def sample(
         "eta": model.config.diffusion.eta,
         "seconds": time.time() - t0,
     }
-    out = pathlib.Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        out,
+    payload = dict(
         scenario_id=np.asarray(ids),
         agent_valid=np.stack(valid),
         agent_current=np.stack(current),
@@ -140,6 +139,7 @@ def sample(
         meta_json=np.asarray(json.dumps(meta)),
         **{f: np.concatenate(v) for f, v in arrays.items()},
     )
+    outputs.write_with(out, lambda p: np.savez(p, **payload))  # temporary name, then rename
     meta["num_scenes"] = len(ids)
     return meta
 

@@ -18,7 +18,6 @@ and ``sweep.png`` (realism meta metric and sampling time per scene vs K).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import pathlib
 import sys
@@ -49,10 +48,12 @@ def sweep(
 ) -> dict:
     """Runs the sweep (module docstring); returns {"run": ..., "results": [timed_pass dicts]}."""
     from epd_jax import checkpoint as ckpt_lib
-    from epd_jax import diffusion
+    from epd_jax import diffusion, outputs
     from epd_jax import evaluate as ev_lib
     from epd_jax.config import replace
 
+    if out is not None:
+        outputs.check_writable(out)  # before any work
     model = ckpt_lib.load_model(checkpoint, weights=weights)
     for k in ddim_steps:
         try:
@@ -128,13 +129,14 @@ def markdown(summary: Mapping[str, Any]) -> str:
 
 
 def write_outputs(summary: Mapping[str, Any], out: pathlib.Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    from epd_jax import outputs
+
     slim = {
         "run": summary["run"],
         "results": [{k: v for k, v in r.items() if k != "rows"} for r in summary["results"]],
     }
-    (out / "sweep.json").write_text(json.dumps(slim, indent=2, sort_keys=True))
-    (out / "sweep.md").write_text(markdown(summary))
+    outputs.write_json(out / "sweep.json", slim)
+    outputs.write_text(out / "sweep.md", markdown(summary))
     plot(summary, out / "sweep.png")
 
 
@@ -160,7 +162,9 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
         f"DDIM sweep ({summary['run']['representation']}, {summary['run']['num_scenes']} scenes)"
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from epd_jax import outputs
+
+    outputs.write_with(path, lambda p: fig.savefig(p, dpi=120))
     plt.close(fig)
 
 
