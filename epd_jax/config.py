@@ -315,3 +315,11 @@ def eval_overrides(flags: Mapping[str, Any], set_items: Iterable[str]) -> dict[s
     out = {k: v for k, v in flags.items() if v is not None}
     out.update({k.split(".", 1)[1]: v for k, v in extra.items()})
     return out
+
+
+def overrides_line(prog: str, over: Mapping[str, Any]) -> str | None:
+    """The line a command prints when it overrides the saved evaluation settings (None: none)."""
+    if not over:
+        return None
+    items = ", ".join(f"{k}={v!r}" for k, v in over.items())
+    return f"{prog}: overriding the saved evaluation settings: {items}"

@@ -400,10 +400,16 @@ def read_manifest(shard_dir: str | pathlib.Path) -> dict[str, Any]:
     return manifest
 
 
-def check_manifest(manifest: Mapping[str, Any], config, where: str = MANIFEST_NAME) -> None:
+def check_manifest(
+    manifest: Mapping[str, Any], config, where: str = MANIFEST_NAME, *, scoring: bool = False
+) -> None:
     """Raises ``ManifestMismatchError`` naming ``where`` and every field where the manifest and
     ``config`` (an ``epd_jax.config.Config``) disagree: schema version, ``Config.data`` sizes, and
-    the model's degrees and step counts."""
+    the model's degrees and step counts.
+
+    ``scoring``: shards to sample and score, not to train on: their padding sizes may differ from
+    ``Config.data`` and they may log fewer future steps than the model predicts (homogenized WOMD:
+    the first 41 of the 60 predicted steps are scored)."""
     problems = []
     if manifest.get("schema_version") != SCHEMA_VERSION:
         problems.append(
@@ -411,14 +417,14 @@ def check_manifest(manifest: Mapping[str, Any], config, where: str = MANIFEST_NA
             f"but {SCHEMA_VERSION} in epd_jax.schema"
         )
     sizes = manifest["sizes"]
-    for key, want in config.data.to_dict().items():
+    for key, want in ({} if scoring else config.data.to_dict()).items():
         if sizes.get(key) != want:
             problems.append(
                 f"sizes.{key} is {sizes.get(key)!r} in the manifest but {want!r} in Config.data"
             )
     model = getattr(config, "model", None)
     if model is not None:
-        problems += model_mismatches(sizes, model)
+        problems += model_mismatches(sizes, model, shorter_future_ok=scoring)
     if problems:
         raise ManifestMismatchError(f"{where}: does not match the config: " + "; ".join(problems))
 

@@ -29,10 +29,10 @@ import jax
 import numpy as np
 
 from epd_jax import baselines as baselines_mod
-from epd_jax import data, features, geometry, outputs, representation, sampler, schema, timing
+from epd_jax import data, features, geometry, outputs, representation, sampler, timing
 from epd_jax import subsets as subsets_mod
 from epd_jax.checkpoint import CheckpointError, LoadedModel
-from epd_jax.config import ConfigError, EvalConfig, ModelConfig
+from epd_jax.config import Config, ConfigError, EvalConfig, ModelConfig
 from epd_jax.metrics import get_metric, score_scenario
 from epd_jax.metrics import scene as ms
 from epd_jax.metrics.types import MetricSceneError
@@ -75,20 +75,9 @@ def check_shards_for_model(dataset: data.ShardDataset, model_cfg: ModelConfig) -
     Raises:
       data.ManifestMismatchError: naming the manifest and every field.
     """
-    m = dataset.manifest
-    problems = (
-        []
-        if m.get("schema_version") == schema.SCHEMA_VERSION
-        else [
-            f"schema_version is {m.get('schema_version')!r} in the manifest but "
-            f"{schema.SCHEMA_VERSION} in epd_jax.schema"
-        ]
+    data.check_manifest(
+        dataset.manifest, Config(model=model_cfg), str(dataset.manifest_path), scoring=True
     )
-    problems += data.model_mismatches(m["sizes"], model_cfg, shorter_future_ok=True)
-    if problems:
-        raise data.ManifestMismatchError(
-            f"{dataset.manifest_path}: does not match the model: " + "; ".join(problems)
-        )
 
 
 # --------------------------------------------------------------------------------------------

@@ -114,18 +114,14 @@ def evaluate(
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from epd_jax import evaluate as ev_lib
-    from epd_jax.config import eval_overrides
+    from epd_jax.config import eval_overrides, overrides_line
 
     flags = {field: getattr(args, dest) for dest, field in FLAG_FIELDS.items()}
     flags["postprocess"] = False if args.no_postprocess else None
     try:
         over = eval_overrides(flags, args.set)
-        if over:
-            print(
-                "eval: overriding the saved evaluation settings: "
-                + ", ".join(f"{k}={v!r}" for k, v in over.items()),
-                file=sys.stderr,
-            )
+        if line := overrides_line("eval", over):
+            print(line, file=sys.stderr)
         summary = evaluate(
             args.shards,
             args.checkpoint,

@@ -147,7 +147,7 @@ def sample(
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from epd_jax import evaluate as ev_lib
-    from epd_jax.config import eval_overrides
+    from epd_jax.config import eval_overrides, overrides_line
 
     flags = {
         "num_samples": args.num_samples,
@@ -158,12 +158,8 @@ def main(argv=None) -> int:
     }
     try:
         over = eval_overrides(flags, [])
-        if over:
-            print(
-                "sample: overriding the saved evaluation settings: "
-                + ", ".join(f"{k}={v!r}" for k, v in over.items()),
-                file=sys.stderr,
-            )
+        if line := overrides_line("sample", over):
+            print(line, file=sys.stderr)
         meta = sample(
             args.shards,
             args.checkpoint,
