@@ -17,7 +17,7 @@ import pathlib
 import sys
 
 _PLUGINS = {
-    "priors": "data_prep.priors_estimate",
+    "priors": "data_prep.priors_cli",
     "waymo": "data_prep.waymo",
     "sumo": "data_prep.sumo",
     "av2-sensor": "data_prep.readers.av2_sensor",

@@ -31,19 +31,19 @@ Dimension letters: W windows, n samples per window after its start, d polynomial
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
 import math
 import pathlib
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
+from data_prep import priors_cli
 from data_prep.priors import family_of
 from data_prep.raw import RawDataError, RawScene
 
@@ -348,10 +348,10 @@ def _arrays(w: Windows):
 class FitSettings:
     """Optimiser settings (the published files used Adam, 100-200 epochs, batch 128-1024)."""
 
-    steps: int = 600
+    steps: int = priors_cli.DEFAULT_STEPS
     learning_rate: float = 0.05
     final_learning_rate: float = 0.005
-    batch_size: int = 1024
+    batch_size: int = priors_cli.DEFAULT_BATCH_SIZE
     seed: int = 0
 
 
@@ -445,6 +445,7 @@ def fit_priors(
     horizon: float,
     degrees: Sequence[int],
     settings: FitSettings = FitSettings(),
+    on_step: Callable[[], None] | None = None,
 ) -> list[dict]:
     """Maximise the marginal likelihood of ``windows`` over A and the noise parameters, for every
     degree at once (independent parameters, one compiled step; see ``_masked_chol``).
@@ -454,6 +455,7 @@ def fit_priors(
       family: one of ``FAMILIES``.
       horizon: window length in seconds.
       degrees: polynomial degrees to fit.
+      on_step: called after every optimisation step (progress).
 
     Returns:
       One dict per degree: {"degree", "A": (2d, 2d) list in seconds, "B": JSON noise dict,
@@ -523,6 +525,8 @@ def fit_priors(
             )
             if bs >= W:  # full batch: the step's losses are the full losses before the update
                 record(losses, it, params)
+            if on_step is not None:
+                on_step()
             if it == settings.steps:
                 break
             params = new_params
@@ -580,6 +584,7 @@ def estimate_family(
     degrees: Iterable[int] = range(1, 9),
     settings: FitSettings = FitSettings(),
     dataset: str = "",
+    on_step: Callable[[], None] | None = None,
 ) -> dict:
     """Fit every degree and assemble the JSON document of one ``<family>_<k>s.json``.
 
@@ -592,7 +597,7 @@ def estimate_family(
             f"got {degrees}"
         )
     n = windows.num_samples
-    fits = fit_priors(windows, family, horizon, degrees, settings)
+    fits = fit_priors(windows, family, horizon, degrees, settings, on_step)
     losses = [f["loss"] for f in fits]
     aic = [f["loss"] + f["num_params"] for f in fits]
     bic = [f["loss"] + f["num_params"] * math.log(n) / 2.0 for f in fits]
@@ -632,9 +637,11 @@ def estimate_family(
 
 def write_prior_file(doc: dict, out_dir: pathlib.Path, family: str, horizon_s: int) -> pathlib.Path:
     """Write ``<out_dir>/<family>/<family>_<k>s.json``."""
+    from epd_jax import outputs
+
     path = pathlib.Path(out_dir) / family / f"{family}_{int(horizon_s)}s.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc))
+    outputs.write_text(path, json.dumps(doc))  # temporary name, then rename
     return path
 
 
@@ -649,6 +656,10 @@ def _scenario_folders(raw: pathlib.Path) -> list[pathlib.Path]:
     return folders
 
 
+def _describe(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}"  # the shard writer's skip-reason format
+
+
 def estimate_dataset(
     raw: pathlib.Path,
     out: pathlib.Path,
@@ -659,65 +670,105 @@ def estimate_dataset(
     settings: FitSettings = FitSettings(),
     stride_steps: int = 10,
     progress: bool = True,
+    strict: bool = False,
+    skipped: list | None = None,
 ) -> list[pathlib.Path]:
-    """Read A2-format scenario folders, cut windows, fit every family/horizon, write the JSONs."""
+    """Read A2-format scenario folders, cut windows, fit every family/horizon, write the JSONs.
+
+    A scenario that cannot be read (any error of one folder but ``MemoryError``) is skipped, as
+    ``python -m data_prep av2`` does: a line naming the folder and the problem goes to stderr and
+    ``{"folder" (relative to ``raw``), "scenario_id", "reason"}`` is appended to ``skipped``; every
+    JSON written records ``num_scenes`` (used) and ``num_skipped_scenes`` / ``skipped_scenes``.
+    The run is refused only when no scenario at all could be read.
+
+    Raises:
+      RawDataError: no scenario folders, no readable scenario at all, or (``strict``) the first
+        unreadable one.
+    """
+    import sys
+
     from data_prep.readers.argoverse2 import read_scenario_folder
 
-    folders = _scenario_folders(pathlib.Path(raw))[:max_scenarios]
+    raw = pathlib.Path(raw)
+    folders = _scenario_folders(raw)[:max_scenarios]
+    skipped = skipped if skipped is not None else []
     per = {h: {} for h in horizons}
     it = folders
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(folders, desc="priors: reading scenarios")
+        it = bar = tqdm(folders, desc="priors: reading scenarios", file=sys.stderr)
+    used = 0
     for folder in it:
-        scene = read_scenario_folder(folder)
+        try:
+            scene = read_scenario_folder(folder)
+            windows = {h: scene_windows(scene, h, stride_steps) for h in horizons}
+        except MemoryError:
+            raise  # a property of the machine, not of the scenario
+        except Exception as e:  # noqa: BLE001 - any failure of one scenario is recorded
+            if strict:
+                raise RawDataError(f"{folder}: {_describe(e)} (--strict)") from None
+            rel = str(folder.relative_to(raw)) if folder.is_relative_to(raw) else str(folder)
+            skipped.append({"folder": rel, "scenario_id": folder.name, "reason": _describe(e)})
+            line = f"priors: skipped {folder}: {_describe(e)}"
+            if bar is not None:
+                bar.write(line, file=sys.stderr)
+            else:
+                print(line, file=sys.stderr)
+            continue
+        used += 1
         for h in horizons:
-            for fam, w in scene_windows(scene, h, stride_steps).items():
+            for fam, w in windows[h].items():
                 per[h].setdefault(fam, []).append(w)
+    if used == 0:
+        raise RawDataError(
+            f"{raw}: none of the {len(folders)} scenario folder(s) could be read "
+            f"(first: {skipped[0]['reason'] if skipped else '?'})"
+        )
     written = []
     degrees = list(degrees)
+    jobs = [(h, fam) for h in horizons for fam in FAMILIES if fam in per[h]]
+    fit_bar = None
+    if progress and jobs:  # the fits are most of the time: one bar over every Adam step
+        from tqdm import tqdm
+
+        fit_bar = tqdm(
+            total=len(jobs) * (settings.steps + 1), desc="priors: fitting", file=sys.stderr
+        )
     for h in horizons:
         for fam in FAMILIES:
             if fam not in per[h]:
                 print(f"priors: no {fam} windows of {h} s in {raw}; {fam}_{h}s.json not written")
                 continue
             w = Windows.concatenate(per[h][fam])
-            doc = estimate_family(w, fam, float(h), degrees, settings, dataset_name)
+            if fit_bar is not None:
+                fit_bar.set_postfix_str(f"{fam} {h} s")
+            else:
+                print(
+                    f"priors: fitting {fam} {h} s ({w.num_windows} windows, degrees "
+                    f"{degrees[0]}-{degrees[-1]}, {settings.steps} Adam steps)",
+                    flush=True,
+                )
+            doc = estimate_family(
+                w,
+                fam,
+                float(h),
+                degrees,
+                settings,
+                dataset_name,
+                on_step=fit_bar.update if fit_bar is not None else None,
+            )
+            doc["num_scenes"] = used
+            doc["num_skipped_scenes"] = len(skipped)
+            doc["skipped_scenes"] = list(skipped)
             written.append(write_prior_file(doc, out, fam, h))
-            print(f"priors: {written[-1]} ({w.num_windows} windows, {w.num_tracks} tracks)")
+            line = f"priors: {written[-1]} ({w.num_windows} windows, {w.num_tracks} tracks)"
+            if fit_bar is not None:
+                fit_bar.write(line, file=sys.stdout)
+            else:
+                print(line)
+    if fit_bar is not None:
+        fit_bar.close()
+    print(f"priors: {used} scenes used, {len(skipped)} skipped (listed in the JSON files)")
     return written
-
-
-def add_cli(subparsers) -> None:
-    """Register ``python -m data_prep priors``."""
-    p = subparsers.add_parser(
-        "priors",
-        help="estimate trajectory priors (reference-notes §2.3) from a "
-        "dataset's own tracks by empirical Bayes",
-    )
-    p.add_argument("--raw", required=True, type=pathlib.Path, help="folder of A2-format scenarios")
-    p.add_argument("--out", required=True, type=pathlib.Path, help="output priors/<dataset> folder")
-    p.add_argument("--dataset-name", default="", help="recorded in the JSON files")
-    p.add_argument("--max-scenarios", type=int, default=None)
-    p.add_argument("--horizons", type=int, nargs="+", default=[5, 6])
-    p.add_argument("--degrees", type=int, nargs="+", default=list(range(1, 9)))
-    p.add_argument("--steps", type=int, default=FitSettings.steps)
-    p.add_argument("--batch-size", type=int, default=FitSettings.batch_size)
-    p.add_argument("--stride", type=int, default=10, help="window start stride in steps")
-    p.set_defaults(func=_run_cli)
-
-
-def _run_cli(args: argparse.Namespace) -> int:
-    settings = FitSettings(steps=args.steps, batch_size=args.batch_size)
-    estimate_dataset(
-        args.raw,
-        args.out,
-        args.dataset_name,
-        args.max_scenarios,
-        args.horizons,
-        args.degrees,
-        settings,
-        args.stride,
-    )
-    return 0

@@ -26,12 +26,87 @@ from data_prep import priors as priors_mod
 from data_prep.raw import RawDataError, RawScene
 from data_prep.readers import argoverse2
 from epd_jax import geometry, polynomials
-from epd_jax.metrics.types import A2_BOXES
-from epd_jax.schema import AGENT_TYPES, SceneSizes, empty_record
+from epd_jax.schema import A2_BOXES, AGENT_TYPES, SceneSizes, empty_record
 
 SCORED_CATEGORY = 2
-# reference-notes §9.3 boxes (length, width, height) by A2 type: the one table, metrics.A2_BOXES.
+# reference-notes §9.3 boxes (length, width, height) by A2 type: the one table, schema.A2_BOXES.
 TYPE_BOX_SIZES = np.array([A2_BOXES[name][1:] for name in AGENT_TYPES], np.float64)  # (10, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Non-finite states
+# --------------------------------------------------------------------------------------------
+
+NONFINITE_KEY = "nonfinite_dropped"  # raw.source: [{"track", "steps", "fields"}] dropped steps
+
+
+def _where(raw: RawScene) -> str:
+    """The scene's file for messages (A2 parquet, or WOMD file and record), else its id."""
+    src = raw.source or {}
+    if src.get("path"):
+        return f"{src['path']}: record {src.get('record', '?')} (scenario {raw.scenario_id})"
+    return str(src.get("scenario_file") or raw.scenario_id)
+
+
+def drop_nonfinite_steps(raw: RawScene) -> RawScene:
+    """Drops the valid steps of non-focal, non-AV tracks whose state is not finite.
+
+    A NaN / inf position, heading, velocity or z at a valid step of any other track makes that
+    step unobserved (its values 0, as at every invalid step) and is listed in
+    ``raw.source["nonfinite_dropped"]`` as ``{"track", "steps" (rows of the scene), "fields"}``
+    (appended to what a reader recorded there; ``build_record`` reports the count as
+    ``stats["nonfinite_steps_dropped"]``). Non-finite values at invalid steps are zeroed silently
+    (they are not observations). The focal track and the AV are needed wherever they are valid
+    (scene frame, ego-relative noise model), so a non-finite value there refuses the scene.
+
+    Returns:
+      ``raw`` itself when every value is finite, else a cleaned copy.
+    Raises:
+      RawDataError: naming the file, the focal track / AV, the fields and the steps.
+    """
+    tr = raw.tracks
+    fields = {
+        "position": ~np.all(np.isfinite(tr.position), axis=-1),
+        "heading": ~np.isfinite(tr.heading),
+        "velocity": ~np.all(np.isfinite(tr.velocity), axis=-1),
+        "z": ~np.isfinite(tr.z),
+    }
+    bad = fields["position"] | fields["heading"] | fields["velocity"] | fields["z"]  # (N, T)
+    if not bad.any():
+        return raw
+    at_valid = bad & tr.valid
+    dropped = []
+    for k in np.flatnonzero(at_valid.any(axis=1)).tolist():
+        steps = np.flatnonzero(at_valid[k]).tolist()
+        what = [name for name, b in fields.items() if b[k, steps].any()]
+        role = "focal" if k == raw.focal_index else "AV" if k == raw.av_index else None
+        if role:
+            raise RawDataError(
+                f"{_where(raw)}: {role} track {tr.ids[k]!r} has non-finite {'/'.join(what)} "
+                f"at step(s) {steps[:10]}{' ...' if len(steps) > 10 else ''}"
+            )
+        dropped.append({"track": str(tr.ids[k]), "steps": steps, "fields": what})
+
+    def clean(a):
+        return np.where(bad.reshape(bad.shape + (1,) * (a.ndim - 2)), 0.0, a)
+
+    tracks = dataclasses.replace(
+        tr,
+        position=clean(tr.position),
+        heading=clean(tr.heading),
+        velocity=clean(tr.velocity),
+        z=clean(tr.z),
+        valid=tr.valid & ~at_valid,
+    )
+    source = dict(raw.source)
+    if dropped:
+        source[NONFINITE_KEY] = list(source.get(NONFINITE_KEY, [])) + dropped
+    return dataclasses.replace(raw, tracks=tracks, source=source)
+
+
+def nonfinite_steps_dropped(raw: RawScene) -> int:
+    """Number of (track, step) states dropped for non-finite values (reader and scene builder)."""
+    return int(sum(len(d["steps"]) for d in (raw.source or {}).get(NONFINITE_KEY, [])))
 
 
 # --------------------------------------------------------------------------------------------
@@ -188,13 +263,18 @@ def build_record(
 
     Returns:
       record: dict of the fields of ``epd_jax.schema`` (validated shapes/dtypes).
-      stats: JSON-able dict: counts before/after truncation, fit errors (m) and per-stage timings (s).
+      stats: JSON-able dict: counts before/after truncation, fit errors (m), the number of states
+        dropped for non-finite values (``drop_nonfinite_steps``) and per-stage timings (s).
+
+    Raises:
+      RawDataError: e.g. a non-finite state of the focal track or the AV (naming the file).
     """
     t_start = time.perf_counter()
     if split not in ("train", "val", "test"):
         raise ValueError(f"unknown split {split!r} (train, val or test)")
     if split == "test" and len(raw.timestamps) < sizes.total_steps:
         raw = _pad_to_future(raw, sizes.total_steps)
+    raw = drop_nonfinite_steps(raw)
     tr, cur = raw.tracks, raw.current_index
     num_t = len(raw.timestamps)
     if num_t != sizes.total_steps or cur != sizes.hist_steps - 1:
@@ -356,6 +436,7 @@ def build_record(
         "hist_end_error_mean": float(end_err.mean()) if end_err.size else 0.0,
         "future_rms": fut_rms,
         "map_fit_rms": _map_fit_rms(raw.map, elements.cps[:n_lanes]) if fitted_here else None,
+        "nonfinite_steps_dropped": nonfinite_steps_dropped(raw),
     }
     t_rest += time.perf_counter() - t0
     stats["timings"] = {"tracking": t_track, "future_fit": t_fut, "map_fit": t_map, "rest": t_rest}

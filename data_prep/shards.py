@@ -420,15 +420,29 @@ def run_shard_task(task: ShardTask) -> ShardResult:
 # --------------------------------------------------------------------------------------------
 
 
+def duplicate_inputs_message(inputs: Sequence[str], limit: int = 5) -> str:
+    """The refusal of inputs that share a scenario id (last path component), naming every input
+    (folder, or WOMD ``file#record@offset/id``) of the first ``limit`` clashing ids."""
+    by_id: dict[str, list[str]] = {}
+    for p in inputs:
+        by_id.setdefault(pathlib.Path(p).name, []).append(str(p))
+    dup = sorted((sid, ps) for sid, ps in by_id.items() if len(ps) > 1)
+    shown = "; ".join(f"{sid!r} in {', '.join(ps)}" for sid, ps in dup[:limit])
+    more = f"; and {len(dup) - limit} more" if len(dup) > limit else ""
+    return f"{len(dup)} duplicate scenario id(s) among the inputs: {shown}{more}"
+
+
 def plan(inputs: Sequence[str], shard_size: int) -> list[list[str]]:
-    """Sorted inputs cut into consecutive slices of ``shard_size`` (shard k = slice k)."""
+    """Sorted inputs cut into consecutive slices of ``shard_size`` (shard k = slice k).
+
+    Raises ``PrepError`` when two inputs share a scenario id, naming the inputs that clash.
+    """
     if shard_size < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
     inputs = sorted(inputs, key=lambda p: pathlib.Path(p).name)
     names = [pathlib.Path(p).name for p in inputs]
     if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})
-        raise PrepError(f"duplicate scenario ids among the inputs: {dup[:5]}")
+        raise PrepError(duplicate_inputs_message(inputs))
     return [list(inputs[i : i + shard_size]) for i in range(0, len(inputs), shard_size)]
 
 

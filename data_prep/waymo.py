@@ -44,6 +44,10 @@ PED_MAP_TYPE = 3  # MAP_TYPES "PEDESTRIAN"
 CROSSWALK_BOUNDARY = 15  # BOUNDARY_TYPES "CROSSWALK"
 
 
+# WomdExtras.states columns the scene uses per step (x, y, z, heading, vx, vy; not the box).
+_KINEMATIC_FIELDS = (0, 1, 2, 6, 7, 8)
+
+
 class SkipScenario(RawDataError):
     """A well-formed scenario that the homogenization cannot use (e.g. no valid focal agent)."""
 
@@ -124,7 +128,10 @@ def homogenize(raw: RawScene, extras: WomdExtras, layout: str = "homogenized") -
         raise SkipScenario(f"{where}: the SDC is invalid at a step where another agent is valid")
 
     scored = {int(k) for k in extras.tracks_to_predict.tolist() if k != sdc and k != focal}
-    full_hist = valid[:, hist_lo : cur + 1].all(axis=1)
+    # A non-finite state is no observation: the scene builder drops such steps of other tracks
+    # (data_prep.scene.drop_nonfinite_steps) and refuses them for the focal track and the SDC.
+    finite = np.all(np.isfinite(extras.states[..., list(_KINEMATIC_FIELDS)]), axis=-1)
+    full_hist = (valid & finite)[:, hist_lo : cur + 1].all(axis=1)
     category = np.where(full_hist, 1, 0).astype(np.int32)
     for k in scored:
         category[k] = 2
@@ -478,6 +485,24 @@ def index_files(paths, skipped: list | None = None) -> list[str]:
     return specs
 
 
+def duplicate_scenarios(specs, limit: int = 5) -> str | None:
+    """None, or the one-line refusal of input specs that hold the same scenario id more than once
+    (the same scenario in two files, or twice in one), naming the ids and every file and record."""
+    where: dict[str, list[str]] = {}
+    for spec in specs:
+        path, record, _, sid = parse_input_spec(spec)
+        where.setdefault(sid, []).append(f"{path} (record {record})")
+    dup = sorted((sid, ws) for sid, ws in where.items() if len(ws) > 1)
+    if not dup:
+        return None
+    shown = "; ".join(f"scenario {sid} in {' and '.join(ws)}" for sid, ws in dup[:limit])
+    more = f"; and {len(dup) - limit} more" if len(dup) > limit else ""
+    return (
+        f"{len(dup)} scenario id(s) occur more than once among the inputs "
+        f"(each scenario may be given once): {shown}{more}"
+    )
+
+
 def prepare_input(spec: str, priors, sizes, split: str = "val", layout: str | None = None):
     """``data_prep.shards`` prepare function: one WOMD scenario -> (record, stats).
 
@@ -619,6 +644,10 @@ def _run_cli(args) -> int:
         return 2
     index_skipped: list[dict] = []
     specs = index_files(files, index_skipped)
+    clash = duplicate_scenarios(specs)  # all inputs, --limit or not: the inputs are inconsistent
+    if clash:
+        print(f"error: {clash}", file=sys.stderr)
+        return 2
     specs.sort(key=lambda s: parse_input_spec(s)[3])
     if args.limit is not None:
         specs = specs[: args.limit]

@@ -343,17 +343,21 @@ def _load_export(path: pathlib.Path) -> LoadedModel:
     )
 
 
-def _load_train_state(workdir: pathlib.Path, weights: str, step: int | None) -> LoadedModel:
-    from epd_jax import model as model_lib
-    from epd_jax import train
-
+def _run_config(workdir: pathlib.Path) -> Config:
     cfg_path = workdir / "config.json"
     if not cfg_path.is_file():
         raise CheckpointError(f"{workdir}: has checkpoints/ but no config.json")
     try:
-        cfg = Config.from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
+        return Config.from_dict(json.loads(cfg_path.read_text()), str(cfg_path))
     except (json.JSONDecodeError, ConfigError) as e:
         raise CheckpointError(f"{cfg_path}: {e}") from e
+
+
+def _load_train_state(workdir: pathlib.Path, weights: str, step: int | None) -> LoadedModel:
+    from epd_jax import model as model_lib
+    from epd_jax import train
+
+    cfg = _run_config(workdir)
     graphdef, _, _ = _abstract_model(cfg)
     tx = train.make_optimizer(cfg.train, 1)  # the optimizer state's structure, not its schedule
     abstract = jax.eval_shape(
@@ -395,20 +399,44 @@ def load_model(
     """
     if weights not in WEIGHTS:
         raise CheckpointError(f"weights must be one of {WEIGHTS}, got {weights!r}")
+    kind, where = _locate(path, step)
+    if kind == "export":
+        return _load_export(where)
+    return _load_train_state(where, weights, step)
+
+
+def _locate(path: str | pathlib.Path, step: int | None) -> tuple[str, pathlib.Path]:
+    """("export", folder) or ("run", workdir) for a ``load_model`` path (the rules there)."""
     path = pathlib.Path(path)
     if not path.exists():
         raise CheckpointError(f"{path}: not a params checkpoint or training run (no such folder)")
     if (path / "params").is_dir():
-        return _load_export(path)
+        return "export", path
     if (path / "checkpoints").is_dir() and any((path / "checkpoints").iterdir()):
-        return _load_train_state(path, weights, step)
+        return "run", path
     exports = sorted((path / "export").glob("step_*")) if (path / "export").is_dir() else []
     if step is not None:
         exports = [e for e in exports if e.name == f"step_{int(step):08d}"]
     if exports:
-        return _load_export(exports[-1])
+        return "export", exports[-1]
     at = f" at step {step}" if step is not None else ""
     raise CheckpointError(
         f"{path}: not a params checkpoint (no params/) nor a training run (no "
         f"checkpoints/ or export/step_<N>{at})"
     )
+
+
+def saved_config(path: str | pathlib.Path, step: int | None = None) -> Config:
+    """The whole Config saved with the weights at ``path`` (any ``load_model`` path), read
+    without restoring an array: what a command starts from before its explicit overrides.
+
+    Raises:
+      CheckpointError: as ``load_model``.
+    """
+    kind, where = _locate(path, step)
+    if kind == "export":
+        try:
+            return _config_of_export(where, read_params_meta(where))[0]
+        except ConfigError as e:
+            raise CheckpointError(str(e)) from e
+    return _run_config(where)

@@ -19,6 +19,8 @@ Dimension names: S samples, A agents, T future steps (60), N scenes.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import pathlib
 import sys
@@ -347,6 +349,96 @@ def open_scenes(
     return ds, missing, cv_cache
 
 
+JOURNAL = "per_scenario.partial.jsonl"  # rows of an unfinished run, one line per scene
+FINISHED = ("per_scenario.jsonl", "summary.json", "report.md")  # what a finished run leaves
+
+
+def params_digest(params) -> str:
+    """sha256 of the parameter arrays (their bytes in tree order): the weights' identity."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(params):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()
+
+
+def run_identity(shards, model: LoadedModel | None, ecfg: EvalConfig) -> dict:
+    """What makes two evaluation runs the same run: the shards (their manifest's sha256 covers
+    every shard's), the weights and their config, and the evaluation settings."""
+    man = pathlib.Path(shards) / data.MANIFEST_NAME
+    return outputs.json_clean(
+        {
+            "shards": str(pathlib.Path(shards).resolve()),
+            "manifest_sha256": data.sha256_file(man) if man.is_file() else None,
+            "model": None
+            if model is None
+            else {
+                "params_sha256": params_digest(model.params),
+                "config": model.config.to_dict(),
+            },
+            "eval": json.loads(json.dumps(dataclasses.asdict(ecfg))),
+        }
+    )
+
+
+class Journal:
+    """The rows of an evaluation as it goes, so an interrupted run resumes where it stopped.
+
+    ``out/per_scenario.partial.jsonl``: a header line with ``run_identity``, then one line per
+    finished scene (its rows, every predictor). A rerun with the same identity keeps the scenes
+    already scored (a batch is redone unless all its scenes are in, so every sampled batch keeps
+    its key and the results equal an uninterrupted run's); a rerun of another run discards the
+    journal and says so. Starting a journal removes the finished outputs of an earlier run in the
+    folder (they would otherwise sit beside this run's partial results looking current). The
+    journal is deleted once the finished outputs are written.
+    """
+
+    def __init__(self, folder: pathlib.Path, identity: dict, log: Callable[[str], None]):
+        self.path = folder / JOURNAL
+        self.done: dict[str, list[dict]] = {}
+        header = {"journal": identity}
+        if self.path.is_file():
+            lines = self.path.read_text().splitlines()
+            try:
+                same = bool(lines) and json.loads(lines[0]) == json.loads(json.dumps(header))
+            except json.JSONDecodeError:
+                same = False
+            if same:
+                for line in lines[1:]:
+                    try:
+                        entry = json.loads(line)
+                    except json.JSONDecodeError:  # the line a kill cut short: redone
+                        break
+                    self.done[entry["scenario_id"]] = entry["rows"]
+                log(f"eval: resuming {self.path}: {len(self.done)} scenes already scored")
+            else:
+                log(
+                    f"eval: {self.path} belongs to another run (other shards, weights or "
+                    "settings): starting over"
+                )
+        if not self.done:
+            for name in FINISHED:
+                (folder / name).unlink(missing_ok=True)
+            self.path.write_text(json.dumps(header) + "\n")
+        self._f = self.path.open("a")
+
+    def rows_of(self, scenario_ids: Sequence[str]) -> list[dict] | None:
+        """The stored rows of these scenes, in order, if every one of them is in."""
+        if not all(sid in self.done for sid in scenario_ids):
+            return None
+        return [r for sid in scenario_ids for r in self.done[sid]]
+
+    def add(self, scenario_id: str, rows: list[dict]) -> None:
+        self._f.write(json.dumps({"scenario_id": scenario_id, "rows": rows}) + "\n")
+        self._f.flush()
+
+    def close(self, finished: bool) -> None:
+        self._f.close()
+        if finished:
+            self.path.unlink(missing_ok=True)
+
+
 def evaluate(
     shards,
     model: LoadedModel | None,
@@ -366,7 +458,8 @@ def evaluate(
       ecfg: samples, steps, post-processing, WOSAC config, subset, baselines, batch size, seed,
         plots.
       out: output folder (``per_scenario.jsonl`` and ``summary.json``, each written whole under a
-        temporary name and renamed; the folder is checked for writing first; None: nothing).
+        temporary name and renamed; the folder is checked for writing first; None: nothing). An
+        interrupted run resumes from its ``Journal`` when rerun with the same settings.
       progress: tqdm bar on stderr.
       plot: ``plot(record, predictions, folder)`` for the first ``ecfg.plots`` scenes.
       checkpoint_name: how the report names the model (default its ``source``).
@@ -388,11 +481,24 @@ def evaluate(
         msampler = ModelSampler(
             model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed, ecfg.postprocess
         )
+    journal = None
+    if out_dir is not None:
+        journal = Journal(
+            out_dir, run_identity(shards, model, ecfg), lambda m: print(m, file=sys.stderr)
+        )
     rows: list[dict] = []
     n_plotted = 0
     bar = progress_bar(None, ds.num_scenes, progress, "eval") if progress else None
+    finished = False
     try:
         for index, recs in enumerate(chunks(ds.records(), batch_size)):
+            stored = journal.rows_of([r["scenario_id"] for r in recs]) if journal else None
+            if stored is not None:  # scored before the interruption (plots drawn then too)
+                rows += stored
+                n_plotted = min(ecfg.plots, n_plotted + len(recs))
+                if bar is not None:
+                    bar.update(len(recs))
+                continue
             model_futs = msampler(recs, index)[1] if msampler is not None else [None] * len(recs)
             for rec, mfut in zip(recs, model_futs):
                 sid = rec["scenario_id"]
@@ -400,20 +506,27 @@ def evaluate(
                 preds: dict[str, dict] = {} if mfut is None else {MODEL: mfut}
                 for b in ecfg.baselines:
                     preds[BASELINES[b]] = baseline_futures(b, rec, ecfg.num_samples, ecfg.seed)
+                scene_rows = []
                 for name, fut in preds.items():
                     if name == BASELINES["cv"] and sid in cv_cache:
                         res = dict(cv_cache[sid])  # deterministic: identical samples
                     else:
                         res = score_futures(rec, fut, ecfg.wosac_config, prepared)
-                    rows.append({"scenario_id": sid, "predictor": name, **res})
+                    scene_rows.append({"scenario_id": sid, "predictor": name, **res})
                 if plot is not None and out_dir is not None and n_plotted < ecfg.plots:
                     plot(rec, preds, out_dir / "plots")
                     n_plotted += 1
+                rows += scene_rows
+                if journal is not None:
+                    journal.add(sid, scene_rows)
                 if bar is not None:
                     bar.update(1)
+        finished = True
     finally:
         if bar is not None:
             bar.close()
+        if journal is not None and not finished:
+            journal.close(False)
     summary = {
         "run": {
             "shards": str(shards),
@@ -432,9 +545,10 @@ def evaluate(
         "num_scenes": len({r["scenario_id"] for r in rows}),
         "predictors": summarize(rows),
     }
-    if out_dir is not None:  # written whole at the end: an interrupted run leaves none of them
+    if out_dir is not None:  # written whole at the end; until then only the journal exists
         outputs.write_jsonl(out_dir / "per_scenario.jsonl", rows)
         outputs.write_json(out_dir / "summary.json", summary)
+        journal.close(True)
     summary["rows"] = rows
     return summary
 
@@ -467,6 +581,7 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
 
     Returns:
       dict: ddim_steps, compile_s, warmup_s, sample_s_total, sample_s_per_scene,
+      sample_s_per_batch (each timed call) with batch_num_scenes (the real scenes in it),
       compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
     """
     msampler = ModelSampler(
@@ -480,13 +595,14 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
     warmup_s = time.perf_counter() - t0
     # Keys derived before the timed region (an eager fold_in compiles on first use).
     keys = jax.block_until_ready([msampler.batch_key(i) for i in range(len(dev))])
-    outs, total = [], 0.0
+    outs, per_batch = [], []
     with timing.count_backend_compiles() as compiles:
         for b, kb in zip(dev, keys):
             t0 = time.perf_counter()
             outs.append(jax.block_until_ready(msampler.fn(msampler.variables, b, kb)))
-            total += time.perf_counter() - t0
+            per_batch.append(time.perf_counter() - t0)
         n_compiles = compiles[0]
+    total = float(sum(per_batch))
     rows, j = [], 0
     for recs, out in zip(scenes.chunks, outs):
         for rec, fut in zip(recs, msampler.futures(recs, jax.device_get(out))):
@@ -500,6 +616,8 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
         "warmup_s": warmup_s,
         "sample_s_total": total,
         "sample_s_per_scene": total / n,
+        "sample_s_per_batch": per_batch,
+        "batch_num_scenes": [len(c) for c in scenes.chunks],
         "compiles_during_timing": n_compiles,
         "num_scenes": n,
         "predictors": summarize(rows),

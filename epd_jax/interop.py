@@ -15,6 +15,7 @@ Layout differences handled here:
 from __future__ import annotations
 
 import pathlib
+import zipfile
 from typing import Mapping, NamedTuple
 
 import jax.numpy as jnp
@@ -104,6 +105,11 @@ def expected_torch_keys(model: nnx.Module) -> dict[str, tuple[int, ...]]:
     return dict(sorted(out.items()))
 
 
+def _is_floating(dtype: np.dtype) -> bool:
+    """float16/32/64 (and ml_dtypes' bfloat16, what a bfloat16 JAX or torch array becomes)."""
+    return dtype.kind == "f" or dtype.name == "bfloat16"
+
+
 def _check(state_dict: Mapping[str, np.ndarray], model: nnx.Module, where: str):
     expected = expected_torch_keys(model)
     missing = sorted(set(expected) - set(state_dict))
@@ -120,6 +126,14 @@ def _check(state_dict: Mapping[str, np.ndarray], model: nnx.Module, where: str):
     ]
     if shapes:
         problems.append(f"{len(shapes)} wrongly shaped key(s): {shapes[:10]}")
+    # Integer / bool / complex values would be cast (truncated) silently: parameters are floats.
+    dtypes = [
+        f"{k}: {np.asarray(v).dtype}"
+        for k, v in state_dict.items()
+        if k in expected and not _is_floating(np.asarray(v).dtype)
+    ]
+    if dtypes:
+        problems.append(f"{len(dtypes)} non-floating key(s): {dtypes[:10]}")
     if problems:
         raise InteropError(f"{where}: state dict does not match the model: " + "; ".join(problems))
 
@@ -136,11 +150,12 @@ def load_torch_state_dict(
       where: name of the source for error messages (e.g. the file).
 
     Raises:
-      InteropError: missing, unexpected or misshaped keys, non-finite values, or ALIAS keys whose
-        values differ from the LayerNorm they alias.
+      InteropError: missing, unexpected or misshaped keys, values of a non-floating dtype (integer,
+        bool, complex: never cast), non-finite values, or ALIAS keys whose values differ from the
+        LayerNorm they alias.
     """
+    _check({k: np.asarray(v) for k, v in state_dict.items()}, model, where)
     sd = {k: np.asarray(v, dtype=np.float32) for k, v in state_dict.items()}
-    _check(sd, model, where)
     entries, aliases = _entries(model)
     for dst, src in aliases.items():
         if not np.array_equal(sd[dst], sd[src]):
@@ -177,14 +192,17 @@ def read_state_dict(
         False)``); only for files you trust.
 
     Returns:
-      key -> float32 numpy array.
+      key -> numpy array as stored (``load_torch_state_dict`` checks dtypes and casts to float32).
+
+    Raises:
+      InteropError: no such file, an unknown suffix, an ``.npz`` that is not a zip archive of
+        ``.npy`` arrays (object arrays are never unpickled), or an unreadable PyTorch file.
     """
     path = pathlib.Path(path)
     if not path.is_file():
         raise InteropError(f"{path}: no such file")
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            return {k: np.asarray(z[k]) for k in z.files}
+        return _read_npz(path)
     if path.suffix not in (".ckpt", ".pt", ".pth"):
         raise InteropError(
             f"{path}: unknown state-dict format {path.suffix!r} (expected .npz, .ckpt, .pt or .pth)"
@@ -211,6 +229,18 @@ def read_state_dict(
         str(k): v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v)
         for k, v in obj.items()
     }
+
+
+def _read_npz(path: pathlib.Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz``; anything else (text, a lone .npy, pickles) -> ``InteropError``."""
+    if not zipfile.is_zipfile(path):
+        raise InteropError(f"{path}: not an .npz archive (no zip structure)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: np.asarray(z[k]) for k in z.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        # ValueError: a member that is not a .npy array, or an object (pickled) array.
+        raise InteropError(f"{path}: unreadable .npz archive ({err})") from None
 
 
 def to_torch_state_dict(model: nnx.Module) -> dict[str, np.ndarray]:

@@ -8,10 +8,14 @@ export.
 Resume order (explicit): (1) the workdir's own checkpoints when ``resume`` is set (state, RNG and
 data cursor: an exact continuation); (2) ``init_from``, a weights-only checkpoint (optimizer and
 cursor start fresh); (3) scratch. A workdir that already holds checkpoints without ``resume`` is
-refused rather than overwritten.
+refused rather than overwritten. A resumed run keeps the settings in its ``config.json``: a config
+that differs in anything but the budget and the bookkeeping (``RESUMABLE_CHANGES``) is refused,
+naming the fields; an allowed change is logged and written to ``config.json``.
 
 Outputs in the workdir: ``config.json`` (the whole ``Config``), ``metrics.jsonl`` (one JSON object
-per logged step and per evaluation), ``checkpoints/<step>/`` (``epd_jax.checkpoint``) and
+per logged step and per evaluation; ``step`` is the number of updates applied when the row was
+written, for training and validation rows alike; a resumed run first drops the rows after its
+checkpoint, so no step appears twice), ``checkpoints/<step>/`` (``epd_jax.checkpoint``) and
 ``export/step_<N>/`` (the weights the sampler should use, EMA when kept, with the whole config:
 ``checkpoint.load_model`` reads it).
 
@@ -34,11 +38,95 @@ from flax import nnx
 
 from epd_jax import checkpoint, data, features, outputs, train
 from epd_jax import model as model_lib
-from epd_jax.config import Config
+from epd_jax.config import Config, ConfigError
+
+# What a resumed run may change: how long it runs and how often it logs, evaluates and saves.
+# Anything else (the model, the objective, the optimizer and its schedule, the data sizes) would
+# make the continuation a different run from the one its checkpoints belong to.
+RESUMABLE_CHANGES = (
+    "train.max_steps",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+    "train.eval_every",
+)
 
 
 class TrainError(RuntimeError):
-    """Bad training input (data too small, batch not divisible, workdir conflict); names it."""
+    """Bad training input (data too small, batch not divisible, workdir conflict, a resume under
+    other settings, a non-finite loss); names it."""
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_changes(old: Config, new: Config) -> dict[str, tuple[Any, Any]]:
+    """{dotted field: (old, new)} where the two configs differ (the ``name`` label excluded)."""
+    a, b = _flat(old.to_dict()), _flat(new.to_dict())
+    return {
+        k: (a.get(k), b.get(k))
+        for k in sorted(set(a) | set(b))
+        if k != "name" and a.get(k) != b.get(k)
+    }
+
+
+def read_run_config(workdir: str | pathlib.Path) -> Config | None:
+    """The ``config.json`` of a training run directory (None when there is none).
+
+    Raises:
+      TrainError: the file is not JSON or not a Config (naming the file and the field).
+    """
+    path = pathlib.Path(workdir) / "config.json"
+    if not path.is_file():
+        return None
+    try:
+        return Config.from_dict(json.loads(path.read_text()), str(path))
+    except json.JSONDecodeError as e:
+        raise TrainError(f"{path}: not JSON ({e})") from e
+    except ConfigError as e:
+        raise TrainError(str(e)) from e
+
+
+def check_resume_config(workdir: pathlib.Path, cfg: Config, log: Callable[[str], None]) -> None:
+    """Refuses a resume under settings other than the run's own (``RESUMABLE_CHANGES`` aside)."""
+    saved = read_run_config(workdir)
+    if saved is None:
+        return
+    changes = config_changes(saved, cfg)
+    bad = {k: v for k, v in changes.items() if k not in RESUMABLE_CHANGES}
+    if bad:
+        listed = "; ".join(f"{k} {o!r} (saved) vs {n!r} (given)" for k, (o, n) in bad.items())
+        raise TrainError(
+            f"{workdir}/config.json: the run was trained with other settings: {listed}. Resume "
+            "with its own settings (no --config; --set only for "
+            f"{', '.join(RESUMABLE_CHANGES)}) or train into a new workdir (--init-from to start "
+            "from its weights)"
+        )
+    for k, (o, n) in changes.items():
+        log(f"resume: {k} {o!r} -> {n!r} (config.json updated)")
+
+
+def _trim_metrics(path: pathlib.Path, keep_through: int) -> None:
+    """Drops the rows of ``metrics.jsonl`` written after step ``keep_through`` (the steps a
+    resumed run redoes; all of them when it starts over), atomically."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a kill: it is being redone
+            continue
+        if isinstance(row, dict) and int(row.get("step", 0)) <= keep_through:
+            kept.append(line)
+    outputs.write_text(path, "".join(f"{line}\n" for line in kept))
 
 
 @dataclasses.dataclass
@@ -164,6 +252,8 @@ def train_and_evaluate(
     if workdir is None:
         raise TrainError("train_and_evaluate needs a workdir")
     workdir = pathlib.Path(workdir)
+    if resume and any((workdir / "checkpoints").glob("[0-9]*")):  # first: it explains the rest
+        check_resume_config(workdir, cfg, log)
 
     # --- mesh ---
     mesh = train.make_mesh()
@@ -297,6 +387,7 @@ def _loop(
     log,
 ):
     start = int(jax.device_get(state.step))
+    _trim_metrics(workdir / "metrics.jsonl", start)
     eval_every = cfg.train.eval_every or steps_per_epoch
     bar = None
     if progress:
@@ -312,8 +403,12 @@ def _loop(
 
     def report(metrics, force=False):
         m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        train.check_finite(m)
-        s = int(m["step"])
+        s = int(m["step"]) + 1  # the update's own counter is the state's step before it
+        if not math.isfinite(m["loss"]):
+            raise TrainError(
+                f"{workdir}: non-finite training loss {m['loss']} at step {s}; stopped (resume "
+                "from the last checkpoint with a lower learning rate: --resume --set train.lr=...)"
+            )
         losses.append(m["loss"])
         if bar is not None:
             bar.update(1)
@@ -324,7 +419,7 @@ def _loop(
             metrics_log.write(json.dumps(outputs.json_clean(m)) + "\n")  # no Infinity
             metrics_log.flush()
             if bar is None:
-                log(f"step {s + 1}/{total_steps}: loss {m['loss']:.4f}")
+                log(f"step {s}/{total_steps}: loss {m['loss']:.4f}")
 
     metrics_log = (workdir / "metrics.jsonl").open("a")
     try:

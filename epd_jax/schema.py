@@ -194,3 +194,19 @@ def empty_record(sizes: SceneSizes) -> dict[str, Any]:
         source={},
     )
     return rec
+
+
+A2_BOXES = {
+    # A2 type -> (WOMD object type, length, width, height), reference-notes §9.3: the boxes of
+    # the metric scenes (epd_jax.metrics) and the default agent sizes of data prep.
+    "vehicle": (1, 4.8, 2.0, 1.0),
+    "bus": (1, 12.0, 2.5, 2.5),
+    "pedestrian": (2, 0.6, 0.6, 1.7),
+    "motorcyclist": (3, 2.0, 0.6, 1.7),
+    "cyclist": (3, 2.0, 0.6, 1.7),
+    "unknown": (0, 0.5, 0.5, 1.0),
+    "static": (4, 0.5, 0.5, 1.0),
+    "background": (4, 0.5, 0.5, 1.0),
+    "construction": (4, 0.5, 0.5, 1.0),
+    "riderless_bicycle": (4, 0.5, 0.5, 1.0),
+}

@@ -16,13 +16,11 @@ References: Yao et al., "EP-Diffuser", IEEE RA-L 2025.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Callable, Mapping
 
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import nnx
 from jax.sharding import NamedSharding
@@ -399,21 +397,6 @@ def one_step_monitor(x0_hat, batch, cfg: Config):
         "fde_sum": jnp.sum(fde * focal),
         "focal": jnp.sum(focal),
     }
-
-
-def check_finite(metrics: Mapping[str, Any]) -> None:
-    """Raises FloatingPointError naming the step if the (host) loss is not finite."""
-    loss = float(np.asarray(metrics["loss"]))
-    if not math.isfinite(loss):
-        raise FloatingPointError(
-            f"non-finite training loss {loss} at step {int(metrics['step'])}; "
-            "stopping (restart from the last checkpoint with a lower LR)"
-        )
-
-
-# ----------------------------------------------------------------------------------------------
-# Batches from scene records
-# ----------------------------------------------------------------------------------------------
 
 
 # ----------------------------------------------------------------------------------------------

@@ -43,6 +43,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from epd_jax import cli
+
 COLUMNS = (
     ("realism_meta_metric", "Realism meta", 4),
     ("kinematic_metrics", "Kinematic", 4),
@@ -347,23 +349,24 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from epd_jax import evaluate as ev_lib
-    from epd_jax.loop import TrainError
-
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m experiments.ablate", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--spec", required=True, help="ablation spec (JSON)")
     ap.add_argument("--only", default=None, help="comma list: run only these variants now")
     ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args(argv)
+    return cli.add_common_args(ap)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cli.setup(args)
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     try:
         summary = ablate(args.spec, only, progress=not args.quiet)
-    except (AblationError, TrainError, *ev_lib.input_errors()) as e:
-        print(f"ablate: {e}", file=sys.stderr)
-        return 2
+    except cli.known_errors(AblationError) as e:
+        return cli.fail("ablate", e, args)
     print(markdown(summary))
     return 0
 

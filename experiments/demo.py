@@ -39,6 +39,8 @@ import sys
 import time
 from typing import Any, Callable
 
+from epd_jax import cli
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED = pathlib.Path(os.environ.get("EPD_SHARED", REPO.parent / "shared"))
 SENSOR_LOGS = SHARED / "data" / "real" / "argoverse2" / "sensor_logs"
@@ -458,6 +460,11 @@ def model_config(s: DemoSettings):
 
 
 def settings_from_args(argv=None) -> DemoSettings:
+    p = build_parser()
+    return settings_from_namespace(p, p.parse_args(argv))
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.demo", description=__doc__.split("\n\n")[0]
     )
@@ -506,7 +513,10 @@ def settings_from_args(argv=None) -> DemoSettings:
         help="the test configuration (4 + 2 scenes, 3 steps; ~2-3 CPU-minutes, nearly "
         "all of it XLA compiles)",
     )
-    a = p.parse_args(argv)
+    return cli.add_common_args(p)
+
+
+def settings_from_namespace(p: argparse.ArgumentParser, a: argparse.Namespace) -> DemoSettings:
     kw: dict[str, Any] = dict(TINY) if a.tiny else {}
     kw.update(out=a.out, seed=a.seed, priors=a.priors, tiny=a.tiny)
     if a.scenes is not None:
@@ -751,11 +761,6 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
     out = pathlib.Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    import jax
-
-    # XLA compiles dominate a short run on CPU; the persistent cache makes the evaluation splits
-    # (same shapes, a fresh jitted sampler each) and any rerun reuse them.
-    jax.config.update("jax_compilation_cache_dir", str((out / "jax_cache").resolve()))
     log(
         f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
         f"; {s.train_scenes} training / {s.val_scenes} validation SUMO scenes, {s.model} model, "
@@ -806,12 +811,15 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
 
 
 def main(argv=None) -> int:
-    s = settings_from_args(argv)
+    p = build_parser()
+    args = p.parse_args(argv)
+    s = settings_from_namespace(p, args)
+    cli.setup(args)  # the persistent compilation cache: a rerun or a second demo compiles little
     try:
         run_demo(s)
     except DemoError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        cli.fail("demo", e, args)
+        return 1  # a stage failed (its message names it and says why), not a bad argument
     except KeyboardInterrupt:
         print(
             "interrupted: complete stages are kept; rerun the same command to resume",

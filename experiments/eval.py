@@ -23,6 +23,8 @@ import argparse
 import sys
 from typing import Sequence
 
+from epd_jax import cli
+
 # eval.* fields the flags below set (flag dest -> EvalConfig field).
 FLAG_FIELDS = {
     "subset": "subset",
@@ -73,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-verify", action="store_true", help="read shards without checking their sha256"
     )
     ap.add_argument("--no-progress", action="store_true")
-    return ap
+    return cli.add_common_args(ap)
 
 
 def evaluate(
@@ -113,6 +115,7 @@ def evaluate(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    cli.setup(args)
     from epd_jax import evaluate as ev_lib
     from epd_jax.config import eval_overrides, overrides_line
 
@@ -131,9 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             verify=not args.no_verify,
             **over,
         )
-    except ev_lib.input_errors() as e:
-        print(f"eval: {e}", file=sys.stderr)
-        return 2
+    except cli.known_errors() as e:
+        return cli.fail("eval", e, args)
     print(ev_lib.markdown(summary))
     return 0
 

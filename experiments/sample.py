@@ -29,6 +29,8 @@ import pathlib
 import sys
 import time
 
+from epd_jax import cli
+
 DEFAULT_FIELDS = (
     "cps",
     "traj_scene",
@@ -58,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-verify", action="store_true", help="read shards without checking their sha256"
     )
     p.add_argument("--subset", default=None, help="text file of scenario ids to keep")
-    return p
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return cli.add_common_args(p)
 
 
 def sample(
@@ -71,9 +74,11 @@ def sample(
     max_scenes: int | None = None,
     subset_file: str | None = None,
     verify: bool = True,
+    progress: bool = True,
     **eval_fields,
 ) -> dict:
-    """Samples every (selected) scene and writes ``out`` (npz); returns its meta dict."""
+    """Samples every (selected) scene and writes ``out`` (npz); returns its meta dict.
+    ``progress``: a bar of scenes on stderr (else one line per batch)."""
     import numpy as np
 
     from epd_jax import checkpoint as ckpt_lib
@@ -101,6 +106,7 @@ def sample(
     arrays: dict[str, list] = {f: [] for f in fields}
     gxy, gh, ids, valid, current = [], [], [], [], []
     t0 = time.time()
+    bar = ev_lib.progress_bar(None, n_total, progress, "sample") if progress else None
     for index, recs in enumerate(ev_lib.chunks(records, batch_size)):
         raw, futs = ms(recs, index)
         for f in fields:
@@ -117,7 +123,12 @@ def sample(
             np.asarray(r["agent_valid"], bool) & np.asarray(r["agent_x_mask"], bool)[:, -1]
             for r in recs
         ]
-        print(f"sample: {len(ids)}/{n_total} scenes", file=sys.stderr, flush=True)
+        if bar is not None:
+            bar.update(len(recs))
+        else:
+            print(f"sample: {len(ids)}/{n_total} scenes", file=sys.stderr, flush=True)
+    if bar is not None:
+        bar.close()
     meta = {
         "weights": model.source,
         "num_samples": ecfg.num_samples,
@@ -146,7 +157,7 @@ def sample(
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import evaluate as ev_lib
+    cli.setup(args)
     from epd_jax.config import eval_overrides, overrides_line
 
     flags = {
@@ -169,11 +180,11 @@ def main(argv=None) -> int:
             max_scenes=args.max_scenes,
             subset_file=args.subset,
             verify=not args.no_verify,
+            progress=not args.no_progress,
             **over,
         )
-    except ev_lib.input_errors() as e:
-        print(f"sample: {e}", file=sys.stderr)
-        return 2
+    except cli.known_errors() as e:
+        return cli.fail("sample", e, args)
     print(
         f"wrote {args.out}: {meta['num_scenes']} scenes x {meta['num_samples']} samples, "
         f"K={meta['ddim_steps']}, {meta['seconds']:.1f} s ({meta['weights']})"

@@ -12,129 +12,75 @@ object id (metrics-and-formats-notes WOSAC §7), and the result is printed / wri
 
     {"scenario_id": ..., "config": "2024", "layout": "native", "metrics": {<field>: value, ...}}
 
-An invalid submission gives exit code 2 and ``{"scenario_id": ..., "error": "<metrics-and-formats-notes WOSAC §7
-message>"}`` (missing / extra / duplicate object ids, wrong rollout count or step count).
+Reading, checks and scoring: ``epd_jax.metrics.submission.score_file``. An invalid submission
+gives exit code 2 and ``{"scenario_id": ..., "error": "<metrics-and-formats-notes WOSAC §7
+message>"}`` (missing / extra / duplicate object ids, wrong rollout count or step count, object ids
+that are not integers, a rollouts file that is not an .npz archive). A missing, corrupt or truncated
+WOMD file (bad TFRecord framing or CRC, a record that is not a Scenario protobuf) gives the same exit
+code 2 and JSON error; the message names the file (and the record).
+
+``object_id`` must have an integer dtype. Float ids are refused even when every value is integral
+(``3.0``): a float64 holds integers exactly only up to 2**53, so a float id array may already have
+lost the id it was meant to carry; cast with ``.astype(np.int64)`` before saving. Bool and string
+ids are refused too.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import sys
 from typing import Sequence
 
 import numpy as np
 
-from epd_jax.metrics import (
-    MetricSceneError,
-    StepConfig,
-    SubmissionError,
-    rollouts_from_joint_scenes,
-    score_scenario,
-)
-from epd_jax.metrics import scene as ms
+from epd_jax import cli
 
-LAYOUTS = {"native": StepConfig.womd(), "homogenized": StepConfig.womd_homogenized()}
-NUM_ROLLOUTS = 32
+LAYOUT_NAMES = ("homogenized", "native")  # epd_jax.metrics.submission.LAYOUTS
 
 
-def read_submission(path: str | pathlib.Path) -> dict:
-    """The npz as a dict; missing keys or bad ranks raise ``SubmissionError`` naming the file."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: rollouts file not found")
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    missing = [k for k in ("object_id", "x", "y", "z", "heading") if k not in data]
-    if missing:
-        raise SubmissionError(f"{path}: missing arrays {missing}")
-    for k in ("x", "y", "z", "heading"):
-        if data[k].ndim != 3:
-            raise SubmissionError(f"{path}: {k} has shape {data[k].shape}, expected (R, N, F)")
-    if data["object_id"].ndim != 1:
-        raise SubmissionError(
-            f"{path}: object_id has shape {data['object_id'].shape}, expected (N,)"
-        )
-    return data
-
-
-def joint_scenes(sub: dict) -> list[dict]:
-    """The npz arrays as R joint scenes (``rollouts_from_joint_scenes`` input)."""
-    r = sub["x"].shape[0]
-    return [
-        {
-            "object_id": sub["object_id"],
-            "center_x": sub["x"][i],
-            "center_y": sub["y"][i],
-            "center_z": sub["z"][i],
-            "heading": sub["heading"][i],
-        }
-        for i in range(r)
-    ]
-
-
-def find_scenario(womd: str | pathlib.Path, scenario_id: str | None):
-    """(message, where) of the scenario in the TFRecord (the only one, or the named one)."""
-    from data_prep.waymo import read_scenarios
-
-    found = []
-    for index, msg in read_scenarios(womd):
-        if scenario_id is None or str(msg.scenario_id) == scenario_id:
-            found.append((msg, f"{womd}: record {index}"))
-    if not found:
-        raise SubmissionError(f"{womd}: no scenario {scenario_id!r}")
-    if len(found) > 1:
-        raise SubmissionError(
-            f"{womd}: {len(found)} scenarios; name one with a scenario_id array in the rollouts npz"
-        )
-    return found[0]
-
-
-def score_file(womd, rollouts, config: str = "2024", layout: str = "native") -> dict:
-    """Scores a submission; returns the output JSON dict (raises ``SubmissionError``)."""
-    sub = read_submission(rollouts)
-    sid = str(sub["scenario_id"]) if "scenario_id" in sub else None
-    msg, where = find_scenario(womd, sid)
-    sid = str(msg.scenario_id)
-    steps = LAYOUTS[layout]
-    scene = ms.metric_scene_from_womd(msg, steps, where=where)
-    aligned = rollouts_from_joint_scenes(scene, sid, joint_scenes(sub), steps.n_sim, NUM_ROLLOUTS)
-    padded = ms.pad_scene(scene)
-    aligned = np.pad(
-        aligned, [(0, 0), (0, padded.valid.shape[0] - aligned.shape[1]), (0, 0), (0, 0)]
-    )
-    n_eval = int(np.sum(scene.eval_mask))
-    metrics = score_scenario(padded, aligned, config, steps, max(16, ms.bucket(n_eval)))
-    return {"scenario_id": sid, "config": config, "layout": layout, "metrics": metrics}
-
-
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m experiments.score_rollouts", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--womd", required=True, help="WOMD Scenario TFRecord")
     ap.add_argument("--rollouts", required=True, help="npz: object_id, x, y, z, heading")
     ap.add_argument("--config", default="2024", choices=("2024", "2025"))
-    ap.add_argument("--layout", default="native", choices=sorted(LAYOUTS))
+    ap.add_argument("--layout", default="native", choices=LAYOUT_NAMES)
     ap.add_argument("--out", default=None, help="JSON output (default: stdout only)")
-    args = ap.parse_args(argv)
+    return cli.add_common_args(ap)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cli.setup(args)
+    from data_prep.raw import RawDataError
+    from data_prep.readers.tfrecord import TFRecordError
+    from epd_jax import outputs
+    from epd_jax.metrics import MetricSceneError, SubmissionError
+    from epd_jax.metrics.submission import score_file
+
     code = 0
     try:
         result = score_file(args.womd, args.rollouts, args.config, args.layout)
-    except (SubmissionError, MetricSceneError, FileNotFoundError) as e:
+    except (
+        SubmissionError,
+        MetricSceneError,
+        FileNotFoundError,
+        TFRecordError,
+        RawDataError,
+    ) as e:
         sid = None
         try:
-            with np.load(args.rollouts) as z:
+            with np.load(args.rollouts, allow_pickle=False) as z:
                 sid = str(z["scenario_id"]) if "scenario_id" in z.files else None
-        except Exception:  # the error above already says what is wrong with the file
+        except Exception:  # noqa: BLE001 - the error above already says what is wrong
             pass
         result = {"scenario_id": sid, "error": str(e)}
-        print(f"score_rollouts: {e}", file=sys.stderr)
-        code = 2
+        code = cli.fail("score_rollouts", e, args)
     text = json.dumps(result, indent=2, sort_keys=True)
     if args.out:
-        pathlib.Path(args.out).write_text(text + "\n")
+        outputs.write_text(args.out, text + "\n")
     print(text)
     return code
 

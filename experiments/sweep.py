@@ -23,6 +23,8 @@ import pathlib
 import sys
 from typing import Any, Mapping, Sequence
 
+from epd_jax import cli
+
 # (field, header, digits) of the sweep table; timings are added by ``markdown``.
 TABLE = (
     ("realism_meta_metric", "Realism meta", 4),
@@ -140,32 +142,128 @@ def write_outputs(summary: Mapping[str, Any], out: pathlib.Path) -> None:
     plot(summary, out / "sweep.png")
 
 
-def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
-    """Log-log panels: realism meta metric vs K and sampling time per scene vs K."""
+def timing_spread(res: Mapping[str, Any]) -> tuple[float, float] | None:
+    """(fastest, slowest) sampling seconds per scene over the timed batches of one K, or None when
+    the result keeps only the total.
+
+    Read from ``sample_s_per_batch`` (wall seconds of each timed batch call) and
+    ``batch_num_scenes`` (real scenes in each batch), when ``timed_pass`` records them.
+    """
+    per_batch, counts = res.get("sample_s_per_batch"), res.get("batch_num_scenes")
+    if not per_batch or not counts or len(per_batch) != len(counts):
+        return None
+    per_scene = [t / n for t, n in zip(per_batch, counts) if n]
+    if len(per_scene) < 2:
+        return None
+    return min(per_scene), max(per_scene)
+
+
+def _k_axis(ax, ks) -> None:
+    """x axis of a sweep panel: log when K spans a decade or more, ticks exactly at the K swept,
+    labelled with the integers, no minor ticks."""
+    from matplotlib import ticker
+
+    if max(ks) >= 10 * min(ks):
+        ax.set_xscale("log")
+    ax.set_xticks(ks, [str(k) for k in ks])
+    ax.xaxis.set_minor_locator(ticker.NullLocator())
+    ax.set_xlabel("DDIM steps K")
+
+
+def plot(summary: Mapping[str, Any], path: pathlib.Path | None = None):
+    """Realism meta metric vs K (linear y) and sampling time per scene vs K, ticks at the K swept.
+
+    Each point is labelled with its value. Sampling time has error bars from the fastest to the
+    slowest timed batch (per scene; ``timing_spread``) when the results hold per-batch timings,
+    else a note says that only one total per K was measured. The time axis is logarithmic (with
+    plain 1-2-5 tick labels) when the times span a factor of 5 or more.
+
+    Args:
+      summary: ``sweep`` summary (or the ``sweep.json`` it wrote).
+      path: PNG to write (written whole under a temporary name); None: return the figure open.
+
+    Returns:
+      the matplotlib Figure (closed if ``path`` was given).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
-    ks = [r["ddim_steps"] for r in summary["results"]]
-    meta = [_mean(r, "realism_meta_metric") for r in summary["results"]]
-    ms = [1e3 * r["sample_s_per_scene"] for r in summary["results"]]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    axes[0].loglog(ks, meta, "o-")
-    axes[0].set_ylabel("realism meta metric")
-    axes[1].loglog(ks, ms, "s-", color="tab:red")
-    axes[1].set_ylabel("sampling time per scene (ms)")
+    results = sorted(summary["results"], key=lambda r: r["ddim_steps"])
+    ks = [int(r["ddim_steps"]) for r in results]
+    meta = [_mean(r, "realism_meta_metric") for r in results]
+    ms = [1e3 * r["sample_s_per_scene"] for r in results]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), layout="constrained")
+    ax = axes[0]
+    ax.plot(ks, meta, "o-", color="tab:blue")
+    for k, m in zip(ks, meta):
+        if math.isfinite(m):
+            ax.annotate(
+                f"{m:.3f}",
+                (k, m),
+                textcoords="offset points",
+                xytext=(0, 7),
+                ha="center",
+                fontsize=7,
+            )
+    ax.set_yscale("linear")
+    ax.margins(y=0.2)
+    ax.set_ylabel("realism meta metric (higher is better)")
+    ax.set_title("realism vs K", fontsize=10)
+    ax = axes[1]
+    spreads = [timing_spread(r) for r in results]
+    if all(sp is not None for sp in spreads):
+        lo = [max(0.0, m - 1e3 * sp[0]) for m, sp in zip(ms, spreads)]
+        hi = [max(0.0, 1e3 * sp[1] - m) for m, sp in zip(ms, spreads)]
+        ax.errorbar(
+            ks,
+            ms,
+            yerr=[lo, hi],
+            fmt="s-",
+            color="tab:red",
+            capsize=3,
+            label="all timed batches (bars: fastest to slowest batch)",
+        )
+        ax.legend(loc="upper left", fontsize=7)
+    else:
+        ax.plot(ks, ms, "s-", color="tab:red")
+        ax.text(
+            0.02,
+            0.97,
+            "one timed pass per K: total time only, no spread measured",
+            transform=ax.transAxes,
+            ha="left",
+            va="top",
+            fontsize=7,
+            color="0.3",
+            gid="no_spread_note",
+        )
+    for k, m in zip(ks, ms):
+        ax.annotate(f"{m:.3g}", (k, m), textcoords="offset points", xytext=(6, -10), fontsize=7)
+    finite = [m for m in ms if m > 0 and math.isfinite(m)]
+    if finite and max(finite) >= 5 * min(finite):
+        ax.set_yscale("log")
+        ax.yaxis.set_major_locator(ticker.LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(ticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+    ax.margins(x=0.08, y=0.15)
+    ax.set_ylabel("sampling time per scene (ms)")
+    ax.set_title("sampling time vs K (compile excluded)", fontsize=10)
     for ax in axes:
-        ax.set_xlabel("DDIM steps K")
-        ax.grid(True, which="both", alpha=0.3)
+        _k_axis(ax, ks)
+        ax.grid(True, alpha=0.3)
     fig.suptitle(
         f"DDIM sweep ({summary['run']['representation']}, {summary['run']['num_scenes']} scenes)"
     )
-    fig.tight_layout()
+    if path is None:
+        return fig
     from epd_jax import outputs
 
     outputs.write_with(path, lambda p: fig.savefig(p, dpi=120))
     plt.close(fig)
+    return fig
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,12 +288,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--out", default="sweep_out")
     ap.add_argument("--quiet", action="store_true")
-    return ap
+    return cli.add_common_args(ap)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from epd_jax import evaluate as ev_lib
+    cli.setup(args)
     from epd_jax.config import eval_overrides
 
     try:
@@ -225,9 +323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             verify=not args.no_verify,
             **eval_overrides(flags, args.set),
         )
-    except ev_lib.input_errors() as e:
-        print(f"sweep: {e}", file=sys.stderr)
-        return 2
+    except cli.known_errors() as e:
+        return cli.fail("sweep", e, args)
     print(markdown(summary))
     return 0
 

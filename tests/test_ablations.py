@@ -161,3 +161,23 @@ def test_ablate_tiny_spec_and_resume(shard_dir, tmp_path, capsys):  # noqa: F811
     bad.write_text(json.dumps({**spec, "variants": [{"name": "a"}, {"name": "a"}]}))
     assert ablate.main(["--spec", str(bad), "--quiet"]) == 2
     assert "duplicate variant names" in capsys.readouterr().err
+
+
+def test_the_example_spec_reads_the_default_demos_output():
+    """experiments/configs/ablation_example.json (README, "Ablations") runs on what
+    ``python -m experiments.demo`` leaves in demo_out/: its split folders and record sizes."""
+    import pathlib
+
+    from conftest import REPO
+
+    from experiments import demo
+    from experiments.configs.base import get_config
+
+    spec = ablate.load_spec(REPO / "experiments" / "configs" / "ablation_example.json")
+    shards = REPO / "demo_out" / "shards"  # the demo's default --out, run from the repository
+    assert pathlib.Path(spec["train_shards"]).resolve() == shards / "train"
+    assert pathlib.Path(spec["eval_shards"]).resolve().parent == shards
+    assert pathlib.Path(spec["eval_shards"]).name in ("sumo-val", "sensor", "a2-real")
+    cfg = get_config(spec["config"], **spec["set"])
+    d = demo.DemoSettings()
+    assert (cfg.data.max_agents, cfg.data.max_map_elements) == (d.max_agents, d.max_map_elements)

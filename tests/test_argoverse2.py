@@ -169,14 +169,57 @@ def test_wrong_dtype(tmp_path):
     _expect(folder, pq_path, "position_x", "dtype")
 
 
-def test_nan_positions(tmp_path):
+def _set_values(pq_path, column, rows, value):
+    table = pq.read_table(pq_path)
+    i = table.schema.get_field_index(column)
+    col = table.column(i).to_numpy().copy()
+    col[rows] = value
+    pq.write_table(table.set_column(i, column, pa.array(col)), pq_path)
+    return table
+
+
+def test_nan_in_other_tracks_drops_only_their_rows(tmp_path, raw):
+    """A NaN / inf in a non-focal, non-AV track's row drops that row only (the track is unobserved
+    there), recorded in source["nonfinite_dropped"]; everything else reads as the clean file."""
+    folder, pq_path, _ = _copy(tmp_path)
+    table = _set_values(pq_path, "position_y", [7], np.nan)
+    _set_values(pq_path, "velocity_x", [8, 9], np.inf)
+    _set_values(pq_path, "heading", [9], -np.inf)
+    track, step = table.column("track_id").to_pylist(), table.column("timestep").to_numpy()
+    assert track[7] == track[8] == track[9] == "138902" and "138902" in raw.tracks.ids
+    got = argoverse2.read_scenario_folder(folder)
+    assert got.source["nonfinite_dropped"] == [
+        {
+            "track": "138902",
+            "steps": [int(step[7]), int(step[8]), int(step[9])],
+            "fields": ["position", "velocity", "heading"],
+        }
+    ]
+    assert "nonfinite_dropped" not in raw.source  # the clean file records nothing
+    a = raw.tracks.ids.index("138902")
+    gone = np.zeros_like(raw.tracks.valid)
+    gone[a, step[7:10]] = True
+    assert got.tracks.ids == raw.tracks.ids
+    np.testing.assert_array_equal(got.tracks.valid, raw.tracks.valid & ~gone)
+    for name in ("position", "velocity", "heading"):
+        want = getattr(raw.tracks, name).copy()
+        want[gone] = 0.0
+        np.testing.assert_array_equal(getattr(got.tracks, name), want, err_msg=name)
+    assert (got.focal_index, got.av_index) == (raw.focal_index, raw.av_index)
+
+
+def test_nan_in_focal_or_av_refuses_the_scene(tmp_path):
     folder, pq_path, _ = _copy(tmp_path)
     table = pq.read_table(pq_path)
-    i = table.schema.get_field_index("position_y")
-    col = table.column(i).to_numpy().copy()
-    col[7] = np.nan
-    pq.write_table(table.set_column(i, "position_y", pa.array(col)), pq_path)
-    _expect(folder, pq_path, "non-finite position")
+    track = np.asarray(table.column("track_id").to_pylist())
+    focal_row = int(np.flatnonzero(track == "138951")[3])
+    av_row = int(np.flatnonzero(track == "AV")[0])
+    original = pq_path.read_bytes()
+    _set_values(pq_path, "heading", [focal_row], np.nan)
+    _expect(folder, pq_path, "focal track '138951'", "non-finite heading", "timestep(s) [3]")
+    pq_path.write_bytes(original)
+    _set_values(pq_path, "position_x", [av_row], np.inf)
+    _expect(folder, pq_path, "AV track 'AV'", "non-finite position")
 
 
 def test_focal_missing_at_current_step(tmp_path):

@@ -72,12 +72,11 @@ def test_settings_from_args():
     assert demo.ema_decay_for(3) == 0.9 and demo.ema_decay_for(10**6) == 0.999
 
 
-def test_tiny_end_to_end(tmp_path):
-    priors = shared_path("data", "priors")
+def check_tiny_output(out):
+    """What ``python -m experiments.demo --tiny`` leaves in ``out`` (run as written by
+    tests/test_readme.py, from the README's fast block): every stage done, the three evaluation
+    splits scored with the model beside the baselines, the report and its figures."""
     shared_path("data", "real", "argoverse2", "sensor_logs")
-    out = tmp_path / "demo"
-    argv = ["--tiny", "--out", str(out), "--priors", str(priors)]
-    assert demo.main(argv) == 0
     for stage in demo.STAGES:
         assert (out / stage / demo.DONE).is_file(), stage
     ev = json.loads((out / "eval" / demo.DONE).read_text())["info"]
@@ -98,8 +97,3 @@ def test_tiny_end_to_end(tmp_path):
     assert "Where to look" in report and "smoke" in report
     pngs = list((out / "eval").glob("*/plots/*.png"))
     assert len(pngs) >= 3
-    # A second run reuses every stage.
-    logs: list[str] = []
-    demo.run_demo(demo.settings_from_args(argv), log=logs.append)
-    skipped = [m for m in logs if "complete, skipped" in m]
-    assert len(skipped) == len(demo.STAGES), logs

@@ -175,3 +175,71 @@ def test_cli_writes_restorable_checkpoint(tmp_path, tiny_sd, monkeypatch):
         == 2
     )
     assert not (tmp_path / "ck2").exists()
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.int64, np.uint8, np.bool_, np.complex64])
+def test_refuses_non_floating_dtype(tiny_sd, dtype):
+    """An integer (or bool / complex) tensor is refused, naming key and dtype, never cast."""
+    sd = dict(tiny_sd)
+    k = "encoder.type_a_emb.weight"
+    sd[k] = sd[k].astype(dtype)
+    with pytest.raises(interop.InteropError, match=rf"non-floating.*{k}: {np.dtype(dtype)}"):
+        interop.load_torch_state_dict(_abstract(TINY), sd)
+
+
+def test_accepts_other_float_widths(tiny_sd):
+    import ml_dtypes
+
+    sd = dict(tiny_sd)
+    sd["encoder.type_a_emb.weight"] = sd["encoder.type_a_emb.weight"].astype(np.float64)
+    sd["denoiser.t_embed.mlp.0.bias"] = sd["denoiser.t_embed.mlp.0.bias"].astype(np.float16)
+    sd["denoiser.t_embed.mlp.3.bias"] = sd["denoiser.t_embed.mlp.3.bias"].astype(ml_dtypes.bfloat16)
+    model = _abstract(TINY)
+    interop.load_torch_state_dict(model, sd)
+    back = interop.to_torch_state_dict(model)
+    np.testing.assert_array_equal(
+        back["encoder.type_a_emb.weight"], tiny_sd["encoder.type_a_emb.weight"]
+    )
+
+
+def test_import_refuses_integer_tensor(tmp_path, tiny_sd):
+    from experiments import import_torch
+
+    bad = dict(tiny_sd, **{"encoder.type_a_emb.weight": np.ones((10, 16), np.int32)})
+    np.savez(tmp_path / "int.npz", **bad)
+    out = tmp_path / "ck"
+    with pytest.raises(interop.InteropError, match="encoder.type_a_emb.weight: int32"):
+        import_torch.import_state_dict(tmp_path / "int.npz", out, cfg=TINY)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"just some text\n", np.random.default_rng(0).bytes(256), b"\x93NUMPY\x01\x00"],
+    ids=["text", "random", "npy-magic"],
+)
+def test_not_an_npz_archive(tmp_path, capsys, content):
+    """Not a zip: one line naming the file, never numpy's 'pickled data' message (CLI: exit 2)."""
+    from experiments import import_torch
+
+    f = tmp_path / "weights.npz"
+    f.write_bytes(content)
+    with pytest.raises(interop.InteropError, match="weights.npz: not an .npz archive"):
+        interop.read_state_dict(f)
+    assert import_torch.main(["--state-dict", str(f), "--out", str(tmp_path / "ck")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(f) in err and "not an .npz archive" in err
+    assert "pickle" not in err
+
+
+def test_npz_with_object_array_is_refused(tmp_path):
+    f = tmp_path / "obj.npz"
+    np.savez(f, a=np.array([{"x": 1}], dtype=object))
+    with pytest.raises(interop.InteropError, match="obj.npz: unreadable .npz archive"):
+        interop.read_state_dict(f)
+    # A zip that is cut short.
+    np.savez(tmp_path / "cut.npz", a=np.zeros(1000, np.float32))
+    blob = (tmp_path / "cut.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(interop.InteropError, match="cut.npz: not an .npz archive"):
+        interop.read_state_dict(tmp_path / "cut.npz")

@@ -130,12 +130,13 @@ def _copy_scenario(src, dst_root, new_id, **alter):
     copy_scenario_as(src, dst_root, new_id, **alter)
 
 
-def _nan_positions(table):
+def _nan_positions(table, track="138951"):
+    """position_x NaN in the first row of ``track`` (default: the focal track)."""
     import pyarrow as pa
 
     idx = table.schema.get_field_index("position_x")
     x = table.column("position_x").to_numpy().copy()
-    x[5] = np.nan
+    x[table.column("track_id").to_pylist().index(track)] = np.nan
     return table.set_column(idx, "position_x", pa.array(x))
 
 
@@ -148,7 +149,9 @@ def test_real_scenarios_with_bad_copies(tmp_path):
         _copy_scenario(src, raw, sid)
     _copy_scenario(src, raw, "bad-truncated", raw_bytes_fn=lambda b: b[: len(b) // 2])
     _copy_scenario(src, raw, "bad-missing-column", table_fn=lambda t: t.drop_columns(["heading"]))
-    _copy_scenario(src, raw, "bad-nan", table_fn=_nan_positions)
+    _copy_scenario(src, raw, "bad-nan", table_fn=_nan_positions)  # in the focal track
+    # A NaN in another track costs that row only: the scene is kept, the drop noted and counted.
+    _copy_scenario(src, raw, "real-nan-other", table_fn=lambda t: _nan_positions(t, "138902"))
     _copy_scenario(
         src,
         raw,
@@ -174,7 +177,9 @@ def test_real_scenarios_with_bad_copies(tmp_path):
     )
     assert rc == 0
     m = data.read_manifest(out)
-    assert m["num_scenes"] == 3 and sorted(m["shards"][1]["scene_ids"]) == good
+    assert m["num_scenes"] == 4
+    assert m["shards"][1]["scene_ids"] == good + ["real-nan-other"]
+    assert m["stats"]["nonfinite_steps_dropped"]["sum"] == 1
     reasons = {s["scenario_id"]: s["reason"] for s in m["skipped"]}
     assert sorted(reasons) == ["bad-empty-map", "bad-missing-column", "bad-nan", "bad-truncated"]
     for sid, words in {
@@ -184,9 +189,14 @@ def test_real_scenarios_with_bad_copies(tmp_path):
         "bad-empty-map": ["map"],
     }.items():
         assert sid in reasons[sid] and any(w in reasons[sid].lower() for w in words), reasons[sid]
-    assert m["stats"]["future_rms"]["count"] == 3 and m["stats"]["map_fit_rms"]["max"] < 1.0
+    assert "focal track '138951'" in reasons["bad-nan"]
+    assert m["stats"]["future_rms"]["count"] == 4 and m["stats"]["map_fit_rms"]["max"] < 1.0
     recs = list(data.ShardDataset(out).records())
-    assert [r["scenario_id"] for r in recs] == good
+    assert [r["scenario_id"] for r in recs] == good + ["real-nan-other"]
+    note = recs[3]["source"]["nonfinite_dropped"]
+    assert "'138902'" in note and "position" in note
+    assert all("nonfinite_dropped" not in r["source"] for r in recs[:3])
+    recs = recs[:3]
     # The stored record is exactly what prepare_scenario returns.
     from data_prep.priors import load_priors
     from data_prep.scene import prepare_scenario

@@ -273,3 +273,42 @@ def test_published_priors_plausible_on_real_scenario():
             assert pe.mean_nll(A, alt_B, fam, w, 6.0) > base + 5.0, (fam, f)
         nll_c = {c: pe.mean_nll(A * c, B, fam, w, 6.0) for c in (0.1, 10.0, 100.0)}
         assert nll_c[0.1] > base + 20.0 and nll_c[100.0] > nll_c[10.0], (fam, base, nll_c)
+
+
+def test_cli_skips_and_records_bad_scenes(tmp_path, capsys):
+    """``python -m data_prep priors`` skips unreadable scenario folders as ``av2`` does (a stderr
+    line each naming the folder and the problem, a count and the list in every JSON written) and
+    refuses (exit 2, one line) only when no scene is left."""
+    from data_prep.__main__ import main
+    from experiments.tools.bench_prep import copy_scenario_as
+
+    src = shared_path(
+        "data", "real", "argoverse2", "motion_forecasting", "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+    )
+    raw = tmp_path / "raw"
+    copy_scenario_as(src, raw, "bad-cut", raw_bytes_fn=lambda b: b[: len(b) // 2])
+    copy_scenario_as(src, raw, "bad-column", table_fn=lambda t: t.drop_columns(["heading"]))
+    base = ["priors", "--raw", str(raw), "--horizons", "5", "--degrees", "1", "2"]
+    base += ["--steps", "1", "--no-progress"]
+    # Only bad scenes: refused, one line, nothing written.
+    assert main(base + ["--out", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("priors: skipped") and err.strip().splitlines()[-1].startswith("error:")
+    assert "none of the 2 scenario folder(s) could be read" in err
+    assert not (tmp_path / "none").exists()
+
+    copy_scenario_as(src, raw, "good")
+    out = tmp_path / "out"
+    assert main(base + ["--out", str(out)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(line.startswith("priors: skipped") for line in err), err
+    assert str(raw / "bad-column") in err[0] and "heading" in err[0]
+    assert str(raw / "bad-cut") in err[1] and "parquet" in err[1]
+    doc = json.loads((out / "vehicle" / "vehicle_5s.json").read_text())
+    assert doc["num_scenes"] == 1 and doc["num_skipped_scenes"] == 2
+    assert [s["folder"] for s in doc["skipped_scenes"]] == ["bad-column", "bad-cut"]
+    assert "RawDataError" in doc["skipped_scenes"][0]["reason"]
+    # --strict stops at the first bad scene, naming it.
+    assert main(base + ["--out", str(tmp_path / "strict"), "--strict"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "bad-column" in err and "--strict" in err

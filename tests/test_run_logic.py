@@ -235,3 +235,99 @@ def test_model_input_checks_name_the_key():
         features.check_inputs(inputs, ModelConfig(fut_degree=5))
     with pytest.raises(KeyError, match="missing 'loss_mask'"):
         features.check_inputs({k: v for k, v in inputs.items() if k != "loss_mask"}, ModelConfig())
+
+
+def _metric_steps(workdir):
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return [r["step"] for r in rows if "loss" in r], rows
+
+
+def test_resume_keeps_the_runs_settings_and_its_metrics_rows(run_dir, shard_dir, tmp_path, capsys):  # noqa: F811
+    """A resume takes the run's own config.json; other settings are refused naming the field (and
+    config.json is left alone); a longer budget is allowed and reported; the rows of steps that
+    are redone after an interruption appear once; training rows count updates from 1."""
+    import shutil
+
+    work = tmp_path / "work"
+    shutil.copytree(run_dir, work)
+    saved = (work / "config.json").read_text()
+    steps, _ = _metric_steps(work)
+    assert steps == [1, 2]  # TINY: log_every 1, two updates, counted from 1 (as validation)
+    base = ["--shards", str(shard_dir), "--workdir", str(work), "--resume", "--no-progress"]
+
+    capsys.readouterr()
+    assert train_cli.main([*base, "--set", "train.lr=0.001"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "train.lr 0.0005 (saved) vs 0.001 (given)" in err[-1] and len(err) == 2
+    assert train_cli.main([*base, "--config", "S"]) == 2
+    assert "model.hidden 16 (saved) vs 64 (given)" in capsys.readouterr().err
+    assert (work / "config.json").read_text() == saved  # not rewritten by a refused resume
+
+    # An interrupted step 3: logged, never checkpointed. The resume redoes it: one row for it.
+    with (work / "metrics.jsonl").open("a") as f:
+        f.write(json.dumps({"step": 3, "loss": -1.0}) + "\n")
+        f.write('{"step": 4, "lo')  # the line a kill cut short
+    assert train_cli.main([*base, "--max-steps", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "resume: train.max_steps 2 -> 3 (config.json updated)" in out
+    steps, rows = _metric_steps(work)
+    assert steps == [1, 2, 3] and rows[-1]["loss"] != -1.0
+    assert json.loads((work / "config.json").read_text())["train"]["max_steps"] == 3
+
+
+def test_non_finite_loss_is_one_line_naming_the_step(shard_dir, tmp_path, capsys):  # noqa: F811
+    args = ["--shards", str(shard_dir), "--workdir", str(tmp_path / "w"), "--config", "smoke"]
+    over = {**TINY, "train.max_steps": 4, "train.lr": 1e30, "train.warmup_epochs": 0}
+    assert train_cli.main([*args, "--no-progress", *_sets(over)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "non-finite training loss" in err[-1] and "at step " in err[-1]
+    assert not any("Traceback" in line for line in err)
+
+
+def test_interrupted_eval_resumes_with_the_same_results(
+    run_dir, shard_dir, tmp_path, monkeypatch, capsys
+):  # noqa: F811
+    """Killed after its first scene, a rerun keeps that scene, scores only the others and writes
+    exactly what an uninterrupted run writes; a rerun with other settings starts over."""
+    kw = dict(samples=S, ddim_steps=K, batch_size=1, baselines=("cv",), plots=0, progress=False)
+    ev.evaluate(shard_dir, run_dir, out=tmp_path / "whole", **kw)
+    whole = (tmp_path / "whole" / "per_scenario.jsonl").read_text()
+    assert not (tmp_path / "whole" / ev_lib.JOURNAL).exists()
+
+    real, calls = ev_lib.score_futures, []
+
+    def killed_at_scene_2(record, *a, **k):
+        calls.append(record["scenario_id"])
+        if record["scenario_id"] == "s1":
+            raise KeyboardInterrupt
+        return real(record, *a, **k)
+
+    monkeypatch.setattr(ev_lib, "score_futures", killed_at_scene_2)
+    out = tmp_path / "cut"
+    (out).mkdir()
+    (out / "summary.json").write_text("{}")  # an earlier run's: must not pass for this one's
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(shard_dir, run_dir, out=out, **kw)
+    assert (out / ev_lib.JOURNAL).exists() and not (out / "summary.json").exists()
+
+    monkeypatch.setattr(
+        ev_lib,
+        "score_futures",
+        lambda rec, *a, **k: calls.append(rec["scenario_id"]) or real(rec, *a, **k),
+    )
+    calls.clear()
+    capsys.readouterr()
+    ev.evaluate(shard_dir, run_dir, out=out, **kw)
+    assert "1 scenes already scored" in capsys.readouterr().err
+    assert sorted(set(calls)) == ["s1", "s2"]  # s0 was not scored again
+    assert (out / "per_scenario.jsonl").read_text() == whole
+    assert not (out / ev_lib.JOURNAL).exists()
+
+    # A journal of another run (other seed) is discarded, not mixed in.
+    monkeypatch.setattr(ev_lib, "score_futures", killed_at_scene_2)
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(shard_dir, run_dir, out=out, **kw)
+    monkeypatch.setattr(ev_lib, "score_futures", real)
+    capsys.readouterr()
+    ev.evaluate(shard_dir, run_dir, out=out, **{**kw, "seed": 5})
+    assert "belongs to another run" in capsys.readouterr().err

@@ -206,3 +206,60 @@ def test_truncation_cap_below_priority_keeps_focal_and_av(raw, priors):
     rec, stats = scene.build_record(raw, priors, SceneSizes(max_agents=2))
     assert sorted(rec["agent_ids"][:2]) == sorted(["138951", "AV"])
     assert stats["num_agents"] == 2
+
+
+def _drop_steps(raw, k, steps):
+    """Reference: ``raw`` with the steps of track k made unobserved (values 0) by hand."""
+    import copy
+
+    ref = copy.deepcopy(raw)
+    for name in ("position", "velocity", "heading", "z"):
+        getattr(ref.tracks, name)[k, steps] = 0.0
+    ref.tracks.valid[k, steps] = False
+    return ref
+
+
+def test_nonfinite_state_of_another_agent_drops_only_those_steps(raw, priors):
+    """NaN / inf at valid steps of a non-focal, non-AV agent: the record is the one of the scene
+    with those steps unobserved, the drop is listed in the record's source and counted in the
+    stats (hence in the manifest); non-finite values at invalid steps are zeroed silently."""
+    import copy
+
+    k = 0
+    assert k not in (raw.focal_index, raw.av_index)
+    valid_steps = np.flatnonzero(raw.tracks.valid[k, :50])
+    invalid_steps = np.flatnonzero(~raw.tracks.valid[k])
+    t1, t2 = int(valid_steps[-1]), int(valid_steps[len(valid_steps) // 2])
+    bad = copy.deepcopy(raw)
+    bad.tracks.position[k, t1, 0] = np.nan
+    bad.tracks.z[k, t2] = np.inf
+    bad.tracks.heading[k, invalid_steps[0]] = np.nan  # not an observation: no drop, no count
+    rec, stats = scene.build_record(bad, priors, SceneSizes())
+    ref, ref_stats = scene.build_record(_drop_steps(raw, k, [t2, t1]), priors, SceneSizes())
+    validate_record(rec, SceneSizes())
+    for name, value in rec.items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(value, ref[name], err_msg=name)
+    assert rec["agent_ids"] == ref["agent_ids"]
+    assert stats["nonfinite_steps_dropped"] == 2 and ref_stats["nonfinite_steps_dropped"] == 0
+    note = rec["source"]["nonfinite_dropped"]
+    assert repr(raw.tracks.ids[k]) in note and str(sorted([t1, t2])) in note
+    assert "position" in note and "'z'" in note
+    assert "nonfinite_dropped" not in ref["source"]
+    assert np.isnan(bad.tracks.position[k, t1, 0])  # the caller's scene is not modified
+
+
+@pytest.mark.parametrize("who,field", [("focal", "position"), ("AV", "velocity")])
+def test_nonfinite_state_of_focal_or_av_refuses_the_scene(raw, priors, who, field):
+    import copy
+
+    from data_prep.raw import RawDataError
+
+    bad = copy.deepcopy(raw)
+    k = raw.focal_index if who == "focal" else raw.av_index
+    getattr(bad.tracks, field)[k, 10, 1] = np.nan
+    with pytest.raises(RawDataError) as e:
+        scene.build_record(bad, priors, SceneSizes())
+    msg = str(e.value)
+    assert raw.source["scenario_file"] in msg, msg
+    assert f"{who} track {raw.tracks.ids[k]!r} has non-finite {field} at step(s) [10]" in msg, msg

@@ -120,3 +120,77 @@ def test_extra_missing_and_count_errors(replay, tmp_path, capsys):
     }
     extra["object_id"][-1] = not_sim
     _expect_error(path, extra, tmp_path, capsys, "not sim agents")
+
+
+def _run(womd, arrays_or_bytes, tmp_path, capsys, name="sub.npz"):
+    """(exit code, JSON output, stderr) of the CLI on a WOMD file and a rollouts file."""
+    npz, out = tmp_path / name, tmp_path / f"{name}.json"
+    if isinstance(arrays_or_bytes, bytes):
+        npz.write_bytes(arrays_or_bytes)
+    else:
+        np.savez(npz, **arrays_or_bytes)
+    rc = sr.main(["--womd", str(womd), "--rollouts", str(npz), "--out", str(out)])
+    err = capsys.readouterr().err
+    return rc, json.loads(out.read_text()), err
+
+
+def test_corrupt_womd_file_is_a_json_error(replay, tmp_path, capsys):
+    """Truncated framing, a flipped payload byte (CRC), a record that is no Scenario and a missing
+    file: exit 2 with the documented JSON error naming the file, one stderr line, no traceback."""
+    from data_prep.readers.tfrecord import read_records, write_records
+
+    path, arrays, _ = replay
+    good = path.read_bytes()
+    ((_, payload),) = list(read_records(path))
+    flipped = bytearray(good)
+    flipped[5000] ^= 0x10
+    cases = {
+        "truncated.tfrecord": (good[: len(good) // 2], "truncated payload"),
+        "header.tfrecord": (good[:7], "truncated header"),
+        "flipped.tfrecord": (bytes(flipped), "payload CRC mismatch"),
+    }
+    for name, (blob, words) in cases.items():
+        (tmp_path / name).write_bytes(blob)
+    write_records(tmp_path / "garbage.tfrecord", [b"\xff" * 64])
+    cases["garbage.tfrecord"] = (None, "not a valid Scenario protobuf")
+    cases["absent.tfrecord"] = (None, "not found")
+    assert len(payload) > 5000
+    for name, (_, words) in cases.items():
+        womd = tmp_path / name
+        rc, res, err = _run(womd, arrays, tmp_path, capsys)
+        assert rc == 2, name
+        assert set(res) == {"scenario_id", "error"}, res
+        assert str(womd) in res["error"] and words in res["error"], res["error"]
+        assert err.strip().count("\n") == 0 and str(womd) in err and "Traceback" not in err
+
+
+def test_non_integer_object_ids_are_refused(replay, tmp_path, capsys):
+    path, arrays, _ = replay
+    ids = arrays["object_id"]
+    fractional = ids.astype(np.float64)
+    fractional[2] = 3.5
+    for bad, words in (
+        (fractional, "non-integral values [3.5]"),
+        (ids.astype(np.float64), "integral values"),  # exact integers as floats: refused too
+        (ids.astype(str), "<U"),
+        (ids > 0, "bool"),
+    ):
+        rc, res, err = _run(path, dict(arrays, object_id=bad), tmp_path, capsys)
+        assert rc == 2 and "metrics" not in res
+        assert "object_id has dtype" in res["error"] and words in res["error"], res["error"]
+        assert "object_id" in err
+    # Integer ids of another width are fine.
+    rc, res, _ = _run(path, dict(arrays, object_id=ids.astype(np.int32)), tmp_path, capsys)
+    assert rc == 0 and "metrics" in res
+
+
+def test_rollouts_file_that_is_no_npz(replay, tmp_path, capsys):
+    path, arrays, _ = replay
+    for blob in (b"object_id,x,y\n1,2,3\n", np.random.default_rng(0).bytes(300)):
+        rc, res, err = _run(path, blob, tmp_path, capsys, name="text.npz")
+        assert rc == 2 and "not an .npz archive" in res["error"]
+        assert str(tmp_path / "text.npz") in err and "pickled" not in err
+    # An object array would need unpickling: refused, never loaded.
+    np.savez(tmp_path / "obj.npz", **dict(arrays, object_id=np.array([{}], dtype=object)))
+    rc, res, _ = _run(path, (tmp_path / "obj.npz").read_bytes(), tmp_path, capsys)
+    assert rc == 2 and "unreadable .npz archive" in res["error"], res["error"]

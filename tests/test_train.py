@@ -216,12 +216,6 @@ def test_v_prediction_loss_and_x0_hat():
         replace(Config(), **{"model.prediction": "x0"})
 
 
-def test_check_finite_names_step():
-    train.check_finite({"loss": np.float32(1.0), "step": 3})
-    with pytest.raises(FloatingPointError, match="step 17"):
-        train.check_finite({"loss": np.float32(np.nan), "step": 17})
-
-
 def test_one_step_monitor_hand_case():
     cfg = Config()
     x0 = np.zeros((1, 2, 12), np.float32)

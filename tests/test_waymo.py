@@ -560,3 +560,100 @@ def test_native_layout_future_fit_covers_the_8s_future(shared):
         rmss[layout] = stats["future_rms"]
         assert (rec["source"].get("fut_horizon") == "8.0") == (layout == "native")
     assert rmss["homogenized"] < 0.1 and rmss["native"] < 0.1, rmss  # native was 2.07 m on 6 s
+
+
+def test_duplicate_scenario_ids_name_the_files(tmp_path, capsys):
+    """The same scenario in two input files refuses the run (exit 2) naming the id and both files
+    (and records); the shard planner's own refusal names the clashing inputs too."""
+    from data_prep import shards
+    from data_prep.__main__ import main
+    from data_prep.readers.tfrecord import read_records, write_records
+
+    one = [p for _, p in read_records(_path("one"))]
+    other = [p for _, p in read_records(_path("input"))]
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    write_records(raw / "a.tfrecord", one)
+    write_records(raw / "b.tfrecord", other + one)
+    args = ["waymo", "--raw", str(raw), "--out", str(tmp_path / "out")]
+    args += ["--priors", str(shared_path("data", "priors")), "--workers", "1", "--no-progress"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "637f20cafde22ff8" in err, err
+    assert f"{raw / 'a.tfrecord'} (record 0)" in err and f"{raw / 'b.tfrecord'} (record 1)" in err
+    assert "ee519cf571686d19" not in err
+    assert not (tmp_path / "out").exists()
+
+    specs = waymo.index_files([raw / "a.tfrecord", raw / "b.tfrecord"])
+    with pytest.raises(shards.PrepError, match="1 duplicate scenario id") as e:
+        shards.plan(specs, 10)
+    assert str(raw / "a.tfrecord") in str(e.value) and str(raw / "b.tfrecord") in str(e.value)
+
+
+def _rebuilt(msg, edit, path):
+    """A copy of the Scenario edited in place by ``edit(copy)``, homogenized."""
+    from data_prep.readers.womd_proto import Scenario
+
+    m = Scenario.FromString(msg.SerializeToString())
+    edit(m)
+    raw, ex = waymo.decode_scenario(m, path=str(path), record=0)
+    return waymo.homogenize(raw, ex, "homogenized")
+
+
+def test_nonfinite_state_of_another_track_drops_only_that_step(decoded, womd_priors, lane_cache):
+    """WOMD: a NaN / inf state at a valid step of a non-focal, non-SDC track gives the record of
+    the scenario with that step invalid (category included), listed and counted; a NaN at an
+    invalid step changes nothing."""
+    raw, ex, msg = decoded["one"]
+    h = waymo.homogenize(raw, ex, "homogenized")
+    rows = h.source["track_indices"]
+    k = next(
+        rows[r]
+        for r in range(len(rows))
+        if r not in (h.focal_index, h.av_index) and ex.valid[rows[r], :50].all()
+    )
+    j = int(np.flatnonzero(~ex.valid[:, 10])[0])  # a track invalid at step 10
+    sizes = waymo.sizes_for_layout("homogenized")
+    path = _path("one")
+
+    def nan(m):
+        m.tracks[k].states[20].center_x = float("nan")
+        m.tracks[k].states[30].center_z = float("inf")
+        m.tracks[j].states[10].velocity_x = float("nan")
+
+    def invalid(m):
+        m.tracks[k].states[20].valid = False
+        m.tracks[k].states[30].valid = False
+
+    rec, stats = waymo.build_womd_record(_rebuilt(msg, nan, path), womd_priors, sizes, lane_cache)
+    ref, ref_stats = waymo.build_womd_record(
+        _rebuilt(msg, invalid, path), womd_priors, sizes, lane_cache
+    )
+    for name, value in rec.items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(value, ref[name], err_msg=name)
+    assert rec["agent_ids"] == ref["agent_ids"] and str(ex.track_ids[k]) in rec["agent_ids"]
+    a = rec["agent_ids"].index(str(ex.track_ids[k]))
+    assert rec["agent_category"][a] == 0  # no longer valid at every history step
+    assert stats["nonfinite_steps_dropped"] == 2 and ref_stats["nonfinite_steps_dropped"] == 0
+    note = rec["source"]["nonfinite_dropped"]
+    assert f"'{ex.track_ids[k]}'" in note and "[20, 30]" in note, note
+
+
+@pytest.mark.parametrize("who", ["focal", "AV"])
+def test_nonfinite_state_of_focal_or_sdc_refuses_the_scenario(
+    decoded, womd_priors, lane_cache, who
+):
+    raw, ex, msg = decoded["one"]
+    h = waymo.homogenize(raw, ex, "homogenized")
+    k = h.source["track_indices"][h.focal_index if who == "focal" else h.av_index]
+
+    def nan(m):
+        m.tracks[k].states[60].heading = float("nan")
+
+    bad = _rebuilt(msg, nan, _path("one"))
+    with pytest.raises(RawDataError) as e:
+        waymo.build_womd_record(bad, womd_priors, waymo.sizes_for_layout("homogenized"), lane_cache)
+    msg_text = str(e.value)
+    assert f"{_path('one')}: record 0 (scenario 637f20cafde22ff8)" in msg_text, msg_text
+    assert f"{who} track '{ex.track_ids[k]}' has non-finite heading at step(s) [60]" in msg_text

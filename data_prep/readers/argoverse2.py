@@ -104,8 +104,10 @@ def read_scenario_folder(folder) -> RawScene:
     """Reads one A2 scenario folder into a ``RawScene`` (global frame, float64).
 
     Raises:
-      RawDataError: naming the file and the problem (missing/mistyped column, non-finite values,
-        unreadable file, focal track not observed at the current step, empty map, ...).
+      RawDataError: naming the file and the problem (missing/mistyped column, non-finite values
+        of the focal track or the AV, unreadable file, focal track not observed at the current
+        step, empty map, ...). Non-finite rows of other tracks are dropped and listed in
+        ``source["nonfinite_dropped"]`` (see ``_nonfinite_rows``).
     """
     parquet_path, map_path = find_files(folder)
     scene = read_scenario_parquet(parquet_path)
@@ -194,16 +196,10 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     pos = np.stack([_np(table, "position_x", np.float64), _np(table, "position_y", np.float64)], -1)
     vel = np.stack([_np(table, "velocity_x", np.float64), _np(table, "velocity_y", np.float64)], -1)
     head = _np(table, "heading", np.float64)
-    for name, arr in (("position", pos), ("velocity", vel), ("heading", head[:, None])):
-        bad = ~np.all(np.isfinite(arr), axis=-1)
-        if bad.any():
-            raise RawDataError(
-                f"{int(bad.sum())} row(s) with non-finite {name} "
-                f"(first at row {int(np.argmax(bad))})"
-            )
+    good, dropped = _nonfinite_rows(row_track, all_ids, step, pos, vel, head, focal_id)
 
     # Agents: tracks with >= 1 observed history row, in order of first appearance in the history.
-    hist_rows = np.flatnonzero((step <= CURRENT_INDEX) & observed)
+    hist_rows = np.flatnonzero((step <= CURRENT_INDEX) & observed & good)
     if hist_rows.size == 0:
         raise RawDataError("no observed rows in the history")
     first_tracks, first_pos = np.unique(row_track[hist_rows], return_index=True)
@@ -213,7 +209,7 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
     ids = [all_ids[i] for i in order]
 
     n = order.size
-    keep = agent_of_track[row_track] >= 0
+    keep = (agent_of_track[row_track] >= 0) & good
     a, t = agent_of_track[row_track[keep]], step[keep]
     valid = np.zeros((n, num_t), bool)
     if np.any(np.bincount(a * num_t + t, minlength=n * num_t) > 1):
@@ -265,6 +261,13 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
         size=np.full((n, 3), np.nan),
         z=np.zeros((n, num_t)),
     )
+    source = {
+        "dataset": "argoverse2",
+        "scenario_file": str(path),
+        "num_tracks_in_file": len(all_ids),
+    }
+    if dropped:  # only then: records of clean scenes stay as they were
+        source["nonfinite_dropped"] = dropped
     return RawScene(
         scenario_id=str(scenario_id),
         dataset="argoverse2",
@@ -274,12 +277,55 @@ def _tracks_from_table(table: pa.Table, path: pathlib.Path) -> RawScene:
         av_index=ids.index(AV_ID),
         focal_index=focal_index,
         map=RawMap(lanes=[], crosswalks=[]),
-        source={
-            "dataset": "argoverse2",
-            "scenario_file": str(path),
-            "num_tracks_in_file": len(all_ids),
-        },
+        source=source,
     )
+
+
+def _nonfinite_rows(
+    row_track: np.ndarray,
+    all_ids: list,
+    step: np.ndarray,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    head: np.ndarray,
+    focal_id: str,
+) -> tuple[np.ndarray, list[dict]]:
+    """Rows with a non-finite position, velocity or heading.
+
+    One bad row must not cost the scene: the rows of other tracks are dropped (as if absent from
+    the file: the track is unobserved there, and a track left without history rows is no agent).
+    The focal track and the AV (the scene frame and the tracker's ego-relative noise model need
+    them at every step they are observed) refuse the scene.
+
+    Returns:
+      good: (rows,) bool, False for the dropped rows.
+      dropped: ``[{"track", "steps", "fields"}]`` per track with dropped rows (``source
+        ["nonfinite_dropped"]``; ``data_prep.scene`` counts them into the record stats).
+    Raises:
+      RawDataError: naming the focal track / the AV, the fields and the time steps.
+    """
+    fields = {
+        "position": ~np.all(np.isfinite(pos), axis=-1),
+        "velocity": ~np.all(np.isfinite(vel), axis=-1),
+        "heading": ~np.isfinite(head),
+    }
+    bad = fields["position"] | fields["velocity"] | fields["heading"]
+    if not bad.any():
+        return np.ones(len(bad), bool), []
+    dropped = []
+    for k in np.unique(row_track[bad]).tolist():
+        rows = np.flatnonzero(bad & (row_track == k))
+        what = [name for name, b in fields.items() if b[rows].any()]
+        steps = sorted(int(t) for t in step[rows])
+        tid = str(all_ids[k])
+        role = "focal track" if tid == focal_id else "AV track" if tid == AV_ID else None
+        if role:
+            raise RawDataError(
+                f"{role} {tid!r} has non-finite {'/'.join(what)} at timestep(s) "
+                f"{steps[:10]}{' ...' if len(steps) > 10 else ''}"
+            )
+        dropped.append({"track": tid, "steps": steps, "fields": what})
+    return ~bad, dropped
 
 
 # --------------------------------------------------------------------------------------------

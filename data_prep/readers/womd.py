@@ -228,8 +228,9 @@ def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, 
 
     The RawScene holds every track and every step as stored (``current_index`` = the native
     ``current_time_index``, ``focal_index`` = -1 and all categories 0: both are chosen by
-    ``homogenize``). Positions, headings, velocities and z are zeroed at invalid steps; ``size``
-    is the box at the current step (or at the track's last valid step before it, 0 if none).
+    ``homogenize``). Positions, headings, velocities and z are zeroed at invalid steps (non-finite
+    values at valid steps are kept, see ``data_prep.scene.drop_nonfinite_steps``); ``size`` is the
+    box at the current step (or at the track's last valid step before it, 0 if none).
 
     Args:
       msg: a parsed ``womd_proto.Scenario``.
@@ -297,17 +298,16 @@ def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, 
         current_time_index=cur,
     )
 
-    m = valid.astype(np.float64)
     tracks = RawTracks(
         ids=[str(int(x)) for x in ids],
         object_type=np.asarray([AGENT_TYPE_FROM_WOMD.get(int(x), 9) for x in otype], np.int32),
         category=np.zeros(n, dtype=np.int32),
-        position=states[:, :, 0:2] * m[..., None],
-        heading=states[:, :, 6] * m,
-        velocity=states[:, :, 7:9] * m[..., None],
+        position=_zero_invalid(states[:, :, 0:2], valid),
+        heading=_zero_invalid(states[:, :, 6], valid),
+        velocity=_zero_invalid(states[:, :, 7:9], valid),
         valid=valid.copy(),
         size=sizes_at(states, valid, cur),
-        z=states[:, :, 2] * m,
+        z=_zero_invalid(states[:, :, 2], valid),
     )
     raw = RawScene(
         scenario_id=str(msg.scenario_id),
@@ -332,6 +332,16 @@ def decode_scenario(msg, *, path: str = "", record: int = 0) -> tuple[RawScene, 
         },
     )
     return raw, extras
+
+
+def _zero_invalid(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``values`` (N, T[, D]) times the validity mask, with 0 (not NaN = NaN * 0) where a
+    non-finite value sits at an invalid step. Non-finite values at valid steps are kept: the scene
+    builder drops those steps (other tracks) or refuses the scene (focal track, SDC)."""
+    m = valid.reshape(valid.shape + (1,) * (values.ndim - 2))
+    out = values * m
+    out[~np.isfinite(out) & ~m] = 0.0
+    return out
 
 
 def sizes_at(states: np.ndarray, valid: np.ndarray, step: int) -> np.ndarray:

@@ -42,6 +42,9 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import numpy as np
 
+# The one box table lives with the scene record (data prep reads it without JAX); re-exported.
+from epd_jax.schema import A2_BOXES  # noqa: F401
+
 
 class SubmissionError(ValueError):
     """A rollout submission violates metrics-and-formats-notes WOSAC §7 (ids, counts or shapes); the message says which."""
@@ -438,18 +441,3 @@ def a2_road_edges(drivable_polygons: Sequence[np.ndarray], grow: float = 1.0) ->
 def stack_scenes(scenes: Sequence[MetricScene]) -> MetricScene:
     """Stacks equally padded scenes along a new leading axis (for vmap over scenarios)."""
     return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *scenes)
-
-
-A2_BOXES = {
-    # A2 type -> (WOMD object type, length, width, height), reference-notes §9.3.
-    "vehicle": (1, 4.8, 2.0, 1.0),
-    "bus": (1, 12.0, 2.5, 2.5),
-    "pedestrian": (2, 0.6, 0.6, 1.7),
-    "motorcyclist": (3, 2.0, 0.6, 1.7),
-    "cyclist": (3, 2.0, 0.6, 1.7),
-    "unknown": (0, 0.5, 0.5, 1.0),
-    "static": (4, 0.5, 0.5, 1.0),
-    "background": (4, 0.5, 0.5, 1.0),
-    "construction": (4, 0.5, 0.5, 1.0),
-    "riderless_bicycle": (4, 0.5, 0.5, 1.0),
-}

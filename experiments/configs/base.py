@@ -4,7 +4,7 @@
   1 encoder + 2 denoiser layers (3,000,780 parameters), batch 32, 64 epochs, AdamW 5e-4 with the
   per-epoch warmup + cosine schedule, dropout 0.1, no EMA.
 * ``S``: a small variant (width 64, 4 heads, 32 bands) for quick experiments.
-* ``smoke``: tiny (width 16, 2 heads, 4 bands, 1 denoiser layer), batch 4, 20 steps, frequent
+* ``smoke``: tiny (width 16, 2 heads, 4 bands, 1 denoiser layer), batch 4, 20 steps on any data set (2 epochs of 10 steps), frequent
   logs/checkpoints: for tests and the end-to-end demo; runs in seconds after compiling.
 
 Dotted overrides (``"train.lr": 1e-3``) are applied last: ``get_config("S", **{"train.lr": 1e-3})``.
@@ -23,6 +23,8 @@ _VARIANTS = {
         "model.num_freq_bands": 4,
         "model.num_denoiser_layers": 1,
         "train.batch_size": 4,
+        # 20 updates whatever the data size (2 epochs of 10 steps; the data cycles as needed).
+        "train.steps_per_epoch": 10,
         "train.epochs": 2,
         "train.warmup_epochs": 1,
         "train.max_steps": 20,

@@ -24,8 +24,9 @@ import pathlib
 import sys
 from typing import Sequence
 
-import jax
 import numpy as np
+
+from epd_jax import cli
 
 
 def load(args):
@@ -38,8 +39,10 @@ def load(args):
     return lm.graphdef, lm.variables, lm.config, lm.source
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.tools.diagnose", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--shards", required=True)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="params checkpoint (save_params / export/step_<N>)")
@@ -56,10 +59,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--ddim-steps", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the tables to this file")
-    args = p.parse_args(argv)
+    return cli.add_common_args(p)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cli.setup(args)
+    import jax
 
     from epd_jax import data, features
-    from epd_jax.checkpoint import CheckpointError
     from epd_jax.diagnostics import ddim_table, per_t_table
     from epd_jax.evaluate import check_shards_for_model
 
@@ -67,14 +75,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         gd, weights, cfg, where = load(args)
         ds = data.ShardDataset(args.shards)
         check_shards_for_model(ds, cfg.model)
-    except (
-        CheckpointError,
-        data.ManifestMismatchError,
-        data.ShardFormatError,
-        FileNotFoundError,
-    ) as e:
-        print(f"diagnose: {e}", file=sys.stderr)
-        return 2
+    except cli.known_errors() as e:
+        return cli.fail("diagnose", e, args)
     recs = []
     for r in ds.records():
         recs.append(r)

@@ -90,10 +90,10 @@ def run(overrides: dict, steps: int, batch, seed: int = 0) -> dict:
     }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from epd_jax.config import parse_overrides as _overrides
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.tools.overfit", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--variant", action="append", default=[], metavar="K=V,K=V")
@@ -104,7 +104,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=[],
         help="init seed (repeatable; default 0, the test's): one row per seed and variant",
     )
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from epd_jax.config import parse_overrides as _overrides
+
+    args = build_parser().parse_args(argv)
     base = _overrides(args.set)
     variants = args.variant or [""]
     try:
