@@ -26,18 +26,27 @@ def atomic_path(path: str | pathlib.Path) -> Iterator[pathlib.Path]:
     """Yields a temporary path beside ``path``; on success renames it onto ``path``.
 
     The temporary file keeps the target's suffix (writers that pick a format from it, like
-    matplotlib and ``np.savez``, see the right one).
+    matplotlib and ``np.savez``, see the right one). A write that fails on the file system (a
+    full disk, a read-only folder) raises ``OutputError`` naming ``path`` (not the temporary name)
+    and the reason.
     """
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
-    )
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
+        )
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write ({e.strerror or e})") from e
     os.close(fd)
     tmp = pathlib.Path(tmp)
     try:
         yield tmp
         os.replace(tmp, path)
+    except OutputError:
+        raise
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write ({e.strerror or e})") from e
     finally:
         if tmp.exists():
             tmp.unlink()

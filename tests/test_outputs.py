@@ -19,8 +19,8 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
         path.write_text('{"a": 2, "half')  # a writer that dies half-way
         raise OSError(28, "No space left on device")
 
-    with pytest.raises(OSError, match="No space left"):
-        outputs.write_with(target, broken)
+    with pytest.raises(outputs.OutputError, match=r"summary.json: cannot write \(No space left"):
+        outputs.write_with(target, broken)  # one line naming the target, not the temporary
     assert json.loads(target.read_text()) == {"a": 1}  # the previous complete file
     assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]  # no temporary left
     with pytest.raises(OSError):
