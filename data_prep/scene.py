@@ -48,6 +48,18 @@ def _where(raw: RawScene) -> str:
     return str(src.get("scenario_file") or raw.scenario_id)
 
 
+def _map_states(tr, f, valid):
+    """``tr`` with ``f`` applied to every per-step state array (position, heading, velocity, z)."""
+    return dataclasses.replace(
+        tr,
+        position=f(tr.position),
+        heading=f(tr.heading),
+        velocity=f(tr.velocity),
+        z=f(tr.z),
+        valid=valid,
+    )
+
+
 def drop_nonfinite_steps(raw: RawScene) -> RawScene:
     """Drops the valid steps of non-focal, non-AV tracks whose state is not finite.
 
@@ -90,14 +102,7 @@ def drop_nonfinite_steps(raw: RawScene) -> RawScene:
     def clean(a):
         return np.where(bad.reshape(bad.shape + (1,) * (a.ndim - 2)), 0.0, a)
 
-    tracks = dataclasses.replace(
-        tr,
-        position=clean(tr.position),
-        heading=clean(tr.heading),
-        velocity=clean(tr.velocity),
-        z=clean(tr.z),
-        valid=tr.valid & ~at_valid,
-    )
+    tracks = _map_states(tr, clean, valid=tr.valid & ~at_valid)
     source = dict(raw.source)
     if dropped:
         source[NONFINITE_KEY] = list(source.get(NONFINITE_KEY, [])) + dropped
@@ -226,14 +231,7 @@ def _pad_to_future(raw: RawScene, total_steps: int, dt: float = 0.1) -> RawScene
         return np.concatenate([a, np.zeros((n, extra) + a.shape[2:], a.dtype)], axis=1)
 
     ts = np.concatenate([raw.timestamps, raw.timestamps[-1] + dt * np.arange(1, extra + 1)])
-    tracks = dataclasses.replace(
-        tr,
-        position=pad(tr.position),
-        heading=pad(tr.heading),
-        velocity=pad(tr.velocity),
-        valid=pad(tr.valid),
-        z=pad(tr.z),
-    )
+    tracks = _map_states(tr, pad, valid=pad(tr.valid))
     return dataclasses.replace(raw, timestamps=ts, tracks=tracks)
 
 

@@ -220,56 +220,22 @@ def plot_scene(
                 gid="focal_box",
             )
         )
-    ax.plot(
-        fx,
-        fy,
-        marker="*",
-        ms=13,
-        ls="none",
-        color=COLORS["focal"],
-        markeredgecolor="black",
-        markeredgewidth=0.6,
-        zorder=ZORDER["focal"],
-        gid="focal",
-    )
-    handles.append(
-        Line2D(
-            [],
-            [],
-            marker="*",
-            ms=12,
-            ls="none",
-            color=COLORS["focal"],
-            markeredgecolor="black",
-            markeredgewidth=0.6,
-            label="focal agent",
-        )
-    )
+    star = dict(marker="*", ls="none", color=COLORS["focal"], markeredgecolor="black")
+    star["markeredgewidth"] = 0.6
+    ax.plot(fx, fy, ms=13, zorder=ZORDER["focal"], gid="focal", **star)
+    handles.append(Line2D([], [], ms=12, label="focal agent", **star))
     if av != focal and 0 <= av < len(valid) and valid[av]:
+        square = dict(marker="s", ls="none", markerfacecolor="none", markeredgecolor="black")
         ax.plot(
             x[av, -1, 0],
             x[av, -1, 1],
-            marker="s",
             ms=9,
-            ls="none",
-            markerfacecolor="none",
-            markeredgecolor="black",
             markeredgewidth=1.2,
             zorder=ZORDER["focal"],
             gid="av",
+            **square,
         )
-        handles.append(
-            Line2D(
-                [],
-                [],
-                marker="s",
-                ms=8,
-                ls="none",
-                markerfacecolor="none",
-                markeredgecolor="black",
-                label="AV (ego vehicle)",
-            )
-        )
+        handles.append(Line2D([], [], ms=8, label="AV (ego vehicle)", **square))
     handles += [
         Line2D([], [], color=COLORS["history"], lw=1.2, label="history (observed past)"),
         Line2D(
