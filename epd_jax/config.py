@@ -113,6 +113,9 @@ class TrainConfig:
     batch_size: int = 32
     epochs: int = 64
     steps_per_epoch: int | None = None  # None: derived from the dataset size
+    # Size buckets (epd_jax.buckets): at most this many padded shapes chosen from the training
+    # data, one compile each; None: every batch at the shard caps (the original's single shape).
+    size_buckets: int | None = None
     max_steps: int | None = None  # stop early (smoke runs, benchmarks)
     lr: float = 5e-4
     warmup_epochs: int = 10

@@ -463,6 +463,8 @@ class Cursor:
       seed: shuffle seed.
       window: shards per shuffle window.
       num_scenes: scenes in the dataset (after subset filtering); checked on resume.
+      buckets: ``Buckets.fingerprint()`` of a bucketed stream (0: one padded shape); with
+        buckets, ``offset`` counts the batches of this epoch already yielded (``shard`` is 0).
     """
 
     epoch: int = 0
@@ -471,13 +473,15 @@ class Cursor:
     seed: int = 0
     window: int = 1
     num_scenes: int = -1
+    buckets: int = 0
 
     def to_dict(self) -> dict[str, int]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Cursor":
-        return cls(**{f.name: int(d[f.name]) for f in dataclasses.fields(cls)})
+        # ``buckets`` is newer than the other fields: cursors saved before it are unbucketed.
+        return cls(**{f.name: int(d.get(f.name, f.default)) for f in dataclasses.fields(cls)})
 
 
 @dataclasses.dataclass
@@ -487,7 +491,8 @@ class Batch:
     Attributes:
       arrays: every fixed-size field of ``epd_jax.schema`` with a leading B, plus ``scene_valid``
         (B,) bool (False for padding rows, only with ``drop_last=False``). Ready for
-        ``jax.device_put`` / ``vmap``.
+        ``jax.device_put`` / ``vmap``. From a bucketed stream the agent and map fields are cut
+        to the bucket's (A_b, M_b).
       scenario_ids: B ids ("" for padding rows); host only.
       cursor: the position *after* this batch.
     """
@@ -551,6 +556,7 @@ class ShardDataset:
             )
         self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
         self._cache_size = max(1, cache_shards)
+        self._bucket_cache: dict = {}  # Buckets -> per shard: bucket index of every row
 
     @property
     def num_scenes(self) -> int:
@@ -661,6 +667,7 @@ class ShardDataset:
         window: int = 1,
         drop_last: bool = True,
         num_epochs: int | None = None,
+        buckets=None,
     ) -> Iterator[Batch]:
         """Shuffled fixed-shape batches, epoch after epoch (see the module docstring).
 
@@ -671,18 +678,26 @@ class ShardDataset:
           window: shards per shuffle window (more = better mixing, more shards held in memory).
           drop_last: see the module docstring.
           num_epochs: stop before this epoch index; None = forever.
+          buckets: ``epd_jax.buckets.Buckets`` (e.g. ``self.buckets()``): every batch holds scenes
+            of one bucket, cut to its shape (``bucket_epoch``); None: every batch at the caps.
         """
         n = self.num_scenes
         if n == 0:
             raise ShardFormatError(f"{self.manifest_path}: no scenes to batch")
+        fp = buckets.fingerprint() if buckets is not None else 0
         if cursor is None:
-            cursor = Cursor(seed=seed, window=window, num_scenes=n)
-        if cursor.window != window or cursor.num_scenes != n:
+            cursor = Cursor(seed=seed, window=window, num_scenes=n, buckets=fp)
+        if cursor.window != window or cursor.num_scenes != n or cursor.buckets != fp:
             raise ValueError(
                 f"cursor {cursor} was made with window={cursor.window}, "
-                f"num_scenes={cursor.num_scenes}; this stream has window={window}, "
-                f"num_scenes={n}"
+                f"num_scenes={cursor.num_scenes}, buckets={cursor.buckets}; this stream has "
+                f"window={window}, num_scenes={n}, buckets={fp}"
             )
+        if buckets is not None:
+            yield from self._bucketed_batches(
+                batch_size, cursor, window, drop_last, num_epochs, buckets
+            )
+            return
         # Every shard of a window is touched by its batches: keep them all decoded.
         self._cache_size = max(self._cache_size, window + 1)
         epoch, seed = cursor.epoch, cursor.seed
@@ -716,6 +731,98 @@ class ShardDataset:
                 if num_epochs is not None and epoch >= num_epochs:
                     return
                 sk, rk, wpos, wstart = self.epoch_order(epoch, seed, window)
+
+    # --- size buckets ------------------------------------------------------------------------
+    def scene_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Real agents and map elements of every kept scene, (N,) each in storage order (read
+        from the ``agent_valid`` / ``map_valid`` columns only)."""
+        na, nm = [], []
+        for k in range(self.num_shards):
+            if len(self._rows[k]) == 0:
+                continue
+            table = self._table(k)
+            for name, out in (("agent_valid", na), ("map_valid", nm)):
+                col = table.column(name).combine_chunks()
+                flat = _np_values(col.flatten()).astype(bool)
+                out.append(flat.reshape(len(table), -1).sum(axis=1)[self._rows[k]])
+        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)
+        return cat(na), cat(nm)
+
+    def buckets(self, max_buckets: int = 4, min_size: int = 16):
+        """``epd_jax.buckets.choose`` over this data set's scenes."""
+        from epd_jax import buckets as buckets_mod
+
+        na, nm = self.scene_counts()
+        caps = (self.sizes.max_agents, self.sizes.max_map_elements)
+        return buckets_mod.choose(na, nm, caps, max_buckets, min_size)
+
+    def _bucket_of_rows(self, buckets) -> list[np.ndarray]:
+        na, nm = self.scene_counts()
+        assigned = buckets.assign(na, nm)
+        out, i = [], 0
+        for k in range(self.num_shards):
+            full = np.full(len(self._ids[k]), -1, np.int64)
+            full[self._rows[k]] = assigned[i : i + len(self._rows[k])]
+            i += len(self._rows[k])
+            out.append(full)
+        return out
+
+    def bucket_epoch(
+        self, epoch: int, seed: int, window: int, batch_size: int, drop_last: bool, buckets
+    ) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """The batches of one bucketed epoch: (bucket, shard (n,), row (n,)) each, n <= B.
+
+        The epoch's scene sequence (``epoch_order``) is split by bucket, keeping its order; each
+        bucket's scenes are cut into consecutive batches (the last one short, or dropped with
+        ``drop_last``); the batches of all buckets are then shuffled together with
+        ``default_rng([seed, epoch, 0])``. Batches draw from the whole epoch, so with more
+        shards than the decoded-shard cache some shards are read more than once (memory-mapped).
+        """
+        sk, rk, _, _ = self.epoch_order(epoch, seed, window)
+        of = self._bucket_cache.get(buckets)
+        if of is None:
+            of = self._bucket_cache[buckets] = self._bucket_of_rows(buckets)
+        b = np.array([of[int(k)][int(r)] for k, r in zip(sk, rk)], np.int64)
+        out = []
+        for j in range(len(buckets.shapes)):
+            pos = np.nonzero(b == j)[0]
+            for i in range(0, len(pos), batch_size):
+                chunk = pos[i : i + batch_size]
+                if drop_last and len(chunk) < batch_size:
+                    break
+                out.append((j, sk[chunk], rk[chunk]))
+        order = np.random.default_rng([seed, epoch, 0]).permutation(len(out))
+        return [out[i] for i in order]
+
+    def _bucketed_batches(self, batch_size, cursor, window, drop_last, num_epochs, buckets):
+        from epd_jax import buckets as buckets_mod
+
+        n = self.num_scenes
+        self._cache_size = max(self._cache_size, window + 1)
+        epoch, seed, start = cursor.epoch, cursor.seed, cursor.offset
+        while num_epochs is None or epoch < num_epochs:
+            plan = self.bucket_epoch(epoch, seed, window, batch_size, drop_last, buckets)
+            if not plan:
+                raise ShardFormatError(
+                    f"{self.manifest_path}: no bucket holds {batch_size} scenes (buckets "
+                    f"{buckets.shapes}); use a smaller batch or fewer buckets"
+                )
+            for i in range(start, len(plan)):
+                j, sh, rw = plan[i]
+                arrays, ids = self._gather(sh, rw, batch_size)
+                arrays = buckets_mod.slice_to(arrays, buckets.shapes[j], self.sizes)
+                last = i + 1 == len(plan)
+                after = Cursor(
+                    epoch + 1 if last else epoch,
+                    0,
+                    0 if last else i + 1,
+                    seed,
+                    window,
+                    n,
+                    buckets.fingerprint(),
+                )
+                yield Batch(arrays, ids, after)
+            epoch, start = epoch + 1, 0
 
     # --- evaluation --------------------------------------------------------------------------
     def records(self, chunk: int = 64) -> Iterator[dict[str, Any]]:

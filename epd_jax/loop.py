@@ -264,6 +264,10 @@ def train_and_evaluate(
     # --- data ---
     dataset = _open_dataset(train_data, cfg, verify)
     steps_per_epoch, total_steps = steps_for(cfg, dataset.num_scenes, str(dataset.path))
+    buckets = None
+    if cfg.train.size_buckets:
+        buckets = dataset.buckets(cfg.train.size_buckets)
+        log(f"size buckets (agents, map elements): {list(buckets.shapes)} of caps {buckets.caps}")
     val = _open_dataset(val_data, cfg, verify) if val_data is not None else None
 
     # --- model + optimizer: eval_shape first, then a placed init ---
@@ -344,6 +348,7 @@ def train_and_evaluate(
                 val_batches,
                 progress,
                 log,
+                buckets,
             )
     finally:
         ckpt.close()
@@ -385,6 +390,7 @@ def _loop(
     val_batches,
     progress,
     log,
+    buckets=None,
 ):
     start = int(jax.device_get(state.step))
     _trim_metrics(workdir / "metrics.jsonl", start)
@@ -397,7 +403,9 @@ def _loop(
     losses: list[float] = []
     first_s, t_first_done, last_val = math.nan, None, None
     t0 = time.perf_counter()
-    batches = dataset.batches(cfg.train.batch_size, seed=cfg.train.seed, cursor=cursor)
+    batches = dataset.batches(
+        cfg.train.batch_size, seed=cfg.train.seed, cursor=cursor, buckets=buckets
+    )
     step = start
     pending = None  # metrics (on device) of the previous step: fetched after launching the next
 

@@ -1,0 +1,308 @@
+"""Size buckets (epd_jax.buckets, ShardDataset.batches(buckets=...), train.size_buckets): the
+choice of shapes, a scene's outputs unchanged by the padding it is given (encoder tokens,
+predicted noise, samples with fixed noise), a bucketed stream that sees every scene once per epoch
+and resumes exactly, and a training run that compiles its step once per bucket."""
+
+from __future__ import annotations
+
+import pathlib
+import zlib
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+from test_model import TINY as TINY_MODEL
+from test_model import _inputs, _noise, _run, random_model
+
+from data_prep import shards
+from data_prep.executor import LocalExecutor
+from epd_jax import buckets, data, sampler
+from epd_jax.config import Config
+from epd_jax.schema import SceneSizes, empty_record, fixed_fields
+
+SIZES = SceneSizes(max_agents=32, max_map_elements=24, hist_steps=5, fut_steps=6)
+NUM = 13
+
+
+# --------------------------------------------------------------------------------------------
+# Choosing the shapes
+# --------------------------------------------------------------------------------------------
+
+
+def test_choose_hand_cases():
+    caps = (256, 256)
+    # The two real WOMD scenes (71 / 212 and 189 / 125 agents / map elements), the A2 scenario
+    # (38 / 83) and three small SUMO-like scenes.
+    na, nm = [71, 189, 38, 10, 12, 20], [212, 125, 83, 20, 30, 40]
+    b = buckets.choose(na, nm, caps, max_buckets=10)
+    assert b.shapes == ((16, 32), (32, 64), (64, 128), (128, 256), (256, 128))
+    # Every scene's natural bucket is the smallest power of two >= its counts on each axis.
+    assert [b.shapes[i] for i in b.assign(np.array(na), np.array(nm))] == [
+        (128, 256),
+        (256, 128),
+        (64, 128),
+        (16, 32),
+        (16, 32),
+        (32, 64),
+    ]
+    one = buckets.choose(na, nm, caps, max_buckets=1)
+    assert one.shapes == ((256, 256),)  # one shape: it must hold the largest scene on each axis
+    three = buckets.choose(na, nm, caps, max_buckets=3)
+    assert len(three.shapes) == 3
+    for a, m, i in zip(na, nm, three.assign(np.array(na), np.array(nm))):
+        assert three.shapes[i][0] >= a and three.shapes[i][1] >= m
+    with pytest.raises(ValueError, match="exceeds the caps"):
+        buckets.choose([300], [10], caps)
+    assert buckets.candidates(160, 16) == [16, 32, 64, 128, 160]
+
+
+# --------------------------------------------------------------------------------------------
+# The padding does not change a scene's outputs
+# --------------------------------------------------------------------------------------------
+
+
+def _padded(rec: dict, a_cap: int, m_cap: int) -> dict:
+    """``rec`` with padding rows appended up to (a_cap, m_cap) (the schema's padded values)."""
+    out = dict(rec)
+    for k, v in rec.items():
+        v = np.asarray(v)
+        axis_len = a_cap if k.startswith("agent_") else m_cap if k.startswith("map_") else None
+        if axis_len is None or v.ndim == 0:
+            continue
+        fill = -1 if k in ("agent_type", "agent_category", "map_type") else 0
+        pad = np.full((axis_len - v.shape[0],) + v.shape[1:], fill, v.dtype)
+        out[k] = np.concatenate([v, pad])
+    return out
+
+
+@pytest.fixture(scope="module")
+def model():
+    return random_model(TINY_MODEL)
+
+
+def test_padding_rows_change_no_output(model):
+    """Scene S2 (7 agents, 20 map elements) as is and padded to 16 / 32: the same tokens, noise
+    predictions and samples (fixed initial noise) on its real rows."""
+    from _scenes import fields_with_inputs, parity_record
+
+    rec = parity_record("S2")
+    big = _padded(rec, 16, 32)
+    x_t, t = _noise(7)
+    xb = np.concatenate([np.asarray(x_t), np.full((3, 9, 12), 5.0, np.float32)], axis=1)
+    tb = np.concatenate([np.asarray(t), np.full((3, 9), 500, np.int32)], axis=1)
+    enc, eps, _ = _run(model, _inputs(rec), x_t, t)
+    enc_b, eps_b, _ = _run(model, _inputs(big), xb, tb)
+    np.testing.assert_allclose(np.asarray(eps_b)[:, :7], np.asarray(eps), atol=2e-5, rtol=0)
+    np.testing.assert_allclose(np.asarray(enc_b.map_tokens)[:20], enc.map_tokens, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(enc_b.agent_cond)[:7], enc.agent_cond, atol=2e-5)
+    real = np.asarray(enc.pl2a_mask)
+    np.testing.assert_array_equal(np.asarray(enc_b.pl2a_mask)[:7, :20], real)
+    np.testing.assert_allclose(  # edge embeddings between real elements
+        np.asarray(enc_b.r_pl2a)[:7, :20][real], np.asarray(enc.r_pl2a)[real], atol=2e-5
+    )
+    assert not np.asarray(enc_b.pl2a_mask)[:, 20:].any()  # padding is never attended to
+    assert not np.asarray(enc_b.a2a_mask)[:, 7:].any()
+
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    cfg = Config(model=TINY_MODEL)
+    sample = sampler.make_sample_fn(graphdef, cfg, num_samples=3, ddim_steps=2)
+    x_T = np.asarray(x_t)[None]
+    x_Tb = xb[None]
+    out = sample((params, rest), fields_with_inputs([rec]), jax.random.key(0), x_T)
+    out_b = sample((params, rest), fields_with_inputs([big]), jax.random.key(0), x_Tb)
+    np.testing.assert_allclose(
+        np.asarray(out_b["x0"])[:, :, :7], np.asarray(out["x0"]), atol=1e-4, rtol=0
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The bucketed stream
+# --------------------------------------------------------------------------------------------
+
+
+def counts_of(name: str) -> tuple[int, int]:
+    h = zlib.crc32(name.encode())
+    return 1 + h % SIZES.max_agents, 1 + (h // 97) % SIZES.max_map_elements
+
+
+def prefix_prepare(folder, priors, sizes, split="train"):
+    """A random record whose real agents / map elements are a prefix of the rows (as data prep
+    writes them), their counts a function of the folder name."""
+    name = pathlib.Path(folder).name
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    n_a, n_m = counts_of(name)
+    rec = empty_record(sizes)
+    for field, (dtype, shape) in fixed_fields(sizes).items():
+        if dtype.kind == "f":
+            rec[field] = rng.normal(size=shape).astype(dtype)
+    rec["agent_valid"][:n_a] = True
+    rec["map_valid"][:n_m] = True
+    rec["agent_type"][:n_a] = 0
+    rec["map_type"][:n_m] = 0
+    rec["scenario_id"] = name
+    rec["agent_ids"] = [f"a{i}" if i < n_a else "" for i in range(sizes.max_agents)]
+    return rec, {"scenario_id": name, "timings": {}}
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory) -> pathlib.Path:
+    root = tmp_path_factory.mktemp("buckets")
+    folders = []
+    for i in range(NUM):
+        f = root / "raw" / f"b{i:03d}"
+        f.mkdir(parents=True)
+        folders.append(str(f))
+    shards.build_dataset(
+        folders,
+        root / "out",
+        sizes=SIZES,
+        dataset="synthetic",
+        split="train",
+        priors=None,
+        priors_identity={"sha256": "p"},
+        prepare="test_buckets:prefix_prepare",
+        executor=LocalExecutor(1),
+        shard_size=4,
+    )
+    return root / "out"
+
+
+def test_scene_counts_are_the_prefixes(shard_dir):
+    ds = data.ShardDataset(shard_dir)
+    na, nm = ds.scene_counts()
+    want = [counts_of(sid) for sid in ds.scenario_ids]
+    assert list(zip(na.tolist(), nm.tolist())) == want
+
+
+def test_bucketed_epoch_sees_every_scene_once_in_its_shape_and_resumes_exactly(shard_dir):
+    ds = data.ShardDataset(shard_dir)
+    b = ds.buckets(max_buckets=3, min_size=8)
+    assert 1 < len(b.shapes) <= 3
+    na, nm = ds.scene_counts()
+    count = dict(zip(ds.scenario_ids, zip(na.tolist(), nm.tolist())))
+    seen = []
+    stream = ds.batches(3, seed=5, buckets=b, drop_last=False, num_epochs=1)
+    for batch in stream:
+        a_b = batch.arrays["agent_valid"].shape[1]
+        m_b = batch.arrays["map_valid"].shape[1]
+        assert (a_b, m_b) in b.shapes
+        assert batch.arrays["map_cps"].shape[1] == m_b and batch.arrays["agent_x"].shape[1] == a_b
+        for sid, ok in zip(batch.scenario_ids, batch.arrays["scene_valid"]):
+            if ok:
+                assert count[sid][0] <= a_b and count[sid][1] <= m_b
+                # the smallest bucket that holds it
+                assert b.shapes[b.of(*count[sid])] == (a_b, m_b)
+                seen.append(sid)
+    assert sorted(seen) == sorted(ds.scenario_ids)
+
+    # Resume after batch 2 of epoch 1 gives exactly the batches that follow.
+    def take(it, n):
+        return [next(it) for _ in range(n)]
+
+    full = take(ds.batches(3, seed=5, buckets=b), 9)
+    head = take(ds.batches(3, seed=5, buckets=b), 4)
+    cursor = data.Cursor.from_dict(head[-1].cursor.to_dict())  # as saved with a checkpoint
+    tail = take(ds.batches(3, seed=5, buckets=b, cursor=cursor), 5)
+    for x, y in zip(full[4:], tail):
+        assert x.scenario_ids == y.scenario_ids
+        for k in x.arrays:
+            np.testing.assert_array_equal(x.arrays[k], y.arrays[k])
+    # A cursor of an unbucketed stream (or other buckets) is refused.
+    plain = next(ds.batches(3, seed=5)).cursor
+    with pytest.raises(ValueError, match="buckets="):
+        next(ds.batches(3, seed=5, buckets=b, cursor=plain))
+
+
+# --------------------------------------------------------------------------------------------
+# Training compiles once per bucket
+# --------------------------------------------------------------------------------------------
+
+
+def _shrunk(rec: dict, n_a: int, n_m: int, sizes: SceneSizes) -> dict:
+    """The real scene with only its first n_a agents / n_m map elements (the rest padding)."""
+    out = dict(rec)
+    pad = empty_record(sizes)
+    for name, axis in buckets._axes(sizes):
+        v = np.array(rec[name])
+        v[n_a if axis == "agents" else n_m :] = pad[name][n_a if axis == "agents" else n_m :]
+        out[name] = v
+    out["agent_ids"] = list(rec["agent_ids"][:n_a]) + [""] * (sizes.max_agents - n_a)
+    return out
+
+
+@pytest.fixture(scope="module")
+def mixed_real_shards(tmp_path_factory):
+    from conftest import shared_path
+    from test_eval import A2_ID, _permuted
+
+    from data_prep.priors import load_priors
+    from data_prep.scene import prepare_scenario
+
+    sizes = SceneSizes()
+    folder = shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID)
+    rec, _ = prepare_scenario(
+        folder, load_priors(shared_path("data", "priors"), "argoverse2"), sizes
+    )
+    n_a, n_m = int(rec["agent_valid"].sum()), int(rec["map_valid"].sum())
+    # Focal agent and AV first, so that the shrunk copies keep them.
+    first = [int(rec["focal_index"]), int(rec["av_index"])]
+    rest = [i for i in range(sizes.max_agents) if i not in first]
+    rec = _permuted(rec, np.array(first + rest))
+    variants = {
+        "full": dict(rec, scenario_id="full"),
+        "small": dict(_shrunk(rec, 10, 30, sizes), scenario_id="small"),
+        "tiny": dict(_shrunk(rec, 8, 20, sizes), scenario_id="tiny"),
+    }
+    assert n_a > 10 and n_m > 30
+    root = tmp_path_factory.mktemp("mixed")
+    shards.build_dataset(
+        [str(root / k) for k in variants],
+        root / "shards",
+        sizes=sizes,
+        dataset="argoverse2",
+        split="train",
+        priors=variants,
+        priors_identity={"sha256": "test"},
+        prepare="test_eval:variant_prepare",
+        executor=LocalExecutor(1),
+        shard_size=2,
+        strict=True,
+    )
+    return root / "shards"
+
+
+def test_training_compiles_its_step_once_per_bucket(mixed_real_shards, tmp_path, monkeypatch):
+    from epd_jax import loop, train
+    from epd_jax.config import replace
+
+    made = []
+    real = train.make_train_step
+
+    def recording(*a, **k):
+        made.append(real(*a, **k))
+        return made[-1]
+
+    monkeypatch.setattr(train, "make_train_step", recording)
+    cfg = replace(
+        Config(),
+        **{
+            "model.hidden": 16,
+            "model.num_heads": 2,
+            "model.num_freq_bands": 4,
+            "model.num_encoder_layers": 0,
+            "model.num_denoiser_layers": 1,
+            "train.batch_size": 1,
+            "train.max_steps": 6,
+            "train.size_buckets": 2,
+            "train.log_every": 1,
+        },
+    )
+    logs = []
+    res = loop.train_and_evaluate(
+        cfg, mixed_real_shards, None, tmp_path / "w", progress=False, log=logs.append
+    )
+    shapes = data.ShardDataset(mixed_real_shards).buckets(2).shapes
+    assert len(shapes) == 2 and any(str(list(shapes)) in m for m in logs)
+    assert res.steps == 6 and np.all(np.isfinite(res.losses))
+    assert made[0]._cache_size() == 2  # one executable per bucket, not per batch
