@@ -115,10 +115,10 @@ def choose(
 
 
 @functools.lru_cache(maxsize=None)
-def _axes(sizes: SceneSizes) -> tuple[tuple[str, str], ...]:
+def _axes() -> tuple[tuple[str, str], ...]:
     """(field, "agents" | "map") for every fixed field whose first axis is the agent or map axis
     (found by building the field table at two distinct sizes and seeing which axis moves)."""
-    probe = dataclasses.replace(sizes, max_agents=1009, max_map_elements=1013)
+    probe = SceneSizes(max_agents=1009, max_map_elements=1013)
     out = []
     for name, (_, shape) in fixed_fields(probe).items():
         if shape and shape[0] == 1009:
@@ -128,15 +128,21 @@ def _axes(sizes: SceneSizes) -> tuple[tuple[str, str], ...]:
     return tuple(out)
 
 
-def slice_to(arrays: Mapping[str, np.ndarray], shape: tuple[int, int], sizes: SceneSizes) -> dict:
-    """The batch fields (B, ...) cut to a bucket: agent fields to ``[:, :A_b]``, map fields to
-    ``[:, :M_b]``; other fields as they are. The rows cut off must be padding (the caller's
-    bucket assignment guarantees it)."""
+def slice_to(
+    arrays: Mapping[str, np.ndarray], shape: tuple[int, int], batched: bool = True
+) -> dict:
+    """Fields cut to a bucket: agent fields to their first A_b rows, map fields to their first
+    M_b (after the leading B axis when ``batched``, else of one record); other fields (and the
+    variable ones of a record) as they are. The rows cut off must be padding (the bucket
+    assignment guarantees it)."""
     a_b, m_b = shape
+    lead = (slice(None),) if batched else ()
     out = dict(arrays)
-    for name, axis in _axes(sizes):
+    for name, axis in _axes():
         if name in out:
-            out[name] = out[name][:, :a_b] if axis == "agents" else out[name][:, :m_b]
+            out[name] = np.asarray(out[name])[
+                lead + (slice(None, a_b if axis == "agents" else m_b),)
+            ]
     return out
 
 

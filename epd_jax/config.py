@@ -165,6 +165,10 @@ class EvalConfig:
     batch_size: int = 8
     seed: int = 0
     plots: int = 2
+    # Size buckets for sampling (epd_jax.buckets): each batch padded to the smallest of at most
+    # this many shapes chosen from the evaluated scenes; a scene's samples do not depend on it
+    # (per-agent noise). None: every batch at the shard caps.
+    size_buckets: int | None = 4
 
     def __post_init__(self):
         if isinstance(self.baselines, str):  # "--set eval.baselines=cv,replay"

@@ -810,7 +810,7 @@ class ShardDataset:
             for i in range(start, len(plan)):
                 j, sh, rw = plan[i]
                 arrays, ids = self._gather(sh, rw, batch_size)
-                arrays = buckets_mod.slice_to(arrays, buckets.shapes[j], self.sizes)
+                arrays = buckets_mod.slice_to(arrays, buckets.shapes[j])
                 last = i + 1 == len(plan)
                 after = Cursor(
                     epoch + 1 if last else epoch,

@@ -241,6 +241,15 @@ def sampler_timesteps(cfg: DiffusionConfig, num_steps: int) -> tuple[np.ndarray,
     raise ValueError(f"DiffusionConfig.sampler must be 'ddim' or 'ddpm', got {cfg.sampler!r}")
 
 
+def row_normal(key, shape, dtype=jnp.float32):
+    """Standard normal noise of ``shape`` (..., R, X) whose row r (axis -2; agents, in the
+    sampler) depends only on (key, r): a scene's noise does not depend on how many padding rows
+    it is given (size buckets, other caps), so neither do its samples."""
+    *lead, rows, width = shape
+    draw = jax.vmap(lambda r: jax.random.normal(jax.random.fold_in(key, r), (*lead, width), dtype))
+    return jnp.moveaxis(draw(jnp.arange(rows)), 0, -2)
+
+
 def reverse_loop(
     sched: Schedule,
     cfg: DiffusionConfig,
@@ -258,7 +267,8 @@ def reverse_loop(
       eps_fn: ``eps_fn(x, t_scalar) -> eps`` with x (..., X); t is a traced int32 scalar.
       x_T: (..., X) initial noise.
       num_steps: K for DDIM (ignored for DDPM, which takes T steps).
-      key: PRNG key for per-step noise (``fold_in(key, i)``); needed for eta > 0 or DDPM.
+      key: PRNG key for per-step noise (``row_normal(fold_in(key, i), x.shape)``); needed for
+        eta > 0 or DDPM.
       trace: also return the per-step (t, t_prev, x_in, eps, x_out) stacked over steps.
 
     Returns:
@@ -272,7 +282,7 @@ def reverse_loop(
     def body(x, inp):
         i, t, t_prev = inp
         eps = eps_fn(x, t)
-        z = jax.random.normal(jax.random.fold_in(key, i), x.shape, x.dtype) if stochastic else None
+        z = row_normal(jax.random.fold_in(key, i), x.shape, x.dtype) if stochastic else None
         if cfg.sampler == "ddpm":
             x_new = ddpm_step(sched, x, eps, t, z)
         else:

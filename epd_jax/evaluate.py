@@ -151,6 +151,9 @@ class ModelSampler:
       batch_size: scenes per call.
       seed: batch i uses ``fold_in(key(seed), i)``.
       postprocess: reference-notes §9.2 post-processing in ``futures``.
+      buckets: ``epd_jax.buckets.Buckets``: a batch is cut to the smallest bucket holding its
+        scenes (one compile per bucket; the samples of a scene do not change, the sampler's noise
+        is drawn per agent); None: batches at the shard caps. Outputs are padded back to the caps.
     """
 
     def __init__(
@@ -161,8 +164,11 @@ class ModelSampler:
         batch_size: int,
         seed: int = 0,
         postprocess: bool = True,
+        buckets=None,
     ):
         self.model = model
+        self.buckets = buckets
+        self.compiled: dict[tuple, Callable] = {}  # AOT executables by (A_b, M_b)
         self.num_samples, self.ddim_steps = int(num_samples), int(ddim_steps)
         self.batch_size = int(batch_size)
         try:
@@ -176,7 +182,6 @@ class ModelSampler:
         self.pp = postprocess_config(model.config.model, postprocess)
         self.key = jax.random.key(seed)
         self.variables = jax.device_put(model.variables)
-        self.fn: Callable = self.jitted
 
     def host_batch(self, records: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
         """The sampler's host batch (``features.stack_fields``) of ``records``, padded to the batch
@@ -184,7 +189,18 @@ class ModelSampler:
         if not 0 < len(records) <= self.batch_size:
             raise ValueError(f"{len(records)} records for a batch of {self.batch_size}")
         recs = list(records) + [records[-1]] * (self.batch_size - len(records))
+        if self.buckets is not None:
+            from epd_jax import buckets as buckets_mod
+
+            na = max(int(np.sum(r["agent_valid"])) for r in recs)
+            nm = max(int(np.sum(r["map_valid"])) for r in recs)
+            shape = self.buckets.shapes[self.buckets.of(na, nm)]
+            recs = [buckets_mod.slice_to(r, shape, batched=False) for r in recs]
         return features.stack_fields(recs)
+
+    @staticmethod
+    def _shape(batch: Mapping[str, Any]) -> tuple:
+        return (tuple(batch["agent_valid"].shape), tuple(batch["map_valid"].shape))
 
     def batch_key(self, index: int):
         return jax.random.fold_in(self.key, index)
@@ -193,14 +209,18 @@ class ModelSampler:
         """Compiles ahead of time for ``batch``'s shapes (later calls run only that executable);
         returns the compile seconds."""
         t0 = time.perf_counter()
-        self.fn = self.jitted.lower(
+        self.compiled[self._shape(batch)] = self.jitted.lower(
             self.variables, jax.device_put(batch), self.batch_key(0)
         ).compile()
         return time.perf_counter() - t0
 
+    def fn_for(self, batch: Mapping[str, Any]) -> Callable:
+        """The AOT executable of this batch's shapes (``compile``), else the jitted function."""
+        return self.compiled.get(self._shape(batch), self.jitted)
+
     def sample(self, batch: Mapping[str, Any], index: int) -> dict[str, Any]:
         """Device outputs of the sampler for batch number ``index`` (not blocked on)."""
-        return self.fn(self.variables, batch, self.batch_key(index))
+        return self.fn_for(batch)(self.variables, batch, self.batch_key(index))
 
     def futures(
         self, records: Sequence[Mapping[str, Any]], host_out: Mapping[str, np.ndarray]
@@ -213,9 +233,40 @@ class ModelSampler:
     ) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
         """(host sampler outputs of the real rows, post-processed futures) of batch ``index``."""
         out = jax.device_get(self.sample(jax.device_put(self.host_batch(records)), index))
+        out = _pad_agents(out, len(records[0]["agent_valid"]))
         n = len(records)
         raw = {k: np.asarray(v)[:n] for k, v in out.items() if not isinstance(v, dict)}
         return raw, self.futures(records, out)
+
+
+def _pad_agents(out: Mapping[str, Any], num_agents: int) -> dict[str, Any]:
+    """Sampler outputs (B, S, A_b, ...) of a bucketed batch padded with zeros to the records'
+    A agents (the rows cut off were padding: invalid agents)."""
+    padded = {}
+    for k, v in out.items():
+        v = v if isinstance(v, dict) else np.asarray(v)
+        if not isinstance(v, dict) and v.ndim >= 3 and v.shape[2] < num_agents:
+            width = [(0, 0)] * v.ndim
+            width[2] = (0, num_agents - v.shape[2])
+            v = np.pad(v, width)
+        padded[k] = v
+    return padded
+
+
+def buckets_for(records_or_ds, ecfg: EvalConfig):
+    """The sampling buckets of ``ecfg.size_buckets`` for a ``data.ShardDataset`` or a list of
+    records (None when off)."""
+    if not ecfg.size_buckets:
+        return None
+    from epd_jax import buckets as buckets_mod
+
+    if isinstance(records_or_ds, data.ShardDataset):
+        return records_or_ds.buckets(ecfg.size_buckets)
+    recs = list(records_or_ds)
+    na = [int(np.sum(r["agent_valid"])) for r in recs]
+    nm = [int(np.sum(r["map_valid"])) for r in recs]
+    caps = (len(recs[0]["agent_valid"]), len(recs[0]["map_valid"]))
+    return buckets_mod.choose(na, nm, caps, ecfg.size_buckets)
 
 
 # --------------------------------------------------------------------------------------------
@@ -479,7 +530,13 @@ def evaluate(
     msampler = None
     if model is not None:
         msampler = ModelSampler(
-            model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed, ecfg.postprocess
+            model,
+            ecfg.num_samples,
+            ecfg.ddim_steps,
+            batch_size,
+            ecfg.seed,
+            ecfg.postprocess,
+            buckets=buckets_for(ds, ecfg),
         )
     journal = None
     if out_dir is not None:
@@ -585,13 +642,23 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
       compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
     """
     msampler = ModelSampler(
-        model, ecfg.num_samples, ecfg.ddim_steps, scenes.batch_size, ecfg.seed, ecfg.postprocess
+        model,
+        ecfg.num_samples,
+        ecfg.ddim_steps,
+        scenes.batch_size,
+        ecfg.seed,
+        ecfg.postprocess,
+        buckets=buckets_for(scenes.records, ecfg),
     )
     host = [msampler.host_batch(c) for c in scenes.chunks]
-    compile_s = msampler.compile(host[0])
+    first = {}  # one batch per distinct shape (a bucket): compiled and warmed up before timing
+    for i, b in enumerate(host):
+        first.setdefault(ModelSampler._shape(b), i)
+    compile_s = sum(msampler.compile(host[i]) for i in first.values())
     dev = [jax.device_put(b) for b in host]
     t0 = time.perf_counter()
-    jax.block_until_ready(msampler.sample(dev[0], 0))  # warm-up (allocations, first run)
+    for i in first.values():  # warm-up (allocations, first run)
+        jax.block_until_ready(msampler.sample(dev[i], i))
     warmup_s = time.perf_counter() - t0
     # Keys derived before the timed region (an eager fold_in compiles on first use).
     keys = jax.block_until_ready([msampler.batch_key(i) for i in range(len(dev))])
@@ -599,13 +666,14 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
     with timing.count_backend_compiles() as compiles:
         for b, kb in zip(dev, keys):
             t0 = time.perf_counter()
-            outs.append(jax.block_until_ready(msampler.fn(msampler.variables, b, kb)))
+            outs.append(jax.block_until_ready(msampler.fn_for(b)(msampler.variables, b, kb)))
             per_batch.append(time.perf_counter() - t0)
         n_compiles = compiles[0]
     total = float(sum(per_batch))
     rows, j = [], 0
     for recs, out in zip(scenes.chunks, outs):
-        for rec, fut in zip(recs, msampler.futures(recs, jax.device_get(out))):
+        host_out = _pad_agents(jax.device_get(out), len(recs[0]["agent_valid"]))
+        for rec, fut in zip(recs, msampler.futures(recs, host_out)):
             res = score_futures(rec, fut, ecfg.wosac_config, scenes.prepared[j])
             rows.append({"scenario_id": rec["scenario_id"], "predictor": MODEL, **res})
             j += 1

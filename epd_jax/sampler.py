@@ -113,7 +113,8 @@ def make_sample_fn(
         (B, 2) and global_theta (B,) (``features.stack_fields``); the model inputs are built from
         them inside (``features.batch_inputs``).
       key: PRNG key; scene b uses ``fold_in(key, b)``, its initial noise ``fold_in(., 0)`` and
-        per-step noise (eta > 0 / DDPM) ``fold_in(fold_in(., 1), i)``.
+        per-step noise (eta > 0 / DDPM) ``fold_in(fold_in(., 1), i)``, drawn per agent
+        (``diffusion.row_normal``), so a scene's samples do not depend on its padding.
       x_T: optional (B, S, A, X) initial noise (parity with fixed noise).
 
     Returns:
@@ -130,8 +131,8 @@ def make_sample_fn(
             enc = model.encode(inputs, deterministic=True)
             cache = model.prepare(enc)
         num_agents = inputs["agent_pos"].shape[0]
-        if x_T is None:
-            x_T = jax.random.normal(
+        if x_T is None:  # agent a's noise depends on (key, a) only: padding changes nothing
+            x_T = diffusion.row_normal(
                 jax.random.fold_in(key, 0), (num_samples, num_agents, x_dim), jnp.float32
             )
 

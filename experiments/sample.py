@@ -100,7 +100,13 @@ def sample(
         raise ev_lib.EvalError(f"{shards}: no scenes to sample")
     batch_size = max(1, min(ecfg.batch_size, n_total))
     ms = ev_lib.ModelSampler(
-        model, ecfg.num_samples, ecfg.ddim_steps, batch_size, ecfg.seed, ecfg.postprocess
+        model,
+        ecfg.num_samples,
+        ecfg.ddim_steps,
+        batch_size,
+        ecfg.seed,
+        ecfg.postprocess,
+        buckets=ev_lib.buckets_for(ds, ecfg),
     )
     records = (rec for i, rec in zip(range(n_total), ds.records()))
     arrays: dict[str, list] = {f: [] for f in fields}

@@ -223,7 +223,7 @@ def _shrunk(rec: dict, n_a: int, n_m: int, sizes: SceneSizes) -> dict:
     """The real scene with only its first n_a agents / n_m map elements (the rest padding)."""
     out = dict(rec)
     pad = empty_record(sizes)
-    for name, axis in buckets._axes(sizes):
+    for name, axis in buckets._axes():
         v = np.array(rec[name])
         v[n_a if axis == "agents" else n_m :] = pad[name][n_a if axis == "agents" else n_m :]
         out[name] = v
@@ -306,3 +306,38 @@ def test_training_compiles_its_step_once_per_bucket(mixed_real_shards, tmp_path,
     assert len(shapes) == 2 and any(str(list(shapes)) in m for m in logs)
     assert res.steps == 6 and np.all(np.isfinite(res.losses))
     assert made[0]._cache_size() == 2  # one executable per bucket, not per batch
+
+
+def test_bucketed_sampling_gives_each_scene_the_samples_of_the_padded_batch(
+    mixed_real_shards, tmp_path
+):
+    """The evaluation driver's sampler with buckets on and off: the same futures per scene (the
+    noise is drawn per agent), with the small scenes sampled at their bucket's shape."""
+    from epd_jax import checkpoint
+    from epd_jax import evaluate as ev_lib
+    from epd_jax.config import EvalConfig
+
+    cfg = Config(model=TINY_MODEL)
+    model = random_model(TINY_MODEL, seed=3)
+    checkpoint.export_model(tmp_path / "m", nnx.state(model, nnx.Param), cfg)
+    loaded = checkpoint.load_model(tmp_path / "m")
+    ds = data.ShardDataset(mixed_real_shards)
+    recs = list(ds.records())
+    b = ev_lib.buckets_for(ds, EvalConfig(size_buckets=3))
+    # 10 / 30 and 8 / 20 agents / map elements share (16, 32); the full scene (38 / 83) (64, 128).
+    assert b.shapes == ((16, 32), (64, 128)) and ds.sizes.max_agents == 64
+    on = ev_lib.ModelSampler(loaded, 4, 2, 1, seed=1, postprocess=False, buckets=b)
+    off = ev_lib.ModelSampler(loaded, 4, 2, 1, seed=1, postprocess=False, buckets=None)
+    shapes = set()
+    for i, rec in enumerate(recs):
+        shapes.add(on._shape(on.host_batch([rec])))
+        raw_on, fut_on = on([rec], i)
+        raw_off, fut_off = off([rec], i)
+        n = int(rec["agent_valid"].sum())
+        np.testing.assert_allclose(
+            raw_on["traj_scene"][:, :, :n], raw_off["traj_scene"][:, :, :n], atol=2e-4, rtol=0
+        )
+        np.testing.assert_allclose(
+            fut_on[0]["global_xy"][:, :n], fut_off[0]["global_xy"][:, :n], atol=2e-4, rtol=0
+        )
+    assert shapes == {((1, 16), (1, 32)), ((1, 64), (1, 128))}  # sampled at the bucket shapes
