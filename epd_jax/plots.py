@@ -41,12 +41,8 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch, Polygon  # noqa: E402
 
 from epd_jax import geometry, outputs, polynomials  # noqa: E402
+from epd_jax.comfort import AGGRESSIVE_BANDS  # noqa: E402,F401  (the one table; re-exported)
 
-AGGRESSIVE_BANDS = {
-    "lon_accel": (-4.05, 2.40),  # m/s^2, nuPlan ego_is_comfortable
-    "lon_jerk": (-4.13, 4.13),  # m/s^3, nuPlan ego_is_comfortable
-    "yaw_rate": (-0.95, 0.95),  # rad/s, nuPlan ego_is_comfortable
-}
 PEDESTRIAN_MAP_TYPE = 3
 
 # Drawing order of ``plot_scene`` (matplotlib zorder): samples and the ground truth below the
