@@ -331,25 +331,24 @@ def train_and_evaluate(
         outputs.write_json(workdir / "config.json", cfg.to_dict(), sort_keys=False)
         base_key = jax.device_put(jax.random.key(cfg.train.seed), rep)
         with jax.transfer_guard("disallow"):
-            result = _loop(
-                cfg,
-                state,
-                update,
-                eval_step,
-                dataset,
-                val,
-                mesh,
-                base_key,
-                ckpt,
-                cursor,
-                total_steps,
-                steps_per_epoch,
-                workdir,
-                val_batches,
-                progress,
-                log,
-                buckets,
+            run = _Run(
+                cfg=cfg,
+                update=update,
+                eval_step=eval_step,
+                dataset=dataset,
+                val=val,
+                mesh=mesh,
+                base_key=base_key,
+                ckpt=ckpt,
+                total_steps=total_steps,
+                steps_per_epoch=steps_per_epoch,
+                workdir=workdir,
+                val_batches=val_batches,
+                progress=progress,
+                log=log,
+                buckets=buckets,
             )
+            result = _loop(run, state, cursor)
     finally:
         ckpt.close()
     state, step, losses, first_s, train_s, last_val = result
@@ -373,38 +372,43 @@ def train_and_evaluate(
     )
 
 
-def _loop(
-    cfg,
-    state,
-    update,
-    eval_step,
-    dataset,
-    val,
-    mesh,
-    base_key,
-    ckpt,
-    cursor,
-    total_steps,
-    steps_per_epoch,
-    workdir,
-    val_batches,
-    progress,
-    log,
-    buckets=None,
-):
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """What ``_loop`` runs with: the config, the compiled steps, the data, the mesh and key, the
+    checkpointer, the budget and where the outputs go."""
+
+    cfg: Config
+    update: Callable
+    eval_step: Callable | None
+    dataset: data.ShardDataset
+    val: data.ShardDataset | None
+    mesh: Any
+    base_key: Any
+    ckpt: checkpoint.Checkpointer
+    total_steps: int
+    steps_per_epoch: int
+    workdir: pathlib.Path
+    val_batches: int | None
+    progress: bool
+    log: Callable[[str], None]
+    buckets: Any = None
+
+
+def _loop(run: _Run, state, cursor):
+    cfg, workdir, total_steps, log = run.cfg, run.workdir, run.total_steps, run.log
     start = int(jax.device_get(state.step))
     _trim_metrics(workdir / "metrics.jsonl", start)
-    eval_every = cfg.train.eval_every or steps_per_epoch
+    eval_every = cfg.train.eval_every or run.steps_per_epoch
     bar = None
-    if progress:
+    if run.progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total_steps, initial=start, desc="train", dynamic_ncols=True)
     losses: list[float] = []
     first_s, t_first_done, last_val = math.nan, None, None
     t0 = time.perf_counter()
-    batches = dataset.batches(
-        cfg.train.batch_size, seed=cfg.train.seed, cursor=cursor, buckets=buckets
+    batches = run.dataset.batches(
+        cfg.train.batch_size, seed=cfg.train.seed, cursor=cursor, buckets=run.buckets
     )
     step = start
     pending = None  # metrics (on device) of the previous step: fetched after launching the next
@@ -433,8 +437,8 @@ def _loop(
     try:
         while step < total_steps:
             b = next(batches)
-            dev = train.shard_batch(features.stack_fields(b.arrays, frames=False), mesh)
-            state, metrics = update(state, dev, base_key)
+            dev = train.shard_batch(features.stack_fields(b.arrays, frames=False), run.mesh)
+            state, metrics = run.update(state, dev, run.base_key)
             step += 1
             if step == start + 1:  # the first update of this call: compile + run, timed apart
                 jax.block_until_ready(metrics)
@@ -444,14 +448,16 @@ def _loop(
                 report(pending)
             pending = metrics
             if step % cfg.train.checkpoint_every == 0 or step == total_steps:
-                ckpt.save(
+                run.ckpt.save(
                     step,
                     state,
                     cursor=b.cursor,
                     meta={"config": cfg.name, "seed": cfg.train.seed, "time": time.time()},
                 )
-            if val is not None and step % eval_every == 0:
-                last_val = validate(eval_step, state, val, cfg, mesh, base_key, val_batches)
+            if run.val is not None and step % eval_every == 0:
+                last_val = validate(
+                    run.eval_step, state, run.val, cfg, run.mesh, run.base_key, run.val_batches
+                )
                 metrics_log.write(json.dumps(outputs.json_clean({"step": step, **last_val})) + "\n")
                 metrics_log.flush()
                 log(f"step {step}: " + ", ".join(f"{k} {v:.4f}" for k, v in last_val.items()))
