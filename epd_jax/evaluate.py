@@ -198,6 +198,20 @@ class ModelSampler:
             recs = [buckets_mod.slice_to(r, shape, batched=False) for r in recs]
         return features.stack_fields(recs)
 
+    @classmethod
+    def for_eval(cls, model: LoadedModel, ecfg: EvalConfig, batch_size: int, scenes):
+        """The sampler of ``ecfg`` (S, K, seed, post-processing; size buckets chosen from
+        ``scenes``, a ``data.ShardDataset`` or a list of records) for batches of ``batch_size``."""
+        return cls(
+            model,
+            ecfg.num_samples,
+            ecfg.ddim_steps,
+            batch_size,
+            ecfg.seed,
+            ecfg.postprocess,
+            buckets=buckets_for(scenes, ecfg),
+        )
+
     @staticmethod
     def _shape(batch: Mapping[str, Any]) -> tuple:
         return (tuple(batch["agent_valid"].shape), tuple(batch["map_valid"].shape))
@@ -529,15 +543,7 @@ def evaluate(
     batch_size = max(1, min(ecfg.batch_size, ds.num_scenes))  # larger: only repeated scenes
     msampler = None
     if model is not None:
-        msampler = ModelSampler(
-            model,
-            ecfg.num_samples,
-            ecfg.ddim_steps,
-            batch_size,
-            ecfg.seed,
-            ecfg.postprocess,
-            buckets=buckets_for(ds, ecfg),
-        )
+        msampler = ModelSampler.for_eval(model, ecfg, batch_size, ds)
     journal = None
     if out_dir is not None:
         journal = Journal(
@@ -641,15 +647,7 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
       sample_s_per_batch (each timed call) with batch_num_scenes (the real scenes in it),
       compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
     """
-    msampler = ModelSampler(
-        model,
-        ecfg.num_samples,
-        ecfg.ddim_steps,
-        scenes.batch_size,
-        ecfg.seed,
-        ecfg.postprocess,
-        buckets=buckets_for(scenes.records, ecfg),
-    )
+    msampler = ModelSampler.for_eval(model, ecfg, scenes.batch_size, scenes.records)
     host = [msampler.host_batch(c) for c in scenes.chunks]
     first = {}  # one batch per distinct shape (a bucket): compiled and warmed up before timing
     for i, b in enumerate(host):

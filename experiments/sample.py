@@ -99,15 +99,7 @@ def sample(
     if n_total == 0:
         raise ev_lib.EvalError(f"{shards}: no scenes to sample")
     batch_size = max(1, min(ecfg.batch_size, n_total))
-    ms = ev_lib.ModelSampler(
-        model,
-        ecfg.num_samples,
-        ecfg.ddim_steps,
-        batch_size,
-        ecfg.seed,
-        ecfg.postprocess,
-        buckets=ev_lib.buckets_for(ds, ecfg),
-    )
+    ms = ev_lib.ModelSampler.for_eval(model, ecfg, batch_size, ds)
     records = (rec for i, rec in zip(range(n_total), ds.records()))
     arrays: dict[str, list] = {f: [] for f in fields}
     gxy, gh, ids, valid, current = [], [], [], [], []
