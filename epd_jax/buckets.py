@@ -144,12 +144,3 @@ def slice_to(
                 lead + (slice(None, a_b if axis == "agents" else m_b),)
             ]
     return out
-
-
-def scene_counts(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) real agents and (N,) real map elements of stacked records (``agent_valid`` /
-    ``map_valid`` prefixes)."""
-    return (
-        np.asarray(arrays["agent_valid"], bool).sum(axis=-1),
-        np.asarray(arrays["map_valid"], bool).sum(axis=-1),
-    )

@@ -557,6 +557,7 @@ class ShardDataset:
         self._cache: collections.OrderedDict[int, dict[str, np.ndarray]] = collections.OrderedDict()
         self._cache_size = max(1, cache_shards)
         self._bucket_cache: dict = {}  # Buckets -> per shard: bucket index of every row
+        self._counts: tuple[np.ndarray, np.ndarray] | None = None  # scene_counts()
 
     @property
     def num_scenes(self) -> int:
@@ -735,7 +736,9 @@ class ShardDataset:
     # --- size buckets ------------------------------------------------------------------------
     def scene_counts(self) -> tuple[np.ndarray, np.ndarray]:
         """Real agents and map elements of every kept scene, (N,) each in storage order (read
-        from the ``agent_valid`` / ``map_valid`` columns only)."""
+        from the ``agent_valid`` / ``map_valid`` columns only, once per dataset)."""
+        if self._counts is not None:
+            return self._counts
         na, nm = [], []
         for k in range(self.num_shards):
             if len(self._rows[k]) == 0:
@@ -746,7 +749,8 @@ class ShardDataset:
                 flat = _np_values(col.flatten()).astype(bool)
                 out.append(flat.reshape(len(table), -1).sum(axis=1)[self._rows[k]])
         cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)
-        return cat(na), cat(nm)
+        self._counts = (cat(na), cat(nm))
+        return self._counts
 
     def buckets(self, max_buckets: int = 4, min_size: int = 16):
         """``epd_jax.buckets.choose`` over this data set's scenes."""
