@@ -392,7 +392,8 @@ def load_model(
     * a training workdir with ``checkpoints/`` and ``config.json``: the train state at ``step``
       (default the latest); ``weights="ema"`` takes the EMA weights when the run kept them (the
       raw ones otherwise, and ``source`` says so), ``"raw"`` the raw parameters;
-    * a workdir with only ``export/step_<N>`` folders: the newest export (or ``step``'s).
+    * a workdir with only ``export/step_<N>`` folders: the newest export (or ``step``'s);
+    * the name of a model shipped in the repository (``models/<name>``, ``shipped_models()``).
 
     Raises:
       CheckpointError: naming the path and what is missing or inconsistent.
@@ -405,11 +406,35 @@ def load_model(
     return _load_train_state(where, weights, step)
 
 
+MODELS_DIR = pathlib.Path(__file__).resolve().parent.parent / "models"  # shipped models
+
+
+def shipped_models() -> list[str]:
+    """Names of the models shipped in the repository's ``models/`` (``models/<name>/params``)."""
+    if not MODELS_DIR.is_dir():
+        return []
+    return sorted(p.name for p in MODELS_DIR.iterdir() if (p / "params").is_dir())
+
+
+def resolve(path: str | pathlib.Path) -> pathlib.Path:
+    """A ``load_model`` argument as a folder: an existing path as it is, else the name of a
+    shipped model (``models/<name>``; e.g. ``sumo-ref-s``)."""
+    p = pathlib.Path(path)
+    if p.exists() or len(p.parts) != 1:
+        return p
+    named = MODELS_DIR / p.name
+    return named if (named / "params").is_dir() else p
+
+
 def _locate(path: str | pathlib.Path, step: int | None) -> tuple[str, pathlib.Path]:
     """("export", folder) or ("run", workdir) for a ``load_model`` path (the rules there)."""
-    path = pathlib.Path(path)
+    path = resolve(path)
     if not path.exists():
-        raise CheckpointError(f"{path}: not a params checkpoint or training run (no such folder)")
+        names = ", ".join(shipped_models()) or "none"
+        raise CheckpointError(
+            f"{path}: not a params checkpoint, training run or shipped model name (no such "
+            f"folder; shipped models: {names})"
+        )
     if (path / "params").is_dir():
         return "export", path
     if (path / "checkpoints").is_dir() and any((path / "checkpoints").iterdir()):

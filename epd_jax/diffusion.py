@@ -191,13 +191,26 @@ def ddim_step(sched: Schedule, x_t, eps, t, t_prev, eta: float = 0.0, noise=None
     Returns:
       (..., X) x_{t_prev}.
     """
+    return ddim_step_from_x0(sched, ddim_x0(sched, x_t, t, eps), eps, t, t_prev, eta, noise)
+
+
+def ddim_x0(sched: Schedule, x_t, t, eps):
+    """The x0 estimate exactly as the DDIM update computes it (float32 ``sqrt`` of abar_t, the
+    reference's arithmetic; ``eps_to_x0`` reads the float64-rounded tables and can differ in the
+    last bit)."""
     abar_t = _at(sched.alphas_cumprod, t, x_t)
-    abar_p = _at(sched.alphas_cumprod, t_prev, x_t)
-    x0 = (x_t - jnp.sqrt(1.0 - abar_t) * eps) / jnp.sqrt(abar_t)
+    return (x_t - jnp.sqrt(1.0 - abar_t) * eps) / jnp.sqrt(abar_t)
+
+
+def ddim_step_from_x0(sched: Schedule, x0, eps, t, t_prev, eta: float = 0.0, noise=None):
+    """The DDIM update of ``ddim_step`` from the x0 estimate and eps (the guided sampler corrects
+    x0 in between; ``ddim_step`` is this with ``x0 = eps_to_x0(x_t, t, eps)``)."""
+    abar_p = _at(sched.alphas_cumprod, t_prev, x0)
     if eta == 0.0:
         return jnp.sqrt(abar_p) * x0 + jnp.sqrt(1.0 - abar_p) * eps
     if noise is None:
         raise ValueError("ddim_step: eta > 0 needs `noise`")
+    abar_t = _at(sched.alphas_cumprod, t, x0)
     sigma = eta * jnp.sqrt((1.0 - abar_p) / (1.0 - abar_t)) * jnp.sqrt(1.0 - abar_t / abar_p)
     dir_coef = jnp.sqrt(jnp.maximum(1.0 - abar_p - sigma**2, 0.0))
     return jnp.sqrt(abar_p) * x0 + dir_coef * eps + sigma * noise

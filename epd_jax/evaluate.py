@@ -32,6 +32,7 @@ import numpy as np
 
 from epd_jax import baselines as baselines_mod
 from epd_jax import data, features, geometry, outputs, representation, sampler, timing
+from epd_jax import guidance as guidance_mod
 from epd_jax import subsets as subsets_mod
 from epd_jax.checkpoint import CheckpointError, LoadedModel
 from epd_jax.config import Config, ConfigError, EvalConfig, ModelConfig
@@ -43,6 +44,8 @@ from epd_jax.postprocess import PostprocessConfig, postprocess
 MODEL = "model"
 BASELINES = {"cv": "constant_velocity", "replay": "logged_replay", "noise": "logged_with_noise"}
 DISPLACEMENT_METRICS = ("min_ade", "min_fde", "coverage")  # registry names (metrics.registry)
+MODEL_GUIDED = "model_guided"  # the guided sampler's predictor name in reports
+GUIDE = "guide"  # host-batch key of a guided sampler's GuideInputs
 
 
 class EvalError(RuntimeError):
@@ -60,6 +63,7 @@ def input_errors() -> tuple[type[BaseException], ...]:
         outputs.OutputError,
         data.ManifestMismatchError,
         data.ShardFormatError,
+        guidance_mod.GuidanceError,
         FileNotFoundError,
     )
 
@@ -154,6 +158,9 @@ class ModelSampler:
       buckets: ``epd_jax.buckets.Buckets``: a batch is cut to the smallest bucket holding its
         scenes (one compile per bucket; the samples of a scene do not change, the sampler's noise
         is drawn per agent); None: batches at the shard caps. Outputs are padded back to the caps.
+      guidance: a ``guidance.GuidanceSpec``: cost guidance / fixed agents compiled into the
+        sampler; each host batch then carries its ``GuideInputs`` under ``GUIDE``. Weights may be
+        changed between calls (``set_weights``) without a recompile.
     """
 
     def __init__(
@@ -165,16 +172,23 @@ class ModelSampler:
         seed: int = 0,
         postprocess: bool = True,
         buckets=None,
+        guidance: "guidance_mod.GuidanceSpec | None" = None,
     ):
         self.model = model
         self.buckets = buckets
+        self.guidance = guidance
         self.compiled: dict[tuple, Callable] = {}  # AOT executables by (A_b, M_b)
         self.num_samples, self.ddim_steps = int(num_samples), int(ddim_steps)
         self.batch_size = int(batch_size)
         try:
             self.jitted = jax.jit(
                 sampler.make_sample_fn(
-                    model.graphdef, model.config, self.num_samples, self.ddim_steps, jit=False
+                    model.graphdef,
+                    model.config,
+                    self.num_samples,
+                    self.ddim_steps,
+                    jit=False,
+                    guidance=None if guidance is None else guidance.config,
                 )
             )
         except ValueError as e:  # e.g. K not a divisor of the schedule length
@@ -183,9 +197,9 @@ class ModelSampler:
         self.key = jax.random.key(seed)
         self.variables = jax.device_put(model.variables)
 
-    def host_batch(self, records: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
-        """The sampler's host batch (``features.stack_fields``) of ``records``, padded to the batch
-        size by repeating the last record."""
+    def cut(self, records: Sequence[Mapping[str, Any]]) -> list:
+        """``records`` padded to the batch size by repeating the last one and cut to the smallest
+        bucket that holds them all (as they are sampled)."""
         if not 0 < len(records) <= self.batch_size:
             raise ValueError(f"{len(records)} records for a batch of {self.batch_size}")
         recs = list(records) + [records[-1]] * (self.batch_size - len(records))
@@ -196,12 +210,28 @@ class ModelSampler:
             nm = max(int(np.sum(r["map_valid"])) for r in recs)
             shape = self.buckets.shapes[self.buckets.of(na, nm)]
             recs = [buckets_mod.slice_to(r, shape, batched=False) for r in recs]
-        return features.stack_fields(recs)
+        return recs
+
+    def host_batch(self, records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        """The sampler's host batch (``features.stack_fields``) of ``records`` (``cut``), with the
+        ``GuideInputs`` under ``GUIDE`` when the sampler is guided."""
+        recs = self.cut(records)
+        batch: dict[str, Any] = features.stack_fields(recs)
+        if self.guidance is not None:
+            batch[GUIDE] = guidance_mod.guide_inputs(recs, self.guidance, self.model.config.model)
+        return batch
+
+    def set_weights(self, weights: Mapping[str, float]) -> None:
+        """New guidance weights for the next host batches (same compiled function)."""
+        if self.guidance is None:
+            raise ValueError("set_weights: this sampler is not guided")
+        self.guidance = self.guidance.with_weights(weights)
 
     @classmethod
-    def for_eval(cls, model: LoadedModel, ecfg: EvalConfig, batch_size: int, scenes):
+    def for_eval(cls, model: LoadedModel, ecfg: EvalConfig, batch_size: int, scenes, guidance=None):
         """The sampler of ``ecfg`` (S, K, seed, post-processing; size buckets chosen from
-        ``scenes``, a ``data.ShardDataset`` or a list of records) for batches of ``batch_size``."""
+        ``scenes``, a ``data.ShardDataset`` or a list of records) for batches of ``batch_size``,
+        guided by ``guidance`` (a ``guidance.GuidanceSpec``) when given."""
         return cls(
             model,
             ecfg.num_samples,
@@ -210,11 +240,29 @@ class ModelSampler:
             ecfg.seed,
             ecfg.postprocess,
             buckets=buckets_for(scenes, ecfg),
+            guidance=guidance,
         )
 
     @staticmethod
     def _shape(batch: Mapping[str, Any]) -> tuple:
-        return (tuple(batch["agent_valid"].shape), tuple(batch["map_valid"].shape))
+        shape = (tuple(batch["agent_valid"].shape), tuple(batch["map_valid"].shape))
+        if GUIDE in batch:  # the padded road-edge segment count also makes a shape
+            shape += (tuple(np.shape(batch[GUIDE].scene.edge_valid)),)
+        return shape
+
+    @staticmethod
+    def _split(batch: Mapping[str, Any]):
+        """(fields, guide or None) of a host / device batch."""
+        fields = {k: v for k, v in batch.items() if k != GUIDE}
+        return fields, batch.get(GUIDE)
+
+    def _args(self, batch, key) -> tuple:
+        fields, guide = self._split(batch)
+        return (
+            (self.variables, fields, key)
+            if guide is None
+            else (self.variables, fields, key, None, guide)
+        )
 
     def batch_key(self, index: int):
         return jax.random.fold_in(self.key, index)
@@ -223,9 +271,8 @@ class ModelSampler:
         """Compiles ahead of time for ``batch``'s shapes (later calls run only that executable);
         returns the compile seconds."""
         t0 = time.perf_counter()
-        self.compiled[self._shape(batch)] = self.jitted.lower(
-            self.variables, jax.device_put(batch), self.batch_key(0)
-        ).compile()
+        args = self._args(jax.device_put(batch), self.batch_key(0))
+        self.compiled[self._shape(batch)] = self.jitted.lower(*args).compile()
         return time.perf_counter() - t0
 
     def fn_for(self, batch: Mapping[str, Any]) -> Callable:
@@ -234,7 +281,11 @@ class ModelSampler:
 
     def sample(self, batch: Mapping[str, Any], index: int) -> dict[str, Any]:
         """Device outputs of the sampler for batch number ``index`` (not blocked on)."""
-        return self.fn_for(batch)(self.variables, batch, self.batch_key(index))
+        return self.run(batch, self.batch_key(index))
+
+    def run(self, batch: Mapping[str, Any], key) -> dict[str, Any]:
+        """Device outputs of the sampler for a (device) batch and a key."""
+        return self.fn_for(batch)(*self._args(batch, key))
 
     def futures(
         self, records: Sequence[Mapping[str, Any]], host_out: Mapping[str, np.ndarray]
@@ -428,9 +479,9 @@ def params_digest(params) -> str:
     return h.hexdigest()
 
 
-def run_identity(shards, model: LoadedModel | None, ecfg: EvalConfig) -> dict:
+def run_identity(shards, model: LoadedModel | None, ecfg: EvalConfig, guidance=None) -> dict:
     """What makes two evaluation runs the same run: the shards (their manifest's sha256 covers
-    every shard's), the weights and their config, and the evaluation settings."""
+    every shard's), the weights and their config, the evaluation settings and the guidance."""
     man = pathlib.Path(shards) / data.MANIFEST_NAME
     return outputs.json_clean(
         {
@@ -443,8 +494,21 @@ def run_identity(shards, model: LoadedModel | None, ecfg: EvalConfig) -> dict:
                 "config": model.config.to_dict(),
             },
             "eval": json.loads(json.dumps(dataclasses.asdict(ecfg))),
+            "guidance": None if guidance is None else guidance_summary(guidance),
         }
     )
+
+
+def guidance_summary(spec) -> dict:
+    """A ``guidance.GuidanceSpec`` as JSON-ready settings (reports, journal identity)."""
+    fix_from = spec.fix_from if isinstance(spec.fix_from, str) else "file"
+    return {
+        **spec.config.to_dict(),
+        "weights": {k: float(v) for k, v in spec.weights.items()},
+        "goals": [dataclasses.asdict(g) for g in spec.goals],
+        "fix": list(spec.fix),
+        "fix_from": fix_from,
+    }
 
 
 class Journal:
@@ -514,6 +578,7 @@ def evaluate(
     plot: Callable[[Mapping, Mapping, pathlib.Path], None] | None = None,
     checkpoint_name: str | None = None,
     verify: bool = True,
+    guidance=None,
 ) -> dict:
     """Samples, post-processes and scores every selected scene; the baselines beside the model.
 
@@ -529,6 +594,8 @@ def evaluate(
       plot: ``plot(record, predictions, folder)`` for the first ``ecfg.plots`` scenes.
       checkpoint_name: how the report names the model (default its ``source``).
       verify: check the shard files against their manifest checksums.
+      guidance: a ``guidance.GuidanceSpec``: the guided sampler (same S, K, seed, buckets) is
+        scored beside the unguided one as predictor ``MODEL_GUIDED`` (needs a model).
 
     Returns:
       dict with the run settings, num_scenes, predictors -> field -> {mean, std, n}, rows.
@@ -541,13 +608,19 @@ def evaluate(
         shards, ecfg, model.config.model if model else None, progress, verify=verify
     )
     batch_size = max(1, min(ecfg.batch_size, ds.num_scenes))  # larger: only repeated scenes
-    msampler = None
+    msampler = gsampler = None
     if model is not None:
         msampler = ModelSampler.for_eval(model, ecfg, batch_size, ds)
+    if guidance is not None:
+        if model is None:
+            raise EvalError("guidance needs a model (--checkpoint)")
+        gsampler = ModelSampler.for_eval(model, ecfg, batch_size, ds, guidance=guidance)
     journal = None
     if out_dir is not None:
         journal = Journal(
-            out_dir, run_identity(shards, model, ecfg), lambda m: print(m, file=sys.stderr)
+            out_dir,
+            run_identity(shards, model, ecfg, guidance),
+            lambda m: print(m, file=sys.stderr),
         )
     rows: list[dict] = []
     n_plotted = 0
@@ -563,10 +636,13 @@ def evaluate(
                     bar.update(len(recs))
                 continue
             model_futs = msampler(recs, index)[1] if msampler is not None else [None] * len(recs)
-            for rec, mfut in zip(recs, model_futs):
+            guided_futs = gsampler(recs, index)[1] if gsampler is not None else [None] * len(recs)
+            for rec, mfut, gfut in zip(recs, model_futs, guided_futs):
                 sid = rec["scenario_id"]
                 prepared = prepare_scene(rec)
                 preds: dict[str, dict] = {} if mfut is None else {MODEL: mfut}
+                if gfut is not None:
+                    preds[MODEL_GUIDED] = gfut
                 for b in ecfg.baselines:
                     preds[BASELINES[b]] = baseline_futures(b, rec, ecfg.num_samples, ecfg.seed)
                 scene_rows = []
@@ -603,6 +679,7 @@ def evaluate(
             "baselines": list(ecfg.baselines),
             "seed": ecfg.seed,
             "batch_size": batch_size,
+            "guidance": None if guidance is None else guidance_summary(guidance),
             "wall_seconds": time.perf_counter() - t_start,
         },
         "num_scenes": len({r["scenario_id"] for r in rows}),
@@ -635,7 +712,9 @@ class SceneSet:
         self.chunks = list(chunks(self.records, self.batch_size))
 
 
-def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
+def timed_pass(
+    model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig, msampler: ModelSampler | None = None
+) -> dict:
     """Compile once, time the sampling, then post-process and score every scene (the model only).
 
     The sampler is compiled ahead of time (reported apart), one untimed warm-up call runs, and the
@@ -646,13 +725,20 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
       dict: ddim_steps, compile_s, warmup_s, sample_s_total, sample_s_per_scene,
       sample_s_per_batch (each timed call) with batch_num_scenes (the real scenes in it),
       compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
+
+    ``msampler``: a sampler built for ``ecfg`` and ``scenes`` to reuse (e.g. a guided one across a
+    weight sweep): shapes it has compiled already are not compiled again (compile_s counts only
+    new ones).
     """
-    msampler = ModelSampler.for_eval(model, ecfg, scenes.batch_size, scenes.records)
+    if msampler is None:
+        msampler = ModelSampler.for_eval(model, ecfg, scenes.batch_size, scenes.records)
     host = [msampler.host_batch(c) for c in scenes.chunks]
     first = {}  # one batch per distinct shape (a bucket): compiled and warmed up before timing
     for i, b in enumerate(host):
         first.setdefault(ModelSampler._shape(b), i)
-    compile_s = sum(msampler.compile(host[i]) for i in first.values())
+    compile_s = sum(
+        msampler.compile(host[i]) for s, i in first.items() if s not in msampler.compiled
+    )
     dev = [jax.device_put(b) for b in host]
     t0 = time.perf_counter()
     for i in first.values():  # warm-up (allocations, first run)
@@ -664,7 +750,7 @@ def timed_pass(model: LoadedModel, scenes: SceneSet, ecfg: EvalConfig) -> dict:
     with timing.count_backend_compiles() as compiles:
         for b, kb in zip(dev, keys):
             t0 = time.perf_counter()
-            outs.append(jax.block_until_ready(msampler.fn_for(b)(msampler.variables, b, kb)))
+            outs.append(jax.block_until_ready(msampler.run(b, kb)))
             per_batch.append(time.perf_counter() - t0)
         n_compiles = compiles[0]
     total = float(sum(per_batch))
@@ -705,13 +791,15 @@ TABLE = (
     ("min_ade", "minADE (m)", 3),
     ("min_fde", "minFDE (m)", 3),
     ("coverage", "Coverage (m)", 3),
+    ("simulated_collision_rate", "Collision rate", 3),
+    ("simulated_offroad_rate", "Off-road rate", 3),
 )
 
 
 def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
     """The paper's results-table layout: one row per predictor, mean ± std over scenes."""
     preds = summary["predictors"]
-    order = [p for p in (MODEL, *BASELINES.values()) if p in preds]
+    order = [p for p in (MODEL, MODEL_GUIDED, *BASELINES.values()) if p in preds]
     lines = [f"# {title}", ""]
     info = summary["run"]
     model = (
@@ -726,6 +814,17 @@ def markdown(summary: Mapping[str, Any], title: str = "Evaluation") -> str:
     )
     if info.get("subset_missing"):
         lines.append(f"{info['subset_missing']} ids of the subset list are not in the shards.")
+    if info.get("guidance"):
+        g = info["guidance"]
+        weights = ", ".join(f"{k}={v:g}" for k, v in g["weights"].items()) or "none"
+        extra = (f", goals {g['goals']}" if g["goals"] else "") + (
+            f", fixed agents {g['fix']} from {g['fix_from']}" if g["fix"] else ""
+        )
+        lines.append(
+            f"{MODEL_GUIDED}: the same sampler with guidance ({weights}; mode {g['mode']}, "
+            f"last steps {g['last_steps'] or 'all'}, {g['inner_steps']} inner step(s), clip "
+            f"{g['max_step']} m{extra})."
+        )
     lines += [
         "",
         "| Method | " + " | ".join(h for _, h, _ in TABLE) + " |",

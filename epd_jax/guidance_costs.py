@@ -537,7 +537,14 @@ def _comfort_bands():
 
 
 def collision(
-    futures: Futures, scene: GuidanceScene, *, n_discs: int = 3, margin: float = 0.0, agents=None
+    futures: Futures,
+    scene: GuidanceScene,
+    *,
+    n_discs: int = 3,
+    margin: float = 0.0,
+    agents=None,
+    neighbors: int | None = None,
+    step_stride: int = 1,
 ):
     """Disc-cover overlap penalty between different agents (module docstring), (S,) in m^2.
 
@@ -545,10 +552,19 @@ def collision(
       n_discs: K, the most discs per box (static).
       margin: extra clearance (m) added to every pair of radii.
       agents: agent selection (default: all valid agents).
+      neighbors: None (default): every agent pair, O(S T (A K)^2). N: each agent's disc pairs
+        with its N nearest other agents only (nearest by the smallest centre distance over the
+        steps, chosen without gradient), O(S T A N K^2), each unordered pair counted once (a
+        pair in both agents' lists weighs 1/2 per list). Exactly the dense cost whenever every
+        overlapping pair is among the neighbours (always for N >= A - 1).
+      step_stride: penalise every k-th step only (steps k-1, 2k-1, ..., the last included).
     """
     traj, heading = _inputs(futures, scene)
     mask = agent_mask(scene, agents)
     traj, heading = _masked(traj, mask), _masked(heading, mask)
+    if int(step_stride) > 1:
+        k0 = int(step_stride)
+        traj, heading = traj[:, :, k0 - 1 :: k0], heading[:, :, k0 - 1 :: k0]
     s, a, t, _ = traj.shape
     dt = traj.dtype
     size = jnp.maximum(jnp.asarray(scene.agent_size, dt), MIN_BOX)
@@ -562,6 +578,8 @@ def collision(
     off = offset[None, :, None, :]
     cx = traj[..., 0:1] + c * off  # (S, A, T, K)
     cy = traj[..., 1:2] + sn * off
+    if neighbors is not None and int(neighbors) < a - 1:
+        return _collision_neighbors(traj, cx, cy, mask, used, radius, margin, int(neighbors))
     cx = jnp.moveaxis(cx, 2, 1).reshape(s, t, a * n_discs)
     cy = jnp.moveaxis(cy, 2, 1).reshape(s, t, a * n_discs)
     disc_ok = (mask[:, None] & used).reshape(-1)
@@ -573,6 +591,38 @@ def collision(
     reach = (rr[:, None] + rr[None, :] + margin)[None, None]
     pen = _hinge2(reach - _safe_sqrt(dx * dx + dy * dy))
     return jnp.sum(jnp.where(pair[None, None], pen, 0.0), axis=(1, 2, 3))
+
+
+def _collision_neighbors(traj, cx, cy, mask, used, radius, margin, n_nb: int):
+    """``collision`` over each agent's ``n_nb`` nearest agents (its docstring); cx, cy (S, A, T, K)
+    disc centres, traj (S, A, T, 2), mask (A,), used (A, K), radius (A,)."""
+    s, a, t, _ = traj.shape
+    p = jax.lax.stop_gradient(traj)
+    d2 = jnp.min(jnp.sum((p[:, :, None] - p[:, None, :]) ** 2, axis=-1), axis=-1)  # (S, A, A)
+    ok = mask[:, None] & mask[None, :] & ~jnp.eye(a, dtype=bool)
+    d2 = jnp.where(ok[None], d2, jnp.inf)
+    neg, nb = jax.lax.top_k(-d2, n_nb)  # (S, A, N) nearest first
+    nb_ok = jnp.isfinite(neg)
+    # How often each unordered pair is listed (1 or 2): its entries share a weight of 1.
+    listed = jnp.zeros((s, a, a), jnp.int32)
+    rows = jnp.broadcast_to(jnp.arange(a)[None, :, None], nb.shape)
+    samp = jnp.broadcast_to(jnp.arange(s)[:, None, None], nb.shape)
+    listed = listed.at[samp, rows, nb].add(nb_ok.astype(jnp.int32))
+    count = listed + jnp.swapaxes(listed, 1, 2)
+    weight = jnp.where(nb_ok, 1.0 / jnp.maximum(jnp.take_along_axis(count, nb, axis=2), 1), 0.0)
+
+    def gather(x):  # (S, A, T, K) -> (S, A, N, T, K): the neighbours' values
+        return jax.vmap(lambda xs, ids: xs[ids])(x, nb)
+
+    cxj, cyj = gather(cx), gather(cy)
+    dx = cx[:, :, None, :, :, None] - cxj[:, :, :, :, None, :]  # (S, A, N, T, K, K)
+    dy = cy[:, :, None, :, :, None] - cyj[:, :, :, :, None, :]
+    rj = radius[nb]  # (S, A, N)
+    reach = radius[None, :, None, None, None, None] + rj[..., None, None, None] + margin
+    pen = _hinge2(reach - _safe_sqrt(dx * dx + dy * dy))
+    disc = used[None, :, None, None, :, None] & used[nb][:, :, :, None, None, :]
+    pen = jnp.where(disc, pen, 0.0)
+    return jnp.sum(pen * weight[..., None, None, None].astype(pen.dtype), axis=(1, 2, 3, 4, 5))
 
 
 def offroad(

@@ -8,6 +8,9 @@ kinematics of one agent's samples.
   marked (star and box outline, legend "focal agent"), the AV by a square, and every agent seen
   at the current step by a dot with an arrow along its heading (direction of travel). Histories,
   current positions and markers are drawn above the samples (``ZORDER``): samples never hide them.
+* ``plot_guided``: the unguided and the guided samples of one scene side by side, two
+  ``plot_scene`` panels (``ax``) with the same view and one legend (``plot_predictions`` draws it
+  as ``<id>_guided.png`` when the predictions hold both ``model`` and ``model_guided``).
 * ``plot_kinematics``: for one agent, heading, longitudinal speed, longitudinal acceleration and
   longitudinal jerk over the horizon, every sample as a thin line plus the ground truth, with the
   bands outside the limits of comfortable human driving shaded as "aggressive". The y-limits
@@ -86,6 +89,8 @@ def plot_scene(
     path: str | pathlib.Path | None = None,
     title: str = "",
     radius: float = 60.0,
+    ax=None,
+    legend: bool = True,
 ):
     """Map, histories, ground truth and sampled futures of one scene.
 
@@ -102,9 +107,13 @@ def plot_scene(
       path: PNG to write (None: return the figure open).
       title: figure title.
       radius: half-width (m) of the view around the focal agent.
+      ax: draw into this matplotlib Axes (a panel of the caller's figure, e.g. ``plot_guided``)
+        instead of a new figure; the figure layout is then the caller's, and the legend (with
+        ``legend``) goes just right of this axes. None: a new figure, the legend right of the axes.
+      legend: draw the legend (only with ``ax``: a new figure always has it).
 
     Returns:
-      the matplotlib Figure (closed if ``path`` was given).
+      the matplotlib Figure (``ax``'s when given; closed if ``path`` was given).
     """
     valid = np.asarray(record["agent_valid"], bool)
     cat = np.asarray(record["agent_category"])
@@ -116,7 +125,11 @@ def plot_scene(
             if k not in agents:
                 agents.append(k)
     agents = [int(a) for a in agents]
-    fig, ax = plt.subplots(figsize=(11, 8), dpi=110)
+    own_figure = ax is None
+    if own_figure:
+        fig, ax = plt.subplots(figsize=(11, 8), dpi=110)
+    else:
+        fig = ax.figure
     handles = []
     grid = polynomials.basis(3, np.linspace(0.0, 1.0, 20))
     mvalid = np.asarray(record["map_valid"], bool)
@@ -270,10 +283,19 @@ def plot_scene(
     ax.set_xlabel("x (m), scene frame: focal agent at the origin, heading along +x")
     ax.set_ylabel("y (m)")
     ax.grid(alpha=0.15)
-    # Fixed layout (constrained layout misplaces an equal-aspect axes): the legend right of the
-    # axes, never over the data.
-    fig.subplots_adjust(left=0.08, right=0.70, bottom=0.07, top=0.94)
-    fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.715, 0.94), fontsize=8)
+    if own_figure:
+        # Fixed layout (constrained layout misplaces an equal-aspect axes): the legend right of
+        # the axes, never over the data.
+        fig.subplots_adjust(left=0.08, right=0.70, bottom=0.07, top=0.94)
+        fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.715, 0.94), fontsize=8)
+    elif legend:  # a panel: the legend just right of it (the caller leaves room there)
+        ax.legend(
+            handles=handles,
+            loc="upper left",
+            bbox_to_anchor=(1.02, 1.0),
+            borderaxespad=0.0,
+            fontsize=8,
+        )
     ax.set_title(title or f"scenario {record.get('scenario_id', '')}")
     return _finish(fig, path)
 
@@ -484,14 +506,63 @@ def _finish(fig, path):
     return fig
 
 
+UNGUIDED, GUIDED = "model", "model_guided"  # = epd_jax.evaluate.MODEL / MODEL_GUIDED
+
+
+def plot_guided(
+    record: Mapping[str, Any],
+    unguided_xy,
+    guided_xy,
+    path: str | pathlib.Path | None = None,
+    agents: Sequence[int] | None = None,
+    title: str = "",
+    radius: float = 60.0,
+    names: tuple[str, str] = (UNGUIDED, GUIDED),
+):
+    """Unguided (left) and guided (right) samples of one scene side by side: two ``plot_scene``
+    panels with the same view (limits, focal agent, AV, histories, ground truth, map) and one
+    legend right of the pair.
+
+    Args:
+      record: scene record.
+      unguided_xy, guided_xy: (S, A, T, 2) sampled futures in the global frame.
+      path: PNG to write (None: return the figure open).
+      agents: rows whose samples are drawn (``plot_scene``'s default: AV, focal, scored).
+      title: figure title (default: the scenario id).
+      radius: half-width (m) of both views around the focal agent.
+      names: the panels' predictor names (their titles).
+
+    Returns:
+      the matplotlib Figure (closed if ``path`` was given).
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(18, 8), dpi=110)
+    sid = record.get("scenario_id", "")
+    for k, (ax, xy, name) in enumerate(zip(axes, (unguided_xy, guided_xy), names)):
+        label = "unguided" if k == 0 else "guided"
+        plot_scene(
+            record,
+            xy,
+            agents=None if agents is None else list(agents),
+            title=f"{name} ({label})",
+            radius=radius,
+            ax=ax,
+            legend=k == 1,
+        )
+    fig.subplots_adjust(left=0.05, right=0.82, bottom=0.08, top=0.90, wspace=0.18)
+    fig.suptitle(title or f"scenario {sid}: unguided vs guided samples")
+    return _finish(fig, path)
+
+
 def plot_predictions(
     record: Mapping[str, Any], predictions: Mapping[str, Mapping[str, Any]], folder
 ) -> None:
     """Scene and focal-agent kinematics figures of one scene's predictions (the model's if it is
-    among them, else the first predictor's), as ``<id>_<predictor>_{scene,kinematics}.png``."""
+    among them, else the first predictor's), as ``<id>_<predictor>_{scene,kinematics}.png``; with
+    both ``"model"`` and ``"model_guided"`` also their side-by-side scene ``<id>_guided.png``
+    (``plot_guided``)."""
     import pathlib
 
-    name = "model" if "model" in predictions else next(iter(predictions))
+    name = UNGUIDED if UNGUIDED in predictions else next(iter(predictions))
     fut = predictions[name]
     sid = record["scenario_id"]
     folder = pathlib.Path(folder)
@@ -507,3 +578,11 @@ def plot_predictions(
         path=folder / f"{sid}_{name}_kinematics.png",
         title=f"{sid}: {name}, focal agent {record['agent_ids'][focal]}",
     )
+    if UNGUIDED in predictions and GUIDED in predictions:
+        plot_guided(
+            record,
+            predictions[UNGUIDED]["global_xy"],
+            predictions[GUIDED]["global_xy"],
+            path=folder / f"{sid}_guided.png",
+            title=f"{sid}: {UNGUIDED} vs {GUIDED}",
+        )

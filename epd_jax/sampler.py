@@ -24,6 +24,7 @@ import numpy as np
 from flax import nnx
 
 from epd_jax import containers, diffusion, features, geometry, representation
+from epd_jax import guidance as guidance_mod
 from epd_jax.config import Config
 
 
@@ -95,8 +96,10 @@ def make_sample_fn(
     trace: bool = False,
     use_ema: bool = True,
     jit: bool = True,
+    guidance=None,
 ) -> Callable:
-    """Builds ``sample(state_or_params, fields, key, x_T=None) -> dict``.
+    """Builds ``sample(state_or_params, fields, key, x_T=None) -> dict`` (with ``guidance``:
+    ``sample(state_or_params, fields, key, x_T=None, guide=None)``).
 
     Args:
       graphdef: from ``train.split_model(model)`` (or ``nnx.split``).
@@ -106,6 +109,10 @@ def make_sample_fn(
       trace: also return the per-step trace (t, t_prev, x_in, eps, x_out), each (B, K, ...).
       use_ema: sample with a TrainState's EMA weights when it has them.
       jit: return the jitted function (default) or the plain one (for AOT lowering by callers).
+      guidance: an ``epd_jax.guidance.GuidanceConfig``: cost guidance and / or fixed agents
+        compiled into the same scan (``guidance.guided_reverse_loop``); the function then takes
+        ``guide``, a ``guidance.GuideInputs`` (B, ...) built by ``guidance.guide_inputs`` (weights
+        traced: changing them does not recompile). DDIM only; no ``trace``.
 
     The returned function takes:
       state_or_params: a TrainState, a (params, rest) pair, or a params nnx.State.
@@ -125,8 +132,12 @@ def make_sample_fn(
     sched = diffusion.make_schedule(dcfg)
     diffusion.sampler_timesteps(dcfg, ddim_steps)  # validates K early, with a clear error
     x_dim = cfg.model.x_dim
+    if guidance is not None and trace:
+        raise ValueError("make_sample_fn: trace is not available with guidance")
+    if guidance is not None and dcfg.sampler != "ddim":
+        raise ValueError("make_sample_fn: guidance needs the DDIM sampler")
 
-    def sample_scene(model, inputs, key, x_T):
+    def sample_scene(model, inputs, key, x_T, g=None):
         with jax.named_scope("encode"):
             enc = model.encode(inputs, deterministic=True)
             cache = model.prepare(enc)
@@ -140,14 +151,45 @@ def make_sample_fn(
             out = model.denoise_cached(cache, x, jnp.full(x.shape[:-1], t, jnp.int32))
             return diffusion.output_to_eps(sched, x, t, out, cfg.model.prediction)
 
-        with jax.named_scope("ddim_loop"):
-            res = diffusion.reverse_loop(
-                sched, dcfg, eps_fn, x_T, ddim_steps, key=jax.random.fold_in(key, 1), trace=trace
-            )
-        x0, tr = res if trace else (res, None)
+        if guidance is not None:
+
+            def cost_fn(y):  # (S, A, X) metres -> (S,)
+                futs = guidance_mod.scene_futures(
+                    y, inputs["agent_pos"], inputs["agent_heading"], cfg.model
+                )
+                return guidance_mod.weighted_cost(futs, g, guidance)
+
+            with jax.named_scope("guided_ddim_loop"):
+                x0 = guidance_mod.guided_reverse_loop(
+                    sched,
+                    dcfg,
+                    eps_fn,
+                    x_T,
+                    ddim_steps,
+                    guidance,
+                    g,
+                    cost_fn=cost_fn,
+                    x0_scale=cfg.model.x0_scale,
+                    key=jax.random.fold_in(key, 1),
+                )
+            tr = None
+        else:
+            with jax.named_scope("ddim_loop"):
+                res = diffusion.reverse_loop(
+                    sched,
+                    dcfg,
+                    eps_fn,
+                    x_T,
+                    ddim_steps,
+                    key=jax.random.fold_in(key, 1),
+                    trace=trace,
+                )
+            x0, tr = res if trace else (res, None)
         x0 = (
             cfg.model.x0_scale * x0
         )  # diffusion units -> metres (the trace stays in diffusion units)
+        if guidance is not None and guidance.fix_agents:  # the given futures exactly, in metres
+            x0 = jnp.where(g.fix_mask[None, :, None], g.fix_x0[None].astype(x0.dtype), x0)
         out = future_outputs(
             x0,
             inputs["agent_pos"],
@@ -161,18 +203,22 @@ def make_sample_fn(
             out["trace"] = tr
         return containers.SampleOutputs(**out)
 
-    def sample(state_or_params, fields, key, x_T=None):
+    def sample(state_or_params, fields, key, x_T=None, guide=None):
+        if (guide is None) != (guidance is None):
+            raise ValueError(
+                "make_sample_fn: pass `guide` exactly when the sampler was built with guidance"
+            )
         params, rest = _params_of(state_or_params, use_ema)
         batch = features.batch_inputs(fields, cfg.model)  # model inputs, built on the device
         num_scenes = batch["agent_pos"].shape[0]
         keys = jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(num_scenes))
 
-        def one(inputs, k, xt):
-            return sample_scene(nnx.merge(graphdef, params, rest), inputs, k, xt)
+        def one(inputs, k, xt, g):
+            return sample_scene(nnx.merge(graphdef, params, rest), inputs, k, xt, g)
 
         if x_T is None:
-            return jax.vmap(lambda inp, k: one(inp, k, None))(batch, keys)
-        return jax.vmap(one)(batch, keys, x_T)
+            return jax.vmap(lambda inp, k, g: one(inp, k, None, g))(batch, keys, guide)
+        return jax.vmap(one)(batch, keys, x_T, guide)
 
     return jax.jit(sample) if jit else sample
 

@@ -75,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-verify", action="store_true", help="read shards without checking their sha256"
     )
     ap.add_argument("--no-progress", action="store_true")
+    cli.add_guidance_args(ap)
     return cli.add_common_args(ap)
 
 
@@ -86,11 +87,14 @@ def evaluate(
     progress: bool = True,
     weights: str = "ema",
     verify: bool = True,
+    guidance=None,
     **eval_fields,
 ) -> dict:
     """``epd_jax.evaluate.evaluate`` with the model at ``checkpoint`` (None/"none": baselines only),
     its saved eval settings overridden by ``eval_fields`` (EvalConfig fields; ``samples`` and
-    ``config`` are accepted for ``num_samples`` and ``wosac_config``); writes report.md and plots."""
+    ``config`` are accepted for ``num_samples`` and ``wosac_config``); writes report.md and plots.
+    ``guidance`` (a ``guidance.GuidanceSpec``): the guided sampler scored beside the unguided one
+    (predictor ``model_guided``)."""
     import pathlib
 
     from epd_jax import checkpoint as ckpt_lib
@@ -106,7 +110,14 @@ def evaluate(
     base = model.config if model is not None else Config()
     ecfg = replace(base, **{f"eval.{k}": v for k, v in fields.items()}).eval
     summary = ev_lib.evaluate(
-        shards, model, ecfg, out=out, progress=progress, plot=plots.plot_predictions, verify=verify
+        shards,
+        model,
+        ecfg,
+        out=out,
+        progress=progress,
+        plot=plots.plot_predictions,
+        verify=verify,
+        guidance=guidance,
     )
     if out is not None:
         outputs.write_text(pathlib.Path(out) / "report.md", ev_lib.markdown(summary))
@@ -122,6 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     flags = {field: getattr(args, dest) for dest, field in FLAG_FIELDS.items()}
     flags["postprocess"] = False if args.no_postprocess else None
     try:
+        spec = cli.guidance_from_args(args)
         over = eval_overrides(flags, args.set)
         if line := overrides_line("eval", over):
             print(line, file=sys.stderr)
@@ -132,6 +144,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
             weights=args.weights,
             verify=not args.no_verify,
+            guidance=spec,
             **over,
         )
     except cli.known_errors() as e:

@@ -3,6 +3,8 @@
     python -m experiments.sample --shards DIR --checkpoint PATH --out FILE.npz [--weights ema|raw]
         [--num-samples S] [--ddim-steps K] [--batch-size B] [--max-scenes N] [--seed N]
         [--no-postprocess] [--fields cps,traj_global,...] [--subset IDS.txt]
+        [--guide collision=1.0,offroad=1.0] [--guide-mode x0|full] [--goal AGENT:X,Y[,T]]
+        [--fix-agents IDS --fix-from log|FILE.npz] [--guide-last-steps K] [--guide-inner-steps N]
 
 The model (an export, a training run directory or imported weights) is loaded with
 ``epd_jax.checkpoint.load_model`` and sampled with the settings saved with it (diffusion schedule,
@@ -19,6 +21,11 @@ Output arrays (N scenes in shard storage order, S samples, A agents, T = 60 step
   (N, S, A, 7, 2) agent frame, traj_scene / traj_global (N, S, A, T, 2), heading_scene /
   heading_global (N, S, A, T), vel_global (N, S, A, T, 2). Plus ``meta_json``: the loaded weights,
   S, K, seed, the sampler and the overrides.
+
+Guidance (``epd_jax.guidance``; the guidance flags): the futures come from the guided sampler
+(same noise, S, K and seed: ``--guide NAME=0`` gives the unguided futures bit for bit); the npz
+adds ``fix_mask`` (N, A) bool, the agents held on a given future, and ``meta_json`` the guidance
+settings.
 """
 
 from __future__ import annotations
@@ -61,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--subset", default=None, help="text file of scenario ids to keep")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cli.add_guidance_args(p)
     return cli.add_common_args(p)
 
 
@@ -75,15 +83,18 @@ def sample(
     subset_file: str | None = None,
     verify: bool = True,
     progress: bool = True,
+    guidance=None,
     **eval_fields,
 ) -> dict:
     """Samples every (selected) scene and writes ``out`` (npz); returns its meta dict.
-    ``progress``: a bar of scenes on stderr (else one line per batch)."""
+    ``progress``: a bar of scenes on stderr (else one line per batch); ``guidance``: a
+    ``guidance.GuidanceSpec`` (the guided sampler)."""
     import numpy as np
 
     from epd_jax import checkpoint as ckpt_lib
     from epd_jax import data, outputs
     from epd_jax import evaluate as ev_lib
+    from epd_jax import guidance as guidance_mod
     from epd_jax.config import replace
 
     out = pathlib.Path(out)
@@ -99,14 +110,19 @@ def sample(
     if n_total == 0:
         raise ev_lib.EvalError(f"{shards}: no scenes to sample")
     batch_size = max(1, min(ecfg.batch_size, n_total))
-    ms = ev_lib.ModelSampler.for_eval(model, ecfg, batch_size, ds)
+    ms = ev_lib.ModelSampler.for_eval(model, ecfg, batch_size, ds, guidance=guidance)
     records = (rec for i, rec in zip(range(n_total), ds.records()))
     arrays: dict[str, list] = {f: [] for f in fields}
-    gxy, gh, ids, valid, current = [], [], [], [], []
+    gxy, gh, ids, valid, current, fixed = [], [], [], [], [], []
     t0 = time.time()
     bar = ev_lib.progress_bar(None, n_total, progress, "sample") if progress else None
     for index, recs in enumerate(ev_lib.chunks(records, batch_size)):
         raw, futs = ms(recs, index)
+        if guidance is not None:  # which agents were held
+            for rec in recs:
+                fm = np.zeros(len(rec["agent_valid"]), bool)
+                fm[list(guidance_mod.fixed_agents(rec, guidance))] = True
+                fixed.append(fm)
         for f in fields:
             if f not in raw:
                 raise ev_lib.EvalError(
@@ -137,6 +153,7 @@ def sample(
         "overrides": eval_fields,
         "sampler": model.config.diffusion.sampler,
         "eta": model.config.diffusion.eta,
+        "guidance": None if guidance is None else ev_lib.guidance_summary(guidance),
         "seconds": time.time() - t0,
     }
     payload = dict(
@@ -148,6 +165,8 @@ def sample(
         meta_json=np.asarray(json.dumps(meta)),
         **{f: np.concatenate(v) for f, v in arrays.items()},
     )
+    if guidance is not None:
+        payload["fix_mask"] = np.stack(fixed)
     outputs.write_with(out, lambda p: np.savez(p, **payload))  # temporary name, then rename
     meta["num_scenes"] = len(ids)
     return meta
@@ -166,6 +185,7 @@ def main(argv=None) -> int:
         "postprocess": False if args.no_postprocess else None,
     }
     try:
+        spec = cli.guidance_from_args(args)
         over = eval_overrides(flags, [])
         if line := overrides_line("sample", over):
             print(line, file=sys.stderr)
@@ -179,6 +199,7 @@ def main(argv=None) -> int:
             subset_file=args.subset,
             verify=not args.no_verify,
             progress=not args.no_progress,
+            guidance=spec,
             **over,
         )
     except cli.known_errors() as e:

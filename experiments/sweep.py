@@ -13,6 +13,13 @@ scoring run after the timing. K must divide the schedule length (1000).
 
 Outputs in ``--out``: ``sweep.json`` (per K: summary of every metric, timings), ``sweep.md`` (table)
 and ``sweep.png`` (realism meta metric and sampling time per scene vs K).
+
+Guidance weight sweep (``--guide-weights 0,0.1,1,10 --guide collision,offroad`` and the other
+guidance flags; one K, the first of ``--ddim-steps`` or the model's): every weight is given to every
+named cost and run through ONE compiled guided sampler (weights are traced), weight 0 being the
+unguided sampler exactly. Outputs: ``guide_sweep.json``, ``guide_sweep.md`` (collision rate,
+off-road rate, realism meta metric and its parts, minADE, sampling time per weight) and
+``guide_sweep.png`` (those against the weight).
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ import sys
 from typing import Any, Mapping, Sequence
 
 from epd_jax import cli
+
+DEFAULT_KS = "1,2,5,10,20,50,100"
 
 # (field, header, digits) of the sweep table; timings are added by ``markdown``.
 TABLE = (
@@ -93,6 +102,170 @@ def sweep(
     if out is not None:
         write_outputs(summary, pathlib.Path(out))
     return summary
+
+
+def guide_sweep(
+    checkpoint,
+    shards,
+    spec,
+    guide_weights: Sequence[float],
+    *,
+    ddim_steps: int | None = None,
+    out=None,
+    progress: bool = True,
+    weights: str = "ema",
+    verify: bool = True,
+    **eval_fields,
+) -> dict:
+    """The guidance weight sweep (module docstring): ``spec`` a ``guidance.GuidanceSpec`` whose
+    costs all get each weight of ``guide_weights`` in turn. Returns {"run", "results"}, one
+    ``timed_pass`` dict per weight (with ``weight``)."""
+    from epd_jax import checkpoint as ckpt_lib
+    from epd_jax import evaluate as ev_lib
+    from epd_jax import outputs
+    from epd_jax.config import replace
+
+    if out is not None:
+        outputs.check_writable(out)
+    if spec is None or not spec.config.costs:
+        raise ev_lib.EvalError("--guide-weights needs --guide NAME[,NAME...] (or --goal)")
+    model = ckpt_lib.load_model(checkpoint, weights=weights)
+    fields = dict(eval_fields)
+    if ddim_steps is not None:
+        fields["ddim_steps"] = ddim_steps
+    ecfg = replace(model.config, **{f"eval.{k}": v for k, v in fields.items()}).eval
+    scenes = ev_lib.SceneSet(shards, ecfg, model.config.model, verify=verify)
+    msampler = ev_lib.ModelSampler.for_eval(
+        model, ecfg, scenes.batch_size, scenes.records, guidance=spec
+    )
+    results = []
+    for w in guide_weights:
+        msampler.set_weights({c: float(w) for c in spec.config.costs})
+        res = ev_lib.timed_pass(model, scenes, ecfg, msampler=msampler)
+        res["weight"] = float(w)
+        results.append(res)
+        if progress:
+            p = res["predictors"][ev_lib.MODEL]
+            print(
+                f"weight {w:g}: realism meta {p['realism_meta_metric']['mean']:.4f}, collision "
+                f"{p['simulated_collision_rate']['mean']:.4f}, off-road "
+                f"{p['simulated_offroad_rate']['mean']:.4f}, "
+                f"{1e3 * res['sample_s_per_scene']:.1f} ms/scene",
+                file=sys.stderr,
+            )
+    summary = {
+        "run": {
+            "checkpoint": model.source,
+            "shards": str(shards),
+            "subset": ecfg.subset,
+            "samples": ecfg.num_samples,
+            "ddim_steps": ecfg.ddim_steps,
+            "batch_size": scenes.batch_size,
+            "config": ecfg.wosac_config,
+            "seed": ecfg.seed,
+            "representation": model.config.model.representation,
+            "num_scenes": len(scenes.records),
+            "guidance": ev_lib.guidance_summary(spec),
+        },
+        "results": results,
+    }
+    if out is not None:
+        out = pathlib.Path(out)
+        slim = {
+            "run": summary["run"],
+            "results": [{k: v for k, v in r.items() if k != "rows"} for r in results],
+        }
+        outputs.write_json(out / "guide_sweep.json", slim)
+        outputs.write_text(out / "guide_sweep.md", guide_markdown(summary))
+        guide_plot(summary, out / "guide_sweep.png")
+    return summary
+
+
+GUIDE_TABLE = (
+    ("simulated_collision_rate", "Collision rate", 4),
+    ("simulated_offroad_rate", "Off-road rate", 4),
+    ("realism_meta_metric", "Realism meta", 4),
+    ("kinematic_metrics", "Kinematic", 4),
+    ("interactive_metrics", "Interactive", 4),
+    ("map_based_metrics", "Map", 4),
+    ("min_ade", "minADE (m)", 3),
+)
+
+
+def guide_markdown(summary: Mapping[str, Any]) -> str:
+    run, g = summary["run"], summary["run"]["guidance"]
+    lines = [
+        "# Guidance weight sweep",
+        "",
+        f"Checkpoint `{run['checkpoint']}` ({run['representation']}), shards `{run['shards']}`, "
+        f"subset `{run['subset']}` ({run['num_scenes']} scenes), {run['samples']} samples x "
+        f"{run['ddim_steps']} DDIM steps, batch {run['batch_size']}, WOSAC config "
+        f"{run['config']}. Costs {', '.join(g['costs'])} (each at the row's weight), mode "
+        f"{g['mode']}, last steps {g['last_steps'] or 'all'}, {g['inner_steps']} inner step(s), "
+        f"clip {g['max_step']} m. Weight 0 is the unguided sampler.",
+        "",
+        "| Weight | " + " | ".join(h for _, h, _ in GUIDE_TABLE) + " | Sampling (ms/scene) |",
+        "|---" * (len(GUIDE_TABLE) + 2) + "|",
+    ]
+    for r in summary["results"]:
+        cells = [f"{_mean(r, f):.{d}f}" for f, _, d in GUIDE_TABLE]
+        lines.append(
+            f"| {r['weight']:g} | "
+            + " | ".join(cells)
+            + f" | {1e3 * r['sample_s_per_scene']:.1f} |"
+        )
+    lines += [
+        "",
+        "Collision / off-road rate: the WOSAC features' fraction of sampled evaluated agents that "
+        "collide / leave the road at some step (mean over scenes).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def guide_plot(summary: Mapping[str, Any], path: pathlib.Path | None = None):
+    """Collision and off-road rate, realism meta metric and minADE against the guidance weight
+    (symlog x: weight 0 = unguided is on the axis)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = summary["results"]
+    w = [r["weight"] for r in res]
+    panels = (
+        ("simulated_collision_rate", "collision rate"),
+        ("simulated_offroad_rate", "off-road rate"),
+        ("realism_meta_metric", "realism meta metric"),
+        ("min_ade", "minADE (m)"),
+    )
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
+    positive = [x for x in w if x > 0]
+    lin = min(positive) if positive else 1.0
+    for ax, (field, label) in zip(axes, panels):
+        ys = [_mean(r, field) for r in res]
+        ax.plot(w, ys, "o-", color="tab:blue", label="guided")
+        if 0.0 in w:
+            ax.axhline(ys[w.index(0.0)], color="0.5", ls="--", lw=1, label="unguided (weight 0)")
+        ax.set_xscale("symlog", linthresh=lin)
+        ax.set_xticks(w)
+        ax.set_xticklabels([f"{x:g}" for x in w])
+        ax.set_xlabel("guidance weight")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    g = summary["run"]["guidance"]
+    fig.suptitle(
+        f"Guidance {'+'.join(g['costs'])} ({g['mode']} mode), {summary['run']['num_scenes']} "
+        f"scenes, {summary['run']['samples']} samples x {summary['run']['ddim_steps']} steps"
+    )
+    fig.tight_layout()
+    if path is not None:
+        from epd_jax import outputs
+
+        outputs.write_with(pathlib.Path(path), lambda p: fig.savefig(p, dpi=110, format="png"))
+        plt.close(fig)
+    return fig
 
 
 def _mean(res, field):
@@ -273,7 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", required=True, help="export / run directory / weights")
     ap.add_argument("--shards", required=True)
     ap.add_argument(
-        "--ddim-steps", default="1,2,5,10,20,50,100", help="comma list of K (divisors of 1000)"
+        "--ddim-steps",
+        default=None,
+        help="comma list of K (divisors of 1000; default 1,2,5,10,20,50,100); with "
+        "--guide-weights one K (default: the model's eval.ddim_steps)",
     )
     ap.add_argument("--samples", type=int)
     ap.add_argument("--subset")
@@ -288,6 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--out", default="sweep_out")
     ap.add_argument("--quiet", action="store_true")
+    cli.add_guidance_args(ap, sweep=True)
     return cli.add_common_args(ap)
 
 
@@ -297,7 +474,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from epd_jax.config import eval_overrides
 
     try:
-        ks = [int(s) for s in args.ddim_steps.split(",") if s.strip()]
+        ks = [int(s) for s in (args.ddim_steps or DEFAULT_KS).split(",") if s.strip()]
     except ValueError:
         print(
             f"sweep: --ddim-steps {args.ddim_steps!r}: expected a comma list of integers",
@@ -313,6 +490,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "postprocess": False if args.no_postprocess else None,
     }
     try:
+        if args.guide_weights is not None:
+            gw = [cli._number(x, "--guide-weights") for x in args.guide_weights.split(",") if x]
+            spec = cli.guidance_from_args(args)
+            summary = guide_sweep(
+                args.checkpoint,
+                args.shards,
+                spec,
+                gw,
+                ddim_steps=ks[0] if args.ddim_steps else None,
+                out=args.out,
+                progress=not args.quiet,
+                weights=args.weights,
+                verify=not args.no_verify,
+                **eval_overrides(flags, args.set),
+            )
+            print(guide_markdown(summary))
+            return 0
         summary = sweep(
             args.checkpoint,
             args.shards,

@@ -125,6 +125,56 @@ def test_collision_hand_cases():
     np.testing.assert_allclose(np.asarray(got), [(0.6 * math.sqrt(2) + 0.3 - 1.0) ** 2], rtol=1e-5)
 
 
+def test_collision_neighbours_equal_the_dense_cost():
+    """The nearest-neighbour form: all neighbours (N = A - 1) and a small N on a scene whose
+    overlapping pairs are all near give the dense cost, each pair counted once; a far pair left
+    out of every list is dropped (hand case: 3 overlapping agents in a row, 2 far away)."""
+    pos = [[0, 0], [4, 0], [8, 0], [200, 0], [203, 1]]
+    rng = np.random.default_rng(3)
+    traj = _static(pos, s=3, t=4) + rng.normal(0, 0.3, (3, 5, 4, 2)).astype(np.float32)
+    heading = rng.normal(0, 0.1, (3, 5, 4)).astype(np.float32)
+    scene = gc.guidance_scene(_record(pos))
+    fut = _fut(traj, heading)
+    dense = np.asarray(gc.collision(fut, scene))
+    assert np.all(dense > 1.0)  # the test is not vacuous
+    for n in (4, 2, 1):
+        got = np.asarray(gc.collision(fut, scene, neighbors=n))
+        np.testing.assert_allclose(got, dense, rtol=1e-5, err_msg=f"neighbors={n}")
+    # Gradients agree too (the neighbour choice carries no gradient).
+    g_dense = jax.grad(lambda t: jnp.sum(gc.collision({**fut, "traj": t}, scene)))(traj)
+    g_nb = jax.grad(lambda t: jnp.sum(gc.collision({**fut, "traj": t}, scene, neighbors=2)))(traj)
+    np.testing.assert_allclose(np.asarray(g_nb), np.asarray(g_dense), rtol=1e-4, atol=1e-5)
+    # One neighbour each for a triangle of three mutually overlapping cars: the pair the lists
+    # miss is dropped, the others count once (independent numpy sum over the listed pairs).
+    tri = [[0, 0], [3.0, 0], [1.5, 0.8]]
+    sc3 = gc.guidance_scene(_record(tri))
+    f3 = _fut(_static(tri, t=1))
+    pair_cost = {}
+    for i in range(3):
+        for j in range(i + 1, 3):
+            sel = np.zeros(3, bool)
+            sel[[i, j]] = True
+            pair_cost[(i, j)] = float(gc.collision(f3, sc3, agents=sel)[0])
+    d = {(i, j): np.hypot(*np.subtract(tri[i], tri[j])) for i in range(3) for j in range(3)}
+    nearest = {i: min((j for j in range(3) if j != i), key=lambda j: d[i, j]) for i in range(3)}
+    listed = {tuple(sorted((i, nearest[i]))) for i in range(3)}
+    want = sum(pair_cost[p] for p in listed)
+    got = float(gc.collision(f3, sc3, neighbors=1)[0])
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert got < float(gc.collision(f3, sc3)[0])
+
+
+def test_collision_step_stride():
+    """``step_stride=k`` penalises steps k-1, 2k-1, ... only (hand case: overlap at step 1)."""
+    traj = _static([[0, 0], [10, 0]], t=4)
+    traj[0, 1, 1] = [4.0, 0.0]  # overlaps at step 1 only
+    scene = gc.guidance_scene(_record([[0, 0], [10, 0]]))
+    full = float(gc.collision(_fut(traj), scene)[0])
+    assert full > 0
+    assert float(gc.collision(_fut(traj), scene, step_stride=2)[0]) == pytest.approx(full)
+    assert float(gc.collision(_fut(traj), scene, step_stride=3)[0]) == 0.0
+
+
 @pytest.mark.parametrize("pair", [("vehicle", "vehicle"), ("bus", "pedestrian")])
 def test_collision_positive_wherever_the_metric_boxes_overlap(pair):
     """The disc cover contains each box: any overlap by the metric's exact rectangle signed

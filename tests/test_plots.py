@@ -315,3 +315,77 @@ def test_sweep_plot_writes_png(tmp_path):
     sweep.plot(_summary(), out)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sweep.png"]
+
+
+# --------------------------------------------------------------------------------------------
+# plot_predictions: unguided vs guided side by side
+# --------------------------------------------------------------------------------------------
+
+
+def _scene_axes(fig):
+    """The scene panels of a figure: equal-aspect axes with the scene frame's x label."""
+    return [a for a in fig.axes if a.get_aspect() == 1.0 and "scene frame" in a.get_xlabel()]
+
+
+def test_predictions_with_guided_write_side_by_side_scene(tmp_path, monkeypatch):
+    rec = _record()
+    glob, head = _samples(rec)
+    guided = glob + 0.5  # a visibly different second set of samples
+    preds = {
+        "model": {"global_xy": glob, "global_heading": head},
+        "model_guided": {"global_xy": guided, "global_heading": head},
+    }
+    written = {}
+    finish = plots._finish
+
+    def keep(fig, path):  # the figures as written, for their artists
+        if path is not None:
+            written[path.name] = fig
+        return finish(fig, path)
+
+    monkeypatch.setattr(plots, "_finish", keep)
+    plots.plot_predictions(rec, preds, tmp_path)
+    out = tmp_path / "synthetic_guided.png"
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "synthetic_guided.png",
+        "synthetic_model_kinematics.png",
+        "synthetic_model_scene.png",
+    ]
+    fig = written["synthetic_guided.png"]
+    left, right = _scene_axes(fig)
+    assert left.get_position().x0 < right.get_position().x0
+    assert left.get_xlim() == right.get_xlim() and left.get_ylim() == right.get_ylim()
+    assert "model" in left.get_title() and "unguided" in left.get_title()
+    assert "model_guided" in right.get_title()
+    # each panel draws its own predictor's samples, with the single-scene figure's styling
+    for ax, xy in ((left, glob), (right, guided)):
+        scene = geometry.to_frame(xy, ORIGIN, THETA)
+        samples = [ln.get_xydata() for ln in ax.get_lines() if ln.get_gid() == "sample"]
+        assert len(samples) == len(scene) * len(AGENTS)
+        assert any(np.allclose(s, scene[0, 0]) for s in samples)
+        assert [ln for ln in ax.get_lines() if ln.get_gid() == "focal"]
+        assert [ln for ln in ax.get_lines() if ln.get_gid() == "av"]
+        assert [ln for ln in ax.get_lines() if ln.get_gid() == "ground_truth"]
+    # one legend for the pair, right of the guided panel, with the single figure's entries
+    assert left.get_legend() is None
+    texts = [t.get_text() for t in right.get_legend().get_texts()]
+    assert "focal agent" in texts and "AV (ego vehicle)" in texts
+
+
+def test_predictions_without_guided_write_no_side_by_side(tmp_path):
+    rec = _record()
+    glob, head = _samples(rec)
+    plots.plot_predictions(rec, {"model": {"global_xy": glob, "global_heading": head}}, tmp_path)
+    assert not (tmp_path / "synthetic_guided.png").exists()
+
+
+def test_scene_into_given_axes_keeps_the_single_figure_view():
+    rec = _record()
+    glob = _samples(rec)[0]
+    alone = plots.plot_scene(rec, glob).axes[0]
+    fig, ax = plt.subplots()
+    assert plots.plot_scene(rec, glob, ax=ax) is fig
+    assert fig.axes == [ax]  # no new axes
+    assert ax.get_xlim() == alone.get_xlim() and ax.get_ylim() == alone.get_ylim()
+    assert len(ax.get_lines()) == len(alone.get_lines())
