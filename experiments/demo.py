@@ -1,5 +1,6 @@
 """The one-command demo: ``python -m experiments.demo [--out DIR] [--scenes N] [--steps N]
-[--model smoke|small|full] [--priors DIR] [--tiny]``.
+[--model smoke|small|full] [--priors DIR] [--tiny]``, or ``python -m experiments.demo --pretrained
+NAME [--out DIR] [--priors DIR]`` to evaluate a shipped model (``models/NAME``) without training.
 
 Without downloading any dataset it runs the whole pipeline on a laptop-sized budget (default:
 about 10 minutes on an idle 2-core machine, BENCHMARKS "The demo"; ``--tiny``: the test
@@ -18,6 +19,11 @@ configuration, 2-3 CPU-minutes, nearly all of it XLA compiles):
                             against the constant-velocity and logged-replay baselines, on the SUMO
                             validation scenes, the sensor-log scenes and the real A2 scenario.
   7. report                 ``report.md`` (+ the eval helper's PNG plots) under ``--out``.
+
+With ``--pretrained NAME`` (a shipped model, ``epd_jax.checkpoint.shipped_models()``, or the path
+of an export) the stages sumo-train and train are skipped; the priors are ``--priors DIR`` or the
+published ones (``shared/data/priors``, never estimated); only the evaluation splits are prepared,
+at the model's own record caps; the eval scores the shipped weights (about two minutes in all).
 
 Every stage writes into its own folder and finishes by writing ``DONE.json`` holding its *key* (its
 settings plus the keys of the stages it reads). A rerun skips a stage whose ``DONE.json`` key matches,
@@ -82,6 +88,8 @@ class DemoSettings:
       val_during_training: pass the SUMO validation shards to the training loop (its monitor).
       progress: the tools' progress bars (stderr).
       tiny: the test configuration (recorded in the report).
+      pretrained: a shipped model's name (``models/<name>``) or an export's path: no training,
+        the model's own record caps, published priors unless ``priors`` (see ``run_demo``).
     """
 
     out: pathlib.Path = pathlib.Path("demo_out")
@@ -109,6 +117,7 @@ class DemoSettings:
     val_during_training: bool = True
     progress: bool = True
     tiny: bool = False
+    pretrained: str | None = None
 
 
 TINY = dict(
@@ -454,6 +463,130 @@ def model_config(s: DemoSettings):
     return get_config(name, **overrides)
 
 
+# --pretrained: a shipped model instead of training one
+
+PUBLISHED_PRIORS = SHARED / "data" / "priors"  # the A2 priors the shipped models were trained with
+TRAINING_FLAGS = (
+    "--scenes",
+    "--steps",
+    "--model",
+)  # they configure training: not with --pretrained
+
+
+def pretrained_folder(name: str) -> pathlib.Path:
+    """The export folder of ``--pretrained NAME``: a shipped model (``models/NAME``,
+    ``epd_jax.checkpoint.resolve``) or the path of an exported model (a folder with ``params/``).
+
+    Raises:
+      DemoError: one line naming ``name`` and the shipped models.
+    """
+    from epd_jax import checkpoint
+
+    path = checkpoint.resolve(name)
+    if not (path / "params").is_dir():
+        names = ", ".join(checkpoint.shipped_models()) or "none"
+        raise DemoError(
+            f"--pretrained {name}: not a shipped model nor an exported model's folder (shipped "
+            f"models in {checkpoint.MODELS_DIR}: {names})"
+        )
+    return path
+
+
+def params_sha256(folder: pathlib.Path) -> str:
+    """sha256 of the files of an export's ``params/`` (names and bytes), read without JAX: the
+    eval's key, so a replaced model is evaluated again."""
+    h = hashlib.sha256()
+    root = pathlib.Path(folder) / "params"
+    for f in sorted(q for q in root.rglob("*") if q.is_file()):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 24), b""):
+                h.update(block)
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def prep_degrees() -> dict[str, int]:
+    """The polynomial degrees ``python -m data_prep av2`` prepares shards with when none is given
+    (the demo gives none): {hist_degree, fut_degree, map_degree}."""
+    from data_prep.__main__ import add_degree_args
+
+    p = argparse.ArgumentParser(add_help=False)
+    add_degree_args(p)
+    return dict(vars(p.parse_args([])))
+
+
+def pretrained_settings(s: DemoSettings) -> tuple[DemoSettings, pathlib.Path]:
+    """``s`` with the pretrained model's record caps and the priors to prepare its shards with
+    (``--priors`` or the published ones), and the model's export folder. Reads the model's saved
+    config only (no array).
+
+    Raises:
+      DemoError: an unknown model, a model whose polynomial degrees are not the shards', or no
+        priors.
+    """
+    from epd_jax import checkpoint
+
+    folder = pretrained_folder(s.pretrained)
+    try:
+        cfg = checkpoint.saved_config(folder)
+    except checkpoint.CheckpointError as e:
+        raise DemoError(f"--pretrained {s.pretrained}: {e}") from e
+    for field, degree in prep_degrees().items():
+        got = getattr(cfg.model, field)
+        if got != degree:
+            raise DemoError(
+                f"--pretrained {s.pretrained}: the model's model.{field} is {got}, the demo's "
+                f"shards are prepared at degree {degree} (`python -m data_prep av2`'s default): "
+                f"evaluate it with `python -m experiments.eval` on shards prepared with "
+                f"--{field.replace('_', '-')} {got}"
+            )
+    if s.priors is not None and not pathlib.Path(s.priors).is_dir():
+        raise DemoError(f"priors: --priors {s.priors} does not exist")
+    priors = s.priors if s.priors is not None else PUBLISHED_PRIORS
+    if not pathlib.Path(priors).is_dir():
+        raise DemoError(
+            f"priors: --pretrained {s.pretrained} prepares its shards with the published A2 "
+            f"priors, and {PUBLISHED_PRIORS} does not exist (set EPD_SHARED or give --priors DIR, "
+            f"a priors root holding argoverse2/<family>/...)"
+        )
+    s = dataclasses.replace(
+        s,
+        priors=pathlib.Path(priors),
+        max_agents=cfg.data.max_agents,
+        max_map_elements=cfg.data.max_map_elements,
+    )
+    return s, folder
+
+
+def model_summary(name: str, folder: pathlib.Path, model) -> dict[str, Any]:
+    """What the report says about a pretrained model (from its loaded weights and config)."""
+    import jax
+    import numpy as np
+
+    from epd_jax import checkpoint
+
+    cfg, m = model.config, model.config.model
+    num_params = int(sum(np.size(x) for x in jax.tree.leaves(model.params)))
+    readme = pathlib.Path(folder) / "README.md"
+    try:  # a shipped model: models/<name>/README.md as written in the repository
+        rel = pathlib.Path(folder).resolve().relative_to(checkpoint.MODELS_DIR.resolve().parent)
+        where = rel.as_posix()
+    except ValueError:
+        where = str(folder)
+    trained = f", {model.step} steps" if model.step is not None else ""
+    return {
+        "name": name,
+        "folder": str(folder),
+        "card": f"{where}/README.md" if readme.is_file() else where,
+        "num_params": num_params,
+        "config": f"config `{cfg.name}`: width {m.hidden}, {m.num_encoder_layers} map / "
+        f"{m.num_denoiser_layers} denoiser layers, {m.representation} representation, "
+        f"{m.prediction}-prediction, diffusion units of {m.x0_scale:g} m; trained at "
+        f"{cfg.data.max_agents} agents / {cfg.data.max_map_elements} map elements{trained}",
+    }
+
+
 # --------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------
@@ -471,8 +604,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out",
         type=pathlib.Path,
-        default=pathlib.Path("demo_out"),
-        help="output root (default %(default)s); rerun with the same --out to resume",
+        default=None,
+        help="output root (default demo_out; with --pretrained NAME demo_NAME); rerun with the "
+        "same --out to resume",
+    )
+    p.add_argument(
+        "--pretrained",
+        default=None,
+        metavar="NAME",
+        help="evaluate a shipped model (models/NAME, e.g. sumo-ref-s) or an exported model's "
+        "folder instead of training one: no sumo-train / train stages, published priors unless "
+        "--priors, shards at the model's record caps",
     )
     p.add_argument(
         "--scenes",
@@ -498,7 +640,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--priors",
         type=pathlib.Path,
         default=None,
-        help="priors root (<root>/argoverse2/<family>/...) instead of estimating them",
+        help="priors root (<root>/argoverse2/<family>/...) instead of estimating them (with "
+        "--pretrained: instead of the published ones, shared/data/priors)",
     )
     p.add_argument(
         "--workers",
@@ -517,8 +660,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def settings_from_namespace(p: argparse.ArgumentParser, a: argparse.Namespace) -> DemoSettings:
+    """The settings of parsed arguments (usage errors through ``p.error``). ``--pretrained`` is
+    not looked up here (``pretrained_settings`` does it, in ``main`` / ``run_demo``)."""
+    if a.pretrained is not None:
+        given = [f for f in TRAINING_FLAGS if getattr(a, f[2:]) is not None]
+        if given:
+            p.error(
+                f"--pretrained does not train: {', '.join(given)} configure training "
+                f"(--pretrained takes --out, --priors, --workers, --seed and --tiny)"
+            )
+        if not a.pretrained.strip():
+            p.error("--pretrained: expected a model name")
     kw: dict[str, Any] = dict(TINY) if a.tiny else {}
-    kw.update(out=a.out, seed=a.seed, priors=a.priors, tiny=a.tiny)
+    if a.out is not None:
+        out = a.out
+    elif a.pretrained is not None:  # not demo_out: a trained demo's stages stay as they are
+        out = pathlib.Path(f"demo_{pathlib.Path(a.pretrained).name}")
+    else:
+        out = pathlib.Path("demo_out")
+    kw.update(out=out, seed=a.seed, priors=a.priors, tiny=a.tiny, pretrained=a.pretrained)
     if a.scenes is not None:
         kw.update(train_scenes=a.scenes, val_scenes=max(2, a.scenes // 4))
     for name in ("steps", "model", "workers"):
@@ -574,11 +734,21 @@ def stage_train(
 
 
 def stage_eval(
-    s: DemoSettings, export: pathlib.Path, shard_dirs: dict[str, pathlib.Path]
+    s: DemoSettings,
+    export: pathlib.Path,
+    shard_dirs: dict[str, pathlib.Path],
+    pretrained: str | None = None,
 ) -> tuple[dict, Callable]:
-    """``epd_jax.evaluate.evaluate`` of the trained model (its exported weights and settings) and
-    the constant-velocity and logged-replay baselines on every evaluation split."""
-    key = {"num_samples": s.num_samples, "ddim_steps": s.ddim_steps, "splits": sorted(shard_dirs)}
+    """``epd_jax.evaluate.evaluate`` of the trained model (its exported weights and settings), or
+    of the ``pretrained`` model at ``export``, and the constant-velocity and logged-replay
+    baselines on every evaluation split."""
+    key: dict[str, Any] = {
+        "num_samples": s.num_samples,
+        "ddim_steps": s.ddim_steps,
+        "splits": sorted(shard_dirs),
+    }
+    if pretrained is not None:  # a replaced model (other weights, same name) is evaluated again
+        key.update(pretrained=pretrained, params_sha256=params_sha256(export))
 
     def run(folder: pathlib.Path) -> dict:
         from epd_jax import checkpoint, outputs, plots
@@ -594,6 +764,8 @@ def stage_eval(
             plots=s.plots,
         )
         info: dict[str, Any] = {"params": {"params": str(export), "from": model.source}}
+        if pretrained is not None:
+            info["model"] = model_summary(pretrained, export, model)
         for name, shards_dir in shard_dirs.items():
             t0 = time.perf_counter()
             summary = ev_lib.evaluate(
@@ -645,14 +817,27 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
     from epd_jax import outputs
 
     res = r.results
-    tr, ev = res["train"].info, res["eval"].info
+    ev = res["eval"].info
+    tr = res["train"].info if "train" in res else {}  # none with --pretrained
+    pm = ev.get("model") if s.pretrained else None
+    if pm is not None:
+        configuration = (
+            f"Configuration: pretrained `{s.pretrained}`, no training"
+            f"{' (tiny evaluation settings)' if s.tiny else ''}; SUMO {s.val_scenes} validation "
+            f"scenes on `{s.val_network}` (seed {s.seed + 1}); record caps {s.max_agents} agents "
+            f"/ {s.max_map_elements} map elements (the model's)."
+        )
+    else:
+        configuration = (
+            f"Configuration: {'tiny (test)' if s.tiny else 'default'}; SUMO "
+            f"{s.train_scenes} training scenes on `{s.train_network}` (seed {s.seed}), "
+            f"{s.val_scenes} validation scenes on `{s.val_network}` (seed {s.seed + 1}); record "
+            f"caps {s.max_agents} agents / {s.max_map_elements} map elements."
+        )
     lines = [
         "# EP-Diffuser demo report",
         "",
-        f"Configuration: {'tiny (test)' if s.tiny else 'default'}; SUMO "
-        f"{s.train_scenes} training scenes on `{s.train_network}` (seed {s.seed}), "
-        f"{s.val_scenes} validation scenes on `{s.val_network}` (seed {s.seed + 1}); record "
-        f"caps {s.max_agents} agents / {s.max_map_elements} map elements.",
+        configuration,
         "",
         "## Stages",
         "",
@@ -667,20 +852,27 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
             f"{'reused' if st.skipped else 'ran'} | {st.info.get('summary', '')} |"
         )
     pri = res["priors"].info
+    lines += ["", "## Model", ""]
+    if pm is not None:
+        lines += [
+            f"- pretrained `{pm['name']}` (from {pm['card']}): {pm['num_params']:,} parameters, "
+            f"{pm['config']}. Not trained by this run (the stages sumo-train and train were "
+            f"skipped).",
+        ]
+    elif tr:
+        lines += [
+            f"- {tr['summary']}. This is a reduced budget (the paper trains the width-128 model "
+            f"for 64 epochs on 200k scenes): expect a model that has learned the scale of "
+            f"motion, not a competitive one.",
+            f'- Recipe (options of ours, README "Training"): v-prediction, diffusion units of '
+            f"{DEMO_X0_SCALE:g} m, EMA decay {ema_decay_for(s.steps):g} (EMA weights sampled); "
+            f"the loss below is the cumulative MSE of v.",
+            f"- Training loss {tr['first_loss']:.4f} (first logged step) -> "
+            f"{tr['last_loss']:.4f} (last)."
+            if tr.get("first_loss") is not None
+            else "- Training loss: not logged.",
+        ]
     lines += [
-        "",
-        "## Model",
-        "",
-        f"- {tr['summary']}. This is a reduced budget (the paper trains the width-128 model "
-        f"for 64 epochs on 200k scenes): expect a model that has learned the scale of "
-        f"motion, not a competitive one.",
-        f'- Recipe (options of ours, README "Training"): v-prediction, diffusion units of '
-        f"{DEMO_X0_SCALE:g} m, EMA decay {ema_decay_for(s.steps):g} (EMA weights sampled); "
-        f"the loss below is the cumulative MSE of v.",
-        f"- Training loss {tr['first_loss']:.4f} (first logged step) -> "
-        f"{tr['last_loss']:.4f} (last)."
-        if tr.get("first_loss") is not None
-        else "- Training loss: not logged.",
         f"- Priors: {'estimated from the SUMO training scenes' if pri['estimated'] else 'given'}"
         f" (`{pri['root']}`, sha256 {pri['sha256'][:12]}).",
         f"- Evaluation: {s.num_samples} DDIM samples ({s.ddim_steps} steps) per scene, "
@@ -718,17 +910,20 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
         if pngs:
             lines += [""] + [f"![{p.stem}]({os.path.relpath(p, folder)})" for p in pngs]
         lines.append("")
+    weights = (
+        f"- Training curve: `{tr['workdir']}/metrics.jsonl`; checkpoints: "
+        f"`{tr['workdir']}/checkpoints/`; exported weights: `{ev['params']['params']}`."
+        if tr
+        else f"- Weights: `{ev['params']['params']}`."
+    )
+    raws = [res[n].info["raw"] for n in ("sumo-train", "sumo-val", "sensor") if n in res]
     lines += [
         "## Where to look",
         "",
         f"- Plots: `{res['eval'].folder}/<split>/plots/` (scene overlays and focal-agent "
         f"kinematics of the first scenes of each split).",
-        f"- Training curve: `{tr['workdir']}/metrics.jsonl`; checkpoints: "
-        f"`{tr['workdir']}/checkpoints/`; exported weights: `{ev['params']['params']}`.",
-        f"- Scenario folders (A2 format): `{res['sumo-train'].info['raw']}`, "
-        f"`{res['sumo-val'].info['raw']}`"
-        + (f", `{res['sensor'].info['raw']}`" if "sensor" in res else "")
-        + ".",
+        weights,
+        "- Scenario folders (A2 format): " + ", ".join(f"`{x}`" for x in raws) + ".",
         f"- Shards and their manifests (skips, fit errors): `{res['shards'].folder}/<split>/`.",
         "- Rerun the same command to reuse every complete stage; change a setting and only "
         "the stages it affects rerun.",
@@ -740,7 +935,9 @@ def write_report(s: DemoSettings, r: "Runner", folder: pathlib.Path) -> pathlib.
 
 
 def stage_report(s: DemoSettings, r: "Runner") -> tuple[dict, Callable]:
-    key = {"tiny": s.tiny}
+    key: dict[str, Any] = {"tiny": s.tiny}
+    if s.pretrained is not None:
+        key["pretrained"] = s.pretrained
 
     def run(folder: pathlib.Path) -> dict:
         path = write_report(s, r, folder)
@@ -757,17 +954,39 @@ STAGES = ("sumo-train", "sumo-val", "sensor", "priors", "shards", "train", "eval
 
 
 def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, StageResult]:
-    """Runs (or resumes) every stage; returns the stage results by name."""
+    """Runs (or resumes) every stage; returns the stage results by name.
+
+    With ``s.pretrained`` the model is that one (``pretrained_settings``): sumo-train and train
+    are skipped, the priors are given, the shards are the evaluation splits' at the model's caps.
+    """
+    export = None
+    if s.pretrained is not None:  # before any work: an unknown model, no priors
+        s, export = pretrained_settings(s)
     out = pathlib.Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    log(
-        f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
-        f"; {s.train_scenes} training / {s.val_scenes} validation SUMO scenes, {s.model} model, "
-        f"{s.steps} steps)"
-    )
+    if export is not None:
+        log(
+            f"demo: output in {out.resolve()} (pretrained model {s.pretrained} from {export}: no "
+            f"training; {s.val_scenes} validation SUMO scenes, record caps {s.max_agents} agents "
+            f"/ {s.max_map_elements} map elements{', tiny evaluation' if s.tiny else ''})"
+        )
+    else:
+        log(
+            f"demo: output in {out.resolve()} ({'tiny test configuration' if s.tiny else 'default'}"
+            f"; {s.train_scenes} training / {s.val_scenes} validation SUMO scenes, {s.model} "
+            f"model, {s.steps} steps)"
+        )
     r = Runner(out, len(STAGES), log)
-    r.stage("sumo-train", *stage_sumo(s, "train"))
+
+    def skip(name: str, why: str) -> None:
+        r._k += 1
+        log(f"[{r._k}/{r.num_stages}] {name}: {why}, skipped")
+
+    if export is None:
+        r.stage("sumo-train", *stage_sumo(s, "train"))
+    else:
+        skip("sumo-train", f"pretrained model {s.pretrained}")
     r.stage("sumo-val", *stage_sumo(s, "val"))
     eval_splits = {"sumo-val": (pathlib.Path(r.results["sumo-val"].info["raw"]), "val")}
     have_sensor = s.sensor_logs is not None and pathlib.Path(s.sensor_logs).is_dir()
@@ -775,33 +994,40 @@ def run_demo(s: DemoSettings, log: Callable[[str], None] = print) -> dict[str, S
         r.stage("sensor", *stage_sensor(s))
         eval_splits["sensor"] = (pathlib.Path(r.results["sensor"].info["raw"]), "val")
     else:
-        r._k += 1
-        log(f"[{r._k}/{r.num_stages}] sensor: no sensor logs at {s.sensor_logs}, skipped")
+        skip("sensor", f"no sensor logs at {s.sensor_logs}")
     if s.a2_real is not None and pathlib.Path(s.a2_real).is_dir():
         eval_splits["a2-real"] = (pathlib.Path(s.a2_real), "val")
     else:
         log(f"  (no real A2 scenario at {s.a2_real}: it is left out of the evaluation)")
-    train_raw = pathlib.Path(r.results["sumo-train"].info["raw"])
-    r.stage("priors", *stage_priors(s, train_raw), needs=("sumo-train",))
+    if export is None:
+        train_raw = pathlib.Path(r.results["sumo-train"].info["raw"])
+        r.stage("priors", *stage_priors(s, train_raw), needs=("sumo-train",))
+        splits = {"train": (train_raw, "train"), **eval_splits}
+    else:  # given priors (the published ones by default): nothing is estimated
+        r.stage("priors", *stage_priors(s, pathlib.Path()))
+        splits = dict(eval_splits)
     priors_root = pathlib.Path(r.results["priors"].info["root"])
-    splits = {"train": (train_raw, "train"), **eval_splits}
     r.stage(
         "shards",
         *stage_shards(s, splits, priors_root),
         needs=tuple(n for n in ("sumo-train", "sumo-val", "sensor", "priors") if n in r.results),
     )
     sh = r.results["shards"].info
-    r.stage(
-        "train",
-        *stage_train(s, pathlib.Path(sh["train"]["dir"]), pathlib.Path(sh["sumo-val"]["dir"])),
-        needs=("shards",),
-    )
     eval_dirs = {n: pathlib.Path(sh[n]["dir"]) for n in eval_splits}
-    r.stage(
-        "eval",
-        *stage_eval(s, pathlib.Path(r.results["train"].info["export"]), eval_dirs),
-        needs=("shards", "train"),
-    )
+    if export is None:
+        r.stage(
+            "train",
+            *stage_train(s, pathlib.Path(sh["train"]["dir"]), pathlib.Path(sh["sumo-val"]["dir"])),
+            needs=("shards",),
+        )
+        r.stage(
+            "eval",
+            *stage_eval(s, pathlib.Path(r.results["train"].info["export"]), eval_dirs),
+            needs=("shards", "train"),
+        )
+    else:
+        skip("train", f"pretrained model {s.pretrained}")
+        r.stage("eval", *stage_eval(s, export, eval_dirs, s.pretrained), needs=("shards",))
     r.stage("report", *stage_report(s, r), needs=tuple(r.results))
     log(
         f"demo: finished in {time.perf_counter() - t_start:.1f} s; report: "
@@ -815,6 +1041,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     s = settings_from_namespace(p, args)
     cli.setup(args)  # the persistent compilation cache: a rerun or a second demo compiles little
+    if s.pretrained is not None:
+        try:  # a bad name is a bad argument: one line, exit 2, before any work
+            pretrained_folder(s.pretrained)
+        except DemoError as e:
+            return cli.fail("demo", e, args)
     try:
         run_demo(s)
     except DemoError as e:
