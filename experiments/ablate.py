@@ -1,34 +1,59 @@
-"""Ablations: train and evaluate a list of variants with the same data, seed, budget and evaluation.
+"""Ablations: train and evaluate a list of variants with the same data, seeds, budget and evaluation.
 
-    python -m experiments.ablate --spec FILE.json [--only NAME,...] [--quiet]
+    python -m experiments.ablate --spec FILE.json [--only NAME[/seed_S],...] [--status] [--quiet]
 
 Spec (JSON)::
 
     {"out": "ablations/run1",                 # results folder (relative to the spec file)
      "train_shards": "shards/train", "eval_shards": "shards/val",
+     "extra_eval": {"sensor": "shards/sensor", "womd": "shards/womd"},  # optional
      "config": "base",                        # experiments/configs name
      "set": {"train.max_steps": 2000, "train.batch_size": 32},   # shared overrides (the budget)
-     "seed": 2024,                            # forced on every variant (train.seed)
+     "seed": 2024,                            # forced on every variant (train.seed) ...
+     "seeds": [0, 1, 2],                      # ... or every variant once per seed (not both)
      "eval": {"samples": 32, "ddim_steps": 10, "subset": "all", "batch_size": 8,
               "config": "2024", "postprocess": true},
+     "_comment": "keys starting with '_' are notes, ignored (in variants too)",
      "variants": [
         {"name": "polynomial"},
         {"name": "sequence", "set": {"model.representation": "sequence"}},
         {"name": "sequence_wide", "set": {"model.representation": "sequence",
                                           "model.seq_embed_hidden": 1600}},
         {"name": "fut_degree_7", "set": {"model.fut_degree": 7},
-         "train_shards": "shards_deg7/train", "eval_shards": "shards_deg7/val"}]}
+         "train_shards": "shards_deg7/train", "eval_shards": "shards_deg7/val",
+         "extra_eval": {"sensor": "shards_deg7/sensor", "womd": null}}]}
 
-A variant may name its own shards (a degree change needs shards prepared with that degree; the
-manifest is checked against the variant's model config and a mismatch is an error naming the
-fields). Everything else (seed, step budget, batch size, evaluation scenes, S, K, WOSAC config) is
-shared. Per variant, in ``out/variants/<name>/``: ``config.json``, ``metrics.jsonl`` (train loss),
-``checkpoints/``, ``params/`` (the exported weights with the whole config, usable by
-``experiments.eval`` and ``experiments.sweep``), ``eval.json`` and ``result.json``. A variant with a ``result.json`` is
-finished and not redone (resumable: rerun the same command after an interruption; an unfinished
-variant restarts from scratch). ``out/comparison.{md,json,png}`` compare all variants: realism meta
-and its three parts, minADE (WOSAC and conventional), coverage, parameters, train time (compile
-excluded and reported apart), sampling time per scene.
+A variant may name its own shards (a degree change needs shards prepared with that degree, the
+evaluation sets included; the manifest is checked against the variant's model config and a
+mismatch is an error naming the fields) and its own ``extra_eval`` entries (merged over the spec's;
+``null`` drops a set for that variant). Everything else (seeds, step budget, batch size,
+evaluation scenes, S, K, WOSAC config) is shared; a variant may not set ``train.seed``, ``seed``
+or ``seeds``. ``data.*`` overrides must agree with the training shards' manifest (the model trains
+at the sizes of its training shards). The evaluation shards may be padded to other sizes than the
+training shards (``epd_jax.evaluate.check_shards_for_model``): nothing forces the training sizes
+onto them.
+
+A run is one (variant, seed). Its folder is ``out/variants/<name>/`` with ``"seed"`` and
+``out/variants/<name>/seed_<s>/`` with ``"seeds"``: ``config.json``, ``metrics.jsonl`` (train
+loss), ``checkpoints/``, ``params/`` (the exported weights with the whole config, usable by
+``experiments.eval`` and ``experiments.sweep``), ``eval.json``, ``eval_rows.jsonl``,
+``extra/<set>/{eval.json,eval_rows.jsonl}`` and ``result.json`` (the main evaluation's metrics and,
+under ``extra``, those of every extra evaluation set). A run with a ``result.json`` is finished and
+not retrained; an unfinished one resumes from its latest checkpoint (``loop.train_and_evaluate``
+with ``resume``: exact continuation; from scratch when it has none): rerun the same command after an
+interruption, in as many sessions as it takes. Runs go seed-major (every variant's seed 0, then
+seed 1, ...), so a partial run already compares all variants. A finished run that lacks an extra
+evaluation set of the spec (added later, or its shards were not there yet) is evaluated on it from
+its ``params/`` without retraining; an extra set whose shards do not exist yet is skipped with a
+warning and picked up by a later rerun. ``--status`` lists every run as finished (and which extra
+sets it has), in progress (latest checkpoint step) or not started, and runs nothing.
+
+``out/comparison.{md,json,png}`` compare the variants: realism meta and its three parts, minADE
+(WOSAC and conventional), coverage, parameters, train time (compile excluded and reported apart),
+sampling time per scene. With ``"seeds"``: one row per (variant, seed) and one aggregated row per
+variant (mean ± sample standard deviation over the seeds of the per-seed scene means, and their
+min–max), and per extra set a table of aggregated rows; the plot shows the per-variant means with
+the spread as error bars and every seed as a dot. The comparison is rewritten after every run.
 """
 
 from __future__ import annotations
@@ -54,12 +79,29 @@ COLUMNS = (
     ("min_ade", "minADE (m)", 3),
     ("coverage", "Coverage (m)", 3),
 )
-SPEC_KEYS = {"out", "train_shards", "eval_shards", "config", "set", "seed", "eval", "variants"}
+SPEC_KEYS = {
+    "out",
+    "train_shards",
+    "eval_shards",
+    "extra_eval",
+    "config",
+    "set",
+    "seed",
+    "seeds",
+    "eval",
+    "variants",
+}
+VARIANT_KEYS = {"name", "set", "train_shards", "eval_shards", "extra_eval"}
 EVAL_KEYS = {"samples", "ddim_steps", "subset", "batch_size", "config", "postprocess"}
 
 
 class AblationError(RuntimeError):
     """Bad spec or variant; the message names the spec file and the problem."""
+
+
+def _notes(keys) -> set:
+    """Keys starting with "_" are notes ("_comment"), never settings."""
+    return {k for k in keys if isinstance(k, str) and k.startswith("_")}
 
 
 # --------------------------------------------------------------------------------------------
@@ -68,7 +110,10 @@ class AblationError(RuntimeError):
 
 
 def load_spec(path) -> dict:
-    """Reads and validates a spec; relative paths are resolved against the spec's folder."""
+    """Reads and validates a spec; relative paths are resolved against the spec's folder.
+
+    The returned dict carries ``_path`` (the spec file) and ``_seeds`` (the seeds of ``"seeds"``,
+    or None for a single-seed spec); keys starting with "_" in the file are dropped."""
     path = pathlib.Path(path)
     try:
         spec = json.loads(path.read_text())
@@ -76,6 +121,9 @@ def load_spec(path) -> dict:
         raise AblationError(f"{path}: spec file not found") from None
     except json.JSONDecodeError as e:
         raise AblationError(f"{path}: invalid JSON ({e})") from e
+    if not isinstance(spec, dict):
+        raise AblationError(f"{path}: a spec is a JSON object")
+    spec = {k: v for k, v in spec.items() if k not in _notes(spec)}
     unknown = sorted(set(spec) - SPEC_KEYS)
     if unknown:
         raise AblationError(f"{path}: unknown keys {unknown} (allowed {sorted(SPEC_KEYS)})")
@@ -85,13 +133,35 @@ def load_spec(path) -> dict:
     bad_eval = sorted(set(spec.get("eval", {})) - EVAL_KEYS)
     if bad_eval:
         raise AblationError(f"{path}: unknown eval keys {bad_eval} (allowed {sorted(EVAL_KEYS)})")
-    names = [v.get("name") for v in spec["variants"]]
+    seeds = None
+    if "seed" in spec and "seeds" in spec:
+        raise AblationError(f"{path}: give 'seed' or 'seeds', not both")
+    if "seeds" in spec:
+        seeds = spec["seeds"]
+        if (
+            not isinstance(seeds, list)
+            or not seeds
+            or any(not isinstance(s, int) or isinstance(s, bool) for s in seeds)
+        ):
+            raise AblationError(f"{path}: 'seeds' must be a non-empty list of integers")
+        if len(set(seeds)) != len(seeds):
+            raise AblationError(f"{path}: duplicate seeds {seeds}")
+    variants = spec["variants"]
+    if not isinstance(variants, list) or any(not isinstance(v, dict) for v in variants):
+        raise AblationError(f"{path}: 'variants' must be a list of objects")
+    variants = [{k: x for k, x in v.items() if k not in _notes(v)} for v in variants]
+    names = [v.get("name") for v in variants]
     if not names or any(not isinstance(n, str) or not n or "/" in n for n in names):
         raise AblationError(f"{path}: every variant needs a non-empty 'name' without '/'")
     if len(set(names)) != len(names):
         raise AblationError(f"{path}: duplicate variant names {names}")
-    for v in spec["variants"]:
-        extra = sorted(set(v) - {"name", "set", "train_shards", "eval_shards"})
+    for v in variants:
+        if "seed" in v or "seeds" in v:
+            raise AblationError(
+                f"{path}: variant {v['name']!r} sets its own seed(s); the seeds are shared "
+                "(spec 'seed' / 'seeds')"
+            )
+        extra = sorted(set(v) - VARIANT_KEYS)
         if extra:
             raise AblationError(f"{path}: variant {v['name']!r} has unknown keys {extra}")
         if "train.seed" in v.get("set", {}):
@@ -103,20 +173,76 @@ def load_spec(path) -> dict:
     def res(p):
         return str((base / p).resolve()) if p is not None else None
 
+    def res_extra(d, where: str, nulls: bool) -> dict:
+        if not isinstance(d, dict):
+            raise AblationError(f"{path}: {where} 'extra_eval' must map set names to shard folders")
+        out = {}
+        for k, p in d.items():
+            if not isinstance(k, str) or not k or "/" in k:
+                raise AblationError(f"{path}: {where} extra_eval name {k!r}: non-empty, no '/'")
+            if p is None and nulls:
+                out[k] = None
+            elif isinstance(p, str) and p:
+                out[k] = res(p)
+            else:
+                raise AblationError(f"{path}: {where} extra_eval {k!r}: a shard folder path")
+        return out
+
     spec = dict(spec)
     spec["out"] = res(spec["out"])
     spec["train_shards"], spec["eval_shards"] = res(spec["train_shards"]), res(spec["eval_shards"])
+    spec["extra_eval"] = res_extra(spec.get("extra_eval", {}), "spec", nulls=False)
     spec["variants"] = [
-        dict(v, train_shards=res(v.get("train_shards")), eval_shards=res(v.get("eval_shards")))
-        for v in spec["variants"]
+        dict(
+            v,
+            train_shards=res(v.get("train_shards")),
+            eval_shards=res(v.get("eval_shards")),
+            extra_eval=res_extra(v.get("extra_eval", {}), f"variant {v['name']!r}", nulls=True),
+        )
+        for v in variants
     ]
     spec["_path"] = str(path)
+    spec["_seeds"] = seeds
     return spec
 
 
-def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
-    """The variant's Config: named config + shared overrides + variant overrides, the spec's seed,
-    and the data sizes of its training shards."""
+def extra_sets(spec: Mapping[str, Any], variant: Mapping[str, Any]) -> dict[str, str]:
+    """{set name: shard folder} of a variant's extra evaluation sets (spec order, then its own)."""
+    sets = dict(spec.get("extra_eval", {}))
+    for k, p in variant.get("extra_eval", {}).items():
+        if p is None:
+            sets.pop(k, None)
+        else:
+            sets[k] = p
+    return sets
+
+
+def all_extra_names(spec: Mapping[str, Any]) -> list[str]:
+    names: list[str] = []
+    for v in spec["variants"]:
+        names += [k for k in extra_sets(spec, v) if k not in names]
+    return names
+
+
+def run_seeds(spec: Mapping[str, Any]) -> list[int | None]:
+    """The seeds every variant runs with: the ``"seeds"`` list, or ``[None]`` for a single-seed
+    spec (its ``"seed"``, else the config's ``train.seed``)."""
+    return list(spec["_seeds"]) if spec.get("_seeds") else [None]
+
+
+def run_dir(spec: Mapping[str, Any], name: str, seed: int | None) -> pathlib.Path:
+    d = pathlib.Path(spec["out"]) / "variants" / name
+    return d if seed is None else d / f"seed_{seed}"
+
+
+def run_label(name: str, seed: int | None) -> str:
+    return name if seed is None else f"{name}/seed_{seed}"
+
+
+def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes, seed=None):
+    """The variant's Config: named config + shared overrides + variant overrides, the seed
+    (``seed``, else the spec's ``"seed"``, else the config's), and the data sizes of its training
+    shards (``data.*`` overrides must agree with them)."""
     from epd_jax.config import replace
     from experiments.configs.base import get_config
 
@@ -127,68 +253,171 @@ def variant_config(spec: Mapping[str, Any], variant: Mapping[str, Any], sizes):
         raise AblationError(
             f"{spec['_path']}: variant {variant['name']!r}: bad override ({e})"
         ) from e
-    seed = int(spec.get("seed", cfg.train.seed))
-    return replace(cfg, **{"train.seed": seed}, data=sizes)
+    bad = [
+        f"{k}={v!r} (shards: {getattr(sizes, k[5:], None)!r})"
+        for k, v in overrides.items()
+        if k.startswith("data.") and getattr(sizes, k[5:], None) != v
+    ]
+    if bad:
+        raise AblationError(
+            f"{spec['_path']}: variant {variant['name']!r}: {', '.join(bad)} disagree with the "
+            "training shards' manifest (the model trains at its training shards' sizes)"
+        )
+    if seed is None:
+        seed = spec.get("seed", cfg.train.seed)
+    return replace(cfg, **{"train.seed": int(seed)}, data=sizes)
 
 
-# --------------------------------------------------------------------------------------------
-# One variant
-# --------------------------------------------------------------------------------------------
-
-
-def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: bool) -> dict:
-    """Trains (``epd_jax.loop``), exports and evaluates (``epd_jax.evaluate``) one variant; writes
-    and returns its result."""
-    from epd_jax import checkpoint, data, loop, outputs
-    from epd_jax import evaluate as ev_lib
-    from epd_jax.config import replace
-    from epd_jax.schema import SceneSizes
-
-    name = variant["name"]
-    workdir = pathlib.Path(spec["out"]) / "variants" / name
-    if workdir.exists():  # unfinished earlier attempt: restart cleanly
-        shutil.rmtree(workdir)
-    workdir.mkdir(parents=True)
-    train_shards = variant.get("train_shards") or spec["train_shards"]
-    eval_shards = variant.get("eval_shards") or spec["eval_shards"]
-    sizes = SceneSizes.from_dict(data.read_manifest(train_shards)["sizes"])
-    cfg = variant_config(spec, variant, sizes)
-    if progress:
-        print(f"[{name}] training ({cfg.model.representation}, {train_shards})", file=sys.stderr)
-    tr = loop.train_and_evaluate(
-        cfg,
-        train_shards,
-        None,
-        workdir,
-        export_to=workdir / "params",
-        progress=False,
-        log=_logger(progress, name),
-    )
+def eval_fields(spec: Mapping[str, Any], seed: int | None) -> dict:
+    """``eval.*`` settings of every evaluation of a run (main and extra sets)."""
     e = dict(spec.get("eval", {}))
-    eval_fields = {
+    return {
         "num_samples": int(e.get("samples", 32)),
         "ddim_steps": int(e.get("ddim_steps", 10)),
         "subset": e.get("subset", "all"),
         "batch_size": int(e.get("batch_size", 8)),
         "wosac_config": str(e.get("config", "2024")),
         "postprocess": bool(e.get("postprocess", True)),
-        "seed": int(spec.get("seed", 0)),
+        "seed": int(seed if seed is not None else spec.get("seed", 0)),
     }
-    model = checkpoint.load_model(tr.export)
-    ecfg = replace(model.config, **{f"eval.{k}": v for k, v in eval_fields.items()}).eval
-    if progress:
-        print(
-            f"[{name}] evaluating ({eval_shards}, S={ecfg.num_samples}, K={ecfg.ddim_steps})",
-            file=sys.stderr,
-        )
-    res = ev_lib.timed_pass(model, ev_lib.SceneSet(eval_shards, ecfg, cfg.model), ecfg)
-    outputs.write_jsonl(workdir / "eval_rows.jsonl", res["rows"])
-    metrics = {
+
+
+# --------------------------------------------------------------------------------------------
+# One run (variant, seed)
+# --------------------------------------------------------------------------------------------
+
+
+def checkpoint_step(workdir: pathlib.Path) -> int | None:
+    """The latest complete checkpoint step of a run folder (None: none), read from the folder
+    names only (nothing is opened)."""
+    d = pathlib.Path(workdir) / "checkpoints"
+    steps = (
+        [int(p.name) for p in d.glob("*") if p.is_dir() and p.name.isdigit()] if d.is_dir() else []
+    )
+    return max(steps) if steps else None
+
+
+def evaluate_on(model, shards, ecfg, model_cfg) -> dict:
+    """One evaluation pass (``epd_jax.evaluate.timed_pass``) of ``model`` on ``shards``. The shards
+    may be padded to other sizes than the training shards; schema, degrees and history steps
+    must match the model."""
+    from epd_jax import evaluate as ev_lib
+
+    return ev_lib.timed_pass(model, ev_lib.SceneSet(shards, ecfg, model_cfg), ecfg)
+
+
+def _metrics(res: Mapping[str, Any]) -> dict:
+    from epd_jax import evaluate as ev_lib
+
+    return {
         f: res["predictors"][ev_lib.MODEL].get(f, {"mean": math.nan, "std": math.nan})
         for f, _, _ in COLUMNS
     }
+
+
+def _train_sessions(workdir: pathlib.Path, tr, resumed_from: int | None) -> list[dict]:
+    """The training sessions of a run that ended (``train_sessions.json``), this one appended:
+    from / to step, updates run, their time (compile excluded) and the first update's. A session
+    killed before its end is not in it (its updates after the last checkpoint are redone; those
+    before it are not timed). A run that starts from scratch starts the list anew."""
+    from epd_jax import outputs
+
+    path = workdir / "train_sessions.json"
+    sessions = []
+    if resumed_from is not None and path.is_file():
+        try:
+            sessions = [x for x in json.loads(path.read_text()) if x["to"] <= resumed_from]
+        except (ValueError, KeyError, TypeError):
+            sessions = []
+    sessions.append(
+        {
+            "from": resumed_from or 0,
+            "to": tr.steps,
+            "steps_run": tr.steps_run,
+            "train_s": tr.train_s,
+            "first_step_s": tr.first_step_s,
+        }
+    )
+    outputs.write_json(path, sessions, sort_keys=False)
+    return sessions
+
+
+def _final_loss(workdir: pathlib.Path, tr) -> float:
+    """Mean of the last 10 training losses; from ``metrics.jsonl`` when this call trained none
+    (a resume after the last update)."""
+    if tr.losses:
+        return tr.final_loss
+    losses = []
+    path = workdir / "metrics.jsonl"
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and isinstance(row.get("loss"), (int, float)):
+                losses.append(float(row["loss"]))
+    return float(np.mean(losses[-10:])) if losses else math.nan
+
+
+def run_variant(
+    spec: Mapping[str, Any], variant: Mapping[str, Any], progress: bool, seed: int | None = None
+) -> dict:
+    """Trains (``epd_jax.loop``; resuming from the run's latest checkpoint), exports and evaluates
+    (``epd_jax.evaluate``) one run (variant, seed) on the main and the extra evaluation sets;
+    writes and returns its result."""
+    from epd_jax import checkpoint, data, loop, outputs
+    from epd_jax.config import replace
+    from epd_jax.schema import SceneSizes
+
+    name = variant["name"]
+    label = run_label(name, seed)
+    workdir = run_dir(spec, name, seed)
+    resumed_from = checkpoint_step(workdir)
+    shutil.rmtree(workdir / "params", ignore_errors=True)  # re-exported from the final state
+    train_shards = variant.get("train_shards") or spec["train_shards"]
+    eval_shards = variant.get("eval_shards") or spec["eval_shards"]
+    sizes = SceneSizes.from_dict(data.read_manifest(train_shards)["sizes"])
+    cfg = variant_config(spec, variant, sizes, seed)
+    if progress:
+        how = f"resuming from step {resumed_from}" if resumed_from else "training"
+        print(f"[{label}] {how} ({cfg.model.representation}, {train_shards})", file=sys.stderr)
+    try:
+        tr = loop.train_and_evaluate(
+            cfg,
+            train_shards,
+            None,
+            workdir,
+            resume=True,
+            export_to=workdir / "params",
+            progress=False,
+            log=_logger(progress, label),
+        )
+    except loop.TrainError as e:
+        if resumed_from is not None and "other settings" in str(e):
+            raise AblationError(
+                f"{e} [ablate: the spec changed since {label} started; delete {workdir} to "
+                "restart it from scratch]"
+            ) from e
+        raise
+    sessions = _train_sessions(workdir, tr, resumed_from)
+    timed = [x for x in sessions if x["steps_run"] > 0]
+    train_s = float(sum(x["train_s"] for x in timed))
+    n_timed = sum(max(x["steps_run"] - 1, 0) for x in timed)
+    model = checkpoint.load_model(tr.export)
+    ecfg = replace(
+        model.config, **{f"eval.{k}": v for k, v in eval_fields(spec, seed).items()}
+    ).eval
+    if progress:
+        print(
+            f"[{label}] evaluating ({eval_shards}, S={ecfg.num_samples}, K={ecfg.ddim_steps})",
+            file=sys.stderr,
+        )
+    res = evaluate_on(model, eval_shards, ecfg, cfg.model)
+    outputs.write_jsonl(workdir / "eval_rows.jsonl", res["rows"])
     result = {
         "name": name,
+        "seed": cfg.train.seed,
         "representation": cfg.model.representation,
         "degrees": {
             "hist": cfg.model.hist_degree,
@@ -200,10 +429,13 @@ def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: b
         "eval_shards": eval_shards,
         "num_params": tr.num_params,
         "steps": tr.steps,
-        "train_s": tr.train_s,
-        "train_s_per_step": tr.train_s_per_step,
-        "first_step_s": tr.first_step_s,
-        "final_loss": tr.final_loss,
+        "steps_run": sum(x["steps_run"] for x in sessions),
+        "resumed_from_step": resumed_from,
+        "train_sessions": sessions,
+        "train_s": train_s,
+        "train_s_per_step": train_s / n_timed if n_timed else math.nan,
+        "first_step_s": timed[0]["first_step_s"] if timed else math.nan,
+        "final_loss": _final_loss(workdir, tr),
         "weights": model.source,
         "sample_s_per_scene": res["sample_s_per_scene"],
         "compile_sampler_s": res["compile_s"],
@@ -211,11 +443,63 @@ def run_variant(spec: Mapping[str, Any], variant: Mapping[str, Any], progress: b
         "num_eval_scenes": res["num_scenes"],
         "samples": ecfg.num_samples,
         "ddim_steps": ecfg.ddim_steps,
-        "metrics": metrics,
+        "metrics": _metrics(res),
+        "extra": {},
     }
     outputs.write_json(workdir / "eval.json", {k2: v for k2, v in res.items() if k2 != "rows"})
-    # result.json last (whole, renamed into place): its presence marks the variant finished.
+    # result.json (whole, renamed into place): its presence marks the run finished (trained and
+    # evaluated on the main set); the extra sets are added to it one by one.
     outputs.write_json(workdir / "result.json", result)
+    return complete_extras(spec, variant, seed, result, progress, model=model)
+
+
+def complete_extras(
+    spec: Mapping[str, Any],
+    variant: Mapping[str, Any],
+    seed: int | None,
+    result: dict,
+    progress: bool,
+    model=None,
+) -> dict:
+    """Evaluates a finished run on every extra set of its variant it has no result for (or had
+    on other shards), with the spec's evaluation settings; rewrites its ``result.json`` after
+    each. Sets whose shards do not exist (yet) are skipped with a warning."""
+    from epd_jax import checkpoint, data, outputs
+    from epd_jax.config import replace
+
+    workdir = run_dir(spec, variant["name"], seed)
+    label = run_label(variant["name"], seed)
+    done = result.setdefault("extra", {})
+    for ename, shards in extra_sets(spec, variant).items():
+        if done.get(ename, {}).get("shards") == shards:
+            continue
+        if not (pathlib.Path(shards) / data.MANIFEST_NAME).is_file():
+            print(
+                f"[{label}] extra evaluation {ename!r} skipped: no shards at {shards} (yet); "
+                "rerun to evaluate it",
+                file=sys.stderr,
+            )
+            continue
+        if model is None:
+            model = checkpoint.load_model(workdir / "params")
+        fields = eval_fields(spec, seed)
+        ecfg = replace(model.config, **{f"eval.{k}": v for k, v in fields.items()}).eval
+        if progress:
+            print(f"[{label}] extra evaluation {ename!r} ({shards})", file=sys.stderr)
+        res = evaluate_on(model, shards, ecfg, model.config.model)
+        edir = workdir / "extra" / ename
+        outputs.write_jsonl(edir / "eval_rows.jsonl", res["rows"])
+        outputs.write_json(edir / "eval.json", {k: v for k, v in res.items() if k != "rows"})
+        done[ename] = {
+            "shards": shards,
+            "num_eval_scenes": res["num_scenes"],
+            "sample_s_per_scene": res["sample_s_per_scene"],
+            "compiles_during_timing": res["compiles_during_timing"],
+            "samples": ecfg.num_samples,
+            "ddim_steps": ecfg.ddim_steps,
+            "metrics": _metrics(res),
+        }
+        outputs.write_json(workdir / "result.json", result)
     return result
 
 
@@ -228,92 +512,396 @@ def _logger(progress: bool, name: str):
 
 
 # --------------------------------------------------------------------------------------------
-# Driver and reports
+# Driver, status
 # --------------------------------------------------------------------------------------------
 
 
+def _selection(spec: Mapping[str, Any], only: Sequence[str] | None):
+    """(variant, seed) pairs ``--only`` names (variant names or ``name/seed_S`` labels); None:
+    all."""
+    if not only:
+        return None
+    pairs = {(v["name"], s) for v in spec["variants"] for s in run_seeds(spec)}
+    labels = {run_label(n, s): (n, s) for n, s in pairs}
+    picked, unknown = set(), []
+    for item in only:
+        if item in labels:
+            picked.add(labels[item])
+        elif any(n == item for n, _ in pairs):
+            picked |= {(n, s) for n, s in pairs if n == item}
+        else:
+            unknown.append(item)
+    if unknown:
+        raise AblationError(
+            f"{spec['_path']}: --only names unknown variants {sorted(unknown)} "
+            f"(variants {[v['name'] for v in spec['variants']]}, or NAME/seed_S)"
+        )
+    return picked
+
+
 def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) -> dict:
-    """Runs every unfinished variant of the spec, then writes the comparison.
+    """Runs every unfinished (variant, seed) of the spec (seed-major), completes the extra
+    evaluations of finished ones, and writes the comparison after each run.
 
     Returns:
-      {"spec": path, "results": [result per variant, spec order], "ran": [names run now]}.
+      the summary (``summarize``): {"spec", "results" (per run, spec order), "aggregates"
+      (per variant, with seeds), "ran" (labels run now), ...}.
     """
-    from epd_jax import outputs
-
     spec = load_spec(spec_path)
     out = pathlib.Path(spec["out"])
     out.mkdir(parents=True, exist_ok=True)
-    names = [v["name"] for v in spec["variants"]]
-    if only:
-        missing = sorted(set(only) - set(names))
-        if missing:
-            raise AblationError(f"{spec['_path']}: --only names unknown variants {missing}")
-    results, ran = [], []
+    picked = _selection(spec, only)
+    seeds = run_seeds(spec)
+    results: dict[tuple[str, int | None], dict] = {}
+    ran: list[str] = []
+    summary, reported = None, 0
+    for s in seeds:  # seed-major: a partial run already compares every variant
+        for v in spec["variants"]:
+            key = (v["name"], s)
+            done = run_dir(spec, *key) / "result.json"
+            chosen = picked is None or key in picked
+            if done.is_file():
+                result = json.loads(done.read_text())
+                if progress:
+                    print(f"[{run_label(*key)}] finished earlier, kept ({done})", file=sys.stderr)
+                if chosen:
+                    result = complete_extras(spec, v, s, result, progress)
+                results[key] = result
+                continue
+            if not chosen:
+                continue
+            results[key] = run_variant(spec, v, progress, seed=s)
+            ran.append(run_label(*key))
+            # after every run (an interruption keeps it)
+            summary, reported = write_reports(spec, results, ran), len(results)
+    if summary is None or reported != len(results):
+        summary = write_reports(spec, results, ran)
+    return summary
+
+
+def status(spec_path) -> list[dict]:
+    """Every (variant, seed) of the spec: finished (with its extra sets), in progress (latest
+    checkpoint step) or not started; reads folder names and result files only."""
+    spec = load_spec(spec_path)
+    rows = []
     for v in spec["variants"]:
-        done = out / "variants" / v["name"] / "result.json"
-        if done.is_file():
-            if progress:
-                print(f"[{v['name']}] finished earlier, kept ({done})", file=sys.stderr)
-            results.append(json.loads(done.read_text()))
-            continue
-        if only and v["name"] not in only:
-            continue
-        results.append(run_variant(spec, v, progress))
-        ran.append(v["name"])
+        sets = extra_sets(spec, v)
+        for s in run_seeds(spec):
+            d = run_dir(spec, v["name"], s)
+            row = {"label": run_label(v["name"], s), "dir": str(d)}
+            if (d / "result.json").is_file():
+                r = json.loads((d / "result.json").read_text())
+                have = r.get("extra", {})
+                row.update(
+                    state="finished",
+                    steps=r.get("steps"),
+                    extra_done=[k for k, p in sets.items() if have.get(k, {}).get("shards") == p],
+                    extra_missing=[
+                        k for k, p in sets.items() if have.get(k, {}).get("shards") != p
+                    ],
+                )
+            elif d.is_dir():
+                row.update(state="in progress", step=checkpoint_step(d), total=_total_steps(d))
+            else:
+                row.update(state="not started")
+            rows.append(row)
+    return rows
+
+
+def _total_steps(workdir: pathlib.Path) -> int | None:
+    """The step budget of a run from its ``config.json`` (None when it depends on the data)."""
+    try:
+        t = json.loads((workdir / "config.json").read_text())["train"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not t.get("steps_per_epoch"):
+        return None
+    total = int(t["epochs"]) * int(t["steps_per_epoch"])
+    return min(total, int(t["max_steps"])) if t.get("max_steps") is not None else total
+
+
+def status_text(rows: Sequence[Mapping[str, Any]]) -> str:
+    lines = []
+    w = max((len(r["label"]) for r in rows), default=0)
+    for r in rows:
+        if r["state"] == "finished":
+            what = f"finished ({r['steps']} steps)"
+            if r["extra_done"]:
+                what += f"; extra: {', '.join(r['extra_done'])}"
+            if r["extra_missing"]:
+                what += f"; extra not evaluated yet: {', '.join(r['extra_missing'])}"
+        elif r["state"] == "in progress":
+            if r["step"] is None:
+                what = "in progress (no checkpoint yet: restarts from scratch)"
+            else:
+                tot = f" of {r['total']}" if r.get("total") else ""
+                what = f"in progress (checkpoint step {r['step']}{tot})"
+        else:
+            what = "not started"
+        lines.append(f"{r['label']:<{w}}  {what}")
+    n = {s: sum(r["state"] == s for r in rows) for s in ("finished", "in progress", "not started")}
+    lines.append(
+        f"{n['finished']} finished, {n['in progress']} in progress, "
+        f"{n['not started']} not started (of {len(rows)})"
+    )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregation and reports
+# --------------------------------------------------------------------------------------------
+
+
+def _num(x) -> float:
+    """A metric value read back from JSON (null: NaN)."""
+    return math.nan if x is None else float(x)
+
+
+def spread(values: Sequence[float]) -> dict:
+    """{mean, std (sample standard deviation, n - 1; NaN for one value), min, max, n} of the finite
+    values."""
+    a = np.asarray([_num(v) for v in values], np.float64)
+    a = a[np.isfinite(a)]
+    if not a.size:
+        return {"mean": math.nan, "std": math.nan, "min": math.nan, "max": math.nan, "n": 0}
+    return {
+        "mean": float(a.mean()),
+        "std": float(a.std(ddof=1)) if a.size > 1 else math.nan,
+        "min": float(a.min()),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def aggregate(name: str, runs: Sequence[Mapping[str, Any]], extra: str | None = None) -> dict:
+    """The aggregated row of one variant over its finished seeds: the metrics (``spread`` of the
+    per-seed scene means), parameters, steps, times. ``extra``: of that extra set's results (the
+    seeds evaluated on it)."""
+    first = runs[0]
+    if extra is not None:
+        evals = [r["extra"][extra] for r in runs]
+    else:
+        evals = runs
+    out = {
+        "name": name,
+        "seeds": [r.get("seed") for r in runs],
+        "num_seeds": len(runs),
+        "representation": first["representation"],
+        "degrees": first["degrees"],
+        "num_params": first["num_params"],
+        "metrics": {
+            f: spread([e["metrics"].get(f, {}).get("mean") for e in evals]) for f, _, _ in COLUMNS
+        },
+        "sample_s_per_scene": spread([e["sample_s_per_scene"] for e in evals]),
+        "num_eval_scenes": [e["num_eval_scenes"] for e in evals],
+    }
+    if extra is None:
+        out.update(
+            steps=[r["steps"] for r in runs],
+            train_s=spread([r["train_s"] for r in runs]),
+            train_s_per_step=spread([r["train_s_per_step"] for r in runs]),
+            final_loss=spread([r["final_loss"] for r in runs]),
+        )
+    return out
+
+
+def summarize(
+    spec: Mapping[str, Any], results: Mapping[tuple[str, int | None], Mapping], ran: Sequence[str]
+) -> dict:
+    """The comparison's content: per-run results in spec order (variant, then seed) and, with
+    seeds, per-variant aggregates for the main and every extra set."""
+    seeds = run_seeds(spec)
+    ordered = [
+        results[(v["name"], s)]
+        for v in spec["variants"]
+        for s in seeds
+        if (v["name"], s) in results
+    ]
     summary = {
         "spec": spec["_path"],
         "eval": spec.get("eval", {}),
         "set": spec.get("set", {}),
         "seed": spec.get("seed"),
-        "results": results,
-        "ran": ran,
+        "seeds": spec.get("_seeds"),
+        "extra_eval": {
+            name: {v["name"]: extra_sets(spec, v).get(name) for v in spec["variants"]}
+            for name in all_extra_names(spec)
+        },
+        "results": ordered,
+        "ran": list(ran),
     }
+    if spec.get("_seeds"):
+        agg, extra_agg = [], {name: [] for name in all_extra_names(spec)}
+        for v in spec["variants"]:
+            runs = [results[(v["name"], s)] for s in seeds if (v["name"], s) in results]
+            if runs:
+                agg.append(aggregate(v["name"], runs))
+            for name in extra_agg:
+                with_it = [r for r in runs if name in r.get("extra", {})]
+                if with_it:
+                    extra_agg[name].append(aggregate(v["name"], with_it, extra=name))
+        summary["aggregates"] = agg
+        summary["extra_aggregates"] = extra_agg
+    return summary
+
+
+def write_reports(spec, results, ran) -> dict:
+    """``out/comparison.{json,md,png}`` of the finished runs; returns the summary."""
+    from epd_jax import outputs
+
+    out = pathlib.Path(spec["out"])
+    summary = summarize(spec, results, ran)
     outputs.write_json(out / "comparison.json", summary)
     outputs.write_text(out / "comparison.md", markdown(summary))
-    if results:
+    if summary["results"]:
         plot(summary, out / "comparison.png")
     return summary
 
 
+def _cell(m: Mapping[str, Any], dig: int) -> str:
+    mean, std = _num(m.get("mean")), _num(m.get("std"))
+    if not np.isfinite(mean):
+        return "–"
+    return f"{mean:.{dig}f} ± {std:.{dig}f}" if np.isfinite(std) else f"{mean:.{dig}f}"
+
+
+def _agg_cell(m: Mapping[str, Any], dig: int) -> str:
+    mean, std = _num(m.get("mean")), _num(m.get("std"))
+    if not np.isfinite(mean):
+        return "–"
+    sd = f" ± {std:.{dig}f}" if np.isfinite(std) else ""
+    lo, hi = _num(m.get("min")), _num(m.get("max"))
+    return f"{mean:.{dig}f}{sd} [{lo:.{dig}f}–{hi:.{dig}f}]"
+
+
+def _train_cell(r: Mapping[str, Any]) -> str:
+    steps, run = r["steps"], r.get("steps_run", r["steps"])
+    if run == steps and len(r.get("train_sessions", [None])) <= 1:
+        return f"{r['train_s']:.1f} ({steps} steps)"
+    return f"{r['train_s']:.1f} ({run} of {steps} steps timed, resumed)"
+
+
+def _ms(x) -> str:
+    x = _num(x)
+    return f"{1e3 * x:.1f}" if np.isfinite(x) else "–"
+
+
 def markdown(summary: Mapping[str, Any]) -> str:
     e = summary.get("eval", {})
+    seeds = summary.get("seeds")
+    seed_text = f"seeds {', '.join(map(str, seeds))}" if seeds else f"seed {summary.get('seed')}"
+    head = (
+        " | ".join(h for _, h, _ in COLUMNS)
+        + " | Train (s) | Train compile+1st (s) | Sampling (ms/scene) |"
+    )
     lines = [
         "# Ablations",
         "",
         f"Spec `{summary['spec']}`: shared overrides `{json.dumps(summary.get('set', {}))}`, "
-        f"seed {summary.get('seed')}, evaluation S = {e.get('samples', 32)}, "
+        f"{seed_text}, evaluation S = {e.get('samples', 32)}, "
         f"K = {e.get('ddim_steps', 10)}, subset `{e.get('subset', 'all')}`.",
         "",
-        "| Variant | Repr. | Degrees h/f/m | Params | "
-        + " | ".join(h for _, h, _ in COLUMNS)
-        + " | Train (s) | Train compile+1st (s) | Sampling (ms/scene) |",
-        "|---" * (len(COLUMNS) + 7) + "|",
     ]
+    if seeds:
+        lines += ["## Per seed", ""]
+        lines += [
+            "| Variant | Seed | Repr. | Degrees h/f/m | Params | " + head,
+            "|---" * (len(COLUMNS) + 8) + "|",
+        ]
+    else:
+        lines += [
+            "| Variant | Repr. | Degrees h/f/m | Params | " + head,
+            "|---" * (len(COLUMNS) + 7) + "|",
+        ]
     for r in summary["results"]:
         d = r["degrees"]
-        cells = []
-        for f, _, dig in COLUMNS:
-            m = r["metrics"].get(f, {})
-            mean, std = m.get("mean", math.nan), m.get("std", math.nan)
-            cells.append("–" if not np.isfinite(mean) else f"{mean:.{dig}f} ± {std:.{dig}f}")
+        cells = [_cell(r["metrics"].get(f, {}), dig) for f, _, dig in COLUMNS]
+        seed_cell = f" {r.get('seed')} |" if seeds else ""
         lines.append(
-            f"| {r['name']} | {r['representation']} | {d['hist']}/{d['fut']}/{d['map']} "
+            f"| {r['name']} |{seed_cell} {r['representation']} | {d['hist']}/{d['fut']}/{d['map']} "
             f"| {r['num_params']:,} | "
             + " | ".join(cells)
-            + f" | {r['train_s']:.1f} ({r['steps']} steps) | {r['first_step_s']:.1f} "
-            f"| {1e3 * r['sample_s_per_scene']:.1f} |"
+            + f" | {_train_cell(r)} | {_num(r['first_step_s']):.1f} "
+            f"| {_ms(r['sample_s_per_scene'])} |"
         )
     lines += [
         "",
         "Mean ± std over evaluation scenes. Train time: updates after the first "
-        "(compile + first update reported apart). Sampling: compiled sampler per scene.",
+        "(compile + first update reported apart; a resumed run: the sessions that ended, "
+        "`train_sessions.json`). Sampling: compiled sampler per scene.",
         "",
     ]
+    if seeds:
+        n_all = len(seeds)
+        agg_head = "| Variant | Seeds | Repr. | Degrees h/f/m | Params | " + " | ".join(
+            h for _, h, _ in COLUMNS
+        )
+        lines += [
+            "## Over seeds",
+            "",
+            agg_head + " | Train (ms/step) | Sampling (ms/scene) |",
+            "|---" * (len(COLUMNS) + 7) + "|",
+        ]
+        for a in summary.get("aggregates", []):
+            d = a["degrees"]
+            cells = [_agg_cell(a["metrics"][f], dig) for f, _, dig in COLUMNS]
+            tps, sps = a["train_s_per_step"], a["sample_s_per_scene"]
+            lines.append(
+                f"| {a['name']} | {a['num_seeds']}/{n_all} | {a['representation']} "
+                f"| {d['hist']}/{d['fut']}/{d['map']} | {a['num_params']:,} | "
+                + " | ".join(cells)
+                + f" | {_ms(tps['mean'])} | {_ms(sps['mean'])} |"
+            )
+        lines += ["", _AGG_NOTE, ""]
+    sets = summary.get("extra_eval", {})
+    for name, by_variant in sets.items():
+        paths = sorted({p for p in by_variant.values() if p})
+        lines += [f"## Extra evaluation set `{name}`", "", f"Shards: {', '.join(paths)}.", ""]
+        evaluated = [r for r in summary["results"] if name in r.get("extra", {})]
+        if not evaluated:
+            lines += ["Not evaluated yet (its shards are not there, or no run has finished).", ""]
+            continue
+        if seeds:
+            rows = summary.get("extra_aggregates", {}).get(name, [])
+            lines += [
+                "| Variant | Seeds | " + " | ".join(h for _, h, _ in COLUMNS) + " | Scenes |",
+                "|---" * (len(COLUMNS) + 3) + "|",
+            ]
+            for a in rows:
+                cells = [_agg_cell(a["metrics"][f], dig) for f, _, dig in COLUMNS]
+                lines.append(
+                    f"| {a['name']} | {a['num_seeds']}/{len(seeds)} | "
+                    + " | ".join(cells)
+                    + f" | {a['num_eval_scenes'][0]} |"
+                )
+            lines += ["", _AGG_NOTE, ""]
+        else:
+            lines += [
+                "| Variant | " + " | ".join(h for _, h, _ in COLUMNS) + " | Scenes |",
+                "|---" * (len(COLUMNS) + 2) + "|",
+            ]
+            for r in summary["results"]:
+                x = r.get("extra", {}).get(name)
+                if x is None:
+                    continue
+                cells = [_cell(x["metrics"].get(f, {}), dig) for f, _, dig in COLUMNS]
+                lines.append(
+                    f"| {r['name']} | " + " | ".join(cells) + f" | {x['num_eval_scenes']} |"
+                )
+            lines += ["", "Mean ± std over evaluation scenes.", ""]
     return "\n".join(lines)
 
 
+_AGG_NOTE = (
+    "Over seeds: mean ± sample standard deviation (n − 1 in the denominator) over the seeds of "
+    "the per-seed means over scenes, [min–max] over the seeds; Seeds: finished / in the spec."
+)
+
+
 def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
-    """Bar panels per variant: realism meta, minADE, train time, sampling time."""
+    """Single seed: bar panels per variant (realism meta, minADE, train time, sampling time).
+    Seeds: per-variant means with the sample standard deviation as error bars and every seed as a
+    dot, for realism meta on the main and every extra set, minADE, train and sampling time."""
     import matplotlib
 
     from epd_jax import outputs
@@ -321,21 +909,31 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if summary.get("seeds"):
+        fig = _plot_seeds(summary, plt)
+    else:
+        fig = _plot_single(summary, plt)
+    fig.tight_layout()
+    outputs.write_with(path, lambda p: fig.savefig(p, dpi=120))
+    plt.close(fig)
+
+
+def _plot_single(summary, plt):
     res = summary["results"]
     names = [r["name"] for r in res]
     panels = [
         (
             "realism meta",
-            [r["metrics"]["realism_meta_metric"]["mean"] for r in res],
-            [r["metrics"]["realism_meta_metric"]["std"] for r in res],
+            [_num(r["metrics"]["realism_meta_metric"]["mean"]) for r in res],
+            [_num(r["metrics"]["realism_meta_metric"]["std"]) for r in res],
         ),
         (
             "minADE (WOSAC, m)",
-            [r["metrics"]["min_average_displacement_error"]["mean"] for r in res],
-            [r["metrics"]["min_average_displacement_error"]["std"] for r in res],
+            [_num(r["metrics"]["min_average_displacement_error"]["mean"]) for r in res],
+            [_num(r["metrics"]["min_average_displacement_error"]["std"]) for r in res],
         ),
         ("train time (s)", [r["train_s"] for r in res], None),
-        ("sampling (ms/scene)", [1e3 * r["sample_s_per_scene"] for r in res], None),
+        ("sampling (ms/scene)", [1e3 * _num(r["sample_s_per_scene"]) for r in res], None),
     ]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.4))
     x = np.arange(len(names))
@@ -344,9 +942,55 @@ def plot(summary: Mapping[str, Any], path: pathlib.Path) -> None:
         ax.set_xticks(x, names, rotation=30, ha="right")
         ax.set_title(title)
         ax.grid(True, axis="y", alpha=0.3)
-    fig.tight_layout()
-    outputs.write_with(path, lambda p: fig.savefig(p, dpi=120))
-    plt.close(fig)
+    return fig
+
+
+def _plot_seeds(summary, plt):
+    res = summary["results"]
+    names = [a["name"] for a in summary["aggregates"]]
+
+    def seed_vals(getter, rows):
+        return {n: [getter(r) for r in rows if r["name"] == n] for n in names}
+
+    def meta(e):
+        return _num(e["metrics"]["realism_meta_metric"]["mean"])
+
+    panels = [("realism meta (main)", seed_vals(meta, res))]
+    for name in summary.get("extra_eval", {}):
+        rows = [r for r in res if name in r.get("extra", {})]
+        if not rows:  # not evaluated yet
+            continue
+        panels.append(
+            (f"realism meta ({name})", seed_vals(lambda r, n=name: meta(r["extra"][n]), rows))
+        )
+    panels += [
+        (
+            "minADE (WOSAC, m)",
+            seed_vals(lambda r: _num(r["metrics"]["min_average_displacement_error"]["mean"]), res),
+        ),
+        ("train (ms/step)", seed_vals(lambda r: 1e3 * _num(r["train_s_per_step"]), res)),
+        ("sampling (ms/scene)", seed_vals(lambda r: 1e3 * _num(r["sample_s_per_scene"]), res)),
+    ]
+    cols = min(4, len(panels))
+    nrows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.2 * cols, 3.4 * nrows), squeeze=False)
+    x = np.arange(len(names))
+    for ax, (title, by) in zip(axes.flat, panels):
+        for i, n in enumerate(names):
+            v = np.asarray([y for y in by[n] if np.isfinite(y)], np.float64)
+            if not v.size:
+                continue
+            jitter = np.linspace(-0.12, 0.12, v.size) if v.size > 1 else np.zeros(1)
+            ax.scatter(i + jitter, v, s=14, color="tab:gray", alpha=0.8, zorder=3)
+            sd = float(v.std(ddof=1)) if v.size > 1 else 0.0
+            ax.errorbar(i, float(v.mean()), yerr=sd, fmt="o", color="tab:blue", capsize=4, zorder=4)
+        ax.set_xticks(x, names, rotation=30, ha="right")
+        ax.set_xlim(-0.6, len(names) - 0.4)
+        ax.set_title(title)
+        ax.grid(True, axis="y", alpha=0.3)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.set_visible(False)
+    return fig
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -354,7 +998,16 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m experiments.ablate", description=__doc__.split("\n\n")[0]
     )
     ap.add_argument("--spec", required=True, help="ablation spec (JSON)")
-    ap.add_argument("--only", default=None, help="comma list: run only these variants now")
+    ap.add_argument(
+        "--only",
+        default=None,
+        help="comma list: run only these variants (NAME: all its seeds; NAME/seed_S: one) now",
+    )
+    ap.add_argument(
+        "--status",
+        action="store_true",
+        help="list every (variant, seed) as finished / in progress / not started; run nothing",
+    )
     ap.add_argument("--quiet", action="store_true")
     return cli.add_common_args(ap)
 
@@ -364,6 +1017,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cli.setup(args)
     only = [s.strip() for s in args.only.split(",")] if args.only else None
     try:
+        if args.status:
+            print(status_text(status(args.spec)))
+            return 0
         summary = ablate(args.spec, only, progress=not args.quiet)
     except cli.known_errors(AblationError) as e:
         return cli.fail("ablate", e, args)

@@ -9,6 +9,7 @@ import json
 
 import jax
 import numpy as np
+import pytest
 from flax import nnx
 from test_eval import shard_dir  # noqa: F401  (module fixture: 3 real A2 scenes)
 
@@ -181,3 +182,212 @@ def test_the_example_spec_reads_the_default_demos_output():
     cfg = get_config(spec["config"], **spec["set"])
     d = demo.DemoSettings()
     assert (cfg.data.max_agents, cfg.data.max_map_elements) == (d.max_agents, d.max_map_elements)
+
+
+# --------------------------------------------------------------------------------------------
+# Seeds, extra evaluation sets, resume per (variant, seed), --status
+# --------------------------------------------------------------------------------------------
+
+
+SEEDS = (7, 8)
+
+
+def _seed_spec(shard_dir):  # noqa: F811
+    """Two variants x two seeds of the tiny model. The variants differ in their budget only
+    (2 vs 3 updates; the schedule depends on the epochs, not max_steps), so every run compiles the
+    same programs (the session's persistent compilation cache) and the test stays short. Seed 7 is
+    the seed of test_ablate_tiny_spec_and_resume: the model init (the seed is a constant of its
+    program) compiles once for both."""
+    common = {f"model.{k}": v for k, v in TINY.items()}
+    return {
+        "_comment": "notes are allowed",
+        "out": "res",
+        "train_shards": str(shard_dir),
+        "eval_shards": str(shard_dir),
+        "extra_eval": {"again": str(shard_dir), "later": "not_there_yet"},
+        "config": "smoke",
+        "seeds": list(SEEDS),
+        "set": {**common, "train.batch_size": 2, "train.max_steps": 2, "train.log_every": 1},
+        "eval": {"samples": SAMPLES, "ddim_steps": 2, "batch_size": 3},
+        "variants": [
+            {"name": "short", "_note": "ignored"},
+            {"name": "long", "set": {"train.max_steps": 3}},
+        ],
+    }
+
+
+def test_ablate_seeds_resume_and_aggregates(shard_dir, tmp_path, monkeypatch, capsys):  # noqa: F811
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(_seed_spec(shard_dir)))
+    out = tmp_path / "res"
+    vdir = out / "variants"
+
+    # 1. one variant only (both its seeds).
+    first = ablate.ablate(path, only=["short"], progress=False)
+    assert first["ran"] == ["short/seed_7", "short/seed_8"]
+    assert [a["name"] for a in first["aggregates"]] == ["short"]
+    kept = {
+        (s, f): (vdir / "short" / f"seed_{s}" / f).stat().st_mtime_ns
+        for s in SEEDS
+        for f in ("result.json", "metrics.jsonl", "train_sessions.json")
+    }
+
+    # 2. the next run is interrupted after training long/seed_8 (its evaluation fails): long/seed_7
+    #    finishes, long/seed_8 is left with its checkpoint and no result.
+    real = ablate.evaluate_on
+
+    def failing(model, shards, ecfg, model_cfg):
+        if ecfg.seed == 8 and "long" in str(model.source):
+            raise KeyboardInterrupt("interrupted")
+        return real(model, shards, ecfg, model_cfg)
+
+    monkeypatch.setattr(ablate, "evaluate_on", failing)
+    with pytest.raises(KeyboardInterrupt):
+        ablate.ablate(path, progress=False)
+    monkeypatch.setattr(ablate, "evaluate_on", real)
+    assert (vdir / "long" / "seed_7" / "result.json").is_file()
+    assert not (vdir / "long" / "seed_8" / "result.json").exists()
+    assert ablate.checkpoint_step(vdir / "long" / "seed_8") == 3
+    capsys.readouterr()
+    assert ablate.main(["--spec", str(path), "--status"]) == 0
+    st = capsys.readouterr().out
+    assert "short/seed_7  finished (2 steps); extra: again; extra not evaluated yet: later" in st
+    assert "long/seed_8   in progress (checkpoint step 3 of 3)" in st
+    assert "3 finished, 1 in progress, 0 not started (of 4)" in st
+
+    # 3. rerun the whole spec: only long/seed_8 runs, resumed from its checkpoint (no update redone).
+    done = ablate.ablate(path, progress=False)
+    assert done["ran"] == ["long/seed_8"]
+    for (s, f), mtime in kept.items():  # not retrained, not re-evaluated
+        assert (vdir / "short" / f"seed_{s}" / f).stat().st_mtime_ns == mtime
+    per = {
+        (v, s): json.loads((vdir / v / f"seed_{s}" / "result.json").read_text())
+        for v in ("short", "long")
+        for s in SEEDS
+    }
+    resumed = per[("long", 8)]
+    assert resumed["resumed_from_step"] == 3  # no update redone; both sessions' times kept
+    assert [(x["from"], x["to"], x["steps_run"]) for x in resumed["train_sessions"]] == [
+        (0, 3, 3),
+        (3, 3, 0),
+    ]
+    assert np.isfinite(per[("long", 8)]["final_loss"])  # read back from metrics.jsonl
+    for (v, s), r in per.items():
+        assert r["seed"] == s and r["steps"] == {"short": 2, "long": 3}[v]
+        cfg = json.loads((vdir / v / f"seed_{s}" / "config.json").read_text())
+        assert cfg["train"]["seed"] == s
+        assert set(r["extra"]) == {"again"}  # "later" has no shards yet: skipped
+        assert r["extra"]["again"]["num_eval_scenes"] == 3
+    assert per[("long", 7)]["final_loss"] != per[("long", 8)]["final_loss"]  # seeds differ
+
+    # 4. per-seed rows and aggregated rows = mean and sample std over the per-seed result files.
+    comp = json.loads((out / "comparison.json").read_text())
+    assert [(r["name"], r["seed"]) for r in comp["results"]] == [
+        ("short", 7),
+        ("short", 8),
+        ("long", 7),
+        ("long", 8),
+    ]
+    aggs = {a["name"]: a for a in comp["aggregates"]}
+    extra_aggs = {a["name"]: a for a in comp["extra_aggregates"]["again"]}
+    for v in ("short", "long"):
+        for f, _, _ in ablate.COLUMNS:
+            for agg, get in (
+                (aggs[v], lambda r: r["metrics"][f]["mean"]),
+                (extra_aggs[v], lambda r: r["extra"]["again"]["metrics"][f]["mean"]),
+            ):
+                vals = [get(per[(v, s)]) for s in SEEDS]
+                if any(x is None for x in vals):  # NaN in JSON
+                    continue
+                got = agg["metrics"][f]
+                assert got["n"] == 2
+                np.testing.assert_allclose(got["mean"], (vals[0] + vals[1]) / 2, rtol=1e-12)
+                np.testing.assert_allclose(
+                    got["std"], abs(vals[0] - vals[1]) / np.sqrt(2), rtol=1e-9, atol=1e-15
+                )
+                assert (got["min"], got["max"]) == (min(vals), max(vals))
+        assert aggs[v]["seeds"] == list(SEEDS) and aggs[v]["num_seeds"] == 2
+    meta = [per[("long", s)]["metrics"]["realism_meta_metric"]["mean"] for s in SEEDS]
+    md = (out / "comparison.md").read_text()
+    m = aggs["long"]["metrics"]["realism_meta_metric"]
+    assert f"| long | 2/2 | polynomial | 5/6/3 | {per[('long', 7)]['num_params']:,} | " in md
+    assert f"{m['mean']:.4f} ± {np.std(meta, ddof=1):.4f} [{min(meta):.4f}–{max(meta):.4f}]" in md
+    assert "| short | 7 | polynomial |" in md and "| long | 8 | polynomial |" in md
+    assert "sample standard deviation" in md and "## Extra evaluation set `again`" in md
+    assert "(3 of 3 steps timed, resumed)" in md
+    assert (out / "comparison.png").stat().st_size > 0
+
+
+def test_ablate_spec_rules(tmp_path):
+    def write(spec):
+        p = tmp_path / "s.json"
+        p.write_text(json.dumps(spec))
+        return p
+
+    base = {"out": "o", "train_shards": "t", "eval_shards": "e", "variants": [{"name": "a"}]}
+    spec = ablate.load_spec(write({**base, "seeds": [0, 1, 2], "_comment": ["a", "b"]}))
+    assert spec["_seeds"] == [0, 1, 2] and "_comment" not in spec
+    assert ablate.run_dir(spec, "a", 1) == tmp_path / "o" / "variants" / "a" / "seed_1"
+    single = ablate.load_spec(write({**base, "seed": 3}))
+    assert ablate.run_dir(single, "a", None) == tmp_path / "o" / "variants" / "a"
+    for bad, msg in (
+        ({**base, "seed": 0, "seeds": [0, 1]}, "not both"),
+        ({**base, "seeds": []}, "non-empty list"),
+        ({**base, "seeds": [1, 1]}, "duplicate seeds"),
+        ({**base, "seeds": [0], "variants": [{"name": "a", "seeds": [1]}]}, "own seed"),
+        ({**base, "extra_eval": {"x/y": "p"}}, "no '/'"),
+        ({**base, "comment": "x"}, "unknown keys"),
+    ):
+        with pytest.raises(ablate.AblationError, match=msg):
+            ablate.load_spec(write(bad))
+    # a variant's extra sets: merged over the spec's, null drops one
+    spec = ablate.load_spec(
+        write(
+            {
+                **base,
+                "extra_eval": {"x": "sx", "y": "sy"},
+                "variants": [{"name": "a", "extra_eval": {"x": "ax", "y": None}}, {"name": "b"}],
+            }
+        )
+    )
+    a, b = spec["variants"]
+    assert ablate.extra_sets(spec, a) == {"x": str(tmp_path / "ax")}
+    assert ablate.extra_sets(spec, b) == {"x": str(tmp_path / "sx"), "y": str(tmp_path / "sy")}
+
+
+def test_the_reference_ablation_specs():
+    """experiments/configs/ablation_ref_*.json: 3 seeds, the reference data, the reference recipe;
+    the sequence model's parameter count within 0.1 % of the polynomial's."""
+    from conftest import REPO
+    from flax import nnx
+
+    from epd_jax.model import EPDiffuser, count_params
+    from experiments.configs.base import get_config
+
+    shards = REPO / "runs" / "ref" / "shards"
+    specs = {}
+    for name in ("representation", "degrees"):
+        spec = ablate.load_spec(REPO / "experiments" / "configs" / f"ablation_ref_{name}.json")
+        assert spec["_seeds"] == [0, 1, 2] and spec["config"] == "S"
+        assert spec["train_shards"] == str(shards / "train-32x96")
+        assert spec["eval_shards"] == str(shards / "val-spider")
+        assert set(spec["extra_eval"]) == {"val-mixed", "sensor", "a2", "womd"}
+        assert spec["set"]["train.epochs"] * spec["set"]["train.steps_per_epoch"] == 3000
+        specs[name] = spec
+    counts = {}
+    for v in specs["representation"]["variants"]:
+        cfg = get_config("S", **{**specs["representation"]["set"], **v["set"]})
+        counts[v["name"]] = count_params(nnx.eval_shape(lambda: EPDiffuser(cfg.model, nnx.Rngs(0))))
+    assert counts["polynomial"] == 763_116
+    assert abs(counts["sequence"] - counts["polynomial"]) < 1e-3 * counts["polynomial"]
+    for v in specs["degrees"]["variants"]:
+        d = v["set"]["model.fut_degree"]
+        sets = [
+            v["train_shards"],
+            v["eval_shards"],
+            *ablate.extra_sets(specs["degrees"], v).values(),
+        ]
+        if d == 6:
+            assert v["train_shards"] is None
+        else:
+            assert all(p.endswith(f"-deg{d}") for p in sets)
