@@ -57,6 +57,17 @@ class Buckets:
             )
         return best
 
+    def shape_for(self, num_agents: int, num_map: int) -> tuple[int, int]:
+        """The padded shape of a batch whose largest scene counts are these: the smallest bucket
+        holding them, else the caps (a batch of scenes from different buckets can need more
+        agents than one bucket and more map elements than another: one extra compile, bounded)."""
+        try:
+            return self.shapes[self.of(num_agents, num_map)]
+        except ValueError:
+            if num_agents > self.caps[0] or num_map > self.caps[1]:
+                raise
+            return tuple(self.caps)
+
     def assign(self, num_agents: np.ndarray, num_map: np.ndarray) -> np.ndarray:
         """(N,) bucket index of every scene."""
         return np.array([self.of(int(a), int(m)) for a, m in zip(num_agents, num_map)], np.int64)

@@ -276,6 +276,11 @@ class LoadedModel:
         """``(params, rest)``: the first argument of the compiled sampler."""
         return self.params, self.rest
 
+    @property
+    def num_params(self) -> int:
+        """Number of parameters (entries of every ``nnx.Param`` array)."""
+        return int(sum(np.size(x) for x in jax.tree.leaves(self.params)))
+
 
 def _abstract_model(cfg: Config):
     from epd_jax import model as model_lib

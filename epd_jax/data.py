@@ -659,6 +659,17 @@ class ShardDataset:
         out["scene_valid"] = valid
         return out, ids
 
+    def _gather_part(
+        self, shards: np.ndarray, rows: np.ndarray, batch_size: int, part: np.ndarray | None
+    ) -> tuple[dict[str, np.ndarray], list[str]]:
+        """``_gather`` of a batch's positions ``part`` only (all of it when None). ``part`` is
+        ascending, so its real scenes (positions below ``len(shards)``) come first and the rest
+        are padding, as in a short whole batch."""
+        if part is None:
+            return self._gather(shards, rows, batch_size)
+        keep = part[part < len(shards)]
+        return self._gather(shards[keep], rows[keep], len(part))
+
     def batches(
         self,
         batch_size: int,
@@ -669,6 +680,7 @@ class ShardDataset:
         drop_last: bool = True,
         num_epochs: int | None = None,
         buckets=None,
+        part: np.ndarray | None = None,
     ) -> Iterator[Batch]:
         """Shuffled fixed-shape batches, epoch after epoch (see the module docstring).
 
@@ -681,7 +693,13 @@ class ShardDataset:
           num_epochs: stop before this epoch index; None = forever.
           buckets: ``epd_jax.buckets.Buckets`` (e.g. ``self.buckets()``): every batch holds scenes
             of one bucket, cut to its shape (``bucket_epoch``); None: every batch at the caps.
+          part: ascending positions in ``0..B-1``: read only these rows of every batch (one
+            process's share of a global batch, ``train.process_part``); ``Batch.arrays`` then
+            has ``len(part)`` rows (padding rows where a short batch has no scene there). The
+            stream itself (order, cursor, buckets) is the whole batch's, so every process that
+            reads its part of the same stream sees the same cursor. None: the whole batch.
         """
+        part = _check_part(part, batch_size)
         n = self.num_scenes
         if n == 0:
             raise ShardFormatError(f"{self.manifest_path}: no scenes to batch")
@@ -696,7 +714,7 @@ class ShardDataset:
             )
         if buckets is not None:
             yield from self._bucketed_batches(
-                batch_size, cursor, window, drop_last, num_epochs, buckets
+                batch_size, cursor, window, drop_last, num_epochs, buckets, part
             )
             return
         # Every shard of a window is touched by its batches: keep them all decoded.
@@ -718,7 +736,7 @@ class ShardDataset:
                 sk, rk, wpos, wstart = self.epoch_order(epoch, seed, window)
                 continue
             end = min(pos + batch_size, n)
-            arrays, ids = self._gather(sk[pos:end], rk[pos:end], batch_size)
+            arrays, ids = self._gather_part(sk[pos:end], rk[pos:end], batch_size, part)
             pos = end
             if pos >= n:
                 after = Cursor(epoch + 1, 0, 0, seed, window, n)
@@ -798,7 +816,9 @@ class ShardDataset:
         order = np.random.default_rng([seed, epoch, 0]).permutation(len(out))
         return [out[i] for i in order]
 
-    def _bucketed_batches(self, batch_size, cursor, window, drop_last, num_epochs, buckets):
+    def _bucketed_batches(
+        self, batch_size, cursor, window, drop_last, num_epochs, buckets, part=None
+    ):
         from epd_jax import buckets as buckets_mod
 
         n = self.num_scenes
@@ -813,7 +833,7 @@ class ShardDataset:
                 )
             for i in range(start, len(plan)):
                 j, sh, rw = plan[i]
-                arrays, ids = self._gather(sh, rw, batch_size)
+                arrays, ids = self._gather_part(sh, rw, batch_size, part)
                 arrays = buckets_mod.slice_to(arrays, buckets.shapes[j])
                 last = i + 1 == len(plan)
                 after = Cursor(
@@ -838,6 +858,22 @@ class ShardDataset:
             table = self._table(k).take(pa.array(rows))
             for i in range(0, len(table), chunk):
                 yield from table_to_records(table.slice(i, chunk), self.sizes)
+
+
+def _check_part(part, batch_size: int) -> np.ndarray | None:
+    if part is None:
+        return None
+    part = np.asarray(part, np.int64).reshape(-1)
+    if (
+        len(part) == 0
+        or part[0] < 0
+        or part[-1] >= batch_size
+        or (len(part) > 1 and np.any(np.diff(part) <= 0))
+    ):
+        raise ValueError(
+            f"part must be ascending distinct positions in 0..{batch_size - 1}, got {part.tolist()}"
+        )
+    return part
 
 
 def stack_records(records: Sequence[Mapping[str, Any]], sizes: SceneSizes) -> dict[str, np.ndarray]:

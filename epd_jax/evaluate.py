@@ -208,7 +208,7 @@ class ModelSampler:
 
             na = max(int(np.sum(r["agent_valid"])) for r in recs)
             nm = max(int(np.sum(r["map_valid"])) for r in recs)
-            shape = self.buckets.shapes[self.buckets.of(na, nm)]
+            shape = self.buckets.shape_for(na, nm)
             recs = [buckets_mod.slice_to(r, shape, batched=False) for r in recs]
         return recs
 

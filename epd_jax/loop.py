@@ -21,6 +21,15 @@ checkpoint, so no step appears twice), ``checkpoints/<step>/`` (``epd_jax.checkp
 
 Every host -> device transfer inside the loop is explicit (``jax.transfer_guard("disallow")`` around
 the loop only, so callers keep their own setting).
+
+Several processes (``jax.distributed.initialize`` called first, ``jax.process_count() > 1``): the
+mesh spans ``jax.devices()`` (every process's), parameters replicated over it; every process runs
+the same global batch stream and reads only its own rows of each batch
+(``train.process_part``: the rows its devices hold, process p the p-th block of B / P with one
+device per process), assembled into the global batch with ``jax.make_array_from_process_local_data``
+(``train.assemble_batch``), so the updates are those of one process with the same global batch.
+Every process calls the Orbax checkpoint save / restore and the export (Orbax coordinates them);
+only process 0 writes ``config.json`` and ``metrics.jsonl``, logs and shows progress.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import pathlib
 import time
 from typing import Any, Callable
@@ -181,6 +191,14 @@ def steps_for(cfg: Config, num_scenes: int, where: str) -> tuple[int, int]:
     return steps_per_epoch, total
 
 
+def _to_devices(fields, mesh, part, batch_size: int):
+    """A batch's fields on the mesh: the whole batch (one process) or this process's ``part`` of
+    the global batch (several)."""
+    if part is None:
+        return train.shard_batch(fields, mesh)
+    return train.assemble_batch(fields, mesh, batch_size)
+
+
 def validate(
     eval_step,
     state,
@@ -189,15 +207,17 @@ def validate(
     mesh,
     key,
     max_batches: int | None = None,
+    part=None,
 ) -> dict[str, float]:
-    """Validation loss and the one-step minADE/minFDE monitor over a shard directory."""
+    """Validation loss and the one-step minADE/minFDE monitor over a shard directory (``part``:
+    this process's rows of every batch, ``train.process_part``, in a multi-process run)."""
     tot: dict[str, float] = {}
-    for i, b in enumerate(
-        dataset.batches(cfg.train.batch_size, seed=0, drop_last=False, num_epochs=1)
-    ):
+    bs = cfg.train.batch_size
+    for i, b in enumerate(dataset.batches(bs, seed=0, drop_last=False, num_epochs=1, part=part)):
         if max_batches is not None and i >= max_batches:
             break
-        dev = train.shard_batch(features.stack_fields(b.arrays, monitor=True, frames=False), mesh)
+        fields = features.stack_fields(b.arrays, monitor=True, frames=False)
+        dev = _to_devices(fields, mesh, part, bs)
         out = jax.device_get(eval_step(state.params, state.rest, dev, key))
         for k, v in out.items():
             tot[k] = tot.get(k, 0.0) + float(v)
@@ -248,18 +268,27 @@ def train_and_evaluate(
 
     Returns:
       TrainResult.
+
+    Several processes (``jax.process_count() > 1``, see the module docstring): every process
+    calls this with the same arguments and the same shared ``workdir``; ``log`` and ``progress``
+    apply to process 0 only.
     """
     if workdir is None:
         raise TrainError("train_and_evaluate needs a workdir")
     workdir = pathlib.Path(workdir)
+    multi = jax.process_count() > 1
+    primary = jax.process_index() == 0
+    if not primary:  # one voice: process 0 logs and shows progress
+        log, progress = _silent, False
     if resume and any((workdir / "checkpoints").glob("[0-9]*")):  # first: it explains the rest
         check_resume_config(workdir, cfg, log)
 
-    # --- mesh ---
-    mesh = train.make_mesh()
+    # --- mesh (all processes' devices when there are several) ---
+    mesh = train.make_mesh(jax.devices()) if multi else train.make_mesh()
     n_dev = mesh.shape[train.DATA_AXIS]
     if cfg.train.batch_size % n_dev:
         raise TrainError(f"batch_size {cfg.train.batch_size} is not divisible by {n_dev} devices")
+    part = train.process_part(mesh, cfg.train.batch_size)  # None in one process
 
     # --- data ---
     dataset = _open_dataset(train_data, cfg, verify)
@@ -322,14 +351,19 @@ def train_and_evaluate(
                         f"({loaded.config.model}) does not match this run's "
                         f"({cfg.model})"
                     )
-                params = jax.device_put(loaded.params, rep)
+                host = jax.device_get(loaded.params) if multi else loaded.params
+                params = jax.device_put(host, rep)
                 state = state.replace(params=params)
                 if cfg.train.ema_decay is not None:
                     state = state.replace(ema_params=params)
                 log(f"initialised weights from {loaded.source}")
         workdir.mkdir(parents=True, exist_ok=True)
-        outputs.write_json(workdir / "config.json", cfg.to_dict(), sort_keys=False)
-        base_key = jax.device_put(jax.random.key(cfg.train.seed), rep)
+        if primary:
+            outputs.write_json(workdir / "config.json", cfg.to_dict(), sort_keys=False)
+        if multi:  # a device array cannot be put on other processes' devices: made in place
+            base_key = jax.jit(lambda: jax.random.key(cfg.train.seed), out_shardings=rep)()
+        else:
+            base_key = jax.device_put(jax.random.key(cfg.train.seed), rep)
         with jax.transfer_guard("disallow"):
             run = _Run(
                 cfg=cfg,
@@ -347,13 +381,15 @@ def train_and_evaluate(
                 progress=progress,
                 log=log,
                 buckets=buckets,
+                part=part,
+                primary=primary,
             )
             result = _loop(run, state, cursor)
     finally:
         ckpt.close()
     state, step, losses, first_s, train_s, last_val = result
     out = None
-    if export:
+    if export:  # every process: the Orbax save is collective (process 0 writes the files)
         out = export_weights(workdir, state, cfg, step, export_to)
         log(f"weights for sampling/evaluation: {out}")
     start = step - len(losses)
@@ -372,10 +408,15 @@ def train_and_evaluate(
     )
 
 
+def _silent(_msg: str) -> None:
+    """The ``log`` of processes other than 0."""
+
+
 @dataclasses.dataclass(frozen=True)
 class _Run:
     """What ``_loop`` runs with: the config, the compiled steps, the data, the mesh and key, the
-    checkpointer, the budget and where the outputs go."""
+    checkpointer, the budget and where the outputs go; ``part``: this process's rows of every
+    batch (None in one process); ``primary``: this process writes the metrics."""
 
     cfg: Config
     update: Callable
@@ -392,12 +433,15 @@ class _Run:
     progress: bool
     log: Callable[[str], None]
     buckets: Any = None
+    part: Any = None
+    primary: bool = True
 
 
 def _loop(run: _Run, state, cursor):
     cfg, workdir, total_steps, log = run.cfg, run.workdir, run.total_steps, run.log
     start = int(jax.device_get(state.step))
-    _trim_metrics(workdir / "metrics.jsonl", start)
+    if run.primary:
+        _trim_metrics(workdir / "metrics.jsonl", start)
     eval_every = cfg.train.eval_every or run.steps_per_epoch
     bar = None
     if run.progress:
@@ -408,7 +452,11 @@ def _loop(run: _Run, state, cursor):
     first_s, t_first_done, last_val = math.nan, None, None
     t0 = time.perf_counter()
     batches = run.dataset.batches(
-        cfg.train.batch_size, seed=cfg.train.seed, cursor=cursor, buckets=run.buckets
+        cfg.train.batch_size,
+        seed=cfg.train.seed,
+        cursor=cursor,
+        buckets=run.buckets,
+        part=run.part,
     )
     step = start
     pending = None  # metrics (on device) of the previous step: fetched after launching the next
@@ -433,11 +481,13 @@ def _loop(run: _Run, state, cursor):
             if bar is None:
                 log(f"step {s}/{total_steps}: loss {m['loss']:.4f}")
 
-    metrics_log = (workdir / "metrics.jsonl").open("a")
+    # Processes other than 0 write their (identical) rows nowhere.
+    metrics_log = (workdir / "metrics.jsonl" if run.primary else pathlib.Path(os.devnull)).open("a")
     try:
         while step < total_steps:
             b = next(batches)
-            dev = train.shard_batch(features.stack_fields(b.arrays, frames=False), run.mesh)
+            fields = features.stack_fields(b.arrays, frames=False)
+            dev = _to_devices(fields, run.mesh, run.part, cfg.train.batch_size)
             state, metrics = run.update(state, dev, run.base_key)
             step += 1
             if step == start + 1:  # the first update of this call: compile + run, timed apart
@@ -456,7 +506,14 @@ def _loop(run: _Run, state, cursor):
                 )
             if run.val is not None and step % eval_every == 0:
                 last_val = validate(
-                    run.eval_step, state, run.val, cfg, run.mesh, run.base_key, run.val_batches
+                    run.eval_step,
+                    state,
+                    run.val,
+                    cfg,
+                    run.mesh,
+                    run.base_key,
+                    run.val_batches,
+                    run.part,
                 )
                 metrics_log.write(json.dumps(outputs.json_clean({"step": step, **last_val})) + "\n")
                 metrics_log.flush()

@@ -21,6 +21,7 @@ from typing import Any, Callable, Mapping
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import nnx
 from jax.sharding import NamedSharding
@@ -405,7 +406,8 @@ def one_step_monitor(x0_hat, batch, cfg: Config):
 
 
 def make_mesh(devices=None) -> jax.sharding.Mesh:
-    """1-D mesh named ``data`` over all local devices (or the given ones)."""
+    """1-D mesh named ``data`` over all local devices (or the given ones: ``jax.devices()`` for
+    the global mesh of a multi-process run)."""
     devices = list(devices) if devices is not None else jax.local_devices()
     return jax.make_mesh(
         (len(devices),), (DATA_AXIS,), devices=devices, axis_types=(jax.sharding.AxisType.Auto,)
@@ -430,6 +432,42 @@ def shard_batch(batch, mesh):
                 f"{n} devices of the mesh"
             )
     return jax.device_put(batch, batch_sharding(mesh))
+
+
+def is_local(mesh) -> bool:
+    """Whether every device of ``mesh`` belongs to this process (always so in one process)."""
+    return replicated(mesh).is_fully_addressable
+
+
+def process_part(mesh, batch_size: int) -> np.ndarray | None:
+    """The positions of a global batch of ``batch_size`` scenes that this process's devices hold
+    under ``batch_sharding(mesh)``, ascending (the order ``jax.make_array_from_process_local_data``
+    maps its local rows to); None for a mesh of this process's devices only. On a mesh over
+    ``jax.devices()`` with one device per process, process p holds the p-th block of B / P scenes.
+    """
+    if is_local(mesh):
+        return None
+    idx = batch_sharding(mesh).addressable_devices_indices_map((batch_size,))
+    return np.array(
+        sorted({i for sl in idx.values() for i in range(*sl[0].indices(batch_size))}), np.int64
+    )
+
+
+def assemble_batch(local, mesh, batch_size: int):
+    """Multi-process counterpart of ``shard_batch``: every process passes its rows
+    (``process_part``) of the global batch; returns global arrays of ``batch_size`` scenes split
+    over the ``data`` axis (``jax.make_array_from_process_local_data``; an explicit transfer of
+    this process's rows to its devices)."""
+    n = mesh.shape[DATA_AXIS]
+    if batch_size % n:
+        raise ValueError(f"batch size {batch_size} is not divisible by the {n} devices of the mesh")
+    sharding = batch_sharding(mesh)
+    # Explicit, as ``shard_batch``'s device_put (the guard counts this API's transfers as implicit).
+    with jax.transfer_guard_host_to_device("allow"):
+        return {
+            k: jax.make_array_from_process_local_data(sharding, v, (batch_size,) + v.shape[1:])
+            for k, v in local.items()
+        }
 
 
 def replicate(tree, mesh):

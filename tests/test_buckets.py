@@ -341,3 +341,15 @@ def test_bucketed_sampling_gives_each_scene_the_samples_of_the_padded_batch(
             fut_on[0]["global_xy"][:, :n], fut_off[0]["global_xy"][:, :n], atol=2e-4, rtol=0
         )
     assert shapes == {((1, 16), (1, 32)), ((1, 64), (1, 128))}  # sampled at the bucket shapes
+
+
+def test_a_batch_across_buckets_gets_a_shape_that_holds_it():
+    """The two WOMD scenes (71 agents / 212 map elements and 189 / 125) fall in different buckets;
+    a batch of both needs 189 agents AND 212 map elements, which neither bucket holds: the batch
+    is padded to the caps (it used to raise in the evaluation sampler)."""
+    b = buckets.choose([71, 189], [212, 125], (192, 256), 4)
+    assert b.shapes == ((128, 256), (192, 128))
+    assert b.shape_for(71, 212) == (128, 256) and b.shape_for(189, 125) == (192, 128)
+    assert b.shape_for(189, 212) == (192, 256)
+    with pytest.raises(ValueError, match="fits no bucket"):
+        b.shape_for(193, 10)

@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ddim-steps", type=int, default=10)
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--weight", type=float, default=1.0, help="weight of both costs")
+    p.add_argument(
+        "--guide-last-steps", type=int, default=None, help="guide the last k steps (default all)"
+    )
+    p.add_argument("--guide-inner-steps", type=int, default=1, help="corrections per step")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON summary (written atomically)")
     return cli.add_common_args(p)
@@ -146,12 +150,16 @@ def markdown(summary: dict) -> str:
             f"{r['max_s']:.4f} | {ratio:.2f} | {target} |"
         )
     m = summary["machine"]
+    last = run.get("last_steps")
+    steps = "every step" if not last else f"the last {last} steps"
+    coll = run["guidance"]["x0"]["cost_params"].get("collision", {})
     lines += [
         "",
         f"Machine: jax {m['jax']}, device {m['device']}, os.cpu_count() {m['cpu_count']}, "
         f"load average {m['load_average']} (before the run), {m['processor']}.",
-        f"Guidance: costs {', '.join(COSTS)}, weight {run['weight']:g} each, every step, one "
-        f"inner step, clip {run['max_step']} m.",
+        f"Guidance: costs {', '.join(COSTS)}, weight {run['weight']:g} each, {steps}, "
+        f"{run.get('inner_steps', 1)} inner step(s), clip {run['max_step']} m; collision "
+        f"parameters {coll}.",
     ]
     if run["road_edge_segments"] == 0:
         lines.append(
@@ -215,7 +223,15 @@ def main(argv=None) -> int:
     fields = jax.device_put(features.stack_fields([rec]))
     variables = jax.device_put(variables)
     key = jax.random.key(args.seed)
-    gcfgs = {v: guidance.GuidanceConfig(costs=COSTS, mode=v) for v in VARIANTS[1:]}
+    gcfgs = {
+        v: guidance.GuidanceConfig(
+            costs=COSTS,
+            mode=v,
+            last_steps=args.guide_last_steps,
+            inner_steps=args.guide_inner_steps,
+        )
+        for v in VARIANTS[1:]
+    }
     spec = guidance.GuidanceSpec(gcfgs["x0"], {c: args.weight for c in COSTS})
     guide = jax.device_put(guidance.guide_inputs([rec], spec, cfg.model))
     n_edges = int(np.sum(np.asarray(guide.scene.edge_valid)))
@@ -298,6 +314,8 @@ def main(argv=None) -> int:
             "costs": list(COSTS),
             "weight": args.weight,
             "max_step": gcfgs["x0"].max_step,
+            "last_steps": args.guide_last_steps,
+            "inner_steps": args.guide_inner_steps,
             "guidance": {v: g.to_dict() for v, g in gcfgs.items()},
         },
         "machine": {
