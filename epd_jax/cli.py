@@ -104,7 +104,8 @@ def add_guidance_args(parser: argparse.ArgumentParser, sweep: bool = False):
         default=[],
         metavar="AGENT:X,Y[,T]",
         help="goal of an agent (id, 'focal' or 'av') at global X,Y (m) at T s (default 6) "
-        "(repeatable; weight from --guide goal=W, default 1)",
+        "(repeatable; weight from --guide goal=W, default 0.1: the squared-distance cost moves "
+        "the end point by 6 W times its error per correction)",
     )
     g.add_argument(
         "--fix-agents",
@@ -118,6 +119,9 @@ def add_guidance_args(parser: argparse.ArgumentParser, sweep: bool = False):
         "global positions",
     )
     return parser
+
+
+DEFAULT_GOAL_WEIGHT = 0.1  # see epd_jax.guidance.goal_cost: converges for weights below 1/3
 
 
 class GuidanceArgError(ValueError):
@@ -187,7 +191,7 @@ def guidance_from_args(args: argparse.Namespace, weights_override: dict | None =
     if not weights and not goals and not fix and not file_fix:
         return None
     if goals and "goal" not in weights:
-        weights["goal"] = None if names_only else 1.0
+        weights["goal"] = None if names_only else DEFAULT_GOAL_WEIGHT
     if "goal" in weights and not goals:
         raise GuidanceArgError("--guide goal=...: no --goal given")
     params: dict[str, dict] = {}

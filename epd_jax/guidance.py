@@ -208,11 +208,19 @@ def scene_futures(x0_m, agent_pos, agent_heading, model_cfg) -> dict:
 
 
 def goal_cost(futures, g: GuideInputs):
-    """(S,) sum over the goals that are on of |p_agent(step) - xy| (m)."""
+    """(S,) sum over the goals that are on of |p_agent(step) - xy|^2 / 2 (m^2).
+
+    Squared, not the distance: its gradient is the error itself, so repeated corrections
+    (inner steps, later steps) shrink it geometrically; the distance's gradient is a unit vector
+    whatever the error, so clipped steps of fixed length overshoot and oscillate around the goal
+    (measured on the reference model: 5 inner steps left the 6 s positions 2-4.5 m off a goal that
+    one step per DDIM step brought to within ~1 m). With the polynomial representation the end
+    point is the sum of the 6 control-point differences, so a weight w moves it by 6 w times the
+    error per correction (w < 1/3 converges; 1/6 lands in one step, before the clip)."""
     traj = futures["traj"]
     p = traj[:, g.goal_agent, g.goal_step]  # (S, G, 2)
     diff = jnp.where(g.goal_on[None, :, None], p - g.goal_xy[None].astype(traj.dtype), 0.0)
-    return jnp.sum(guidance_costs.safe_norm(diff), axis=-1)
+    return 0.5 * jnp.sum(diff * diff, axis=(-2, -1))
 
 
 def weighted_cost(futures, g: GuideInputs, gcfg: GuidanceConfig):

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Data of the reference model (issue #18): SUMO traffic on four networks (two synthetic, two real
-# city extracts) for training, held-out scenes of the same networks, and the held-out `spider`
-# network (seed 1, 60 scenes: the split every earlier SUMO number in BENCHMARKS.md is on).
+# Data of the reference model (issue #18): SUMO traffic on three networks for training (two
+# synthetic, grid and random, and the Braunschweig city extract), held-out scenes of new seeds on
+# those and on two networks never trained on (the Berlin city extract, and `spider`: seed 1, 60
+# scenes, the split every earlier SUMO number in BENCHMARKS.md is on).
 # Usage: bash experiments/reference/make_data.sh [ROOT]   (default runs/ref; reruns resume)
 set -euo pipefail
 ROOT=${1:-runs/ref}
@@ -19,12 +20,11 @@ prep() {  # name split
   python -m data_prep av2 --raw "$ROOT/raw/$1" --out "$ROOT/shards/$1" --priors "$PRIORS" \
       --split "$2" --workers "$WORKERS" $BIG --shard-size 128 --no-progress
 }
-# training: 1,200 scenes
+# training: 1,000 scenes
 gen train-grid grid 10 400
 gen train-random random 11 400
 gen train-braunschweig braunschweig 12 200
-gen train-berlin berlin 13 200
-# held out: new seeds of the training networks, and an unseen network
+# held out: new seeds of the training networks, and two unseen networks (berlin, spider)
 gen val-mixed-grid grid 20 15
 gen val-mixed-random random 21 15
 gen val-mixed-braunschweig braunschweig 22 15
@@ -35,7 +35,7 @@ link() {  # target sources...
   local t="$ROOT/raw/$1"; shift; mkdir -p "$t"
   for s in "$@"; do for d in "$ROOT/raw/$s"/*/; do ln -sfn "$(realpath "$d")" "$t/$(basename "$d")"; done; done
 }
-link train train-grid train-random train-braunschweig train-berlin
+link train train-grid train-random train-braunschweig
 link val-mixed val-mixed-grid val-mixed-random val-mixed-braunschweig val-mixed-berlin
 # training-size copies (32 agents / 96 map elements, the caps the reference model trains at;
 # the nearest agents and elements are kept, the manifest counts what was dropped)
