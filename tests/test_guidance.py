@@ -17,20 +17,12 @@ import numpy as np
 import pytest
 from _scenes import parity_record
 from flax import nnx
+from test_sampler import TINY
 
 from epd_jax import features, geometry, guidance, guidance_costs, sampler, train
 from epd_jax import model as model_lib
-from epd_jax.config import Config, replace
+from epd_jax.config import replace
 
-TINY = replace(
-    Config(),
-    **{
-        "model.hidden": 16,
-        "model.num_heads": 2,
-        "model.num_freq_bands": 4,
-        "model.num_denoiser_layers": 1,
-    },
-)
 S, K = 8, 5
 COSTS = ("collision", "offroad", "goal")
 INNER = 3

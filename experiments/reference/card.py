@@ -60,6 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     return cli.add_common_args(p)
 
 
+def _stat(summ: dict, stat: str) -> dict:
+    """{predictor: {field: stat}} of an evaluation summary's card fields."""
+    preds = summ["predictors"]
+    return {
+        p: {f: preds[p][f][stat] for f, _, _ in FIELDS if f in preds[p]}
+        for p in PREDICTORS
+        if p in preds
+    }
+
+
 def _scores(eval_dir: pathlib.Path) -> dict:
     out = {}
     for folder, (key, title) in SETS.items():
@@ -71,24 +81,8 @@ def _scores(eval_dir: pathlib.Path) -> dict:
             "title": title,
             "num_scenes": summ["num_scenes"],
             "run": summ["run"],
-            **{
-                p: {
-                    f: summ["predictors"][p][f]["mean"]
-                    for f, _, _ in FIELDS
-                    if f in summ["predictors"][p]
-                }
-                for p in PREDICTORS
-                if p in summ["predictors"]
-            },
-            "std": {
-                p: {
-                    f: summ["predictors"][p][f]["std"]
-                    for f, _, _ in FIELDS
-                    if f in summ["predictors"][p]
-                }
-                for p in PREDICTORS
-                if p in summ["predictors"]
-            },
+            **_stat(summ, "mean"),
+            "std": _stat(summ, "std"),
         }
     return out
 
