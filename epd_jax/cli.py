@@ -175,7 +175,7 @@ def parse_goal(text: str):
     return agent, (vals[0], vals[1]), (vals[2] if len(vals) == 3 else None)
 
 
-def guidance_from_args(args: argparse.Namespace, weights_override: dict | None = None):
+def guidance_from_args(args: argparse.Namespace):
     """The ``guidance.GuidanceSpec`` of the parsed flags, or None when no guidance flag is set.
 
     Raises:
@@ -213,10 +213,9 @@ def guidance_from_args(args: argparse.Namespace, weights_override: dict | None =
             fix_agents=bool(fix) or file_fix,
             max_goals=max(1, len(goals)),
         )
-        w = weights_override if weights_override is not None else weights
         return guidance.GuidanceSpec(
             cfg,
-            weights={k: float(v or 0.0) for k, v in w.items()},
+            weights={k: float(v or 0.0) for k, v in weights.items()},
             goals=tuple(guidance.Goal(a, xy, t) for a, xy, t in goals),
             fix=fix,
             fix_from=fix_from,

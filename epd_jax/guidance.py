@@ -291,7 +291,6 @@ def guided_reverse_loop(
         if fix is None
         else jnp.broadcast_to(~fix, x_T[..., :1].shape)
     )
-    on = jnp.any(g.weights > 0) if gcfg.guides else jnp.asarray(False)
 
     def y_cost(y):  # metres -> scalar (samples are independent: the sum's gradient is per sample)
         return jnp.sum(cost_fn(y))
@@ -324,7 +323,7 @@ def guided_reverse_loop(
                     x0_at = diffusion.ddim_x0(sched, x_in, t, eps_g)
                     # dx0 = -sqrt(abar) grad_xt / scale^2, i.e. dy = -sqrt(abar) grad_xt / scale
                     x0g = correct(x0_at, -jnp.sqrt(abar) * grad_xt / scale)
-            use = on & (i >= first)
+            use = jnp.any(g.weights > 0) & (i >= first)
             x0 = jnp.where(use, x0g, x0)
             eps = jnp.where(use, eps_g, eps)
         if fix is not None:
