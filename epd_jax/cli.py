@@ -175,6 +175,18 @@ def parse_goal(text: str):
     return agent, (vals[0], vals[1]), (vals[2] if len(vals) == 3 else None)
 
 
+def parse_guide_params(items) -> dict[str, dict]:
+    """``--guide-param`` values ``COST.KEY=VALUE`` -> {cost: {key: value}}."""
+    params: dict[str, dict] = {}
+    for item in items or ():
+        key, eq, val = item.partition("=")
+        cost, dot, name = key.partition(".")
+        if not eq or not dot:
+            raise GuidanceArgError(f"--guide-param: {item!r} is not COST.KEY=VALUE")
+        params.setdefault(cost.strip(), {})[name.strip()] = _value(val.strip())
+    return params
+
+
 def guidance_from_args(args: argparse.Namespace):
     """The ``guidance.GuidanceSpec`` of the parsed flags, or None when no guidance flag is set.
 
@@ -194,13 +206,7 @@ def guidance_from_args(args: argparse.Namespace):
         weights["goal"] = None if names_only else DEFAULT_GOAL_WEIGHT
     if "goal" in weights and not goals:
         raise GuidanceArgError("--guide goal=...: no --goal given")
-    params: dict[str, dict] = {}
-    for item in args.guide_param:
-        key, eq, val = item.partition("=")
-        cost, dot, name = key.partition(".")
-        if not eq or not dot:
-            raise GuidanceArgError(f"--guide-param: {item!r} is not COST.KEY=VALUE")
-        params.setdefault(cost.strip(), {})[name.strip()] = _value(val.strip())
+    params = parse_guide_params(args.guide_param)
     fix_from = "log" if not file_fix else guidance.load_fixed_futures(args.fix_from)
     try:
         cfg = guidance.GuidanceConfig(

@@ -177,6 +177,7 @@ class ModelSampler:
         self.model = model
         self.buckets = buckets
         self.guidance = guidance
+        self._scene_cache: dict = {}  # scenario -> GuidanceScene, kept across weights
         self.compiled: dict[tuple, Callable] = {}  # AOT executables by (A_b, M_b)
         self.num_samples, self.ddim_steps = int(num_samples), int(ddim_steps)
         self.batch_size = int(batch_size)
@@ -218,7 +219,9 @@ class ModelSampler:
         recs = self.cut(records)
         batch: dict[str, Any] = features.stack_fields(recs)
         if self.guidance is not None:
-            batch[GUIDE] = guidance_mod.guide_inputs(recs, self.guidance, self.model.config.model)
+            batch[GUIDE] = guidance_mod.guide_inputs(
+                recs, self.guidance, self.model.config.model, scene_cache=self._scene_cache
+            )
         return batch
 
     def set_weights(self, weights: Mapping[str, float]) -> None:
@@ -246,8 +249,9 @@ class ModelSampler:
     @staticmethod
     def _shape(batch: Mapping[str, Any]) -> tuple:
         shape = (tuple(batch["agent_valid"].shape), tuple(batch["map_valid"].shape))
-        if GUIDE in batch:  # the padded road-edge segment count also makes a shape
-            shape += (tuple(np.shape(batch[GUIDE].scene.edge_valid)),)
+        if GUIDE in batch:  # the padded road-edge segments and search tiles also make a shape
+            sc = batch[GUIDE].scene
+            shape += (tuple(np.shape(sc.edge_valid)), tuple(np.shape(sc.edge_tile_cand)))
         return shape
 
     @staticmethod
@@ -793,6 +797,7 @@ TABLE = (
     ("coverage", "Coverage (m)", 3),
     ("simulated_collision_rate", "Collision rate", 3),
     ("simulated_offroad_rate", "Off-road rate", 3),
+    ("vehicle_offroad_rate", "Vehicle off-road rate", 3),
 )
 
 

@@ -27,9 +27,10 @@ One guided DDIM step at (t, t_prev) (``guided_reverse_loop``), per scene, all S 
    network's eps is kept, so the correction moves the sample by ``sqrt(abar_prev) dx0``).
 
 Weights are traced: a weight sweep is one compile. The correction is selected with ``where`` on
-(step guided and some weight > 0), so weight 0 gives the unguided sampler's values bit for bit.
-The gradient is taken only where it is used (``lax.cond`` on the same predicate would skip it; the
-``where`` form keeps one straight-line program and the x0 mode's cost is small beside the network).
+(some weight > 0), so weight 0 gives the unguided sampler's values bit for bit (and still pays
+for the gradient: under the scenes' ``vmap`` a ``lax.cond`` on a per-scene weight would run both
+branches anyway). ``last_steps`` is static: the reverse loop is two scans, the unguided steps
+first, so the steps that are not guided never compute the cost.
 
 Dimension names: B scenes, S samples, A agents, X diffused size, T future steps, G goals.
 """
@@ -37,6 +38,7 @@ Dimension names: B scenes, S samples, A agents, X diffused size, T future steps,
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 from typing import Any, Callable, Mapping, Sequence
 
@@ -47,11 +49,16 @@ import numpy as np
 from epd_jax import diffusion, geometry, guidance_costs, polynomials, representation
 
 MODES = ("x0", "full")
-# Static cost parameters used unless a config sets them: collision between each agent and its 6
-# nearest agents (the dense all-pairs cost and its gradient take ~1.2 s at S = 32, A = 50 on 2
-# CPU cores, about twice the whole unguided sampler; 6 neighbours ~0.15 s; BENCHMARKS
-# "Guidance"), exact whenever every overlapping pair is among them.
-DEFAULT_PARAMS = {"collision": {"neighbors": 6}}
+# Static cost parameters used unless a config sets them (BENCHMARKS "Guidance"): collision
+# between each agent and its 6 nearest agents (the dense all-pairs cost and its gradient take
+# ~1.2 s at S = 32, A = 50 on 2 CPU cores, about twice the whole unguided sampler; 6 neighbours
+# ~90 ms), exact whenever every overlapping pair is among them; collision and off-road on every
+# third step (0.3 s: two boxes that cross overlap for at least (L1 + L2) / v_rel, ~0.6 s at
+# 15 m/s, and the futures are smooth polynomials), a third of the work.
+DEFAULT_PARAMS = {
+    "collision": {"neighbors": 6, "step_stride": 3},
+    "offroad": {"step_stride": 3},
+}
 GOAL = "goal"  # the goal cost reads the GuideInputs' goals (not a static parameter)
 
 
@@ -298,32 +305,43 @@ def guided_reverse_loop(
     def correct(x0, dy):
         return x0 + jnp.where(movable, _clip(_finite(dy), gcfg.max_step), 0.0) / scale
 
-    def body(x, inp):
+    def through_denoiser(x_in, t, abar):
+        """(d C(x0(x_t)) / d x_t at x_in, eps(x_in), x0(x_in)): one forward and one backward pass
+        of the network (``jax.vjp``; differentiating C(x0(x_t)) with ``jax.grad`` would run the
+        forward pass again beside the one that gives eps). x0 = (x_t - sqrt(1 - abar) eps(x_t)) /
+        sqrt(abar), so dC/dx_t = (g - sqrt(1 - abar) J_eps^T g) / sqrt(abar), g = dC/dx0."""
+        e, eps_vjp = jax.vjp(lambda xt: eps_fn(xt, t), x_in)
+        x0_at = diffusion.ddim_x0(sched, x_in, t, e)
+        g0 = scale * jax.grad(y_cost)(scale * x0_at)
+        (back,) = eps_vjp(g0)
+        return (g0 - jnp.sqrt(1.0 - abar) * back) / jnp.sqrt(abar), e, x0_at
+
+    def body(x, inp, guided: bool):
         i, t, t_prev = inp
         if fix is not None:
             x = jnp.where(fix, diffusion.q_sample(sched, x0_fix, t, x_T), x)
-        eps = eps_fn(x, t)
-        x0 = diffusion.ddim_x0(sched, x, t, eps)
-        if gcfg.guides:
+        full = guided and gcfg.mode == "full"
+        if full:  # the first inner step's forward pass gives eps
             abar = diffusion._at(sched.alphas_cumprod, t, x)
+            grad_xt, eps, x0 = through_denoiser(x, t, abar)
+        else:
+            eps = eps_fn(x, t)
+            x0 = diffusion.ddim_x0(sched, x, t, eps)
+        if guided:
             x0g, eps_g = x0, eps
             for k in range(int(gcfg.inner_steps)):
                 if gcfg.mode == "x0":
                     dy = -jax.grad(y_cost)(scale * x0g)
                     x0g = correct(x0g, dy)
                 else:  # through the denoiser: d C(x0(x_t)) / d x_t
-                    # inner step k > 0: the corrected estimate re-noised with the same eps
-                    x_in = x if k == 0 else diffusion.q_sample(sched, x0g, t, eps_g)
-
-                    def c_of_xt(xt):
-                        e = eps_fn(xt, t)
-                        return y_cost(scale * diffusion.ddim_x0(sched, xt, t, e)), e
-
-                    grad_xt, eps_g = jax.grad(c_of_xt, has_aux=True)(x_in)
-                    x0_at = diffusion.ddim_x0(sched, x_in, t, eps_g)
+                    if k > 0:  # the corrected estimate re-noised with the same eps
+                        x_in = diffusion.q_sample(sched, x0g, t, eps_g)
+                        grad_xt, eps_g, x0_at = through_denoiser(x_in, t, abar)
+                    else:
+                        x0_at = x0
                     # dx0 = -sqrt(abar) grad_xt / scale^2, i.e. dy = -sqrt(abar) grad_xt / scale
                     x0g = correct(x0_at, -jnp.sqrt(abar) * grad_xt / scale)
-            use = jnp.any(g.weights > 0) & (i >= first)
+            use = jnp.any(g.weights > 0)
             x0 = jnp.where(use, x0g, x0)
             eps = jnp.where(use, eps_g, eps)
         if fix is not None:
@@ -336,8 +354,16 @@ def guided_reverse_loop(
         return diffusion.ddim_step_from_x0(sched, x0, eps, t, t_prev, dcfg.eta, z), None
 
     xs = (jnp.arange(n, dtype=jnp.int32), jnp.asarray(ts), jnp.asarray(tps))
+    # Two scans, not one with a per-step switch: the steps before the guided ones never compute
+    # the cost gradient (a `where` on the step index would compute it and throw it away).
+    split = first if gcfg.guides else n
+    x0 = x_T
     with jax.named_scope("guided_reverse_loop"):
-        x0, _ = jax.lax.scan(body, x_T, xs)
+        for lo, hi, guided in ((0, split, False), (split, n, True)):
+            if hi > lo:
+                part = jax.tree.map(lambda a, lo=lo, hi=hi: a[lo:hi], xs)
+                step = functools.partial(body, guided=guided)
+                x0, _ = jax.lax.scan(lambda x, inp, step=step: step(x, inp), x0, part)
     if fix is not None:  # the last step lands at t = 0, not exactly on x0_fix
         x0 = jnp.where(fix, x0_fix, x0)
     return x0
@@ -538,27 +564,57 @@ def _pad_segments(scene, n: int):
     return dataclasses.replace(scene, **out)
 
 
+def _scene_of(record: Mapping[str, Any], cache: dict | None):
+    """``guidance_costs.guidance_scene(record)``, through ``cache`` when one is given."""
+    if cache is None:
+        return guidance_costs.guidance_scene(record)
+    key = (
+        str(record.get("scenario_id")),
+        len(record["agent_valid"]),
+        np.shape(record["map_cps"])[0],
+    )
+    if key not in cache:
+        cache[key] = guidance_costs.guidance_scene(record)
+    return cache[key]
+
+
+def _pad_tiles(scene, k: int):
+    """A ``GuidanceScene`` with its search-tile candidate axis padded with -1 to k."""
+    cand = np.asarray(scene.edge_tile_cand, np.int32)
+    widths = [(0, 0), (0, 0), (0, k - cand.shape[-1])]
+    return dataclasses.replace(scene, edge_tile_cand=np.pad(cand, widths, constant_values=-1))
+
+
 def guide_inputs(
     records: Sequence[Mapping[str, Any]],
     spec: GuidanceSpec,
     model_cfg,
     *,
     n_segments: int | None = None,
+    scene_cache: dict | None = None,
 ) -> GuideInputs:
     """The stacked ``GuideInputs`` of a batch of records (as the sampler sees them: already cut
     to their bucket). Road-edge segments are padded to ``n_segments`` (default: the batch's
-    largest, rounded up to a power of two >= 256, so a data set compiles a few shapes).
+    largest, rounded up to a power of two >= 256, so a data set compiles a few shapes; 0 when no
+    scene of the batch has a road edge: the off-road cost then compiles to nothing), the search
+    tiles' candidate lists to the batch's longest, rounded up to a power of two.
+
+    ``scene_cache``: a dict that keeps each record's ``GuidanceScene`` (keyed by scenario id and
+    padded sizes) across calls, e.g. across the weights of a sweep (building one merges the
+    road edges and the search tiles: ~0.3-4 s per real scene).
 
     Raises:
       GuidanceError: a given future (``fix_from`` futures) for an agent its scene does not have.
     """
     cfg = spec.config
     weights = np.asarray([float(spec.weights.get(c, 0.0)) for c in cfg.costs], np.float32)
-    scenes = [guidance_costs.guidance_scene(r) for r in records]
+    scenes = [_scene_of(r, scene_cache) for r in records]
     if n_segments is None:
         n_real = max(int(np.sum(sc.edge_valid)) for sc in scenes)
-        n_segments = max(256, 1 << int(np.ceil(np.log2(max(n_real, 1)))))
-    scenes = [_pad_segments(sc, n_segments) for sc in scenes]
+        n_segments = 0 if n_real == 0 else max(256, 1 << int(np.ceil(np.log2(n_real))))
+    k_real = max(int(np.shape(sc.edge_tile_cand)[-1]) for sc in scenes)
+    k_pad = 0 if n_segments == 0 or k_real == 0 else 1 << int(np.ceil(np.log2(k_real)))
+    scenes = [_pad_tiles(_pad_segments(sc, n_segments), k_pad) for sc in scenes]
     x_dim = representation.of(model_cfg).x_dim
     g_n = cfg.max_goals
     rows = {k: [] for k in ("goal_agent", "goal_xy", "goal_step", "goal_on", "fix_mask", "fix_x0")}

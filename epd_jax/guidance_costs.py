@@ -55,9 +55,13 @@ everywhere; the metric's road-edge sign is discontinuous only beyond the free en
 polylines (WOMD road edges), where so is ``offroad``.
 
 Work and memory: ``collision`` compares all disc pairs, O(S T (A K)^2) (K = 3: 35 M pairs for
-S = 16, A = 64, T = 60); ``offroad`` / ``lane`` search S A T x 4 corners (1 centre) against every
-road-edge (lane) segment in the forward pass; ``query_batch`` bounds that search's memory with
-``lax.map`` batches. ``road_edge_signed_distance`` and ``lane_distance`` are jitted (eager calls
+S = 16, A = 64, T = 60), or each agent's N nearest (``neighbors``), O(S T A N K^2); ``offroad``
+searches S A T x 4 corners against the candidate segments of the search tile each falls in
+(``edge_search_tiles``: the same nearest segment as a search over every segment, a few dozen
+candidates instead of hundreds or thousands of segments), against every segment in a scene built
+with ``tiles=None``; ``lane`` searches every lane segment; ``step_stride`` (collision, offroad)
+evaluates every k-th step only; ``query_batch`` bounds a search's memory with ``lax.map``
+batches. ``road_edge_signed_distance`` and ``lane_distance`` are jitted (eager calls
 compile once per shape; inside a caller's jit they are inlined).
 
 Agent selection (``agents``): None = all valid agents, ``"vehicles"`` = valid agents whose type
@@ -90,6 +94,8 @@ from epd_jax.schema import A2_BOXES, AGENT_TYPES, MAP_TYPES
 DT = polynomials.FUT_HORIZON / polynomials.NUM_FUTURE_STEPS  # 0.1 s between future steps
 DEFAULT_LANE_POINTS = 20  # points per centreline polyline (cubics: well under 0.1 m chord error)
 SEGMENT_MULTIPLE = 128  # default padding of the road-edge segment axis
+EDGE_TILES = 64  # road-edge search tiles per side (``edge_search_tiles``)
+EDGE_TILE_REACH = 120.0  # m around the agents that the tiles cover (20 m/s for 6 s)
 MIN_BOX = 1e-2  # m: floor on box sizes inside the costs (padded rows may hold zeros)
 WOMD_VEHICLE = 1
 PEDESTRIAN_MAP_TYPE = MAP_TYPES.index("PEDESTRIAN")  # crosswalk elements: not lanes
@@ -120,6 +126,11 @@ class GuidanceScene:
       edge_convex_prev, edge_convex_next: (G,) bool the corner with that neighbour turns left.
       lane_xy: (M, N, 2) float32 centreline points of the lane elements (0 at padding).
       lane_valid: (M, N) bool.
+      edge_tile_origin: (2,) float32 lower-left corner of the road-edge search tiles.
+      edge_tile_size: () float32 side of one (square) tile, m.
+      edge_tile_cand: (NT, NT, K) int32 per tile [row = y, column = x] the segments that can be
+        nearest to a point of the tile (ascending, -1 padding; ``edge_search_tiles``); K = 0:
+        no tiles, every point searches every segment.
     """
 
     agent_valid: Any
@@ -136,6 +147,9 @@ class GuidanceScene:
     edge_convex_next: Any
     lane_xy: Any
     lane_valid: Any
+    edge_tile_origin: Any
+    edge_tile_size: Any
+    edge_tile_cand: Any
 
 
 # --------------------------------------------------------------------------------------------
@@ -249,6 +263,83 @@ def _edge_segments(record, n_segments: int | None) -> dict[str, np.ndarray]:
     return out
 
 
+def _point_segment_np(q, s, e):
+    """(Q, 2) points to (G, 2) segments: (Q, G) distances (float64, numpy)."""
+    d = e - s
+    den = np.sum(d * d, axis=-1)
+    a = q[:, None, :] - s[None]
+    tau = np.where(den > 0, np.sum(a * d[None], -1) / np.where(den > 0, den, 1.0), 0.0)
+    r = a - np.clip(tau, 0.0, 1.0)[..., None] * d[None]
+    return np.sqrt(np.sum(r * r, axis=-1))
+
+
+def edge_search_tiles(
+    start,
+    end,
+    valid,
+    agent_pos,
+    agent_valid,
+    *,
+    tiles: int = EDGE_TILES,
+    reach: float = EDGE_TILE_REACH,
+    slack: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate lists for the nearest road-edge segment search (host side, numpy).
+
+    A square grid of ``tiles`` x ``tiles`` tiles covers the valid agents' current positions
+    expanded by ``reach`` metres on every side (where 6 s futures can go: 120 m is 20 m/s for
+    6 s). For a tile with centre c and half-diagonal r, let u be the distance from c to its
+    nearest segment; any point p of the tile has its nearest segment within u + 2r of c
+    (|c - n(p)| <= |p - n(p)| + r <= |p - s*| + r <= u + 2r), so the segments within
+    u + 2r + ``slack`` of c (slack: float32 rounding on the device) hold the nearest segment of
+    every point of the tile, ties included: they are kept in ascending order, so a search over
+    them picks the same segment as the search over all (first on ties). Points outside the
+    grid use the nearest border tile's list: exact only if that list holds their nearest
+    segment (``road_edge_signed_distance``).
+
+    Args:
+      start, end: (G, 2) segments (scene frame); valid: (G,) bool (only valid ones are listed).
+      agent_pos: (A, 2); agent_valid: (A,) bool.
+
+    Returns:
+      origin (2,) float32, size () float32, cand (tiles, tiles, K) int32 (-1 padding, K the
+      longest list, >= 1); K = 0 (shape (tiles, tiles, 0)) when there is no valid segment.
+    """
+    start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
+    seg_ok = np.flatnonzero(np.asarray(valid, bool))
+    pos = np.asarray(agent_pos, np.float64)[np.asarray(agent_valid, bool)]
+    if len(pos) == 0:
+        pos = np.zeros((1, 2))
+    lo, hi = pos.min(0) - reach, pos.max(0) + reach
+    side = float(np.max(hi - lo))
+    centre = (lo + hi) / 2
+    origin = centre - side / 2
+    size = side / tiles
+    if len(seg_ok) == 0:
+        return (
+            origin.astype(np.float32),
+            np.float32(size),
+            np.zeros((tiles, tiles, 0), np.int32),
+        )
+    ij = (np.arange(tiles) + 0.5) * size
+    cy, cx = np.meshgrid(origin[1] + ij, origin[0] + ij, indexing="ij")
+    centres = np.stack([cx.ravel(), cy.ravel()], -1)  # (tiles^2, 2), row-major [y, x]
+    s, e = start[seg_ok], end[seg_ok]
+    tile_ids, seg_ids = [], []
+    for k in range(0, len(centres), 512):  # bounds the (chunk, G) distance block
+        d = _point_segment_np(centres[k : k + 512], s, e)
+        near = d <= d.min(axis=1, keepdims=True) + 2 * (size * np.sqrt(0.5)) + slack
+        r, c = np.nonzero(near)  # row-major: ascending segments within each tile
+        tile_ids.append(r + k)
+        seg_ids.append(seg_ok[c])
+    tile_ids, seg_ids = np.concatenate(tile_ids), np.concatenate(seg_ids)
+    counts = np.bincount(tile_ids, minlength=len(centres))
+    slot = np.arange(len(tile_ids)) - np.repeat(np.cumsum(counts) - counts, counts)
+    cand = np.full((len(centres), int(counts.max())), -1, np.int32)
+    cand[tile_ids, slot] = seg_ids
+    return origin.astype(np.float32), np.float32(size), cand.reshape(tiles, tiles, -1)
+
+
 def _lane_polylines(record, lane_points: int):
     """(M, N, 2) centreline points of the non-crosswalk map elements, (M, N) validity."""
     ctrl = np.asarray(record["map_cps"], np.float64)[:, CENTRELINE]  # (M, Q, 2)
@@ -268,6 +359,7 @@ def guidance_scene(
     sizes=None,
     n_segments: int | None = None,
     lane_points: int = DEFAULT_LANE_POINTS,
+    tiles: int | None = EDGE_TILES,
 ) -> GuidanceScene:
     """Builds the ``GuidanceScene`` of a scene record (numpy, on the host, outside jit).
 
@@ -280,6 +372,9 @@ def guidance_scene(
       n_segments: padded road-edge segment count G (default: the scene's, rounded up to a
         multiple of 128); pass one value for every scene that shares a compiled function.
       lane_points: N points per centreline polyline.
+      tiles: road-edge search tiles per side (``edge_search_tiles``: each point then searches
+        its tile's candidate segments, the same nearest segment as a search over all); None: no
+        tiles (every point against every segment).
 
     Returns:
       GuidanceScene of numpy arrays.
@@ -292,6 +387,12 @@ def guidance_scene(
     cur = np.asarray(record["agent_x"], np.float32)[:, -1]
     seg = _edge_segments(record, n_segments)
     lane_xy, lane_valid = _lane_polylines(record, lane_points)
+    if tiles is None:
+        t_origin, t_size, t_cand = np.zeros(2, np.float32), np.float32(1), np.zeros((1, 1, 0))
+    else:
+        t_origin, t_size, t_cand = edge_search_tiles(
+            seg["start"], seg["end"], seg["valid"], cur[:, :2], valid, tiles=int(tiles)
+        )
     return GuidanceScene(
         agent_valid=valid,
         agent_is_vehicle=is_vehicle,
@@ -307,6 +408,9 @@ def guidance_scene(
         edge_convex_next=seg["convex_next"],
         lane_xy=lane_xy,
         lane_valid=lane_valid,
+        edge_tile_origin=t_origin,
+        edge_tile_size=np.float32(t_size),
+        edge_tile_cand=np.asarray(t_cand, np.int32),
     )
 
 
@@ -421,7 +525,9 @@ def road_edge_signed_distance(points, scene: GuidanceScene, query_batch: int | N
     convention: road on the left of each segment; at a segment end the side test combines the
     nearest segment's and its neighbour's with max at convex corners, min at concave ones).
 
-    The nearest segment is the one with the smallest planar distance (first on ties); the metric
+    The nearest segment is the one with the smallest planar distance (first on ties), searched
+    among the point's tile's candidates when the scene has search tiles (``edge_search_tiles``:
+    the same segment as the search over all, for points inside the tiled square); the metric
     uses a z-stretched 3D distance, identical for A2 (z = 0) and for WOMD wherever road levels do
     not overlap. The sign carries no gradient; the distance is a safe norm.
 
@@ -444,6 +550,26 @@ def road_edge_signed_distance(points, scene: GuidanceScene, query_batch: int | N
     cvx_next = jnp.asarray(scene.edge_convex_next, bool)
     if s.shape[0] == 0:
         return jnp.full(points.shape[:-1], -BIG, dt)
+    cand_all = jnp.asarray(scene.edge_tile_cand, jnp.int32)  # (NT, NT, K)
+    n_tiles = cand_all.shape[0]
+    t_org = jnp.asarray(scene.edge_tile_origin, dt)
+    t_size = jnp.asarray(scene.edge_tile_size, dt)
+
+    if cand_all.shape[-1] > 0:
+        # Each tile's candidates' end points, gathered once per call: a point then reads one
+        # contiguous (K, 4) row instead of gathering K segments one by one (4x the speed).
+        c_all = jnp.maximum(cand_all, 0)
+        tile_seg = jnp.concatenate([s[c_all], e[c_all]], axis=-1)  # (NT, NT, K, 4)
+        tile_ok = (cand_all >= 0) & valid[c_all]
+
+    def nearest(q):
+        if cand_all.shape[-1] == 0:  # no tiles: every segment
+            return _nearest(q, s, e, valid)
+        qn = jax.lax.stop_gradient(q)
+        ij = jnp.clip(jnp.floor((qn - t_org) / t_size), 0, n_tiles - 1).astype(jnp.int32)
+        row = tile_seg[ij[1], ij[0]]  # (K, 4), candidates ascending
+        j = _nearest(qn, row[:, :2], row[:, 2:], tile_ok[ij[1], ij[0]])
+        return c_all[ij[1], ij[0], j]
 
     def side(q, k):
         d = e[k] - s[k]
@@ -451,7 +577,7 @@ def road_edge_signed_distance(points, scene: GuidanceScene, query_batch: int | N
         return jnp.sign(a[0] * d[1] - a[1] * d[0])
 
     def one(q):
-        k = _nearest(q, s, e, valid)
+        k = nearest(q)
         d2, tau = _point_segment(q, s[k], e[k])
         qn = jax.lax.stop_gradient(q)
         tau = jax.lax.stop_gradient(tau)
@@ -611,18 +737,26 @@ def _collision_neighbors(traj, cx, cy, mask, used, radius, margin, n_nb: int):
     count = listed + jnp.swapaxes(listed, 1, 2)
     weight = jnp.where(nb_ok, 1.0 / jnp.maximum(jnp.take_along_axis(count, nb, axis=2), 1), 0.0)
 
-    def gather(x):  # (S, A, T, K) -> (S, A, N, T, K): the neighbours' values
-        return jax.vmap(lambda xs, ids: xs[ids])(x, nb)
+    # Samples on the minor axis: the pair block (A, N, K, K, T, S) vectorises over S (32) instead
+    # of K (3); with the samples leading, the forward and backward passes took ~1.6x as long.
+    nb_t = jnp.transpose(nb, (1, 2, 0))  # (A, N, S)
+    w_t = jnp.transpose(weight, (1, 2, 0)).astype(cx.dtype)
 
-    cxj, cyj = gather(cx), gather(cy)
-    dx = cx[:, :, None, :, :, None] - cxj[:, :, :, :, None, :]  # (S, A, N, T, K, K)
-    dy = cy[:, :, None, :, :, None] - cyj[:, :, :, :, None, :]
-    rj = radius[nb]  # (S, A, N)
-    reach = radius[None, :, None, None, None, None] + rj[..., None, None, None] + margin
+    def gather(x):  # (S, A, T, K) -> (A, N, K, T, S): the neighbours' values
+        x = jnp.transpose(x, (1, 3, 2, 0))  # (A, K, T, S)
+        return jax.vmap(lambda xs, ids: xs[ids], in_axes=(3, 2), out_axes=4)(x, nb_t)
+
+    cxi = jnp.transpose(cx, (1, 3, 2, 0))[:, None, :, None]  # (A, 1, K, 1, T, S)
+    cyi = jnp.transpose(cy, (1, 3, 2, 0))[:, None, :, None]
+    dx = cxi - gather(cx)[:, :, None]  # (A, N, K, K, T, S)
+    dy = cyi - gather(cy)[:, :, None]
+    rj = radius[nb_t]  # (A, N, S)
+    reach = radius[:, None, None, None, None, None] + rj[:, :, None, None, None, :] + margin
     pen = _hinge2(reach - _safe_sqrt(dx * dx + dy * dy))
-    disc = used[None, :, None, None, :, None] & used[nb][:, :, :, None, None, :]
+    used_j = jnp.transpose(used[nb], (1, 2, 3, 0))  # (A, N, K, S)
+    disc = used[:, None, :, None, None, None] & used_j[:, :, None, :, None, :]
     pen = jnp.where(disc, pen, 0.0)
-    return jnp.sum(pen * weight[..., None, None, None].astype(pen.dtype), axis=(1, 2, 3, 4, 5))
+    return jnp.sum(pen * w_t[:, :, None, None, None, :], axis=(0, 1, 2, 3, 4))
 
 
 def offroad(
@@ -633,6 +767,7 @@ def offroad(
     points: str = "corners",
     agents="vehicles",
     query_batch: int | None = None,
+    step_stride: int = 1,
 ):
     """Squared hinge on the signed road-edge distance (> 0 off-road), (S,) in m^2.
 
@@ -641,10 +776,16 @@ def offroad(
       points: ``"corners"`` (the 4 box corners, like the metric) or ``"centre"``.
       agents: agent selection (default: vehicles).
       query_batch: see ``road_edge_signed_distance``.
+      step_stride: penalise every k-th step only (steps k-1, 2k-1, ..., the last included).
     """
     traj, heading = _inputs(futures, scene)
+    if np.shape(scene.edge_valid)[-1] == 0:  # no road edge in any scene of the batch
+        return jnp.zeros(traj.shape[:1], traj.dtype)
     mask = agent_mask(scene, agents)
     traj, heading = _masked(traj, mask), _masked(heading, mask)
+    if int(step_stride) > 1:
+        k0 = int(step_stride)
+        traj, heading = traj[:, :, k0 - 1 :: k0], heading[:, :, k0 - 1 :: k0]
     if points == "corners":
         size = jnp.asarray(scene.agent_size, traj.dtype)
         shape = heading.shape

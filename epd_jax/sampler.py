@@ -112,7 +112,10 @@ def make_sample_fn(
       guidance: an ``epd_jax.guidance.GuidanceConfig``: cost guidance and / or fixed agents
         compiled into the same scan (``guidance.guided_reverse_loop``); the function then takes
         ``guide``, a ``guidance.GuideInputs`` (B, ...) built by ``guidance.guide_inputs`` (weights
-        traced: changing them does not recompile). DDIM only; no ``trace``.
+        traced: changing them does not recompile). DDIM only; no ``trace``. A batch whose
+        weights are all 0 takes a ``lax.cond`` branch without costs: the unguided sampler's
+        values bit for bit at its cost; a guided batch where some scenes have weight 0 leaves
+        them unguided up to float rounding in ``full`` mode (its eps comes from ``jax.vjp``).
 
     The returned function takes:
       state_or_params: a TrainState, a (params, rest) pair, or a params nnx.State.
@@ -137,7 +140,7 @@ def make_sample_fn(
     if guidance is not None and dcfg.sampler != "ddim":
         raise ValueError("make_sample_fn: guidance needs the DDIM sampler")
 
-    def sample_scene(model, inputs, key, x_T, g=None):
+    def sample_scene(model, inputs, key, x_T, g=None, guidance=guidance):
         with jax.named_scope("encode"):
             enc = model.encode(inputs, deterministic=True)
             cache = model.prepare(enc)
@@ -213,12 +216,25 @@ def make_sample_fn(
         num_scenes = batch["agent_pos"].shape[0]
         keys = jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(num_scenes))
 
-        def one(inputs, k, xt, g):
-            return sample_scene(nnx.merge(graphdef, params, rest), inputs, k, xt, g)
+        def run(gcfg):
+            def one(inputs, k, xt, g):
+                return sample_scene(nnx.merge(graphdef, params, rest), inputs, k, xt, g, gcfg)
 
-        if x_T is None:
-            return jax.vmap(lambda inp, k, g: one(inp, k, None, g))(batch, keys, guide)
-        return jax.vmap(one)(batch, keys, x_T, guide)
+            if x_T is None:
+                return jax.vmap(lambda inp, k, g: one(inp, k, None, g))(batch, keys, guide)
+            return jax.vmap(one)(batch, keys, x_T, guide)
+
+        if guidance is None or not guidance.guides:
+            return run(guidance)
+        # A batch whose weights are all 0 runs the loop without costs (outside the scenes' vmap
+        # the predicate is one scalar, so only one branch runs): the unguided sampler bit for bit
+        # (fixed agents still fixed), at the unguided sampler's cost.
+        unguided = guidance_mod.GuidanceConfig(
+            mode=guidance.mode, fix_agents=guidance.fix_agents, max_goals=guidance.max_goals
+        )
+        return jax.lax.cond(
+            jnp.any(guide.weights > 0), lambda: run(guidance), lambda: run(unguided)
+        )
 
     return jax.jit(sample) if jit else sample
 

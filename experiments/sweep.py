@@ -184,6 +184,8 @@ def guide_sweep(
 GUIDE_TABLE = (
     ("simulated_collision_rate", "Collision rate", 4),
     ("simulated_offroad_rate", "Off-road rate", 4),
+    ("vehicle_collision_rate", "Vehicle collision rate", 4),
+    ("vehicle_offroad_rate", "Vehicle off-road rate", 4),
     ("realism_meta_metric", "Realism meta", 4),
     ("kinematic_metrics", "Kinematic", 4),
     ("interactive_metrics", "Interactive", 4),
@@ -217,7 +219,9 @@ def guide_markdown(summary: Mapping[str, Any]) -> str:
     lines += [
         "",
         "Collision / off-road rate: the WOSAC features' fraction of sampled evaluated agents that "
-        "collide / leave the road at some step (mean over scenes).",
+        "collide / leave the road at some step (mean over scenes); vehicle rates: the same over "
+        "the evaluated vehicles (WOMD type vehicle: cars, buses), the agents the off-road cost "
+        "guides by default.",
         "",
     ]
     return "\n".join(lines)
@@ -235,7 +239,7 @@ def guide_plot(summary: Mapping[str, Any], path: pathlib.Path | None = None):
     w = [r["weight"] for r in res]
     panels = (
         ("simulated_collision_rate", "collision rate"),
-        ("simulated_offroad_rate", "off-road rate"),
+        ("vehicle_offroad_rate", "vehicle off-road rate"),
         ("realism_meta_metric", "realism meta metric"),
         ("min_ade", "minADE (m)"),
     )

@@ -79,7 +79,8 @@ def test_bench_guidance_writes_three_timed_variants(tmp_path, monkeypatch, capsy
     assert summary["machine"]["cpu_count"] > 0 and summary["machine"]["jax"] == jax.__version__
     text = capsys.readouterr().out
     assert "| x0 |" in text and "| full |" in text and "median / unguided" in text
-    assert "offroad cost runs" in text
+    assert "offroad cost compiles to a constant 0" in text
+    assert run["padded_segments"] == 0  # no road edge: no segment padded in
 
 
 def test_parity_scene_has_the_guidance_fields():

@@ -26,8 +26,16 @@ from epd_jax.config import replace
 S, K = 8, 5
 COSTS = ("collision", "offroad", "goal")
 INNER = 3
+# Collision on every step: the tiny random model's futures collide for single 0.1 s steps, which
+# the default stride of 3 steps does not see (trained models' collisions last longer: BENCHMARKS
+# "Guidance", stride 1 and 3 give the same rates).
 GX0 = guidance.GuidanceConfig(
-    costs=COSTS, mode="x0", inner_steps=INNER, max_step=2.0, fix_agents=True
+    costs=COSTS,
+    mode="x0",
+    inner_steps=INNER,
+    max_step=2.0,
+    fix_agents=True,
+    cost_params={"collision": {"step_stride": 1}},
 )
 GFULL = guidance.GuidanceConfig(costs=COSTS, mode="full", fix_agents=True)
 FIXED = "4"  # a moving, valid agent of S1 (neither focal nor AV)
@@ -206,6 +214,19 @@ def _count(jaxpr, prim="dot_general"):
     return n
 
 
+def _cond_branches(jaxpr):
+    """(false, true) branch jaxprs of the first ``cond`` in a jaxpr (searched recursively)."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cond":
+            return tuple(b.jaxpr for b in eqn.params["branches"])
+        for v in eqn.params.values():
+            for sub in _sub_jaxprs(v):
+                found = _cond_branches(sub)
+                if found:
+                    return found
+    return ()
+
+
 def _scan_bodies(jaxpr):
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "scan":
@@ -219,8 +240,17 @@ def test_x0_mode_has_no_backward_pass_through_the_network(poly, unguided, x0_mod
     rec, p, fields, key = poly["rec"], poly["p"], poly["fields"], poly["key"]
     g = _guide(rec, GX0, {"collision": 1.0})
     n_un = _count(jax.make_jaxpr(unguided[0])(p, fields, key).jaxpr)
-    n_x0 = _count(jax.make_jaxpr(x0_mode[0])(p, fields, key, None, g).jaxpr)
-    n_full = _count(jax.make_jaxpr(full_mode[0])(p, fields, key, None, g).jaxpr)
+    # the program as it runs with a weight > 0: all of it but the all-weights-0 branch
+    jx0 = jax.make_jaxpr(x0_mode[0])(p, fields, key, None, g).jaxpr
+    jfull = jax.make_jaxpr(full_mode[0])(p, fields, key, None, g).jaxpr
+    (off_x0, on_x0), (off_full, _) = _cond_branches(jx0), _cond_branches(jfull)
+    n_x0 = _count(jx0) - _count(off_x0)
+    n_full = _count(jfull) - _count(off_full)
+    # the all-weights-0 branch is the unguided sampler's work: no cost, no extra network pass
+    outside = _count(jx0) - _count(off_x0) - _count(on_x0)
+    assert outside + _count(off_x0) == n_un
+    assert _count(off_x0, "top_k") == 0 and _count(off_full, "top_k") == 0
+    assert _count(on_x0, "top_k") > 0  # the collision cost's neighbour search
     # the denoiser's matmuls: the unguided reverse loop's scan body is one network call
     (body,) = [b for b in _scan_bodies(jax.make_jaxpr(unguided[0])(p, fields, key).jaxpr)]
     n_net = _count(body)
@@ -245,8 +275,36 @@ def test_x0_mode_has_no_backward_pass_through_the_network(poly, unguided, x0_mod
     assert n_net >= 10 and n_cost >= 1
     # x0 mode: exactly INNER cost gradients more than the unguided sampler, no network matmul
     assert n_x0 - n_un == INNER * n_cost, (n_x0, n_un, n_cost, n_net)
-    # full mode (one inner step): the network again inside the gradient, forward and backward
-    assert n_full - n_un - n_cost >= 2 * n_net, (n_full, n_un, n_cost, n_net)
+    # full mode (one inner step): a backward pass through the network (>= one matmul per
+    # forward matmul), and its forward pass only once (jax.vjp gives eps and the pullback)
+    assert n_net <= n_full - n_un - n_cost < 2 * n_net, (n_full, n_un, n_cost, n_net)
+
+
+def test_last_steps_guides_only_those_steps(poly, unguided):
+    """``last_steps=2`` of 5: the reverse loop is an unguided scan of 3 steps (the unguided
+    sampler's body, no cost gradient) followed by a guided scan of 2."""
+    rec, p, fields, key = poly["rec"], poly["p"], poly["fields"], poly["key"]
+    gcfg = guidance.GuidanceConfig(costs=("collision",), mode="x0", last_steps=2)
+    raw = sampler.make_sample_fn(poly["gd"], TINY, S, K, jit=False, guidance=gcfg)
+    g = _guide(rec, gcfg, {"collision": 1.0})
+    jaxpr = jax.make_jaxpr(raw)(p, fields, key, None, g).jaxpr
+    (un_body,) = list(_scan_bodies(jax.make_jaxpr(unguided[0])(p, fields, key).jaxpr))
+    lengths, bodies = [], []
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            if eqn.primitive.name == "scan":
+                lengths.append(eqn.params["length"])
+                bodies.append(eqn.params["jaxpr"].jaxpr)
+            for v in eqn.params.values():
+                for sub in _sub_jaxprs(v):
+                    walk(sub)
+
+    walk(_cond_branches(jaxpr)[1])  # the branch that runs when a weight is > 0
+    loops = [(n, b) for n, b in zip(lengths, bodies) if _count(b) >= _count(un_body)]
+    assert [n for n, _ in loops] == [K - 2, 2], lengths
+    assert _count(loops[0][1]) == _count(un_body)  # the unguided steps: the network only
+    assert _count(loops[1][1], "top_k") >= 1 and _count(loops[0][1], "top_k") == 0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -595,3 +595,113 @@ def test_total_cost_on_the_parity_scene_under_jit():
     for k in ("offroad", "goal", "speed", "comfort", "lane"):  # random walks violate all of these
         assert np.all(np.asarray(each[k]) > 0), k
     np.testing.assert_allclose(out, sum(np.asarray(v) for v in each.values()), rtol=1e-4)
+
+
+# --- road-edge search tiles ----------------------------------------------------------------------
+
+
+def _many_edges_record():
+    """S2 with a street grid of drivable areas: ~90 road-edge segments, concave and
+    convex corners, so tiles see long candidate lists and near-ties."""
+    rec = _s2_record_with_drivable_area()
+    feats = []
+    for i, x in enumerate(range(-90, 91, 30)):
+        feats.append(
+            {
+                "kind": "drivable_area",
+                "id": 10 + i,
+                "xy": _rect(x - 4, x + 4, -95, 95),
+                "z": np.zeros(0),
+            }
+        )
+    for i, y in enumerate(range(-90, 91, 45)):
+        feats.append(
+            {
+                "kind": "drivable_area",
+                "id": 40 + i,
+                "xy": _rect(-95, 95, y - 5, y + 5),
+                "z": np.zeros(0),
+            }
+        )
+    rec["map_features"] = feats
+    return rec
+
+
+def _nearest_np(q, s, e):
+    """Brute-force nearest segment index of each point (float64 numpy, first on ties)."""
+    d = e - s
+    a = q[:, None] - s[None]
+    den = np.sum(d * d, -1)
+    tau = np.clip(np.sum(a * d[None], -1) / np.where(den > 0, den, 1), 0, 1)
+    r = a - tau[..., None] * d[None]
+    return np.argmin(np.sum(r * r, -1), axis=1), np.sqrt(np.min(np.sum(r * r, -1), axis=1))
+
+
+def test_search_tiles_hold_every_points_nearest_segment():
+    """Every tile's list holds the brute-force nearest segment of points all over the tile (its
+    corners included), and the tiled search gives the all-segment search's distances bit for
+    bit, at random points and at points a hair off the edges (near-ties between segments)."""
+    rec = _many_edges_record()
+    tiled = gc.guidance_scene(rec)
+    dense = gc.guidance_scene(rec, tiles=None)
+    n = int(tiled.edge_valid.sum())
+    assert n > 60 and dense.edge_tile_cand.shape[-1] == 0
+    cand = tiled.edge_tile_cand
+    nt, k = cand.shape[0], cand.shape[-1]
+    assert nt == gc.EDGE_TILES and 1 <= k < n  # fewer candidates than segments
+    org, size = tiled.edge_tile_origin.astype(np.float64), float(tiled.edge_tile_size)
+    rng = np.random.default_rng(0)
+    # points at random inside random tiles, and every tile's corners (the worst case of the bound)
+    ti = rng.integers(0, nt, (4000, 2))
+    pts = org + (ti + rng.uniform(0, 1, (4000, 2))) * size
+    corners = (
+        org + np.stack(np.meshgrid(np.arange(nt + 1), np.arange(nt + 1)), -1).reshape(-1, 2) * size
+    )
+    s, e = tiled.edge_start[:n].astype(np.float64), tiled.edge_end[:n].astype(np.float64)
+    for q in (pts, corners):
+        want, _ = _nearest_np(q, s, e)
+        ij = np.clip(np.floor((q - org) / size).astype(int), 0, nt - 1)
+        lists = cand[ij[:, 1], ij[:, 0]]
+        assert np.all(np.any(lists == want[:, None], axis=1))
+    # points just off the edges (both sides) and random points: the same values bit for bit
+    t = rng.uniform(0, 1, (3000, 1))
+    seg = rng.integers(0, n, 3000)
+    on = s[seg] + t * (e[seg] - s[seg]) + rng.normal(0, 0.05, (3000, 2))
+    q = np.concatenate([pts, on]).astype(np.float32)
+    got = np.asarray(gc.road_edge_signed_distance(q, tiled))
+    ref = np.asarray(gc.road_edge_signed_distance(q, dense))
+    np.testing.assert_array_equal(got, ref)
+    # and the magnitude is the brute-force distance (an independent computation)
+    _, dist = _nearest_np(q.astype(np.float64), s, e)
+    np.testing.assert_allclose(np.abs(got), dist, atol=1e-3)
+
+
+def test_offroad_step_stride_and_no_road_edges():
+    """``step_stride`` k penalises steps k-1, 2k-1, ...; a batch without road edges pads no
+    segment and the cost is 0 without a search."""
+    rec = _s2_record_with_drivable_area()
+    scene = gc.guidance_scene(rec)
+    s, a, t = 2, len(rec["agent_valid"]), 9
+    rng = np.random.default_rng(3)
+    traj = rng.uniform(-40, 40, (s, a, t, 2)).astype(np.float32)
+    heading = rng.uniform(-3, 3, (s, a, t)).astype(np.float32)
+    full = gc.offroad({"traj": traj, "heading": heading}, scene)
+    strided = gc.offroad({"traj": traj, "heading": heading}, scene, step_stride=3)
+    picked = gc.offroad({"traj": traj[:, :, 2::3], "heading": heading[:, :, 2::3]}, scene)
+    np.testing.assert_allclose(np.asarray(strided), np.asarray(picked), rtol=1e-6)
+    assert float(np.sum(full)) > float(np.sum(strided)) > 0
+    from epd_jax import guidance
+
+    bare = {**parity_record("S1"), "scenario_id": "S1"}
+    spec = guidance.GuidanceSpec(guidance.GuidanceConfig(costs=("offroad",)), {"offroad": 1.0})
+    from epd_jax.config import ModelConfig
+
+    g = guidance.guide_inputs([bare], spec, ModelConfig())
+    assert g.scene.edge_valid.shape == (1, 0) and g.scene.edge_tile_cand.shape[-1] == 0
+    sc0 = jax.tree.map(lambda x: x[0], g.scene)
+    a1 = len(bare["agent_valid"])
+    z = gc.offroad(
+        {"traj": np.zeros((2, a1, 4, 2), np.float32), "heading": np.zeros((2, a1, 4), np.float32)},
+        sc0,
+    )
+    np.testing.assert_array_equal(np.asarray(z), 0.0)

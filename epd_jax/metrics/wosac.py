@@ -196,6 +196,18 @@ def _score(
 
     bernoulli("collision_indication", "collision", eval_valid, "simulated_collision_rate")
     bernoulli("offroad_indication", "offroad", eval_valid, "simulated_offroad_rate")
+    # The same rates over the evaluated vehicles only (not part of WOSAC): pedestrians and
+    # cyclists legitimately leave the drivable area, so the all-agent off-road rate cannot show
+    # what a vehicles-only guidance cost does. NaN for a scene without an evaluated vehicle.
+    n_veh = jnp.sum(is_vehicle.astype(jnp.float32))
+    for key, rate_name in (
+        ("collision", "vehicle_collision_rate"),
+        ("offroad", "vehicle_offroad_rate"),
+    ):
+        ind = jnp.any(sim_f[key] & V[None], axis=-1) & is_vehicle[None]
+        rates[rate_name] = jnp.where(
+            n_veh > 0, jnp.sum(ind.astype(jnp.float32)) / (r * jnp.maximum(n_veh, 1.0)), jnp.nan
+        )
     if config.traffic_light:
         bernoulli(
             "traffic_light_violation",
@@ -344,6 +356,7 @@ def score_scenario(
       dict with ``<feature>_likelihood``, ``kinematic_metrics``, ``interactive_metrics``,
       ``map_based_metrics``, ``realism_meta_metric``, ``average_displacement_error``,
       ``min_average_displacement_error``, ``simulated_collision_rate``, ``simulated_offroad_rate``
+      (and ``vehicle_collision_rate`` / ``vehicle_offroad_rate``: the same over vehicles only)
       (and ``simulated_traffic_light_violation_rate`` for 2025).
     """
     check_inputs(scene, rollouts, steps, max_eval)

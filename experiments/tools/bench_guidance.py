@@ -21,8 +21,8 @@ config (``experiments.configs.base``; default ``base``, the released 3.0 M-param
 time does not depend on the weights, only on the config). The scene: the parity scene S1
 (``epd_jax.parity.parity_record``; its agent ids are the row numbers, its focal agent and AV the
 npz's ``agent_agent_index`` / ``agent_av_index``). S1 has no ``map_features``, hence no road edges:
-the offroad cost then runs over padded, invalid segments and is 0 (its compute is still measured,
-with the sampler's minimum padding of 256 segments). ``--shards DIR --scene-index N`` times scene
+``guidance.guide_inputs`` then pads no segment and the offroad cost is a constant 0 (time a
+shard scene for its cost). ``--shards DIR --scene-index N`` times scene
 N of a shard directory instead (road edges from its map features), cut to its valid agents and map
 elements.
 """
@@ -72,6 +72,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--guide-last-steps", type=int, default=None, help="guide the last k steps (default all)"
     )
     p.add_argument("--guide-inner-steps", type=int, default=1, help="corrections per step")
+    p.add_argument(
+        "--guide-param",
+        action="append",
+        default=[],
+        metavar="COST.KEY=VALUE",
+        help="static cost parameter over guidance.DEFAULT_PARAMS (repeatable)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="JSON summary (written atomically)")
     return cli.add_common_args(p)
@@ -152,19 +159,19 @@ def markdown(summary: dict) -> str:
     m = summary["machine"]
     last = run.get("last_steps")
     steps = "every step" if not last else f"the last {last} steps"
-    coll = run["guidance"]["x0"]["cost_params"].get("collision", {})
+    params = run["guidance"]["x0"]["cost_params"]
     lines += [
         "",
         f"Machine: jax {m['jax']}, device {m['device']}, os.cpu_count() {m['cpu_count']}, "
         f"load average {m['load_average']} (before the run), {m['processor']}.",
         f"Guidance: costs {', '.join(COSTS)}, weight {run['weight']:g} each, {steps}, "
-        f"{run.get('inner_steps', 1)} inner step(s), clip {run['max_step']} m; collision "
-        f"parameters {coll}.",
+        f"{run.get('inner_steps', 1)} inner step(s), clip {run['max_step']} m; cost "
+        f"parameters {params}.",
     ]
     if run["road_edge_segments"] == 0:
         lines.append(
-            "Note: the scene has no road edges (no map_features): the offroad cost runs over "
-            "padded, invalid segments and is 0; its compute is measured all the same."
+            "Note: the scene has no road edges (no map_features): no segment is padded in and "
+            "the offroad cost compiles to a constant 0 (guidance.guide_inputs)."
         )
     lines += [
         "Sanity: max |x0 - x0_unguided| (m): "
@@ -216,6 +223,7 @@ def main(argv=None) -> int:
         else:
             rec = parity_scene(args.scene, args.parity, args.max_agents, args.max_map)
             scene_name = f"parity {args.scene}"
+        params = cli.parse_guide_params(args.guide_param)
     except (*cli.known_errors(), FileNotFoundError, ValueError) as e:
         return cli.fail("bench_guidance", e, args)
     num_params = int(sum(np.size(x) for x in jax.tree.leaves(variables[0])))
@@ -229,6 +237,7 @@ def main(argv=None) -> int:
             mode=v,
             last_steps=args.guide_last_steps,
             inner_steps=args.guide_inner_steps,
+            cost_params=params,
         )
         for v in VARIANTS[1:]
     }
