@@ -481,6 +481,14 @@ def complete_extras(
             )
             continue
         if model is None:
+            if not (workdir / "params").is_dir():  # weights are not committed with the results
+                print(
+                    f"[{label}] extra evaluation {ename!r} skipped: no exported weights at "
+                    f"{workdir / 'params'} (a fresh checkout keeps results, not weights); "
+                    "retrain the run (delete its result.json) to evaluate it",
+                    file=sys.stderr,
+                )
+                continue
             model = checkpoint.load_model(workdir / "params")
         fields = eval_fields(spec, seed)
         ecfg = replace(model.config, **{f"eval.{k}": v for k, v in fields.items()}).eval

@@ -355,6 +355,32 @@ def test_ablate_spec_rules(tmp_path):
     assert ablate.extra_sets(spec, b) == {"x": str(tmp_path / "sx"), "y": str(tmp_path / "sy")}
 
 
+def test_finished_run_without_weights_skips_new_extra_sets(tmp_path, capsys):
+    """A fresh checkout keeps a finished run's committed results but not its weights: a set
+    added later is skipped with a line saying so (not a traceback), and the result is kept."""
+    (tmp_path / "sx").mkdir()
+    (tmp_path / "sx" / "manifest.json").write_text("{}")
+    p = tmp_path / "s.json"
+    p.write_text(
+        json.dumps(
+            {
+                "out": "o",
+                "train_shards": "t",
+                "eval_shards": "e",
+                "extra_eval": {"x": "sx"},
+                "seeds": [0],
+                "variants": [{"name": "a"}],
+            }
+        )
+    )
+    spec = ablate.load_spec(p)
+    ablate.run_dir(spec, "a", 0).mkdir(parents=True)
+    result = {"metrics": {"realism_meta_metric": 0.5}}
+    out = ablate.complete_extras(spec, spec["variants"][0], 0, result, progress=False)
+    assert out["extra"] == {} and out["metrics"] == {"realism_meta_metric": 0.5}
+    assert "no exported weights" in capsys.readouterr().err
+
+
 def test_the_reference_ablation_specs():
     """experiments/configs/ablation_ref_*.json: 3 seeds, the reference data, the reference recipe;
     the sequence model's parameter count within 0.1 % of the polynomial's."""
@@ -369,6 +395,8 @@ def test_the_reference_ablation_specs():
     for name in ("representation", "degrees"):
         spec = ablate.load_spec(REPO / "experiments" / "configs" / f"ablation_ref_{name}.json")
         assert spec["_seeds"] == [0, 1, 2] and spec["config"] == "S"
+        # results in the repository (they survive sessions), weights and checkpoints ignored
+        assert spec["out"] == str(REPO / "experiments" / "results" / f"ablation_ref_{name}")
         assert spec["train_shards"] == str(shards / "train-32x96")
         assert spec["eval_shards"] == str(shards / "val-spider")
         assert set(spec["extra_eval"]) == {"val-mixed", "sensor", "a2", "womd"}

@@ -38,6 +38,15 @@ def test_scenes_round_trip_through_a2_reader(generated):
     assert len(res["scenarios"]) == 2
     folders = sorted(p for p in out.iterdir() if p.is_dir())
     assert [f.name for f in folders] == sorted(res["scenarios"])
+    # the set names what it depends on: the installed SUMO packages, seed, settings, its ids
+    import json
+    from importlib import metadata
+
+    gen = json.loads((out / generate.GENERATION_FILE).read_text())
+    assert gen["versions"]["eclipse-sumo"] == metadata.version("eclipse-sumo")
+    assert gen["versions"]["sumolib"] == metadata.version("sumolib")
+    assert gen["seed"] == 7 and gen["scenarios"] == res["scenarios"]
+    assert gen["settings"]["network"] == TINY.network
     for folder in folders:
         raw = read_scenario_folder(folder)  # the A2 reader's validation
         tr = raw.tracks

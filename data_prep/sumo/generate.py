@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from data_prep import shards
 from data_prep.sumo import map_export, network, scenes, simulate
 
 
@@ -115,6 +116,22 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
     return {"job": job, "scenarios": ids, "seconds": time.time() - t0, "cpu_seconds": cpu}
 
 
+GENERATION_FILE = "sumo_generation.json"  # versions, seed, settings and ids of a generated set
+
+
+def sumo_versions() -> dict[str, str | None]:
+    """Installed versions of the packages the simulation depends on (None: not installed)."""
+    from importlib import metadata
+
+    out: dict[str, str | None] = {}
+    for name in ("eclipse-sumo", "sumolib"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def generate(
     out_dir,
     num_scenes: int,
@@ -192,6 +209,18 @@ def generate(
     for r in crashed:
         print(f"sumo: job {r['job']} skipped: {r['error']}")
     cpu = sum(r["cpu_seconds"] for r in results.values())
+    # What the scenes depend on, beside them: SUMO's output changes between its releases (the
+    # same seed gave other windows with another eclipse-sumo), so a data set names its versions.
+    shards.atomic_write_json(
+        out / GENERATION_FILE,
+        {
+            "versions": sumo_versions(),
+            "seed": int(seed),
+            "num_scenes": int(num_scenes),
+            "settings": dataclasses.asdict(settings),
+            "scenarios": keep,
+        },
+    )
     return {
         "scenarios": keep,
         "jobs": [results[j] for j in sorted(results)],
