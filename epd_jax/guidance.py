@@ -27,10 +27,12 @@ One guided DDIM step at (t, t_prev) (``guided_reverse_loop``), per scene, all S 
    network's eps is kept, so the correction moves the sample by ``sqrt(abar_prev) dx0``).
 
 Weights are traced: a weight sweep is one compile. The correction is selected with ``where`` on
-(some weight > 0), so weight 0 gives the unguided sampler's values bit for bit (and still pays
-for the gradient: under the scenes' ``vmap`` a ``lax.cond`` on a per-scene weight would run both
-branches anyway). ``last_steps`` is static: the reverse loop is two scans, the unguided steps
-first, so the steps that are not guided never compute the cost.
+(some weight > 0), so a scene with weight 0 gets the unguided values (under the scenes' ``vmap``
+a per-scene ``lax.cond`` would run both branches, so such a scene still pays for the gradient); a
+batch whose weights are all 0 skips the costs altogether (``sampler.make_sample_fn``'s
+``lax.cond``, outside the vmap): the unguided sampler bit for bit, at its cost. ``last_steps`` is
+static: the reverse loop is two scans, the unguided steps first, so the steps that are not guided
+never compute the cost.
 
 Dimension names: B scenes, S samples, A agents, X diffused size, T future steps, G goals.
 """
@@ -362,8 +364,7 @@ def guided_reverse_loop(
         for lo, hi, guided in ((0, split, False), (split, n, True)):
             if hi > lo:
                 part = jax.tree.map(lambda a, lo=lo, hi=hi: a[lo:hi], xs)
-                step = functools.partial(body, guided=guided)
-                x0, _ = jax.lax.scan(lambda x, inp, step=step: step(x, inp), x0, part)
+                x0, _ = jax.lax.scan(functools.partial(body, guided=guided), x0, part)
     if fix is not None:  # the last step lands at t = 0, not exactly on x0_fix
         x0 = jnp.where(fix, x0_fix, x0)
     return x0

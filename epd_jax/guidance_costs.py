@@ -737,26 +737,18 @@ def _collision_neighbors(traj, cx, cy, mask, used, radius, margin, n_nb: int):
     count = listed + jnp.swapaxes(listed, 1, 2)
     weight = jnp.where(nb_ok, 1.0 / jnp.maximum(jnp.take_along_axis(count, nb, axis=2), 1), 0.0)
 
-    # Samples on the minor axis: the pair block (A, N, K, K, T, S) vectorises over S (32) instead
-    # of K (3); with the samples leading, the forward and backward passes took ~1.6x as long.
-    nb_t = jnp.transpose(nb, (1, 2, 0))  # (A, N, S)
-    w_t = jnp.transpose(weight, (1, 2, 0)).astype(cx.dtype)
+    def gather(x):  # (S, A, T, K) -> (S, A, N, T, K): the neighbours' values
+        return jax.vmap(lambda xs, ids: xs[ids])(x, nb)
 
-    def gather(x):  # (S, A, T, K) -> (A, N, K, T, S): the neighbours' values
-        x = jnp.transpose(x, (1, 3, 2, 0))  # (A, K, T, S)
-        return jax.vmap(lambda xs, ids: xs[ids], in_axes=(3, 2), out_axes=4)(x, nb_t)
-
-    cxi = jnp.transpose(cx, (1, 3, 2, 0))[:, None, :, None]  # (A, 1, K, 1, T, S)
-    cyi = jnp.transpose(cy, (1, 3, 2, 0))[:, None, :, None]
-    dx = cxi - gather(cx)[:, :, None]  # (A, N, K, K, T, S)
-    dy = cyi - gather(cy)[:, :, None]
-    rj = radius[nb_t]  # (A, N, S)
-    reach = radius[:, None, None, None, None, None] + rj[:, :, None, None, None, :] + margin
+    cxj, cyj = gather(cx), gather(cy)
+    dx = cx[:, :, None, :, :, None] - cxj[:, :, :, :, None, :]  # (S, A, N, T, K, K)
+    dy = cy[:, :, None, :, :, None] - cyj[:, :, :, :, None, :]
+    rj = radius[nb]  # (S, A, N)
+    reach = radius[None, :, None, None, None, None] + rj[..., None, None, None] + margin
     pen = _hinge2(reach - _safe_sqrt(dx * dx + dy * dy))
-    used_j = jnp.transpose(used[nb], (1, 2, 3, 0))  # (A, N, K, S)
-    disc = used[:, None, :, None, None, None] & used_j[:, :, None, :, None, :]
+    disc = used[None, :, None, None, :, None] & used[nb][:, :, :, None, None, :]
     pen = jnp.where(disc, pen, 0.0)
-    return jnp.sum(pen * w_t[:, :, None, None, None, :], axis=(0, 1, 2, 3, 4))
+    return jnp.sum(pen * weight[..., None, None, None].astype(pen.dtype), axis=(1, 2, 3, 4, 5))
 
 
 def offroad(
