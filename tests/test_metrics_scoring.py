@@ -154,6 +154,17 @@ def test_known_collision_and_offroad_scores():
     ll_off = [np.log((R + a) / (R + 2 * a)), np.log(a / (R + 2 * a))]
     assert out["offroad_indication_likelihood"] == pytest.approx(np.exp(np.mean(ll_off)), rel=1e-5)
     assert out["simulated_offroad_rate"] == pytest.approx(0.5)
+    # both evaluated agents are vehicles: the vehicle rates are the rates
+    assert out["vehicle_collision_rate"] == pytest.approx((R - 1) / (2 * R))
+    assert out["vehicle_offroad_rate"] == pytest.approx(0.5)
+    # ego 1 a pedestrian (0.6 m box: its corners still cross y = 7): it still counts in the
+    # all-agent off-road rate, not in the vehicle rates, which are ego 0's alone
+    ped = _hand_scene(list(log), [1, 1, 2], [True, False, True])
+    out = _score(ped, _rollouts_from(traj), "2024")
+    assert out["simulated_offroad_rate"] == pytest.approx(0.5)
+    assert out["vehicle_offroad_rate"] == pytest.approx(0.0)
+    assert out["vehicle_collision_rate"] == pytest.approx((R - 1) / R)
+    assert out["simulated_collision_rate"] == pytest.approx((R - 1) / (2 * R))
 
 
 def _tl_scene(eval_types):
