@@ -565,17 +565,27 @@ def _pad_segments(scene, n: int):
     return dataclasses.replace(scene, **out)
 
 
-def _scene_of(record: Mapping[str, Any], cache: dict | None):
-    """``guidance_costs.guidance_scene(record)``, through ``cache`` when one is given."""
+SCENE_CACHE_SIZE = 256  # GuidanceScenes a scene_cache keeps (one tile table: up to ~8 MB)
+
+
+def _scene_of(record: Mapping[str, Any], cache: dict | None, tiles: bool):
+    """``guidance_costs.guidance_scene(record)`` (search tiles only when ``tiles``: only the
+    off-road cost reads them), through ``cache`` when one is given: the last
+    ``SCENE_CACHE_SIZE`` scenes, oldest dropped first, so a long evaluation does not hold every
+    scene's tables."""
+    n_tiles = guidance_costs.EDGE_TILES if tiles else None
     if cache is None:
-        return guidance_costs.guidance_scene(record)
+        return guidance_costs.guidance_scene(record, tiles=n_tiles)
     key = (
         str(record.get("scenario_id")),
         len(record["agent_valid"]),
         np.shape(record["map_cps"])[0],
+        n_tiles,
     )
     if key not in cache:
-        cache[key] = guidance_costs.guidance_scene(record)
+        while len(cache) >= SCENE_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+        cache[key] = guidance_costs.guidance_scene(record, tiles=n_tiles)
     return cache[key]
 
 
@@ -600,16 +610,17 @@ def guide_inputs(
     scene of the batch has a road edge: the off-road cost then compiles to nothing), the search
     tiles' candidate lists to the batch's longest, rounded up to a power of two.
 
-    ``scene_cache``: a dict that keeps each record's ``GuidanceScene`` (keyed by scenario id and
-    padded sizes) across calls, e.g. across the weights of a sweep (building one merges the
-    road edges and the search tiles: ~0.3-4 s per real scene).
+    ``scene_cache``: a dict that keeps the last ``SCENE_CACHE_SIZE`` records' ``GuidanceScene``
+    (keyed by scenario id and padded sizes) across calls, e.g. across the weights of a sweep
+    (building one merges the road edges and, when the off-road cost is guided, the search
+    tiles: ~0.3-4 s per real scene).
 
     Raises:
       GuidanceError: a given future (``fix_from`` futures) for an agent its scene does not have.
     """
     cfg = spec.config
     weights = np.asarray([float(spec.weights.get(c, 0.0)) for c in cfg.costs], np.float32)
-    scenes = [_scene_of(r, scene_cache) for r in records]
+    scenes = [_scene_of(r, scene_cache, "offroad" in cfg.costs) for r in records]
     if n_segments is None:
         n_real = max(int(np.sum(sc.edge_valid)) for sc in scenes)
         n_segments = 0 if n_real == 0 else max(256, 1 << int(np.ceil(np.log2(n_real))))
