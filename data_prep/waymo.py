@@ -38,6 +38,8 @@ from data_prep.readers.womd import (
 )
 
 CURRENT_ROW = 49  # current row of every homogenized / native RawScene
+DEFAULT_MAX_AGENTS = 256  # CLI caps: nothing dropped on the real WOMD scenes (see add_cli)
+DEFAULT_MAX_MAP_ELEMENTS = 256
 HIST_STEPS = 50
 LAYOUTS = ("homogenized", "native")
 PED_MAP_TYPE = 3  # MAP_TYPES "PEDESTRIAN"
@@ -598,11 +600,21 @@ def add_cli(subparsers) -> None:
         help="worker processes (default: all CPUs; 1 = in this process)",
     )
     p.add_argument("--limit", type=int, default=None, help="first N scenarios (sorted by id)")
-    p.add_argument("--max-agents", type=int, default=64)
-    p.add_argument("--max-map-elements", type=int, default=160)
+    # WOMD scenes are scored, not trained on (the scoring path takes any padding), and larger
+    # than A2's: the two real ones hold 71 / 189 agents and 212 / 125 map elements, which the
+    # A2 caps (64 / 160) cut by 132 agents and 52 elements. The defaults drop nothing there, and
+    # zstd keeps the padding off the disk (0.85 -> 0.25 MB per scene at these caps).
+    p.add_argument("--max-agents", type=int, default=DEFAULT_MAX_AGENTS)
+    p.add_argument("--max-map-elements", type=int, default=DEFAULT_MAX_MAP_ELEMENTS)
     p.add_argument("--shard-size", type=int, default=1000, help="scenarios per shard")
     p.add_argument("--strict", action="store_true", help="stop at the first failing scenario")
-    p.add_argument("--compression", choices=("none", "zstd", "lz4"), default="none")
+    p.add_argument(
+        "--compression",
+        choices=("none", "zstd", "lz4"),
+        default="zstd",
+        help="Arrow IPC buffer compression (default zstd: the padding compresses away; none: "
+        "memory-mapped zero-copy reads, 3.4x the disk)",
+    )
     p.add_argument(
         "--overwrite",
         action="store_true",

@@ -480,6 +480,15 @@ def test_cli_writes_shards_and_skips_unreadable(tmp_path):
     assert rc == 0
     m = shard_format.read_manifest(out)
     assert m["num_scenes"] == 2 and m["sizes"]["fut_steps"] == 41
+    # the default caps keep every agent and map element of the two real scenes (71 / 189 agents,
+    # 212 / 125 map elements; the A2 caps 64 / 160 dropped 132 agents and 52 elements)
+    assert m["truncation"] == {
+        "agents_dropped": 0,
+        "map_elements_dropped": 0,
+        "scenes_truncated_agents": 0,
+        "scenes_truncated_map": 0,
+    }
+    assert m["compression"] == "zstd"
     assert [s["scenario_id"] for s in m["skipped"]] == ["00000000deadbeef"]
     assert "payload CRC mismatch" in m["skipped"][0]["reason"]
     assert "bad.tfrecord: record 0" in m["skipped"][0]["reason"]
@@ -489,6 +498,9 @@ def test_cli_writes_shards_and_skips_unreadable(tmp_path):
     recs, _ = shard_format.read_shard(out / "shard-00000.arrow")
     assert [r["scenario_id"] for r in recs] == ["637f20cafde22ff8", "ee519cf571686d19"]
     assert recs[0]["source"]["layout"] == "homogenized"
+    kept = [(int(r["agent_valid"].sum()), int(r["map_valid"].sum())) for r in recs]
+    totals = [(int(r["num_agents_total"]), int(r["num_map_elements_total"])) for r in recs]
+    assert kept == totals and sorted(kept) == [(71, 212), (189, 125)], (kept, totals)
 
 
 def test_input_spec_roundtrip():
