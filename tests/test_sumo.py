@@ -36,8 +36,10 @@ def generated(tmp_path_factory):
 def test_scenes_round_trip_through_a2_reader(generated):
     out, res = generated[0]
     assert len(res["scenarios"]) == 2
-    folders = sorted(p for p in out.iterdir() if p.is_dir())
+    # scenario folders, and the hidden job markers (which data_prep av2 does not read as scenes)
+    folders = sorted(p for p in out.iterdir() if p.is_dir() and not p.name.startswith("."))
     assert [f.name for f in folders] == sorted(res["scenarios"])
+    assert (out / generate.JOBS_DIR).is_dir()
     # the set names what it depends on: the installed SUMO packages, seed, settings, its ids
     import json
     from importlib import metadata
@@ -104,8 +106,8 @@ def test_scenes_prepare_with_published_priors(generated):
     from epd_jax.schema import SceneSizes
 
     priors = load_priors(shared_path("data", "priors"), "argoverse2")
-    out, _ = generated[0]
-    folder = sorted(p for p in out.iterdir() if p.is_dir())[0]
+    out, res = generated[0]
+    folder = out / res["scenarios"][0]
     _, stats = prepare_scenario(folder, priors, SceneSizes())
     assert stats["num_agents"] > 0 and stats["future_rms"] < 0.5
 
@@ -119,6 +121,38 @@ def test_generation_deterministic_per_seed(generated):
     # Scenes of one run differ (different windows / AVs).
     t = [read_scenario_folder(a / sid).tracks.position[0, 0] for sid in ra["scenarios"]]
     assert not np.allclose(t[0], t[1])
+
+
+def test_rerun_keeps_finished_jobs(tmp_path, monkeypatch):
+    """A rerun into the same folder (same seed, settings, SUMO) simulates only the jobs without a
+    marker and returns the same scenes; another seed simulates again."""
+    out = tmp_path / "s"
+    first = generate.generate(out, 5, seed=3, workers=1, settings=TINY, progress=False)
+    jobs = [j["job"] for j in first["jobs"]]
+    assert len(jobs) >= 2 and sorted(p.name for p in (out / generate.JOBS_DIR).iterdir()) == [
+        f"j{j:05d}.json" for j in jobs
+    ]
+    calls = []
+    real = generate.run_job
+
+    def counting(seed, job, out_dir, settings):
+        calls.append((seed, job))
+        return real(seed, job, out_dir, settings)
+
+    monkeypatch.setattr(generate, "run_job", counting)
+    again = generate.generate(out, 5, seed=3, workers=1, settings=TINY, progress=False)
+    assert calls == [] and again["scenarios"] == first["scenarios"]
+    (out / generate.JOBS_DIR / f"j{jobs[1]:05d}.json").unlink()  # as if killed during job 1
+    before = {
+        sid: (out / sid / f"scenario_{sid}.parquet").read_bytes() for sid in first["scenarios"]
+    }
+    resumed = generate.generate(out, 5, seed=3, workers=1, settings=TINY, progress=False)
+    assert calls == [(3, jobs[1])] and resumed["scenarios"] == first["scenarios"]
+    for sid, data in before.items():
+        assert (out / sid / f"scenario_{sid}.parquet").read_bytes() == data
+    calls.clear()
+    generate.generate(out, 1, seed=4, workers=1, settings=TINY, progress=False)
+    assert calls and calls[0] == (4, 0)  # another seed's markers do not match
 
 
 def test_pose_conversion_formula():

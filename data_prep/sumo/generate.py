@@ -3,7 +3,10 @@
 Job j of a run with seed S uses the seed sequence (S, j) for everything (network generation of
 ``random``, demand, SUMO's own ``--seed``, AV / focal choice, perception gaps and noise), so a run
 is deterministic per seed whatever the number of workers: scenes are collected in (job, window)
-order and the first N are kept.
+order and the first N are kept. A finished job leaves a marker (``.jobs/jNNNNN.json``: its result,
+seed, settings and SUMO versions) after its scenario folders, so an interrupted run rerun into the
+same folder with the same seed, settings and SUMO keeps the finished jobs instead of simulating
+them again (the result is the same as an uninterrupted run's).
 """
 
 from __future__ import annotations
@@ -117,6 +120,43 @@ def run_job(seed: int, job: int, out_dir: str, settings: JobSettings) -> dict:
 
 
 GENERATION_FILE = "sumo_generation.json"  # versions, seed, settings and ids of a generated set
+JOBS_DIR = ".jobs"  # one marker per finished job: a rerun into the same folder resumes
+
+
+def _run_key(seed: int, settings: JobSettings) -> dict:
+    """What a job's scenes depend on (JSON round-tripped, so it compares with a loaded marker)."""
+    key = {"seed": int(seed), "settings": dataclasses.asdict(settings), "versions": sumo_versions()}
+    return json.loads(json.dumps(key))
+
+
+def _marker(out: pathlib.Path, job: int) -> pathlib.Path:
+    return out / JOBS_DIR / f"j{job:05d}.json"
+
+
+def _mark_finished(out: pathlib.Path, result: dict, key: dict) -> None:
+    """Records a finished job (after its scenario folders are written) for a resumed run."""
+    (out / JOBS_DIR).mkdir(exist_ok=True)
+    shards.atomic_write_json(_marker(out, result["job"]), {"key": key, "result": result})
+
+
+def _finished_job(out: pathlib.Path, job: int, key: dict) -> dict | None:
+    """The result of job ``job`` from an earlier run into ``out`` with the same seed, settings
+    and SUMO versions whose scenario folders are all still there; else None (run it)."""
+    path = _marker(out, job)
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    if saved.get("key") != key:
+        return None
+    result = saved.get("result") or {}
+    if result.get("job") != job or not all(
+        (out / sid).is_dir() for sid in result.get("scenarios", [])
+    ):
+        return None
+    return result
 
 
 def sumo_versions() -> dict[str, str | None]:
@@ -163,11 +203,30 @@ def generate(
             j += 1
         return n
 
+    key = _run_key(seed, settings)
     next_job = 0
     max_jobs = 20 * max(1, num_scenes)  # a network where no window ever qualifies must stop
+
+    def take_finished() -> None:
+        """Adopts the consecutive jobs from ``next_job`` on that an earlier run finished."""
+        nonlocal next_job
+        while have() < num_scenes and next_job < max_jobs:
+            done = _finished_job(out, next_job, key)
+            if done is None:
+                return
+            results[next_job] = done
+            next_job += 1
+
+    def record(result: dict) -> None:
+        results[result["job"]] = result
+        _mark_finished(out, result, key)
+
     if workers <= 1:
         while have() < num_scenes and next_job < max_jobs:
-            results[next_job] = run_job(seed, next_job, str(out), settings)
+            take_finished()
+            if have() >= num_scenes or next_job >= max_jobs:
+                break
+            record(run_job(seed, next_job, str(out), settings))
             next_job += 1
             if bar is not None:
                 bar.n = min(have(), num_scenes)
@@ -179,18 +238,27 @@ def generate(
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             pending = {}
             while (have() < num_scenes or pending) and next_job <= max_jobs:
+                if not pending:
+                    take_finished()
                 while (
                     len(pending) < workers
                     and next_job < max_jobs
                     and have() + sum(settings.windows_per_run for _ in pending) < num_scenes
                 ):
-                    pending[ex.submit(run_job, seed, next_job, str(out), settings)] = next_job
+                    done_job = _finished_job(out, next_job, key)
+                    if done_job is not None:
+                        results[next_job] = done_job
+                    else:
+                        pending[ex.submit(run_job, seed, next_job, str(out), settings)] = next_job
                     next_job += 1
                 if not pending:
-                    break
+                    if have() >= num_scenes or next_job >= max_jobs:
+                        break
+                    continue
                 done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
                 for f in done:
-                    results[pending.pop(f)] = f.result()
+                    pending.pop(f)
+                    record(f.result())
                 if bar is not None:
                     bar.n = min(have(), num_scenes)
                     bar.refresh()
