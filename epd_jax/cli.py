@@ -73,7 +73,13 @@ def add_guidance_args(parser: argparse.ArgumentParser, sweep: bool = False):
         "--guide",
         default=None,
         help="costs and weights, e.g. collision=1.0,offroad=1.0 (costs: collision, offroad, "
-        "goal, speed, comfort, lane)" + ("; names only with --guide-weights" if sweep else ""),
+        "goal, speed, comfort, lane)"
+        + (
+            "; with --guide-weights: names (factor 1) or NAME=FACTOR, each row's weight times "
+            "the factor (collision=1,offroad=10)"
+            if sweep
+            else ""
+        ),
     )
     if sweep:
         g.add_argument(
@@ -151,8 +157,9 @@ def _value(text: str):
 
 
 def parse_guide(text: str | None, names_only: bool = False) -> dict[str, float | None]:
-    """``collision=1.0,offroad=2`` -> {name: weight}; ``names_only``: ``collision,offroad`` ->
-    {name: None}."""
+    """``collision=1.0,offroad=2`` -> {name: weight}; ``names_only`` (a weight sweep): a name may
+    come without a weight, ``collision,offroad=10`` -> {collision: None, offroad: 10.0} (the
+    sweep's factors: None is 1)."""
     out: dict[str, float | None] = {}
     for part in (text or "").split(","):
         part = part.strip()
@@ -221,7 +228,8 @@ def guidance_from_args(args: argparse.Namespace):
         )
         return guidance.GuidanceSpec(
             cfg,
-            weights={k: float(v or 0.0) for k, v in weights.items()},
+            # a sweep's --guide values are factors of each row's weight (a bare name: 1)
+            weights={k: float(1.0 if v is None else v) for k, v in weights.items()},
             goals=tuple(guidance.Goal(a, xy, t) for a, xy, t in goals),
             fix=fix,
             fix_from=fix_from,

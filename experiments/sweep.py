@@ -16,8 +16,9 @@ and ``sweep.png`` (realism meta metric and sampling time per scene vs K).
 
 Guidance weight sweep (``--guide-weights 0,0.1,1,10 --guide collision,offroad`` and the other
 guidance flags; one K, the first of ``--ddim-steps`` or the model's): every weight is given to every
-named cost and run through ONE compiled guided sampler (weights are traced), weight 0 being the
-unguided sampler exactly. Outputs: ``guide_sweep.json``, ``guide_sweep.md`` (collision rate,
+named cost, times the cost's factor where ``--guide`` gives one (``collision=1,offroad=10``), and
+run through ONE compiled guided sampler (weights are traced), weight 0 being the unguided sampler
+exactly. Outputs: ``guide_sweep.json``, ``guide_sweep.md`` (collision rate,
 off-road rate, realism meta metric and its parts, minADE, sampling time per weight) and
 ``guide_sweep.png`` (those against the weight).
 """
@@ -118,8 +119,10 @@ def guide_sweep(
     **eval_fields,
 ) -> dict:
     """The guidance weight sweep (module docstring): ``spec`` a ``guidance.GuidanceSpec`` whose
-    costs all get each weight of ``guide_weights`` in turn. Returns {"run", "results"}, one
-    ``timed_pass`` dict per weight (with ``weight``)."""
+    costs get each weight of ``guide_weights`` in turn, times their factor (``spec.weights``: 1 for
+    a cost named without one; ``collision=1,offroad=10`` at weight 0.1 guides collision at 0.1 and
+    off-road at 1). Returns {"run", "results"}, one ``timed_pass`` dict per weight (with
+    ``weight`` and ``cost_weights``)."""
     from epd_jax import checkpoint as ckpt_lib
     from epd_jax import evaluate as ev_lib
     from epd_jax import outputs
@@ -139,10 +142,13 @@ def guide_sweep(
         model, ecfg, scenes.batch_size, scenes.records, guidance=spec
     )
     results = []
+    factors = {c: float(spec.weights.get(c, 1.0)) for c in spec.config.costs}
     for w in guide_weights:
-        msampler.set_weights({c: float(w) for c in spec.config.costs})
+        cost_weights = {c: float(w) * f for c, f in factors.items()}
+        msampler.set_weights(cost_weights)
         res = ev_lib.timed_pass(model, scenes, ecfg, msampler=msampler)
         res["weight"] = float(w)
+        res["cost_weights"] = cost_weights
         results.append(res)
         if progress:
             p = res["predictors"][ev_lib.MODEL]
@@ -194,6 +200,15 @@ GUIDE_TABLE = (
 )
 
 
+def _factors(g: Mapping[str, Any]) -> str:
+    """'collision, offroad (each at the row's weight)' or 'collision x 1, offroad x 10 (the row's
+    weight times the factor)'."""
+    f = {c: g.get("weights", {}).get(c, 1.0) for c in g["costs"]}
+    if all(v == 1.0 for v in f.values()):
+        return f"{', '.join(g['costs'])} (each at the row's weight)"
+    return ", ".join(f"{c} x {v:g}" for c, v in f.items()) + " (the row's weight times the factor)"
+
+
 def guide_markdown(summary: Mapping[str, Any]) -> str:
     run, g = summary["run"], summary["run"]["guidance"]
     lines = [
@@ -202,7 +217,7 @@ def guide_markdown(summary: Mapping[str, Any]) -> str:
         f"Checkpoint `{run['checkpoint']}` ({run['representation']}), shards `{run['shards']}`, "
         f"subset `{run['subset']}` ({run['num_scenes']} scenes), {run['samples']} samples x "
         f"{run['ddim_steps']} DDIM steps, batch {run['batch_size']}, WOSAC config "
-        f"{run['config']}. Costs {', '.join(g['costs'])} (each at the row's weight), mode "
+        f"{run['config']}. Costs {_factors(g)}, mode "
         f"{g['mode']}, last steps {g['last_steps'] or 'all'}, {g['inner_steps']} inner step(s), "
         f"clip {g['max_step']} m. Weight 0 is the unguided sampler.",
         "",

@@ -104,6 +104,40 @@ def test_sweep_compiles_once_per_k(shard_dir, tmp_path, monkeypatch):  # noqa: F
     )
 
 
+def test_guide_sweep_multiplies_each_cost_factor_by_the_row_weight(
+    shard_dir,
+    tmp_path,
+    monkeypatch,  # noqa: F811
+):
+    """``--guide collision=1,offroad=3 --guide-weights 0,0.5``: the rows guide collision at 0 / 0.5
+    and off-road at 0 / 1.5 (the weights the sampler is given and the ones recorded); a bare name
+    is factor 1."""
+    from epd_jax import evaluate as ev_lib
+
+    _random_checkpoint(tmp_path / "ckpt", ModelConfig(**TINY))
+    given = []
+    real = ev_lib.ModelSampler.set_weights
+
+    def recording(self, weights):
+        given.append(dict(weights))
+        return real(self, weights)
+
+    monkeypatch.setattr(ev_lib.ModelSampler, "set_weights", recording)
+    out = tmp_path / "gs"
+    args = ["--checkpoint", str(tmp_path / "ckpt"), "--shards", str(shard_dir), "--ddim-steps", "1"]
+    args += ["--samples", "2", "--batch-size", "3", "--quiet", "--guide-weights", "0,0.5"]
+    rc = sweep.main(args + ["--guide", "collision=1,offroad=3", "--out", str(out)])
+    assert rc == 0
+    assert given == [{"collision": 0.0, "offroad": 0.0}, {"collision": 0.5, "offroad": 1.5}]
+    res = json.loads((out / "guide_sweep.json").read_text())
+    assert [r["cost_weights"] for r in res["results"]] == given
+    assert res["run"]["guidance"]["weights"] == {"collision": 1.0, "offroad": 3.0}
+    assert "collision x 1, offroad x 3" in (out / "guide_sweep.md").read_text()
+    given.clear()
+    assert sweep.main(args + ["--guide", "collision,offroad=2", "--out", str(tmp_path / "g2")]) == 0
+    assert given[1] == {"collision": 0.5, "offroad": 1.0}
+
+
 def test_ablate_tiny_spec_and_resume(shard_dir, tmp_path, capsys):  # noqa: F811
     common = {f"model.{k}": v for k, v in TINY.items()}
     spec = {
