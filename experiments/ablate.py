@@ -13,6 +13,7 @@ Spec (JSON)::
      "seeds": [0, 1, 2],                      # ... or every variant once per seed (not both)
      "eval": {"samples": 32, "ddim_steps": 10, "subset": "all", "batch_size": 8,
               "config": "2024", "postprocess": true},
+     "ddim_sweep": [1, 2, 5, 10, 20, 50],     # optional: every run swept over K (main set)
      "_comment": "keys starting with '_' are notes, ignored (in variants too)",
      "variants": [
         {"name": "polynomial"},
@@ -47,6 +48,12 @@ evaluation set of the spec (added later, or its shards were not there yet) is ev
 its ``params/`` without retraining; an extra set whose shards do not exist yet is skipped with a
 warning and picked up by a later rerun. ``--status`` lists every run as finished (and which extra
 sets it has), in progress (latest checkpoint step) or not started, and runs nothing.
+
+With ``"ddim_sweep"``, every finished run is also evaluated on its main set at each K (the other
+evaluation settings as above; ``result.json`` under ``ddim_sweep``, rewritten after each K), while
+its weights are there: the comparison gets a table per (variant, K) over the runs and
+``ddim_sweep.png`` (realism meta and sampling time against K). Weights are not committed, so add
+the key before the runs train (a finished run without ``params/`` is skipped with a line).
 
 ``out/comparison.{md,json,png}`` compare the variants: realism meta and its three parts, minADE
 (WOSAC and conventional), coverage, parameters, train time (compile excluded and reported apart),
@@ -89,6 +96,7 @@ SPEC_KEYS = {
     "seed",
     "seeds",
     "eval",
+    "ddim_sweep",
     "variants",
 }
 VARIANT_KEYS = {"name", "set", "train_shards", "eval_shards", "extra_eval"}
@@ -133,6 +141,14 @@ def load_spec(path) -> dict:
     bad_eval = sorted(set(spec.get("eval", {})) - EVAL_KEYS)
     if bad_eval:
         raise AblationError(f"{path}: unknown eval keys {bad_eval} (allowed {sorted(EVAL_KEYS)})")
+    ks = spec.get("ddim_sweep")
+    if ks is not None and (
+        not isinstance(ks, list)
+        or not ks
+        or any(not isinstance(k, int) or isinstance(k, bool) or k < 1 for k in ks)
+        or len(set(ks)) != len(ks)
+    ):
+        raise AblationError(f"{path}: 'ddim_sweep' must be a list of distinct positive integers")
     seeds = None
     if "seed" in spec and "seeds" in spec:
         raise AblationError(f"{path}: give 'seed' or 'seeds', not both")
@@ -450,7 +466,8 @@ def run_variant(
     # result.json (whole, renamed into place): its presence marks the run finished (trained and
     # evaluated on the main set); the extra sets are added to it one by one.
     outputs.write_json(workdir / "result.json", result)
-    return complete_extras(spec, variant, seed, result, progress, model=model)
+    result = complete_extras(spec, variant, seed, result, progress, model=model)
+    return complete_ddim_sweep(spec, variant, seed, result, progress, model=model)
 
 
 def complete_extras(
@@ -506,6 +523,71 @@ def complete_extras(
             "samples": ecfg.num_samples,
             "ddim_steps": ecfg.ddim_steps,
             "metrics": _metrics(res),
+        }
+        outputs.write_json(workdir / "result.json", result)
+    return result
+
+
+def complete_ddim_sweep(
+    spec: Mapping[str, Any],
+    variant: Mapping[str, Any],
+    seed: int | None,
+    result: dict,
+    progress: bool,
+    model=None,
+) -> dict:
+    """The spec's DDIM step sweep (``"ddim_sweep"``: K values) of a finished run on its main
+    evaluation set, with the spec's other evaluation settings (``epd_jax.evaluate.timed_pass`` per
+    K over one scene set); stored in ``result.json`` under ``ddim_sweep`` (rewritten after each
+    K, so an interrupted sweep resumes at the next K). A run without its weights is skipped with
+    a line. Nothing to do without ``"ddim_sweep"`` or when the result has every K on these
+    shards."""
+    from epd_jax import checkpoint, outputs
+    from epd_jax import evaluate as ev_lib
+    from epd_jax.config import replace
+
+    ks = spec.get("ddim_sweep")
+    if not ks:
+        return result
+    workdir = run_dir(spec, variant["name"], seed)
+    label = run_label(variant["name"], seed)
+    shards = variant.get("eval_shards") or spec["eval_shards"]
+    fields = eval_fields(spec, seed)
+    have = result.get("ddim_sweep") or {}
+    settings = {k: v for k, v in fields.items() if k != "ddim_steps"}
+    if have.get("shards") != shards or have.get("settings") != settings:
+        have = {}
+    rows = {int(r["ddim_steps"]): r for r in have.get("rows", [])}
+    todo = [k for k in ks if k not in rows]
+    if not todo:
+        return result
+    if model is None:
+        if not (workdir / "params").is_dir():
+            print(
+                f"[{label}] DDIM sweep skipped: no exported weights at {workdir / 'params'} (a "
+                "fresh checkout keeps results, not weights); retrain the run (delete its "
+                "result.json) to sweep it",
+                file=sys.stderr,
+            )
+            return result
+        model = checkpoint.load_model(workdir / "params")
+    ecfg = replace(model.config, **{f"eval.{k}": v for k, v in fields.items()}).eval
+    scenes = ev_lib.SceneSet(shards, ecfg, model.config.model)
+    for k in todo:
+        if progress:
+            print(f"[{label}] DDIM sweep K={k} ({shards})", file=sys.stderr)
+        res = ev_lib.timed_pass(model, scenes, replace(ecfg, ddim_steps=k))
+        rows[k] = {
+            "ddim_steps": k,
+            "sample_s_per_scene": res["sample_s_per_scene"],
+            "compiles_during_timing": res["compiles_during_timing"],
+            "metrics": _metrics(res),
+        }
+        result["ddim_sweep"] = {
+            "shards": shards,
+            "settings": settings,
+            "num_eval_scenes": len(scenes.records),
+            "rows": [rows[x] for x in ks if x in rows],
         }
         outputs.write_json(workdir / "result.json", result)
     return result
@@ -574,6 +656,7 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
                     print(f"[{run_label(*key)}] finished earlier, kept ({done})", file=sys.stderr)
                 if chosen:
                     result = complete_extras(spec, v, s, result, progress)
+                    result = complete_ddim_sweep(spec, v, s, result, progress)
                 results[key] = result
                 continue
             if not chosen:
@@ -607,6 +690,8 @@ def status(spec_path) -> list[dict]:
                     extra_missing=[
                         k for k, p in sets.items() if have.get(k, {}).get("shards") != p
                     ],
+                    ddim=[x["ddim_steps"] for x in (r.get("ddim_sweep") or {}).get("rows", [])],
+                    ddim_total=len(spec.get("ddim_sweep") or []),
                 )
             elif d.is_dir():
                 row.update(state="in progress", step=checkpoint_step(d), total=_total_steps(d))
@@ -638,6 +723,8 @@ def status_text(rows: Sequence[Mapping[str, Any]]) -> str:
                 what += f"; extra: {', '.join(r['extra_done'])}"
             if r["extra_missing"]:
                 what += f"; extra not evaluated yet: {', '.join(r['extra_missing'])}"
+            if r.get("ddim_total"):
+                what += f"; DDIM sweep {len(r['ddim'])}/{r['ddim_total']} K"
         elif r["state"] == "in progress":
             if r["step"] is None:
                 what = "in progress (no checkpoint yet: restarts from scratch)"
@@ -750,7 +837,40 @@ def summarize(
                     extra_agg[name].append(aggregate(v["name"], with_it, extra=name))
         summary["aggregates"] = agg
         summary["extra_aggregates"] = extra_agg
+    if spec.get("ddim_sweep"):
+        summary["ddim_sweep"] = ddim_aggregates(spec, results)
     return summary
+
+
+def ddim_aggregates(spec: Mapping[str, Any], results: Mapping[tuple[str, int | None], Mapping]):
+    """Per variant and K of the spec's ``ddim_sweep``: the ``spread`` over the runs (seeds) that
+    have that K of every ``COLUMNS`` metric and of the sampling time per scene."""
+    out = []
+    for v in spec["variants"]:
+        runs = [results[(v["name"], s)] for s in run_seeds(spec) if (v["name"], s) in results]
+        for k in spec["ddim_sweep"]:
+            rows = [
+                (r.get("seed"), x)
+                for r in runs
+                for x in (r.get("ddim_sweep") or {}).get("rows", [])
+                if x["ddim_steps"] == k
+            ]
+            if not rows:
+                continue
+            out.append(
+                {
+                    "name": v["name"],
+                    "ddim_steps": k,
+                    "seeds": [sd for sd, _ in rows],
+                    "num_seeds": len(rows),
+                    "metrics": {
+                        f: spread([x["metrics"].get(f, {}).get("mean") for _, x in rows])
+                        for f, _, _ in COLUMNS
+                    },
+                    "sample_s_per_scene": spread([x["sample_s_per_scene"] for _, x in rows]),
+                }
+            )
+    return out
 
 
 def write_reports(spec, results, ran) -> dict:
@@ -763,6 +883,8 @@ def write_reports(spec, results, ran) -> dict:
     outputs.write_text(out / "comparison.md", markdown(summary))
     if summary["results"]:
         plot(summary, out / "comparison.png")
+    if summary.get("ddim_sweep"):
+        plot_ddim(summary, out / "ddim_sweep.png")
     return summary
 
 
@@ -861,6 +983,27 @@ def markdown(summary: Mapping[str, Any]) -> str:
                 + f" | {_ms(tps['mean'])} | {_ms(sps['mean'])} |"
             )
         lines += ["", _AGG_NOTE, ""]
+    if "ddim_sweep" in summary:
+        n_runs = len(seeds) if seeds else 1
+        lines += [
+            "## DDIM steps (main evaluation set)",
+            "",
+            "| Variant | K | Runs | "
+            + " | ".join(h for _, h, _ in COLUMNS)
+            + " | Sampling (ms/scene) |",
+            "|---" * (len(COLUMNS) + 4) + "|",
+        ]
+        for a in summary["ddim_sweep"]:
+            cells = [_agg_cell(a["metrics"][f], dig) for f, _, dig in COLUMNS]
+            t = a["sample_s_per_scene"]
+            lines.append(
+                f"| {a['name']} | {a['ddim_steps']} | {a['num_seeds']}/{n_runs} | "
+                + " | ".join(cells)
+                + f" | {_ms(t['mean'])} [{_ms(t['min'])}–{_ms(t['max'])}] |"
+            )
+        if not summary["ddim_sweep"]:
+            lines.append("| (no run swept yet) |")
+        lines += ["", _AGG_NOTE.replace("Seeds:", "Runs:"), ""]
     sets = summary.get("extra_eval", {})
     for name, by_variant in sets.items():
         paths = sorted({p for p in by_variant.values() if p})
@@ -999,6 +1142,42 @@ def _plot_seeds(summary, plt):
     for ax in list(axes.flat)[len(panels) :]:
         ax.set_visible(False)
     return fig
+
+
+def plot_ddim(summary: Mapping[str, Any], path: pathlib.Path) -> None:
+    """Realism meta and sampling time per scene against K (log axis), one line per variant: the
+    mean over the runs with the sample standard deviation as a band."""
+    import matplotlib
+
+    from epd_jax import outputs
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["ddim_sweep"]
+    names = list(dict.fromkeys(a["name"] for a in rows))
+    fig, (ax_m, ax_t) = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    for n in names:
+        mine = sorted((a for a in rows if a["name"] == n), key=lambda a: a["ddim_steps"])
+        ks = np.asarray([a["ddim_steps"] for a in mine], np.float64)
+        for ax, get, scale in (
+            (ax_m, lambda a: a["metrics"]["realism_meta_metric"], 1.0),
+            (ax_t, lambda a: a["sample_s_per_scene"], 1e3),
+        ):
+            mean = np.asarray([scale * _num(get(a)["mean"]) for a in mine])
+            sd = np.nan_to_num(np.asarray([scale * _num(get(a)["std"]) for a in mine]))
+            runs = max(a["num_seeds"] for a in mine)
+            ax.plot(ks, mean, "o-", label=f"{n} ({runs} run{'s' if runs > 1 else ''})")
+            ax.fill_between(ks, mean - sd, mean + sd, alpha=0.2)
+    for ax, title in ((ax_m, "realism meta metric"), (ax_t, "sampling (ms per scene)")):
+        ax.set_xscale("log")
+        ax.set_xlabel("DDIM steps K")
+        ax.set_title(title)
+        ax.grid(True, alpha=0.3)
+    ax_m.legend(fontsize=8)
+    fig.tight_layout()
+    outputs.write_with(path, lambda p: fig.savefig(p, dpi=120))
+    plt.close(fig)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -352,6 +352,64 @@ def test_ablate_seeds_resume_and_aggregates(shard_dir, tmp_path, monkeypatch, ca
     assert (out / "comparison.png").stat().st_size > 0
 
 
+def test_ablate_ddim_sweep_per_run_resumes_and_aggregates(shard_dir, tmp_path, capsys):  # noqa: F811
+    """``"ddim_sweep": [1, 2]``: every run is swept; its K = 2 row is the main evaluation (K = 2,
+    same seed: identical samples); the per-K rows over seeds are mean / sample std of the per-run
+    rows; a lost K is redone alone (the same numbers), and without weights it is skipped."""
+    spec = _seed_spec(shard_dir)
+    spec["variants"] = spec["variants"][:1]
+    spec["extra_eval"] = {}
+    spec["ddim_sweep"] = [1, 2]
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps(spec))
+    out = tmp_path / "res"
+    first = ablate.ablate(path, progress=False)
+    assert first["ran"] == ["short/seed_7", "short/seed_8"]
+    per = {
+        s: json.loads((out / "variants/short" / f"seed_{s}/result.json").read_text()) for s in SEEDS
+    }
+    for r in per.values():
+        rows = r["ddim_sweep"]["rows"]
+        assert [x["ddim_steps"] for x in rows] == [1, 2] and r["ddim_sweep"]["num_eval_scenes"] == 3
+        assert rows[1]["metrics"] == r["metrics"]  # K = 2 is the main evaluation, exactly
+        assert rows[0]["metrics"] != rows[1]["metrics"]
+    comp = json.loads((out / "comparison.json").read_text())
+    by_k = {a["ddim_steps"]: a for a in comp["ddim_sweep"]}
+    for k, i in ((1, 0), (2, 1)):
+        vals = [
+            per[s]["ddim_sweep"]["rows"][i]["metrics"]["realism_meta_metric"]["mean"] for s in SEEDS
+        ]
+        got = by_k[k]["metrics"]["realism_meta_metric"]
+        assert by_k[k]["seeds"] == list(SEEDS) and got["n"] == 2
+        np.testing.assert_allclose(got["mean"], np.mean(vals), rtol=1e-12)
+        np.testing.assert_allclose(got["std"], np.std(vals, ddof=1), rtol=1e-9, atol=1e-15)
+    md = (out / "comparison.md").read_text()
+    assert "## DDIM steps (main evaluation set)" in md and "| short | 1 | 2/2 | " in md
+    assert (out / "ddim_sweep.png").stat().st_size > 0
+    capsys.readouterr()
+    assert ablate.main(["--spec", str(path), "--status"]) == 0
+    assert "short/seed_7  finished (2 steps); DDIM sweep 2/2 K" in capsys.readouterr().out
+
+    # K = 1 lost from seed 8's result: only it is redone, from the run's weights, identically
+    rfile = out / "variants/short/seed_8/result.json"
+    r8 = json.loads(rfile.read_text())
+    r8["ddim_sweep"]["rows"] = r8["ddim_sweep"]["rows"][1:]
+    rfile.write_text(json.dumps(r8))
+    again = ablate.ablate(path, progress=False)
+    assert again["ran"] == []
+    redone = json.loads(rfile.read_text())["ddim_sweep"]["rows"]
+    assert [x["metrics"] for x in redone] == [x["metrics"] for x in per[8]["ddim_sweep"]["rows"]]
+    # without weights (a fresh checkout) it is skipped with a line, the result kept
+    import shutil
+
+    shutil.rmtree(out / "variants/short/seed_8/params")
+    rfile.write_text(json.dumps(r8))
+    capsys.readouterr()
+    ablate.ablate(path, progress=True)
+    assert "DDIM sweep skipped: no exported weights" in capsys.readouterr().err
+    assert [x["ddim_steps"] for x in json.loads(rfile.read_text())["ddim_sweep"]["rows"]] == [2]
+
+
 def test_ablate_spec_rules(tmp_path):
     def write(spec):
         p = tmp_path / "s.json"
@@ -371,6 +429,9 @@ def test_ablate_spec_rules(tmp_path):
         ({**base, "seeds": [0], "variants": [{"name": "a", "seeds": [1]}]}, "own seed"),
         ({**base, "extra_eval": {"x/y": "p"}}, "no '/'"),
         ({**base, "comment": "x"}, "unknown keys"),
+        ({**base, "ddim_sweep": [1, 0]}, "distinct positive integers"),
+        ({**base, "ddim_sweep": [2, 2]}, "distinct positive integers"),
+        ({**base, "ddim_sweep": 5}, "distinct positive integers"),
     ):
         with pytest.raises(ablate.AblationError, match=msg):
             ablate.load_spec(write(bad))
