@@ -21,6 +21,7 @@ COMMANDS = (
     "experiments.score_rollouts",
     "experiments.import_torch",
     "experiments.tools.diagnose",
+    "experiments.tools.offroad_onsets",
     "data_prep",
     "data_prep av2",
     "data_prep priors",
