@@ -689,8 +689,7 @@ def collision(
     mask = agent_mask(scene, agents)
     traj, heading = _masked(traj, mask), _masked(heading, mask)
     if int(step_stride) > 1:
-        k0 = int(step_stride)
-        traj, heading = traj[:, :, k0 - 1 :: k0], heading[:, :, k0 - 1 :: k0]
+        traj, heading = _strided(traj, int(step_stride)), _strided(heading, int(step_stride))
     s, a, t, _ = traj.shape
     dt = traj.dtype
     size = jnp.maximum(jnp.asarray(scene.agent_size, dt), MIN_BOX)
@@ -751,6 +750,20 @@ def _collision_neighbors(traj, cx, cy, mask, used, radius, margin, n_nb: int):
     return jnp.sum(pen * weight[..., None, None, None].astype(pen.dtype), axis=(1, 2, 3, 4, 5))
 
 
+def stride_steps(num_steps: int, stride: int, first: bool = False) -> np.ndarray:
+    """Static indices of steps ``stride - 1, 2 stride - 1, ...`` (< ``num_steps``), and step 0
+    before them with ``first`` (the steps ``_strided`` keeps)."""
+    steps = np.arange(stride - 1, num_steps, stride)
+    return np.concatenate([[0], steps]) if first and stride > 1 else steps
+
+
+def _strided(x, stride: int, first: bool = False):
+    """``x[:, :, stride_steps(T, stride, first)]`` for (S, A, T, ...) arrays, as slices (a
+    slice's gradient is a pad; an index array's would be a scatter)."""
+    picked = x[:, :, stride - 1 :: stride]
+    return jnp.concatenate([x[:, :, :1], picked], axis=2) if first and stride > 1 else picked
+
+
 def offroad(
     futures: Futures,
     scene: GuidanceScene,
@@ -768,7 +781,11 @@ def offroad(
       points: ``"corners"`` (the 4 box corners, like the metric) or ``"centre"``.
       agents: agent selection (default: vehicles).
       query_batch: see ``road_edge_signed_distance``.
-      step_stride: penalise every k-th step only (steps k-1, 2k-1, ..., the last included).
+      step_stride: penalise the first step and every k-th step only (steps 0, k-1, 2k-1, ...,
+        the last included). The first step is kept because that is where guided vehicles still
+        leave the road: a sampled future that sets off sideways swings the box's corners over the
+        edge at once (``experiments.tools.offroad_onsets``; BENCHMARKS, "Guidance that halves both
+        vehicle rates").
     """
     traj, heading = _inputs(futures, scene)
     if np.shape(scene.edge_valid)[-1] == 0:  # no road edge in any scene of the batch
@@ -777,7 +794,7 @@ def offroad(
     traj, heading = _masked(traj, mask), _masked(heading, mask)
     if int(step_stride) > 1:
         k0 = int(step_stride)
-        traj, heading = traj[:, :, k0 - 1 :: k0], heading[:, :, k0 - 1 :: k0]
+        traj, heading = _strided(traj, k0, first=True), _strided(heading, k0, first=True)
     if points == "corners":
         size = jnp.asarray(scene.agent_size, traj.dtype)
         shape = heading.shape

@@ -677,8 +677,8 @@ def test_search_tiles_hold_every_points_nearest_segment():
 
 
 def test_offroad_step_stride_and_no_road_edges():
-    """``step_stride`` k penalises steps k-1, 2k-1, ...; a batch without road edges pads no
-    segment and the cost is 0 without a search."""
+    """``step_stride`` k penalises step 0 and steps k-1, 2k-1, ...; a batch without road edges
+    pads no segment and the cost is 0 without a search."""
     rec = _s2_record_with_drivable_area()
     scene = gc.guidance_scene(rec)
     s, a, t = 2, len(rec["agent_valid"]), 9
@@ -687,8 +687,11 @@ def test_offroad_step_stride_and_no_road_edges():
     heading = rng.uniform(-3, 3, (s, a, t)).astype(np.float32)
     full = gc.offroad({"traj": traj, "heading": heading}, scene)
     strided = gc.offroad({"traj": traj, "heading": heading}, scene, step_stride=3)
-    picked = gc.offroad({"traj": traj[:, :, 2::3], "heading": heading[:, :, 2::3]}, scene)
+    keep = [0, 2, 5, 8]
+    picked = gc.offroad({"traj": traj[:, :, keep], "heading": heading[:, :, keep]}, scene)
     np.testing.assert_allclose(np.asarray(strided), np.asarray(picked), rtol=1e-6)
+    np.testing.assert_array_equal(gc.stride_steps(60, 3, first=True)[:3], [0, 2, 5])
+    assert gc.stride_steps(60, 3, first=True)[-1] == 59 and len(gc.stride_steps(60, 3)) == 20
     assert float(np.sum(full)) > float(np.sum(strided)) > 0
     from epd_jax import guidance
 
