@@ -470,6 +470,22 @@ def run_variant(
     return complete_ddim_sweep(spec, variant, seed, result, progress, model=model)
 
 
+def _run_weights(workdir: pathlib.Path, label: str, what: str):
+    """The exported weights of a finished run, or None after a line saying ``what`` is skipped
+    (weights are not committed with the results: a fresh checkout has none)."""
+    from epd_jax import checkpoint
+
+    if not (workdir / "params").is_dir():
+        print(
+            f"[{label}] {what} skipped: no exported weights at {workdir / 'params'} (a fresh "
+            "checkout keeps results, not weights); retrain the run (delete its result.json) to "
+            "do it",
+            file=sys.stderr,
+        )
+        return None
+    return checkpoint.load_model(workdir / "params")
+
+
 def complete_extras(
     spec: Mapping[str, Any],
     variant: Mapping[str, Any],
@@ -481,7 +497,7 @@ def complete_extras(
     """Evaluates a finished run on every extra set of its variant it has no result for (or had
     on other shards), with the spec's evaluation settings; rewrites its ``result.json`` after
     each. Sets whose shards do not exist (yet) are skipped with a warning."""
-    from epd_jax import checkpoint, data, outputs
+    from epd_jax import data, outputs
     from epd_jax.config import replace
 
     workdir = run_dir(spec, variant["name"], seed)
@@ -497,16 +513,9 @@ def complete_extras(
                 file=sys.stderr,
             )
             continue
+        model = model or _run_weights(workdir, label, f"extra evaluation {ename!r}")
         if model is None:
-            if not (workdir / "params").is_dir():  # weights are not committed with the results
-                print(
-                    f"[{label}] extra evaluation {ename!r} skipped: no exported weights at "
-                    f"{workdir / 'params'} (a fresh checkout keeps results, not weights); "
-                    "retrain the run (delete its result.json) to evaluate it",
-                    file=sys.stderr,
-                )
-                continue
-            model = checkpoint.load_model(workdir / "params")
+            continue
         fields = eval_fields(spec, seed)
         ecfg = replace(model.config, **{f"eval.{k}": v for k, v in fields.items()}).eval
         if progress:
@@ -542,8 +551,8 @@ def complete_ddim_sweep(
     K, so an interrupted sweep resumes at the next K). A run without its weights is skipped with
     a line. Nothing to do without ``"ddim_sweep"`` or when the result has every K on these
     shards."""
-    from epd_jax import checkpoint, outputs
     from epd_jax import evaluate as ev_lib
+    from epd_jax import outputs
     from epd_jax.config import replace
 
     ks = spec.get("ddim_sweep")
@@ -561,16 +570,9 @@ def complete_ddim_sweep(
     todo = [k for k in ks if k not in rows]
     if not todo:
         return result
+    model = model or _run_weights(workdir, label, "DDIM sweep")
     if model is None:
-        if not (workdir / "params").is_dir():
-            print(
-                f"[{label}] DDIM sweep skipped: no exported weights at {workdir / 'params'} (a "
-                "fresh checkout keeps results, not weights); retrain the run (delete its "
-                "result.json) to sweep it",
-                file=sys.stderr,
-            )
-            return result
-        model = checkpoint.load_model(workdir / "params")
+        return result
     ecfg = replace(model.config, **{f"eval.{k}": v for k, v in fields.items()}).eval
     scenes = ev_lib.SceneSet(shards, ecfg, model.config.model)
     for k in todo:

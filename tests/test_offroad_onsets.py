@@ -5,50 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_metrics_scoring import ST, N, _straight
+from test_metrics_scoring import _hand_scene as _scene  # road between y = -7 and y = +7
 
-from epd_jax.metrics import StepConfig, make_metric_scene
 from experiments.tools import offroad_onsets as oo
 
-ST = StepConfig.womd()
-R, N = 4, 8
-
-
-def _scene(tracks, types, eval_mask):
-    """A straight road between edges y = -7 and y = +7 (as tests/test_metrics_scoring.py)."""
-    xs = np.linspace(-200, 400, 60)
-    edges = [
-        np.stack([xs, np.full(60, -7.0), np.zeros(60)], 1),
-        np.stack([xs[::-1], np.full(60, 7.0), np.zeros(60)], 1),
-    ]
-    boxes = np.array([[4.8, 2.0, 1.6] if t == 1 else [0.6, 0.6, 1.7] for t in types])
-    n = len(tracks)
-    return make_metric_scene(
-        xyzh=np.stack(tracks),
-        valid=np.ones((n, ST.n_total), bool),
-        box=boxes,
-        object_type=np.array(types),
-        object_id=np.arange(n) + 3,
-        eval_mask=np.array(eval_mask),
-        current_index=ST.current_index,
-        road_edges=edges,
-        n_agents=N,
-        n_edges=8,
-        edge_points=64,
-        n_lanes=1,
-        lane_points=4,
-        n_signals=1,
-    )
-
-
-def _straight(y, v=5.0):
-    k = np.arange(ST.n_total) * ST.dt
-    return np.stack(
-        [v * k, np.full(ST.n_total, y), np.full(ST.n_total, 0.8), np.zeros(ST.n_total)], 1
-    )
+R = 4
 
 
 def test_onsets_distances_and_turns_of_a_hand_scene():
-    car, ped = _straight(3.5), _straight(-3.5, 1.0)
+    car, ped = _straight(0.0, 5.0, y=3.5), _straight(0.0, 1.0, y=-3.5)
     scene = _scene([car, ped], [1, 2], [True, True])
     f0 = ST.current_index + 1
     roll = np.zeros((R, N, ST.n_sim, 4), np.float32)
