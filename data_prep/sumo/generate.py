@@ -238,8 +238,6 @@ def generate(
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             pending = {}
             while (have() < num_scenes or pending) and next_job <= max_jobs:
-                if not pending:
-                    take_finished()
                 while (
                     len(pending) < workers
                     and next_job < max_jobs
