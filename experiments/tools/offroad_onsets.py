@@ -102,22 +102,24 @@ def summarize(parts: Sequence[Mapping[str, np.ndarray]]) -> dict[str, Any]:
     return out
 
 
-def run(model, records, ecfg, guidance=None) -> dict[str, Any]:
-    """{"unguided": row, "guided": row (with guidance)} over ``records``."""
+def run(model, scenes, ecfg, guidance=None) -> dict[str, Any]:
+    """{"unguided": row, "guided": row (with guidance)} over a ``epd_jax.evaluate.SceneSet``
+    (its metric scenes are prepared once and shared by both samplers)."""
     from epd_jax import evaluate as ev_lib
     from epd_jax.metrics import scene as ms
 
-    samplers = {"unguided": ev_lib.ModelSampler.for_eval(model, ecfg, ecfg.batch_size, records)}
+    bs, records = scenes.batch_size, scenes.records
+    samplers = {"unguided": ev_lib.ModelSampler.for_eval(model, ecfg, bs, records)}
     if guidance is not None:
         samplers["guided"] = ev_lib.ModelSampler.for_eval(
-            model, ecfg, ecfg.batch_size, records, guidance=guidance
+            model, ecfg, bs, records, guidance=guidance
         )
     parts: dict[str, list] = {k: [] for k in samplers}
-    for index, recs in enumerate(ev_lib.chunks(records, ecfg.batch_size)):
+    for index, recs in enumerate(scenes.chunks):
+        prepared = scenes.prepared[index * bs : index * bs + len(recs)]
         for name, smp in samplers.items():
             _, futs = smp(recs, index)
-            for rec, fut in zip(recs, futs):
-                scene, steps, _ = ev_lib.prepare_scene(rec)
+            for rec, fut, (scene, steps, _) in zip(recs, futs, prepared):
                 roll = ms.rollouts_from_futures(
                     rec, fut["global_xy"], fut["global_heading"], scene=scene
                 )
@@ -222,15 +224,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "eval.subset": args.subset,
             },
         ).eval
-        records = ev_lib.SceneSet(args.shards, ecfg, model.config.model).records
-        samplers = run(model, records, ecfg, spec)
+        scenes = ev_lib.SceneSet(args.shards, ecfg, model.config.model)
+        samplers = run(model, scenes, ecfg, spec)
     except (*cli.known_errors(), ev_lib.EvalError, ValueError) as e:
         return cli.fail("offroad_onsets", e, args)
     summary = {
         "checkpoint": model.source,
         "shards": str(args.shards),
         "subset": args.subset,
-        "num_scenes": len(records),
+        "num_scenes": len(scenes.records),
         "samples": args.samples,
         "ddim_steps": args.ddim_steps,
         "seed": args.seed,
