@@ -22,6 +22,7 @@ COMMANDS = (
     "experiments.import_torch",
     "experiments.tools.diagnose",
     "experiments.tools.offroad_onsets",
+    "experiments.tools.edge_density",
     "data_prep",
     "data_prep av2",
     "data_prep priors",
