@@ -22,7 +22,8 @@ Spec (JSON)::
                                           "model.seq_embed_hidden": 1600}},
         {"name": "fut_degree_7", "set": {"model.fut_degree": 7},
          "train_shards": "shards_deg7/train", "eval_shards": "shards_deg7/val",
-         "extra_eval": {"sensor": "shards_deg7/sensor", "womd": null}}]}
+         "extra_eval": {"sensor": "shards_deg7/sensor", "womd": null}},
+        {"name": "fut_degree_6", "same_as": "../other/variants/polynomial"}]}
 
 A variant may name its own shards (a degree change needs shards prepared with that degree, the
 evaluation sets included; the manifest is checked against the variant's model config and a
@@ -33,6 +34,13 @@ or ``seeds``. ``data.*`` overrides must agree with the training shards' manifest
 at the sizes of its training shards). The evaluation shards may be padded to other sizes than the
 training shards (``epd_jax.evaluate.check_shards_for_model``): nothing forces the training sizes
 onto them.
+
+A variant with ``"same_as"`` (a variant folder of another spec's results, relative to this spec)
+is that variant, run once for both specs: its runs live in that folder (trained, resumed and
+evaluated there by whichever spec gets to them first), and a rerun refuses, naming the fields, when
+the run there was trained under other settings (``config.json``: model, objective, optimizer, data
+sizes, seed) or evaluated on other shards or with other evaluation settings than this spec's.
+(Issue #18: the degree ablation's degree 6 is the representation ablation's polynomial model.)
 
 A run is one (variant, seed). Its folder is ``out/variants/<name>/`` with ``"seed"`` and
 ``out/variants/<name>/seed_<s>/`` with ``"seeds"``: ``config.json``, ``metrics.jsonl`` (train
@@ -99,7 +107,7 @@ SPEC_KEYS = {
     "ddim_sweep",
     "variants",
 }
-VARIANT_KEYS = {"name", "set", "train_shards", "eval_shards", "extra_eval"}
+VARIANT_KEYS = {"name", "set", "train_shards", "eval_shards", "extra_eval", "same_as"}
 EVAL_KEYS = {"samples", "ddim_steps", "subset", "batch_size", "config", "postprocess"}
 
 
@@ -184,6 +192,11 @@ def load_spec(path) -> dict:
             raise AblationError(
                 f"{path}: variant {v['name']!r} sets train.seed; the seed is shared (spec 'seed')"
             )
+        if "same_as" in v and not (isinstance(v["same_as"], str) and v["same_as"]):
+            raise AblationError(
+                f"{path}: variant {v['name']!r}: 'same_as' is a variant folder of another spec's "
+                "results (a path)"
+            )
     base = path.parent
 
     def res(p):
@@ -214,9 +227,17 @@ def load_spec(path) -> dict:
             train_shards=res(v.get("train_shards")),
             eval_shards=res(v.get("eval_shards")),
             extra_eval=res_extra(v.get("extra_eval", {}), f"variant {v['name']!r}", nulls=True),
+            **({"same_as": res(v["same_as"])} if "same_as" in v else {}),
         )
         for v in variants
     ]
+    own = (pathlib.Path(spec["out"]) / "variants").resolve()
+    for v in spec["variants"]:
+        if "same_as" in v and pathlib.Path(v["same_as"]).parent == own:
+            raise AblationError(
+                f"{path}: variant {v['name']!r}: 'same_as' {v['same_as']} is in this spec's own "
+                "results; it names another spec's variant folder"
+            )
     spec["_path"] = str(path)
     spec["_seeds"] = seeds
     return spec
@@ -247,8 +268,72 @@ def run_seeds(spec: Mapping[str, Any]) -> list[int | None]:
 
 
 def run_dir(spec: Mapping[str, Any], name: str, seed: int | None) -> pathlib.Path:
-    d = pathlib.Path(spec["out"]) / "variants" / name
+    """A run's folder: ``out/variants/<name>[/seed_<s>]``, or under the variant's ``same_as``."""
+    shared = next((v.get("same_as") for v in spec["variants"] if v["name"] == name), None)
+    d = pathlib.Path(shared) if shared else pathlib.Path(spec["out"]) / "variants" / name
     return d if seed is None else d / f"seed_{seed}"
+
+
+def check_shared_run(spec: Mapping[str, Any], variant: Mapping[str, Any], seed: int | None) -> None:
+    """For a ``same_as`` variant: refuses (``AblationError`` naming the fields) a run folder whose
+    run was trained under other settings than this spec's variant, or whose results were
+    evaluated on other shards or with other evaluation settings (its metrics would not compare
+    with this spec's other variants, and this spec's evaluations would overwrite the other's).
+    Nothing to check for a run that has not started."""
+    if not variant.get("same_as"):
+        return
+    from epd_jax import data, loop
+    from epd_jax.schema import SceneSizes
+
+    workdir = run_dir(spec, variant["name"], seed)
+    label = run_label(variant["name"], seed)
+    where = f"{spec['_path']}: variant {label!r} is the run in {workdir}"
+    train_shards = variant.get("train_shards") or spec["train_shards"]
+    problems = []
+    try:
+        saved = loop.read_run_config(workdir)
+    except loop.TrainError as e:
+        raise AblationError(f"{where}: {e}") from e
+    if saved is not None:
+        sizes = SceneSizes.from_dict(data.read_manifest(train_shards)["sizes"])
+        cfg = variant_config(spec, variant, sizes, seed)
+        problems += [
+            f"{k} {o!r} (there) vs {n!r} (here)"
+            for k, (o, n) in loop.config_changes(saved, cfg).items()
+            if k not in loop.RESUMABLE_CHANGES
+        ]
+    done = workdir / "result.json"
+    if done.is_file():
+        r = json.loads(done.read_text())
+        fields = eval_fields(spec, seed)
+        want = {
+            "train_shards": train_shards,
+            "eval_shards": variant.get("eval_shards") or spec["eval_shards"],
+            "samples": fields["num_samples"],
+            "ddim_steps": fields["ddim_steps"],
+        }
+        problems += [
+            f"{k} {r.get(k)!r} (there) vs {v!r} (here)" for k, v in want.items() if r.get(k) != v
+        ]
+        stored = r.get("eval_settings")
+        if stored is not None and stored != fields:
+            problems.append(f"eval settings {stored} (there) vs {fields} (here)")
+        for ename, shards in extra_sets(spec, variant).items():
+            have = (r.get("extra") or {}).get(ename)
+            if have is not None and have.get("shards") != shards:
+                problems.append(
+                    f"extra set {ename!r} on {have.get('shards')} (there) vs {shards} (here)"
+                )
+        sweep = r.get("ddim_sweep")
+        settings = {k: v for k, v in fields.items() if k != "ddim_steps"}
+        if (
+            spec.get("ddim_sweep")
+            and sweep
+            and (sweep.get("shards") != want["eval_shards"] or sweep.get("settings") != settings)
+        ):
+            problems.append("its DDIM sweep has other shards or settings")
+    if problems:
+        raise AblationError(f"{where}, which differs: " + "; ".join(problems))
 
 
 def run_label(name: str, seed: int | None) -> str:
@@ -460,6 +545,7 @@ def run_variant(
         "samples": ecfg.num_samples,
         "ddim_steps": ecfg.ddim_steps,
         "metrics": _metrics(res),
+        "eval_settings": eval_fields(spec, seed),
         "extra": {},
     }
     outputs.write_json(workdir / "eval.json", {k2: v for k2, v in res.items() if k2 != "rows"})
@@ -631,6 +717,15 @@ def _selection(spec: Mapping[str, Any], only: Sequence[str] | None):
     return picked
 
 
+def _as_variant(result: Mapping[str, Any], variant: Mapping[str, Any]) -> dict:
+    """A run's result under this spec's variant name (a ``same_as`` run's file may carry the
+    other spec's name; the file is not changed), with ``same_as`` noted."""
+    out = dict(result, name=variant["name"])
+    if variant.get("same_as"):
+        out["same_as"] = variant["same_as"]
+    return out
+
+
 def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) -> dict:
     """Runs every unfinished (variant, seed) of the spec (seed-major), completes the extra
     evaluations of finished ones, and writes the comparison after each run.
@@ -652,6 +747,8 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
             key = (v["name"], s)
             done = run_dir(spec, *key) / "result.json"
             chosen = picked is None or key in picked
+            if chosen or done.is_file():
+                check_shared_run(spec, v, s)
             if done.is_file():
                 result = json.loads(done.read_text())
                 if progress:
@@ -659,11 +756,11 @@ def ablate(spec_path, only: Sequence[str] | None = None, progress: bool = True) 
                 if chosen:
                     result = complete_extras(spec, v, s, result, progress)
                     result = complete_ddim_sweep(spec, v, s, result, progress)
-                results[key] = result
+                results[key] = _as_variant(result, v)
                 continue
             if not chosen:
                 continue
-            results[key] = run_variant(spec, v, progress, seed=s)
+            results[key] = _as_variant(run_variant(spec, v, progress, seed=s), v)
             ran.append(run_label(*key))
             # after every run (an interruption keeps it)
             summary, reported = write_reports(spec, results, ran), len(results)
@@ -682,6 +779,8 @@ def status(spec_path) -> list[dict]:
         for s in run_seeds(spec):
             d = run_dir(spec, v["name"], s)
             row = {"label": run_label(v["name"], s), "dir": str(d)}
+            if v.get("same_as"):
+                row["same_as"] = v["same_as"]
             if (d / "result.json").is_file():
                 r = json.loads((d / "result.json").read_text())
                 have = r.get("extra", {})
@@ -735,6 +834,8 @@ def status_text(rows: Sequence[Mapping[str, Any]]) -> str:
                 what = f"in progress (checkpoint step {r['step']}{tot})"
         else:
             what = "not started"
+        if r.get("same_as"):
+            what += f" [same_as: {r['dir']}]"
         lines.append(f"{r['label']:<{w}}  {what}")
     n = {s: sum(r["state"] == s for r in rows) for s in ("finished", "in progress", "not started")}
     lines.append(

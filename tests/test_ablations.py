@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import jax
 import numpy as np
@@ -410,6 +411,57 @@ def test_ablate_ddim_sweep_per_run_resumes_and_aggregates(shard_dir, tmp_path, c
     assert [x["ddim_steps"] for x in json.loads(rfile.read_text())["ddim_sweep"]["rows"]] == [2]
 
 
+def test_same_as_variant_uses_the_other_specs_run_and_refuses_other_settings(
+    shard_dir,  # noqa: F811
+    tmp_path,
+):
+    """A ``same_as`` variant is the other spec's run: not retrained, read under its own name, its
+    extra sets evaluated into the shared folder; a spec whose settings differ from the run's (a
+    training field, the evaluation samples) is refused, naming the field."""
+    first = _seed_spec(shard_dir)
+    first["seeds"], first["variants"] = [7], first["variants"][:1]  # short/seed_7 only
+    first["extra_eval"] = {}
+    (tmp_path / "a").mkdir()
+    pa = tmp_path / "a" / "spec.json"
+    pa.write_text(json.dumps(first))
+    ablate.ablate(pa, progress=False)
+    shared = tmp_path / "a" / "res" / "variants" / "short"
+    before = json.loads((shared / "seed_7" / "result.json").read_text())
+    mtime = (shared / "seed_7" / "metrics.jsonl").stat().st_mtime_ns
+
+    second = dict(first, out="res", extra_eval={"again": str(shard_dir)})
+    second["variants"] = [{"name": "same", "same_as": "../a/res/variants/short"}]
+    (tmp_path / "b").mkdir()
+    pb = tmp_path / "b" / "spec.json"
+    pb.write_text(json.dumps(second))
+    spec_b = ablate.load_spec(pb)
+    assert ablate.run_dir(spec_b, "same", 7) == shared / "seed_7"
+    got = ablate.ablate(pb, progress=False)
+    assert got["ran"] == []  # not retrained
+    assert (shared / "seed_7" / "metrics.jsonl").stat().st_mtime_ns == mtime
+    (row,) = got["results"]
+    assert row["name"] == "same" and row["same_as"] == str(shared)
+    assert row["metrics"] == before["metrics"]
+    # this spec's extra set was evaluated into the shared run's result; its file keeps its name
+    after = json.loads((shared / "seed_7" / "result.json").read_text())
+    assert after["name"] == "short" and after["extra"]["again"]["num_eval_scenes"] == 3
+    assert "| same | 7 | polynomial |" in (tmp_path / "b" / "res" / "comparison.md").read_text()
+    (st,) = ablate.status(pb)
+    assert st["state"] == "finished" and "[same_as: " in ablate.status_text([st])
+
+    for change, field in (
+        ({"set": {**second["set"], "train.lr": 0.5}}, "train.lr 0.0005 (there) vs 0.5 (here)"),
+        ({"eval": {**second["eval"], "samples": SAMPLES + 1}}, f"samples {SAMPLES} (there)"),
+    ):
+        pb.write_text(json.dumps({**second, **change}))
+        with pytest.raises(ablate.AblationError, match=re.escape(field)):
+            ablate.ablate(pb, progress=False)
+    assert json.loads((shared / "seed_7" / "result.json").read_text()) == after  # untouched
+    pb.write_text(json.dumps({**second, "variants": [{"name": "x", "same_as": "res/variants/y"}]}))
+    with pytest.raises(ablate.AblationError, match="this spec's own results"):
+        ablate.load_spec(pb)
+
+
 def test_ablate_spec_rules(tmp_path):
     def write(spec):
         p = tmp_path / "s.json"
@@ -510,7 +562,14 @@ def test_the_reference_ablation_specs():
             v["eval_shards"],
             *ablate.extra_sets(specs["degrees"], v).values(),
         ]
-        if d == 6:
+        if d == 6:  # the representation spec's polynomial runs, under the same settings
             assert v["train_shards"] is None
+            poly = next(x for x in specs["representation"]["variants"] if x["name"] == "polynomial")
+            assert v["same_as"] == str(ablate.run_dir(specs["representation"], "polynomial", None))
+            mine = get_config("S", **{**specs["degrees"]["set"], **v["set"]})
+            theirs = get_config("S", **{**specs["representation"]["set"], **poly["set"]})
+            assert mine.to_dict() == theirs.to_dict()
+            for key in ("eval", "eval_shards", "train_shards", "extra_eval", "seeds"):
+                assert specs["degrees"].get(key) == specs["representation"].get(key), key
         else:
             assert all(p.endswith(f"-deg{d}") for p in sets)
