@@ -687,9 +687,15 @@ def collision(
     """
     traj, heading = _inputs(futures, scene)
     mask = agent_mask(scene, agents)
-    traj, heading = _masked(traj, mask), _masked(heading, mask)
     if int(step_stride) > 1:
         traj, heading = _strided(traj, int(step_stride)), _strided(heading, int(step_stride))
+    # Masked after splitting x / y: the same where on the (..., 2) array made the neighbour form
+    # 3x slower in a scan with traced masks, the guided sampler's case (in a one-hot form of the
+    # neighbour cost; session 11).
+    m3 = mask[None, :, None]
+    x = jnp.where(m3, traj[..., 0], 0.0)  # (S, A, T)
+    y = jnp.where(m3, traj[..., 1], 0.0)
+    heading = jnp.where(m3, heading, 0.0)
     s, a, t, _ = traj.shape
     dt = traj.dtype
     size = jnp.maximum(jnp.asarray(scene.agent_size, dt), MIN_BOX)
@@ -699,12 +705,14 @@ def collision(
     offset = ((2 * k + 1) / n[:, None] - 1) * (length[:, None] / 2)  # (A, K)
     used = k < n[:, None]
     radius = jnp.sqrt((length / (2 * n)) ** 2 + (width / 2) ** 2)  # (A,)
+    if neighbors is not None and int(neighbors) < a - 1:
+        return _collision_neighbors(
+            x, y, heading, offset, mask, used, radius, margin, int(neighbors)
+        )
     c, sn = jnp.cos(heading)[..., None], jnp.sin(heading)[..., None]  # (S, A, T, 1)
     off = offset[None, :, None, :]
-    cx = traj[..., 0:1] + c * off  # (S, A, T, K)
-    cy = traj[..., 1:2] + sn * off
-    if neighbors is not None and int(neighbors) < a - 1:
-        return _collision_neighbors(traj, cx, cy, mask, used, radius, margin, int(neighbors))
+    cx = x[..., None] + c * off  # (S, A, T, K)
+    cy = y[..., None] + sn * off
     cx = jnp.moveaxis(cx, 2, 1).reshape(s, t, a * n_discs)
     cy = jnp.moveaxis(cy, 2, 1).reshape(s, t, a * n_discs)
     disc_ok = (mask[:, None] & used).reshape(-1)
@@ -718,17 +726,27 @@ def collision(
     return jnp.sum(jnp.where(pair[None, None], pen, 0.0), axis=(1, 2, 3))
 
 
-def _collision_neighbors(traj, cx, cy, mask, used, radius, margin, n_nb: int):
-    """``collision`` over each agent's ``n_nb`` nearest agents (its docstring); cx, cy (S, A, T, K)
-    disc centres, traj (S, A, T, 2), mask (A,), used (A, K), radius (A,)."""
-    s, a, t, _ = traj.shape
-    p = jax.lax.stop_gradient(traj)
-    d2 = jnp.min(jnp.sum((p[:, :, None] - p[:, None, :]) ** 2, axis=-1), axis=-1)  # (S, A, A)
+def _collision_neighbors(x, y, heading, offset, mask, used, radius, margin, n_nb: int):
+    """``collision`` over each agent's ``n_nb`` nearest agents (its docstring); x, y, heading
+    (S, A, T) (zero for masked agents), offset (A, K), mask (A,), used (A, K), radius (A,).
+
+    The neighbour search's distances are computed time-leading, (S, T, A, A) with the agents
+    minor (XLA on CPU vectorises along the minor axis; the (S, A, A, T, 2) form was 7x slower
+    alone). One-hot batched matmuls in place of the gathers were 2x faster in isolation but 1.5x
+    slower inside the guided sampler (bench_guidance, session 11), so the gathers stay."""
+    s, a, t = x.shape
+    c, sn = jnp.cos(heading)[..., None], jnp.sin(heading)[..., None]  # (S, A, T, 1)
+    off = offset[None, :, None, :]
+    cx = x[..., None] + c * off  # (S, A, T, K)
+    cy = y[..., None] + sn * off
+    px = jnp.swapaxes(jax.lax.stop_gradient(x), 1, 2)  # (S, T, A)
+    py = jnp.swapaxes(jax.lax.stop_gradient(y), 1, 2)
+    ddx, ddy = px[..., :, None] - px[..., None, :], py[..., :, None] - py[..., None, :]
+    d2 = jnp.min(ddx * ddx + ddy * ddy, axis=1)  # (S, A, A)
     ok = mask[:, None] & mask[None, :] & ~jnp.eye(a, dtype=bool)
     d2 = jnp.where(ok[None], d2, jnp.inf)
     neg, nb = jax.lax.top_k(-d2, n_nb)  # (S, A, N) nearest first
     nb_ok = jnp.isfinite(neg)
-    # How often each unordered pair is listed (1 or 2): its entries share a weight of 1.
     listed = jnp.zeros((s, a, a), jnp.int32)
     rows = jnp.broadcast_to(jnp.arange(a)[None, :, None], nb.shape)
     samp = jnp.broadcast_to(jnp.arange(s)[:, None, None], nb.shape)
@@ -736,8 +754,8 @@ def _collision_neighbors(traj, cx, cy, mask, used, radius, margin, n_nb: int):
     count = listed + jnp.swapaxes(listed, 1, 2)
     weight = jnp.where(nb_ok, 1.0 / jnp.maximum(jnp.take_along_axis(count, nb, axis=2), 1), 0.0)
 
-    def gather(x):  # (S, A, T, K) -> (S, A, N, T, K): the neighbours' values
-        return jax.vmap(lambda xs, ids: xs[ids])(x, nb)
+    def gather(v):  # (S, A, T, K) -> (S, A, N, T, K): the neighbours' values
+        return jax.vmap(lambda xs, ids: xs[ids])(v, nb)
 
     cxj, cyj = gather(cx), gather(cy)
     dx = cx[:, :, None, :, :, None] - cxj[:, :, :, :, None, :]  # (S, A, N, T, K, K)

@@ -144,6 +144,14 @@ def test_collision_neighbours_equal_the_dense_cost():
     g_dense = jax.grad(lambda t: jnp.sum(gc.collision({**fut, "traj": t}, scene)))(traj)
     g_nb = jax.grad(lambda t: jnp.sum(gc.collision({**fut, "traj": t}, scene, neighbors=2)))(traj)
     np.testing.assert_allclose(np.asarray(g_nb), np.asarray(g_dense), rtol=1e-4, atol=1e-5)
+    # Boxes with different disc counts (a pedestrian's one disc beside the cars' three): the
+    # neighbours' radii and disc use are taken per neighbour, so the sum still equals the dense.
+    mixed = gc.guidance_scene(_record(pos, sizes=[PED, CAR, PED, CAR, CAR]))
+    dense_m = np.asarray(gc.collision(fut, mixed))
+    assert np.all(dense_m > 0.1) and not np.allclose(dense_m, dense)
+    np.testing.assert_allclose(
+        np.asarray(gc.collision(fut, mixed, neighbors=2)), dense_m, rtol=1e-5
+    )
     # One neighbour each for a triangle of three mutually overlapping cars: the pair the lists
     # miss is dropped, the others count once (independent numpy sum over the listed pairs).
     tri = [[0, 0], [3.0, 0], [1.5, 0.8]]
