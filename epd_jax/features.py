@@ -247,7 +247,9 @@ def polynomials_point(ctrl, tau):
     return xp.sum(rows[..., None] * ctrl, axis=-2)
 
 
-def sequence_inputs(record: Mapping[str, Any], seq_map_points: int = 10) -> dict:
+def sequence_inputs(
+    record: Mapping[str, Any], seq_map_points: int = 10, fut_steps: int | None = None
+) -> dict:
     """Seq-Diffuser inputs of one scene (reference-notes §11): ``model_inputs`` keys, sequence sizes.
 
     * hist_input (A, 2 (TH-1)): agent-frame measured positions at steps 0..TH-1, the TH-1
@@ -262,6 +264,9 @@ def sequence_inputs(record: Mapping[str, Any], seq_map_points: int = 10) -> dict
     Args:
       record: a scene record.
       seq_map_points: K.
+      fut_steps: the model's TF; a record that logs fewer future steps (homogenized WOMD: 41 of
+        60; scored, never trained on) gets x0 zero-padded to it (unobserved steps are 0 anyway),
+        so the sampler's input shapes are the model's. None: the record's own length.
 
     Returns:
       dict like ``model_inputs``.
@@ -276,6 +281,12 @@ def sequence_inputs(record: Mapping[str, Any], seq_map_points: int = 10) -> dict
     fut = geometry.to_frame(record["agent_y"][..., :2], origin[:, None, :], theta[:, None])
     fut = xp.concatenate([xp.zeros_like(fut[:, :1]), fut], axis=1)  # p_0 = 0 (current position)
     fut_mask = xp.concatenate([x_mask[:, -1:], y_mask], axis=1)
+    disp = masked_displacements(fut, fut_mask)  # (A, TF_logged, 2)
+    short = 0 if fut_steps is None else int(fut_steps) - disp.shape[1]
+    if short < 0:
+        raise ValueError(f"the record logs {disp.shape[1]} future steps, more than {fut_steps}")
+    if short > 0:
+        disp = xp.concatenate([disp, xp.zeros((disp.shape[0], short, 2), disp.dtype)], axis=1)
     pts, ref_pos, ref_head = resample_centreline(record["map_cps"][:, CENTRELINE], seq_map_points)
     map_local = geometry.to_frame(pts, ref_pos[:, None, :], ref_head[:, None])
     return {
@@ -291,7 +302,7 @@ def sequence_inputs(record: Mapping[str, Any], seq_map_points: int = 10) -> dict
         "map_valid": record["map_valid"].astype(bool),
         "map_type": xp.maximum(record["map_type"], 0).astype(xp.int32),
         "map_input": polynomials.flatten_interleaved(polynomials.ctrl_to_deltas(map_local)),
-        "x0": polynomials.flatten_interleaved(masked_displacements(fut, fut_mask)),
+        "x0": polynomials.flatten_interleaved(disp),
         "loss_mask": current & xp.all(y_mask, axis=-1),
     }
 

@@ -100,7 +100,7 @@ class Sequence:
 
     def inputs(self, record: Mapping[str, Any]) -> dict:
         """``features.sequence_inputs`` of one scene record (numpy or jax)."""
-        return features.sequence_inputs(record, self.cfg.seq_map_points)
+        return features.sequence_inputs(record, self.cfg.seq_map_points, self.cfg.fut_steps)
 
     def decode(self, x0) -> dict:
         """(..., A, X) sampled per-step displacements -> traj (cumulative sums, p_0 = 0) and vel

@@ -81,6 +81,24 @@ def test_sequence_inputs_hand_case():
     assert gap.any() and np.all(inp["hist_input"][i].reshape(49, 2)[gap] == 0)
 
 
+def test_sequence_inputs_of_a_shorter_logged_future_are_padded_to_the_model():
+    """Homogenized WOMD logs 41 of the 60 future steps (scored, not trained on): the sequence x0
+    is the 41 logged displacements then zeros, so the sampler's inputs have the model's shape
+    (a sequence model's WOMD evaluation failed on the (A, 82) x0 before, session 11)."""
+    from epd_jax import representation
+
+    rec = parity_record("S2")
+    short = dict(rec, agent_y=rec["agent_y"][:, :41], agent_y_mask=rec["agent_y_mask"][:, :41])
+    full = features.sequence_inputs(rec)["x0"]
+    got = representation.of(ModelConfig(representation="sequence")).inputs(short)["x0"]
+    assert got.shape == full.shape == (rec["agent_x"].shape[0], 120)
+    np.testing.assert_array_equal(got[:, :82], full[:, :82])
+    assert np.all(got[:, 82:] == 0) and np.any(full[:, 82:] != 0)
+    assert features.sequence_inputs(short)["x0"].shape[1] == 82  # without fut_steps: as logged
+    with pytest.raises(ValueError, match="logs 60 future steps, more than 41"):
+        features.sequence_inputs(rec, fut_steps=41)
+
+
 def test_arc_length_resampling_closed_form():
     # Straight cubic with non-uniform speed (cps 0, 1, 2, 10 along a 30 degree line): the
     # arc-length points are equidistant on the segment while tau-uniform points are not.
