@@ -747,6 +747,7 @@ def _collision_neighbors(x, y, heading, offset, mask, used, radius, margin, n_nb
     d2 = jnp.where(ok[None], d2, jnp.inf)
     neg, nb = jax.lax.top_k(-d2, n_nb)  # (S, A, N) nearest first
     nb_ok = jnp.isfinite(neg)
+    # How often each unordered pair is listed (1 or 2): its entries share a weight of 1.
     listed = jnp.zeros((s, a, a), jnp.int32)
     rows = jnp.broadcast_to(jnp.arange(a)[None, :, None], nb.shape)
     samp = jnp.broadcast_to(jnp.arange(s)[:, None, None], nb.shape)

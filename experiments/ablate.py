@@ -325,7 +325,7 @@ def check_shared_run(spec: Mapping[str, Any], variant: Mapping[str, Any], seed: 
                     f"extra set {ename!r} on {have.get('shards')} (there) vs {shards} (here)"
                 )
         sweep = r.get("ddim_sweep")
-        settings = {k: v for k, v in fields.items() if k != "ddim_steps"}
+        settings = _sweep_settings(fields)
         if (
             spec.get("ddim_sweep")
             and sweep
@@ -623,6 +623,11 @@ def complete_extras(
     return result
 
 
+def _sweep_settings(fields: Mapping[str, Any]) -> dict:
+    """The evaluation settings a DDIM sweep is stored with: ``eval_fields`` without K."""
+    return {k: v for k, v in fields.items() if k != "ddim_steps"}
+
+
 def complete_ddim_sweep(
     spec: Mapping[str, Any],
     variant: Mapping[str, Any],
@@ -649,7 +654,7 @@ def complete_ddim_sweep(
     shards = variant.get("eval_shards") or spec["eval_shards"]
     fields = eval_fields(spec, seed)
     have = result.get("ddim_sweep") or {}
-    settings = {k: v for k, v in fields.items() if k != "ddim_steps"}
+    settings = _sweep_settings(fields)
     if have.get("shards") != shards or have.get("settings") != settings:
         have = {}
     rows = {int(r["ddim_steps"]): r for r in have.get("rows", [])}

@@ -14,8 +14,8 @@ For every scene of the given shard folders this counts, per block:
 
 So ``edges / real`` is what an edge list restricted to the masks (the radius and the rest) would
 keep of an exact bucket's work (issue #19, part 2: exact, since masked pairs contribute nothing),
-and ``real / padded`` what removing padding keeps of one padded shape's. Printed per folder as a table; ``--out`` writes the totals
-and the per-scene counts as JSON.
+and ``real / padded`` what removing padding keeps of one padded shape's. Printed per folder as a
+table; ``--out`` writes the totals and the per-scene counts as JSON.
 """
 
 from __future__ import annotations
