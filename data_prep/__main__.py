@@ -23,6 +23,16 @@ _PLUGINS = {
     "av2-sensor": "data_prep.readers.av2_sensor",
 }
 _DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
+# The av2 caps and compression by split. Training shards must have the model's Config.data caps
+# (epd_jax.schema.SceneSizes: 64 / 160); val / test shards are sampled, scored and read by the
+# validation monitor, all of which take any caps and cut each batch to its size bucket, so they
+# default to caps that drop nothing on the real A2, sensor-log and WOMD scenes here (largest:
+# 189 agents, 237 map elements) and zstd, which keeps the padding off the disk.
+_AV2_DEFAULTS = {
+    "train": {"max_agents": 64, "max_map_elements": 160, "compression": "none"},
+    "val": {"max_agents": 256, "max_map_elements": 512, "compression": "zstd"},
+    "test": {"max_agents": 256, "max_map_elements": 512, "compression": "zstd"},
+}
 _SHARED_PRIORS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "priors"
 
 
@@ -102,15 +112,27 @@ def add_av2_cli(subparsers) -> None:
         help="worker processes (default: all CPUs; 1 = in this process)",
     )
     p.add_argument("--limit", type=int, default=None, help="first N scenarios (sorted by id)")
-    p.add_argument("--max-agents", type=int, default=64)
-    p.add_argument("--max-map-elements", type=int, default=160)
+    caps = ", ".join(
+        f"{k} {v['max_agents']} / {v['max_map_elements']}" for k, v in _AV2_DEFAULTS.items()
+    )
+    p.add_argument(
+        "--max-agents",
+        type=int,
+        default=None,
+        help=f"agent cap (default by split: {caps} agents / map elements; training shards need "
+        "the model's Config.data caps, shards that are only sampled and scored take any)",
+    )
+    p.add_argument(
+        "--max-map-elements", type=int, default=None, help="map element cap (default by split)"
+    )
     p.add_argument("--shard-size", type=int, default=1000, help="scenarios per shard")
     p.add_argument("--strict", action="store_true", help="stop at the first failing scenario")
     p.add_argument(
         "--compression",
         choices=("none", "zstd", "lz4"),
-        default="none",
-        help="Arrow IPC buffer compression (none: memory-mapped zero-copy reads)",
+        default=None,
+        help="Arrow IPC buffer compression (default: none for train, memory-mapped zero-copy "
+        "reads; zstd for val / test, whose generous caps are mostly padding)",
     )
     p.add_argument(
         "--overwrite",
@@ -179,14 +201,18 @@ def run_av2(args: argparse.Namespace) -> int:
         return 2
     if args.limit is not None:
         folders = folders[: args.limit]
+    defaults = _AV2_DEFAULTS[args.split]
     sizes = SceneSizes(
-        max_agents=args.max_agents,
-        max_map_elements=args.max_map_elements,
+        max_agents=defaults["max_agents"] if args.max_agents is None else args.max_agents,
+        max_map_elements=(
+            defaults["max_map_elements"] if args.max_map_elements is None else args.max_map_elements
+        ),
         hist_steps=50,
         fut_steps=60,
         **degree_kwargs(args),
     )
-    compression = None if args.compression == "none" else args.compression
+    compression = args.compression or defaults["compression"]
+    compression = None if compression == "none" else compression
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None
     if not args.no_progress:
@@ -246,10 +272,27 @@ def run_av2(args: argparse.Namespace) -> int:
         print(f"  skipped {s['scenario_id']}: {s['reason']}")
     if m["num_skipped"] > 10:
         print(f"  ... and {m['num_skipped'] - 10} more (manifest.json 'skipped')")
+    note = truncation_note(m, sizes)
+    if note:
+        print(note, file=sys.stderr)
     if m["num_scenes"] == 0:
         print("error: no scenario could be prepared", file=sys.stderr)
         return 1
     return 0
+
+
+def truncation_note(manifest: dict, sizes) -> str | None:
+    """One line when the caps dropped agents or map elements (the manifest's ``truncation``)."""
+    t = manifest.get("truncation", {})
+    if not (t.get("agents_dropped") or t.get("map_elements_dropped")):
+        return None
+    return (
+        f"note: the caps ({sizes.max_agents} agents, {sizes.max_map_elements} map elements) "
+        f"dropped {t.get('agents_dropped', 0)} agents from {t.get('scenes_truncated_agents', 0)} "
+        f"scenes and {t.get('map_elements_dropped', 0)} map elements from "
+        f"{t.get('scenes_truncated_map', 0)} scenes (nearest kept; manifest.json 'truncation'); "
+        "raise --max-agents / --max-map-elements to keep them"
+    )
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

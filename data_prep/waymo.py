@@ -634,7 +634,7 @@ def _run_cli(args) -> int:
 
     from data_prep import executor as executor_mod
     from data_prep import shards
-    from data_prep.__main__ import degree_kwargs
+    from data_prep.__main__ import degree_kwargs, truncation_note
     from data_prep.priors import PriorsError, load_priors
     from epd_jax.schema import SceneSizes
 
@@ -724,6 +724,9 @@ def _run_cli(args) -> int:
     )
     for s in (index_skipped + m["skipped"])[:10]:
         print(f"  skipped {s.get('scenario_id') or s.get('path', '')}: {s['reason']}")
+    note = truncation_note(m, sizes)
+    if note:
+        print(note, file=sys.stderr)
     if m["num_scenes"] == 0:
         print("error: no scenario could be prepared", file=sys.stderr)
         return 1

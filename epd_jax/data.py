@@ -400,8 +400,18 @@ def read_manifest(shard_dir: str | pathlib.Path) -> dict[str, Any]:
     return manifest
 
 
+# The padding sizes of a record: the network is dense and masked over whatever it is given, so
+# shards that are only read for outputs (sampling, scoring, the validation monitor) may have others.
+CAP_FIELDS = ("max_agents", "max_map_elements")
+
+
 def check_manifest(
-    manifest: Mapping[str, Any], config, where: str = MANIFEST_NAME, *, scoring: bool = False
+    manifest: Mapping[str, Any],
+    config,
+    where: str = MANIFEST_NAME,
+    *,
+    scoring: bool = False,
+    any_caps: bool = False,
 ) -> None:
     """Raises ``ManifestMismatchError`` naming ``where`` and every field where the manifest and
     ``config`` (an ``epd_jax.config.Config``) disagree: schema version, ``Config.data`` sizes, and
@@ -409,7 +419,9 @@ def check_manifest(
 
     ``scoring``: shards to sample and score, not to train on: their padding sizes may differ from
     ``Config.data`` and they may log fewer future steps than the model predicts (homogenized WOMD:
-    the first 41 of the 60 predicted steps are scored)."""
+    the first 41 of the 60 predicted steps are scored).
+    ``any_caps``: only the padding sizes (``CAP_FIELDS``) may differ (validation shards: the
+    monitor's loss needs every other size equal)."""
     problems = []
     if manifest.get("schema_version") != SCHEMA_VERSION:
         problems.append(
@@ -418,6 +430,8 @@ def check_manifest(
         )
     sizes = manifest["sizes"]
     for key, want in ({} if scoring else config.data.to_dict()).items():
+        if any_caps and key in CAP_FIELDS:
+            continue
         if sizes.get(key) != want:
             problems.append(
                 f"sizes.{key} is {sizes.get(key)!r} in the manifest but {want!r} in Config.data"

@@ -46,7 +46,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from epd_jax import checkpoint, data, features, outputs, train
+from epd_jax import checkpoint, data, features, outputs, timing, train
 from epd_jax import model as model_lib
 from epd_jax.config import Config, ConfigError
 
@@ -155,6 +155,8 @@ class TrainResult:
       train_s: wall time of the other updates of this call (compile excluded).
       num_params: parameter count.
       last_val: the last validation result (None without validation).
+      machine: ``timing.MachineShare`` of the ``train_s`` window (how much of the machine the
+        timed updates had; None when fewer than two updates ran).
     """
 
     state: Any
@@ -168,6 +170,7 @@ class TrainResult:
     train_s: float
     num_params: int
     last_val: dict | None = None
+    machine: dict | None = None
 
     @property
     def final_loss(self) -> float:
@@ -208,12 +211,19 @@ def validate(
     key,
     max_batches: int | None = None,
     part=None,
+    buckets=None,
 ) -> dict[str, float]:
     """Validation loss and the one-step minADE/minFDE monitor over a shard directory (``part``:
-    this process's rows of every batch, ``train.process_part``, in a multi-process run)."""
+    this process's rows of every batch, ``train.process_part``, in a multi-process run;
+    ``buckets``: batches cut to these size buckets, ``val_buckets``).
+
+    Every batch uses ``key`` (the same draws at every evaluation, so the curve is not noise). The
+    draws are per batch position and padded shape: the same scenes batched in other shapes give
+    another (equally unbiased) estimate; the same shapes give the same numbers at any caps."""
     tot: dict[str, float] = {}
     bs = cfg.train.batch_size
-    for i, b in enumerate(dataset.batches(bs, seed=0, drop_last=False, num_epochs=1, part=part)):
+    stream = dataset.batches(bs, seed=0, drop_last=False, num_epochs=1, part=part, buckets=buckets)
+    for i, b in enumerate(stream):
         if max_batches is not None and i >= max_batches:
             break
         fields = features.stack_fields(b.arrays, monitor=True, frames=False)
@@ -230,6 +240,25 @@ def validate(
 
 def _open_dataset(src, cfg: Config, verify: bool = True) -> data.ShardDataset:
     return src if isinstance(src, data.ShardDataset) else data.ShardDataset(src, cfg, verify=verify)
+
+
+def open_val(src, cfg: Config, verify: bool = True) -> data.ShardDataset:
+    """Validation shards: every size but the padding (``data.CAP_FIELDS``) must match ``cfg``
+    (evaluation shards are prepared at caps that drop nothing, ``data_prep av2 --split val``)."""
+    ds = src if isinstance(src, data.ShardDataset) else data.ShardDataset(src, verify=verify)
+    data.check_manifest(ds.manifest, cfg, str(ds.manifest_path), any_caps=True)
+    return ds
+
+
+def val_buckets(val: data.ShardDataset, cfg: Config):
+    """The validation monitor's size buckets: the training's bucket count (``train.size_buckets``)
+    or, for shards at other caps than ``Config.data``, the evaluation's (``eval.size_buckets``);
+    None (every batch at the shards' caps) when neither applies."""
+    n = cfg.train.size_buckets
+    caps = (val.sizes.max_agents, val.sizes.max_map_elements)
+    if not n and caps != (cfg.data.max_agents, cfg.data.max_map_elements):
+        n = cfg.eval.size_buckets
+    return val.buckets(n) if n else None
 
 
 def train_and_evaluate(
@@ -254,7 +283,8 @@ def train_and_evaluate(
       cfg: the whole run config (``cfg.train``: budget, optimizer, logging, checkpoints).
       train_data: training shards (the manifest is checked against ``cfg``).
       val_data: validation shards, evaluated every ``cfg.train.eval_every`` steps (default once
-        per epoch), or None.
+        per epoch), or None; their caps may differ from ``cfg.data`` (``open_val``, batched in
+        ``val_buckets``).
       workdir: run directory (config, metrics, checkpoints, export); required.
       resume: continue from the workdir's latest checkpoint (exact: state, RNG, data cursor).
       init_from: weights to start from (``checkpoint.load_model`` path), when not resuming.
@@ -297,7 +327,14 @@ def train_and_evaluate(
     if cfg.train.size_buckets:
         buckets = dataset.buckets(cfg.train.size_buckets)
         log(f"size buckets (agents, map elements): {list(buckets.shapes)} of caps {buckets.caps}")
-    val = _open_dataset(val_data, cfg, verify) if val_data is not None else None
+    val = open_val(val_data, cfg, verify) if val_data is not None else None
+    vb = val_buckets(val, cfg) if val is not None else None
+    if val is not None:
+        log(
+            f"validation: {val.num_scenes} scenes at caps "
+            f"({val.sizes.max_agents}, {val.sizes.max_map_elements})"
+            + (f", size buckets {list(vb.shapes)}" if vb is not None else "")
+        )
 
     # --- model + optimizer: eval_shape first, then a placed init ---
     tx = train.make_optimizer(cfg.train, steps_per_epoch)
@@ -381,13 +418,14 @@ def train_and_evaluate(
                 progress=progress,
                 log=log,
                 buckets=buckets,
+                val_buckets=vb,
                 part=part,
                 primary=primary,
             )
             result = _loop(run, state, cursor)
     finally:
         ckpt.close()
-    state, step, losses, first_s, train_s, last_val = result
+    state, step, losses, first_s, train_s, last_val, machine = result
     out = None
     if export:  # every process: the Orbax save is collective (process 0 writes the files)
         out = export_weights(workdir, state, cfg, step, export_to)
@@ -403,6 +441,7 @@ def train_and_evaluate(
         losses=losses,
         first_step_s=first_s,
         train_s=train_s,
+        machine=machine,
         num_params=num_params,
         last_val=last_val,
     )
@@ -433,6 +472,7 @@ class _Run:
     progress: bool
     log: Callable[[str], None]
     buckets: Any = None
+    val_buckets: Any = None
     part: Any = None
     primary: bool = True
 
@@ -449,7 +489,7 @@ def _loop(run: _Run, state, cursor):
 
         bar = tqdm(total=total_steps, initial=start, desc="train", dynamic_ncols=True)
     losses: list[float] = []
-    first_s, t_first_done, last_val = math.nan, None, None
+    first_s, t_first_done, last_val, share = math.nan, None, None, None
     t0 = time.perf_counter()
     batches = run.dataset.batches(
         cfg.train.batch_size,
@@ -494,6 +534,7 @@ def _loop(run: _Run, state, cursor):
                 jax.block_until_ready(metrics)
                 first_s = time.perf_counter() - t0
                 t_first_done = time.perf_counter()
+                share = timing.MachineShare()
             if pending is not None:
                 report(pending)
             pending = metrics
@@ -514,6 +555,7 @@ def _loop(run: _Run, state, cursor):
                     run.base_key,
                     run.val_batches,
                     run.part,
+                    run.val_buckets,
                 )
                 metrics_log.write(json.dumps(outputs.json_clean({"step": step, **last_val})) + "\n")
                 metrics_log.flush()
@@ -522,11 +564,12 @@ def _loop(run: _Run, state, cursor):
             report(pending, force=True)
         jax.block_until_ready(state)
         train_s = time.perf_counter() - t_first_done if t_first_done is not None else 0.0
+        machine = share.summary() if step > start + 1 else None
     finally:
         if bar is not None:
             bar.close()
         metrics_log.close()
-    return state, step, losses, first_s, train_s, last_val
+    return state, step, losses, first_s, train_s, last_val, machine
 
 
 def export_weights(

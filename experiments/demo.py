@@ -402,6 +402,8 @@ def stage_shards(
                 str(s.max_map_elements),
                 "--shard-size",
                 "64",
+                "--compression",  # explicit: val / test shards default to zstd (data_prep av2)
+                "none",
                 "--no-progress",
                 "--prepare",
                 PREPARE,

@@ -272,18 +272,28 @@ def mixed_real_shards(tmp_path_factory):
     return root / "shards"
 
 
-def test_training_compiles_its_step_once_per_bucket(mixed_real_shards, tmp_path, monkeypatch):
+def test_training_compiles_its_step_once_per_bucket(
+    mixed_real_shards, big_val_shards, tmp_path, monkeypatch
+):
+    """Training in buckets: one executable per bucket. Its validation monitor, on shards at
+    larger caps than Config.data, runs in buckets too and gives the numbers of the same scenes at
+    the training caps in the same buckets; a size other than the caps is still refused."""
     from epd_jax import loop, train
     from epd_jax.config import replace
 
-    made = []
-    real = train.make_train_step
+    made, made_eval = [], []
+    real, real_eval = train.make_train_step, train.make_eval_step
 
     def recording(*a, **k):
         made.append(real(*a, **k))
         return made[-1]
 
+    def recording_eval(*a, **k):
+        made_eval.append(real_eval(*a, **k))
+        return made_eval[-1]
+
     monkeypatch.setattr(train, "make_train_step", recording)
+    monkeypatch.setattr(train, "make_eval_step", recording_eval)
     cfg = replace(
         Config(),
         **{
@@ -296,16 +306,44 @@ def test_training_compiles_its_step_once_per_bucket(mixed_real_shards, tmp_path,
             "train.max_steps": 6,
             "train.size_buckets": 2,
             "train.log_every": 1,
+            "train.eval_every": 6,
         },
     )
     logs = []
     res = loop.train_and_evaluate(
-        cfg, mixed_real_shards, None, tmp_path / "w", progress=False, log=logs.append
+        cfg, mixed_real_shards, big_val_shards, tmp_path / "w", progress=False, log=logs.append
     )
-    shapes = data.ShardDataset(mixed_real_shards).buckets(2).shapes
+    small = data.ShardDataset(mixed_real_shards)
+    shapes = small.buckets(2).shapes
     assert len(shapes) == 2 and any(str(list(shapes)) in m for m in logs)
     assert res.steps == 6 and np.all(np.isfinite(res.losses))
     assert made[0]._cache_size() == 2  # one executable per bucket, not per batch
+
+    big = data.ShardDataset(big_val_shards)
+    assert big.buckets(2).shapes == shapes == ((16, 32), (64, 128))
+    assert any(f"3 scenes at caps (128, 256), size buckets {list(shapes)}" in m for m in logs)
+    assert made_eval[0]._cache_size() == 2  # the validation monitor: one per bucket
+    mesh = train.make_mesh()
+    ref = loop.validate(
+        made_eval[0],  # compiled for these shapes: the same executables, other inputs
+        res.state,
+        small,
+        cfg,
+        mesh,
+        jax.device_put(jax.random.key(cfg.train.seed), train.replicated(mesh)),  # the loop's
+        buckets=small.buckets(2),
+    )
+    assert set(res.last_val) == {"val_loss", "val_minADE_1", "val_minFDE_1"}
+    for k, v in ref.items():
+        assert np.isfinite(v) and res.last_val[k] == pytest.approx(v, rel=1e-5), k
+    assert made_eval[0]._cache_size() == 2
+    # Only the caps may differ.
+    assert loop.open_val(big, cfg) is big
+    bad = dict(big.manifest, sizes=dict(big.manifest["sizes"], hist_steps=40))
+    with pytest.raises(data.ManifestMismatchError, match="sizes.hist_steps is 40"):
+        data.check_manifest(bad, cfg, "val/manifest.json", any_caps=True)
+    with pytest.raises(data.ManifestMismatchError, match="sizes.max_agents is 128"):
+        data.check_manifest(big.manifest, cfg, "val/manifest.json")
 
 
 def test_bucketed_sampling_gives_each_scene_the_samples_of_the_padded_batch(
@@ -353,3 +391,42 @@ def test_a_batch_across_buckets_gets_a_shape_that_holds_it():
     assert b.shape_for(189, 212) == (192, 256)
     with pytest.raises(ValueError, match="fits no bucket"):
         b.shape_for(193, 10)
+
+
+def _recapped(rec: dict, small: SceneSizes, big: SceneSizes) -> dict:
+    """``rec`` (padded to ``small``) re-padded to the larger caps of ``big``."""
+    out = dict(rec)
+    pad = empty_record(big)
+    for name, axis in buckets._axes():
+        v = np.array(pad[name])
+        n = small.max_agents if axis == "agents" else small.max_map_elements
+        v[:n] = np.asarray(rec[name])
+        out[name] = v
+    out["agent_ids"] = list(rec["agent_ids"]) + [""] * (big.max_agents - small.max_agents)
+    return out
+
+
+@pytest.fixture(scope="module")
+def big_val_shards(mixed_real_shards, tmp_path_factory):
+    """The scenes of ``mixed_real_shards`` re-padded to caps 128 / 256 as a val split (what
+    ``data_prep av2 --split val`` writes by default: caps above ``Config.data``)."""
+    import dataclasses
+
+    small = data.ShardDataset(mixed_real_shards)
+    big_sizes = dataclasses.replace(small.sizes, max_agents=128, max_map_elements=256)
+    variants = {r["scenario_id"]: _recapped(r, small.sizes, big_sizes) for r in small.records()}
+    root = tmp_path_factory.mktemp("big")
+    shards.build_dataset(
+        [str(root / k) for k in variants],
+        root / "shards",
+        sizes=big_sizes,
+        dataset="argoverse2",
+        split="val",
+        priors=variants,
+        priors_identity={"sha256": "test"},
+        prepare="test_eval:variant_prepare",
+        executor=LocalExecutor(1),
+        shard_size=2,
+        strict=True,
+    )
+    return root / "shards"

@@ -210,3 +210,35 @@ def test_real_scenarios_with_bad_copies(tmp_path):
         for name in r:
             if isinstance(r[name], np.ndarray):
                 np.testing.assert_array_equal(r[name], recs[0][name])
+
+
+def test_caps_and_compression_default_by_split_and_dropped_rows_are_said(tmp_path, capsys):
+    """Training shards get the model's default caps (Config.data: 64 / 160), val / test shards caps
+    that drop nothing on the real scenes (256 / 512, zstd); what the caps drop is said in one line
+    whose counts are the records' own (num_agents_total beyond the caps)."""
+    from epd_jax.config import Config
+
+    make_raw(tmp_path / "raw", 3)
+    no_caps = [
+        a for a in _args(tmp_path / "raw", tmp_path / "x", "--workers", "1") if a not in ("4", "6")
+    ]
+    no_caps = [a for a in no_caps if a not in ("--max-agents", "--max-map-elements")]
+    want = {"train": (64, 160, None), "val": (256, 512, "zstd"), "test": (256, 512, "zstd")}
+    assert want["train"][:2] == (Config().data.max_agents, Config().data.max_map_elements)
+    for split, (a_cap, m_cap, comp) in want.items():
+        out = tmp_path / split
+        argv = [out.as_posix() if a == (tmp_path / "x").as_posix() else a for a in no_caps]
+        assert main([*argv, "--split", split]) == 0
+        m = data.read_manifest(out)
+        assert (m["sizes"]["max_agents"], m["sizes"]["max_map_elements"]) == (a_cap, m_cap)
+        assert m["compression"] == comp
+        capsys.readouterr()
+    # Small caps: the fake records claim up to twice the caps in total.
+    assert main(_args(tmp_path / "raw", tmp_path / "small", "--workers", "1")) == 0
+    err = capsys.readouterr().err
+    recs = list(data.ShardDataset(tmp_path / "small").records())
+    over_a = sum(max(int(r["num_agents_total"]) - 4, 0) for r in recs)
+    over_m = sum(max(int(r["num_map_elements_total"]) - 6, 0) for r in recs)
+    assert over_a > 0 and over_m > 0
+    assert f"dropped {over_a} agents" in err and f"{over_m} map elements" in err
+    assert "--max-agents" in err and len([ln for ln in err.splitlines() if "note:" in ln]) == 1
