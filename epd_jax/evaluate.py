@@ -728,7 +728,8 @@ def timed_pass(
     Returns:
       dict: ddim_steps, compile_s, warmup_s, sample_s_total, sample_s_per_scene,
       sample_s_per_batch (each timed call) with batch_num_scenes (the real scenes in it),
-      compiles_during_timing, num_scenes, predictors (``summarize`` of the rows), rows.
+      compiles_during_timing, machine (``timing.MachineShare`` of the timed calls), num_scenes,
+      predictors (``summarize`` of the rows), rows.
 
     ``msampler``: a sampler built for ``ecfg`` and ``scenes`` to reuse (e.g. a guided one across a
     weight sweep): shapes it has compiled already are not compiled again (compile_s counts only
@@ -751,12 +752,14 @@ def timed_pass(
     # Keys derived before the timed region (an eager fold_in compiles on first use).
     keys = jax.block_until_ready([msampler.batch_key(i) for i in range(len(dev))])
     outs, per_batch = [], []
+    share = timing.MachineShare()
     with timing.count_backend_compiles() as compiles:
         for b, kb in zip(dev, keys):
             t0 = time.perf_counter()
             outs.append(jax.block_until_ready(msampler.run(b, kb)))
             per_batch.append(time.perf_counter() - t0)
         n_compiles = compiles[0]
+    machine = share.summary()
     total = float(sum(per_batch))
     rows, j = [], 0
     for recs, out in zip(scenes.chunks, outs):
@@ -775,6 +778,7 @@ def timed_pass(
         "sample_s_per_batch": per_batch,
         "batch_num_scenes": [len(c) for c in scenes.chunks],
         "compiles_during_timing": n_compiles,
+        "machine": machine,  # the timed region's share of the machine (timing.MachineShare)
         "num_scenes": n,
         "predictors": summarize(rows),
         "rows": rows,

@@ -1,9 +1,11 @@
-"""Timing helpers shared by the benchmarks and the sweep: a compile counter, a median timer and
-the machine's matmul rate (so timings can be read against how fast the host was at the time)."""
+"""Timing helpers shared by the benchmarks and the sweep: a compile counter, a median timer, the
+machine's matmul rate (so timings can be read against how fast the host was at the time) and
+what share of the machine a timed stretch had (``MachineShare``)."""
 
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
 import time
 from typing import Any, Callable
@@ -11,6 +13,43 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from jax._src import dispatch
+
+
+class MachineShare:
+    """What share of the machine a stretch of work had, for the timing stored beside it.
+
+    ``start()`` at the beginning, ``summary()`` at the end: wall seconds, this process's CPU
+    seconds (every thread: XLA's included) and their ratio, the core count and the 1-min load
+    average at both ends. A stretch that had the machine alone runs near its own CPU-per-wall
+    (about the core count for a training step here); one shared with other processes, or paused
+    (a SIGSTOP stops the CPU clock, not the wall clock), shows a lower ratio or a load above the
+    cores, so its time is not comparable."""
+
+    def __init__(self):
+        self.start()
+
+    def start(self) -> "MachineShare":
+        self._wall, self._cpu, self._load = time.perf_counter(), time.process_time(), _load1()
+        return self
+
+    def summary(self) -> dict[str, Any]:
+        wall = time.perf_counter() - self._wall
+        cpu = time.process_time() - self._cpu
+        return {
+            "wall_s": wall,
+            "process_cpu_s": cpu,
+            "cpu_per_wall": cpu / wall if wall > 0 else float("nan"),
+            "cores": os.cpu_count(),
+            "load1_start": self._load,
+            "load1_end": _load1(),
+        }
+
+
+def _load1() -> float:
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:  # not every platform has it
+        return float("nan")
 
 
 @contextlib.contextmanager

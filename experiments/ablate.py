@@ -437,6 +437,8 @@ def _train_sessions(workdir: pathlib.Path, tr, resumed_from: int | None) -> list
             "steps_run": tr.steps_run,
             "train_s": tr.train_s,
             "first_step_s": tr.first_step_s,
+            # How much of the machine the timed updates had (epd_jax.timing.MachineShare).
+            "machine": tr.machine,
         }
     )
     outputs.write_json(path, sessions, sort_keys=False)
@@ -541,6 +543,7 @@ def run_variant(
         "sample_s_per_scene": res["sample_s_per_scene"],
         "compile_sampler_s": res["compile_s"],
         "compiles_during_timing": res["compiles_during_timing"],
+        "sample_machine": res["machine"],
         "num_eval_scenes": res["num_scenes"],
         "samples": ecfg.num_samples,
         "ddim_steps": ecfg.ddim_steps,
@@ -615,6 +618,7 @@ def complete_extras(
             "num_eval_scenes": res["num_scenes"],
             "sample_s_per_scene": res["sample_s_per_scene"],
             "compiles_during_timing": res["compiles_during_timing"],
+            "sample_machine": res["machine"],
             "samples": ecfg.num_samples,
             "ddim_steps": ecfg.ddim_steps,
             "metrics": _metrics(res),
@@ -674,6 +678,7 @@ def complete_ddim_sweep(
             "ddim_steps": k,
             "sample_s_per_scene": res["sample_s_per_scene"],
             "compiles_during_timing": res["compiles_during_timing"],
+            "sample_machine": res["machine"],
             "metrics": _metrics(res),
         }
         result["ddim_sweep"] = {

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 
 import jax
@@ -170,6 +171,10 @@ def test_ablate_tiny_spec_and_resume(shard_dir, tmp_path, capsys):  # noqa: F811
         assert r["metrics"]["realism_meta_metric"]["n"] == 3
         assert 0.0 <= r["metrics"]["realism_meta_metric"]["mean"] <= 1.0
         assert r["compiles_during_timing"] == 0
+        share = r["sample_machine"]  # the timed sampling's share of the machine
+        assert share["cores"] == os.cpu_count() and share["process_cpu_s"] > 0
+        assert share["cpu_per_wall"] == pytest.approx(share["process_cpu_s"] / share["wall_s"])
+        assert r["train_sessions"][0]["machine"]["process_cpu_s"] > 0
         cfg = json.loads((tmp_path / "res" / "variants" / r["name"] / "config.json").read_text())
         assert cfg["train"]["seed"] == 7 and cfg["train"]["max_steps"] == 2
     md = (tmp_path / "res" / "comparison.md").read_text()
@@ -573,3 +578,18 @@ def test_the_reference_ablation_specs():
                 assert specs["degrees"].get(key) == specs["representation"].get(key), key
         else:
             assert all(p.endswith(f"-deg{d}") for p in sets)
+
+
+def test_machine_share_reads_the_clocks_and_the_load(monkeypatch):
+    """CPU seconds per wall second and the load at both ends, from the process's own clocks: a
+    stretch paused or shared for half its wall time reads 0.5 CPU per wall at full use."""
+    clock = {"wall": 100.0, "cpu": 7.0, "load": 0.5}
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: clock["wall"])
+    monkeypatch.setattr(timing.time, "process_time", lambda: clock["cpu"])
+    monkeypatch.setattr(timing.os, "getloadavg", lambda: (clock["load"], 9.0, 9.0))
+    share = timing.MachineShare()
+    clock.update(wall=110.0, cpu=12.0, load=3.25)
+    got = share.summary()
+    assert got["wall_s"] == 10.0 and got["process_cpu_s"] == 5.0 and got["cpu_per_wall"] == 0.5
+    assert (got["load1_start"], got["load1_end"]) == (0.5, 3.25)
+    assert got["cores"] == os.cpu_count()
