@@ -23,6 +23,7 @@ COMMANDS = (
     "experiments.tools.diagnose",
     "experiments.tools.offroad_onsets",
     "experiments.tools.edge_density",
+    "experiments.tools.diffusion_unit",
     "data_prep",
     "data_prep av2",
     "data_prep priors",
