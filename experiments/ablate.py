@@ -1017,11 +1017,27 @@ def _agg_cell(m: Mapping[str, Any], dig: int) -> str:
     return f"{mean:.{dig}f}{sd} [{lo:.{dig}f}–{hi:.{dig}f}]"
 
 
+def _share_text(machines: Sequence[Mapping[str, Any] | None]) -> str:
+    """ "; CPU/wall 1.62 of 2 cores" over the timed stretches that recorded their machine share
+    (``timing.MachineShare``; older results have none: "")."""
+    known = [m for m in machines if m]
+    wall = sum(m["wall_s"] for m in known)
+    if not known or wall <= 0:
+        return ""
+    return f"; CPU/wall {sum(m['process_cpu_s'] for m in known) / wall:.2f} of {known[0]['cores']}"
+
+
 def _train_cell(r: Mapping[str, Any]) -> str:
     steps, run = r["steps"], r.get("steps_run", r["steps"])
+    share = _share_text([x.get("machine") for x in r.get("train_sessions", [])])
     if run == steps and len(r.get("train_sessions", [None])) <= 1:
-        return f"{r['train_s']:.1f} ({steps} steps)"
-    return f"{r['train_s']:.1f} ({run} of {steps} steps timed, resumed)"
+        return f"{r['train_s']:.1f} ({steps} steps{share})"
+    return f"{r['train_s']:.1f} ({run} of {steps} steps timed, resumed{share})"
+
+
+def _sample_cell(r: Mapping[str, Any]) -> str:
+    share = _share_text([r.get("sample_machine")])
+    return _ms(r["sample_s_per_scene"]) + (f" ({share[2:]})" if share else "")
 
 
 def _ms(x) -> str:
@@ -1065,13 +1081,16 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"| {r['num_params']:,} | "
             + " | ".join(cells)
             + f" | {_train_cell(r)} | {_num(r['first_step_s']):.1f} "
-            f"| {_ms(r['sample_s_per_scene'])} |"
+            f"| {_sample_cell(r)} |"
         )
     lines += [
         "",
         "Mean ± std over evaluation scenes. Train time: updates after the first "
         "(compile + first update reported apart; a resumed run: the sessions that ended, "
-        "`train_sessions.json`). Sampling: compiled sampler per scene.",
+        "`train_sessions.json`). Sampling: compiled sampler per scene. CPU/wall: this process's "
+        "CPU seconds per wall second over the timed stretch, against the cores "
+        "(`epd_jax.timing.MachineShare`): below what the run reaches alone, the machine was "
+        "shared or the run paused, and its times do not compare.",
         "",
     ]
     if seeds:

@@ -179,6 +179,10 @@ def test_ablate_tiny_spec_and_resume(shard_dir, tmp_path, capsys):  # noqa: F811
         assert cfg["train"]["seed"] == 7 and cfg["train"]["max_steps"] == 2
     md = (tmp_path / "res" / "comparison.md").read_text()
     assert "| poly | polynomial |" in md and "| seq | sequence |" in md
+    for r in by.values():  # the training and sampling cells say the machine share they had
+        m = r["train_sessions"][0]["machine"]
+        share = f"CPU/wall {m['process_cpu_s'] / m['wall_s']:.2f} of {os.cpu_count()}"
+        assert f"({r['steps']} steps; {share})" in md
     assert (tmp_path / "res" / "comparison.png").stat().st_size > 0
     # the checkpoint of a variant is usable by experiments.sweep / eval (model_config in meta)
     meta = checkpoint.read_params_meta(tmp_path / "res" / "variants" / "seq" / "params")

@@ -234,7 +234,7 @@ def _shrunk(rec: dict, n_a: int, n_m: int, sizes: SceneSizes) -> dict:
 @pytest.fixture(scope="module")
 def mixed_real_shards(tmp_path_factory):
     from conftest import shared_path
-    from test_eval import A2_ID, _permuted
+    from test_eval import A2_ID, _permuted, write_variants
 
     from data_prep.priors import load_priors
     from data_prep.scene import prepare_scenario
@@ -255,21 +255,7 @@ def mixed_real_shards(tmp_path_factory):
         "tiny": dict(_shrunk(rec, 8, 20, sizes), scenario_id="tiny"),
     }
     assert n_a > 10 and n_m > 30
-    root = tmp_path_factory.mktemp("mixed")
-    shards.build_dataset(
-        [str(root / k) for k in variants],
-        root / "shards",
-        sizes=sizes,
-        dataset="argoverse2",
-        split="train",
-        priors=variants,
-        priors_identity={"sha256": "test"},
-        prepare="test_eval:variant_prepare",
-        executor=LocalExecutor(1),
-        shard_size=2,
-        strict=True,
-    )
-    return root / "shards"
+    return write_variants(variants, tmp_path_factory.mktemp("mixed"), sizes, "train")
 
 
 def test_training_compiles_its_step_once_per_bucket(
@@ -412,21 +398,9 @@ def big_val_shards(mixed_real_shards, tmp_path_factory):
     ``data_prep av2 --split val`` writes by default: caps above ``Config.data``)."""
     import dataclasses
 
+    from test_eval import write_variants
+
     small = data.ShardDataset(mixed_real_shards)
     big_sizes = dataclasses.replace(small.sizes, max_agents=128, max_map_elements=256)
     variants = {r["scenario_id"]: _recapped(r, small.sizes, big_sizes) for r in small.records()}
-    root = tmp_path_factory.mktemp("big")
-    shards.build_dataset(
-        [str(root / k) for k in variants],
-        root / "shards",
-        sizes=big_sizes,
-        dataset="argoverse2",
-        split="val",
-        priors=variants,
-        priors_identity={"sha256": "test"},
-        prepare="test_eval:variant_prepare",
-        executor=LocalExecutor(1),
-        shard_size=2,
-        strict=True,
-    )
-    return root / "shards"
+    return write_variants(variants, tmp_path_factory.mktemp("big"), big_sizes)

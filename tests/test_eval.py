@@ -40,6 +40,28 @@ def variant_prepare(folder, priors, sizes):
     return rec, {"timings": {}}
 
 
+def write_variants(variants: dict, root, sizes, split: str = "val"):
+    """Shards (2 scenes each) of the records ``variants`` (name -> record), through the shard
+    writer with ``variant_prepare``; returns the shard folder ``root / "shards"``."""
+    from data_prep import shards
+    from data_prep.executor import LocalExecutor
+
+    shards.build_dataset(
+        [str(root / k) for k in variants],
+        root / "shards",
+        sizes=sizes,
+        dataset="argoverse2",
+        split=split,
+        priors=variants,
+        priors_identity={"sha256": "test"},
+        prepare="test_eval:variant_prepare",
+        executor=LocalExecutor(1),
+        shard_size=2,
+        strict=True,
+    )
+    return root / "shards"
+
+
 def _permuted(rec, perm):
     out = dict(rec)
     for f in AGENT_FIELDS:
@@ -53,8 +75,6 @@ def _permuted(rec, perm):
 
 @pytest.fixture(scope="module")
 def shard_dir(tmp_path_factory):
-    from data_prep import shards
-    from data_prep.executor import LocalExecutor
     from data_prep.priors import load_priors
     from data_prep.scene import prepare_scenario
     from epd_jax.schema import SceneSizes
@@ -74,21 +94,7 @@ def shard_dir(tmp_path_factory):
         "s1": dict(moved, scenario_id="s1"),
         "s2": dict(_permuted(rec, perm), scenario_id="s2"),
     }
-    root = tmp_path_factory.mktemp("eval")
-    shards.build_dataset(
-        [str(root / k) for k in variants],
-        root / "shards",
-        sizes=sizes,
-        dataset="argoverse2",
-        split="val",
-        priors=variants,
-        priors_identity={"sha256": "test"},
-        prepare="test_eval:variant_prepare",
-        executor=LocalExecutor(1),
-        shard_size=2,
-        strict=True,
-    )
-    return root / "shards"
+    return write_variants(variants, tmp_path_factory.mktemp("eval"), sizes)
 
 
 def test_baselines_only_cli(shard_dir, tmp_path):
