@@ -24,12 +24,12 @@ _PLUGINS = {
 }
 _DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
 # The av2 caps and compression by split. Training shards must have the model's Config.data caps
-# (epd_jax.schema.SceneSizes: 64 / 160); val / test shards are sampled, scored and read by the
-# validation monitor, all of which take any caps and cut each batch to its size bucket, so they
-# default to caps that drop nothing on the real A2, sensor-log and WOMD scenes here (largest:
-# 189 agents, 237 map elements) and zstd, which keeps the padding off the disk.
+# (None here: epd_jax.schema.SceneSizes' defaults, 64 / 160); val / test shards are sampled, scored
+# and read by the validation monitor, all of which take any caps and cut each batch to its size
+# bucket, so they default to caps that drop nothing on the real A2, sensor-log and WOMD scenes
+# here (largest: 189 agents, 237 map elements) and zstd, which keeps the padding off the disk.
 _AV2_DEFAULTS = {
-    "train": {"max_agents": 64, "max_map_elements": 160, "compression": "none"},
+    "train": {"max_agents": None, "max_map_elements": None, "compression": "none"},
     "val": {"max_agents": 256, "max_map_elements": 512, "compression": "zstd"},
     "test": {"max_agents": 256, "max_map_elements": 512, "compression": "zstd"},
 }
@@ -112,15 +112,13 @@ def add_av2_cli(subparsers) -> None:
         help="worker processes (default: all CPUs; 1 = in this process)",
     )
     p.add_argument("--limit", type=int, default=None, help="first N scenarios (sorted by id)")
-    caps = ", ".join(
-        f"{k} {v['max_agents']} / {v['max_map_elements']}" for k, v in _AV2_DEFAULTS.items()
-    )
     p.add_argument(
         "--max-agents",
         type=int,
         default=None,
-        help=f"agent cap (default by split: {caps} agents / map elements; training shards need "
-        "the model's Config.data caps, shards that are only sampled and scored take any)",
+        help="agent cap (default by split: train the model's Config.data caps, 64 agents / 160 "
+        "map elements, which training requires; val / test 256 / 512, since sampling, scoring "
+        "and the validation monitor take any caps)",
     )
     p.add_argument(
         "--max-map-elements", type=int, default=None, help="map element cap (default by split)"
@@ -201,17 +199,17 @@ def run_av2(args: argparse.Namespace) -> int:
         return 2
     if args.limit is not None:
         folders = folders[: args.limit]
-    defaults = _AV2_DEFAULTS[args.split]
+    caps = {k: v for k, v in _AV2_DEFAULTS[args.split].items() if k != "compression"}
+    for key in caps:
+        given = getattr(args, key)
+        caps[key] = given if given is not None else caps[key] or getattr(SceneSizes(), key)
     sizes = SceneSizes(
-        max_agents=defaults["max_agents"] if args.max_agents is None else args.max_agents,
-        max_map_elements=(
-            defaults["max_map_elements"] if args.max_map_elements is None else args.max_map_elements
-        ),
+        **caps,
         hist_steps=50,
         fut_steps=60,
         **degree_kwargs(args),
     )
-    compression = args.compression or defaults["compression"]
+    compression = args.compression or _AV2_DEFAULTS[args.split]["compression"]
     compression = None if compression == "none" else compression
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None
