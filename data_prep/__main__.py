@@ -23,16 +23,12 @@ _PLUGINS = {
     "av2-sensor": "data_prep.readers.av2_sensor",
 }
 _DEFAULT_PREPARE = "data_prep.scene:prepare_scenario"
-# The av2 caps and compression by split. Training shards must have the model's Config.data caps
-# (None here: epd_jax.schema.SceneSizes' defaults, 64 / 160); val / test shards are sampled, scored
-# and read by the validation monitor, all of which take any caps and cut each batch to its size
-# bucket, so they default to caps that drop nothing on the real A2, sensor-log and WOMD scenes
-# here (largest: 189 agents, 237 map elements) and zstd, which keeps the padding off the disk.
-_AV2_DEFAULTS = {
-    "train": {"max_agents": None, "max_map_elements": None, "compression": "none"},
-    "val": {"max_agents": 256, "max_map_elements": 512, "compression": "zstd"},
-    "test": {"max_agents": 256, "max_map_elements": 512, "compression": "zstd"},
-}
+# The av2 caps of val / test shards. Training shards must have the model's Config.data caps
+# (epd_jax.schema.SceneSizes' defaults, 64 / 160); val / test shards are sampled, scored and read
+# by the validation monitor, all of which take any caps and cut each batch to its size bucket, so
+# they default to caps that drop nothing on the real A2, sensor-log and WOMD scenes here (largest:
+# 189 agents, 237 map elements) and to zstd, which keeps the padding off the disk.
+_SCORED_SPLIT_CAPS = (256, 512)
 _SHARED_PRIORS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "priors"
 
 
@@ -199,17 +195,18 @@ def run_av2(args: argparse.Namespace) -> int:
         return 2
     if args.limit is not None:
         folders = folders[: args.limit]
-    caps = {k: v for k, v in _AV2_DEFAULTS[args.split].items() if k != "compression"}
-    for key in caps:
-        given = getattr(args, key)
-        caps[key] = given if given is not None else caps[key] or getattr(SceneSizes(), key)
+    train = args.split == "train"
+    cap_a, cap_m = (
+        (SceneSizes().max_agents, SceneSizes().max_map_elements) if train else _SCORED_SPLIT_CAPS
+    )
     sizes = SceneSizes(
-        **caps,
+        max_agents=cap_a if args.max_agents is None else args.max_agents,
+        max_map_elements=cap_m if args.max_map_elements is None else args.max_map_elements,
         hist_steps=50,
         fut_steps=60,
         **degree_kwargs(args),
     )
-    compression = args.compression or _AV2_DEFAULTS[args.split]["compression"]
+    compression = args.compression or ("none" if train else "zstd")
     compression = None if compression == "none" else compression
     ex = executor_mod.make_executor(args.executor, args.workers, args.address)
     bar = None

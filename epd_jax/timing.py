@@ -18,7 +18,7 @@ from jax._src import dispatch
 class MachineShare:
     """What share of the machine a stretch of work had, for the timing stored beside it.
 
-    ``start()`` at the beginning, ``summary()`` at the end: wall seconds, this process's CPU
+    Made at the beginning, ``summary()`` at the end: wall seconds, this process's CPU
     seconds (every thread: XLA's included) and their ratio, the core count and the 1-min load
     average at both ends. A stretch that had the machine alone runs near its own CPU-per-wall
     (about the core count for a training step here); one shared with other processes, or paused
@@ -26,11 +26,7 @@ class MachineShare:
     cores, so its time is not comparable."""
 
     def __init__(self):
-        self.start()
-
-    def start(self) -> "MachineShare":
         self._wall, self._cpu, self._load = time.perf_counter(), time.process_time(), _load1()
-        return self
 
     def summary(self) -> dict[str, Any]:
         wall = time.perf_counter() - self._wall
