@@ -358,7 +358,8 @@ def test_ablate_seeds_resume_and_aggregates(shard_dir, tmp_path, monkeypatch, ca
     assert f"{m['mean']:.4f} ± {np.std(meta, ddof=1):.4f} [{min(meta):.4f}–{max(meta):.4f}]" in md
     assert "| short | 7 | polynomial |" in md and "| long | 8 | polynomial |" in md
     assert "sample standard deviation" in md and "## Extra evaluation set `again`" in md
-    assert "(3 of 3 steps timed, resumed)" in md
+    # the resumed run's train cell: both sessions' times, and the CPU share of the timed updates
+    assert re.search(r"\(3 of 3 steps timed, resumed; CPU/wall \d+\.\d\d of \d+\)", md), md
     assert (out / "comparison.png").stat().st_size > 0
 
 
