@@ -344,9 +344,14 @@ def buckets_for(records_or_ds, ecfg: EvalConfig):
 
 
 def prepare_scene(record: Mapping[str, Any]):
-    """(padded MetricScene, StepConfig, max_eval) of a record; padding keeps recompiles rare."""
-    scene = ms.metric_scene_from_record(record)
-    scene = ms.pad_scene(scene, n_agents=ms.bucket(len(record["agent_ids"])))
+    """(padded MetricScene, StepConfig, max_eval) of a record.
+
+    The agents are padded to the power of two at or above the scene's own valid agents, not the
+    shard's caps: the scored features are quadratic in the padded agents (nearest object, time to
+    collision), and scored shards are written at large caps (256 by default) so that nothing is
+    dropped; powers of two keep the number of compiles small.
+    """
+    scene = ms.pad_scene(ms.metric_scene_from_record(record))
     n_eval = int(np.sum(scene.eval_mask))
     return scene, ms.steps_for_record(record), max(16, ms.bucket(n_eval))
 

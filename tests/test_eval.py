@@ -236,3 +236,58 @@ def test_model_checkpoint_with_c500(shard_dir, tmp_path):
     assert any(r["coverage"] > 0 for r in model)
     assert (tmp_path / "out" / "plots" / "s0_model_scene.png").exists()
     assert "| model |" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_scored_scene_is_padded_to_its_own_agents_not_the_caps(tmp_path):
+    """A record written at large caps (128 agents, as scored shards are) is scored at the power
+    of two above its 38 valid agents (64), with exactly the scores of the caps' padding, and of
+    the evaluated-agent slots padded (max_eval 16 or 64) or not."""
+    from data_prep.priors import load_priors
+    from data_prep.scene import prepare_scenario
+    from epd_jax import evaluate
+    from epd_jax.metrics import scene as ms
+    from epd_jax.metrics import score_scenario
+    from epd_jax.schema import SceneSizes
+
+    folder = shared_path("data", "real", "argoverse2", "motion_forecasting", A2_ID)
+    rec, _ = prepare_scenario(
+        folder, load_priors(shared_path("data", "priors"), "argoverse2"), SceneSizes(128, 256)
+    )
+    n_valid = int(np.sum(rec["agent_valid"]))
+    assert len(rec["agent_ids"]) == 128 and n_valid == 38
+    scene, steps, max_eval = evaluate.prepare_scene(rec)
+    assert np.shape(scene.valid)[0] == 64  # next power of two >= 38, not the caps' 128
+    n_eval = int(np.sum(scene.eval_mask))
+    fut = evaluate.baseline_futures("cv", rec, SAMPLES)
+    got = evaluate.score_futures(rec, fut, "2024", prepared=(scene, steps, max_eval))
+    at_caps = ms.pad_scene(ms.metric_scene_from_record(rec), n_agents=128)
+    for sc, m in ((at_caps, max_eval), (scene, n_eval), (scene, 64)):
+        rolls = ms.rollouts_from_futures(rec, fut["global_xy"], fut["global_heading"], scene=sc)
+        want = score_scenario(sc, rolls, "2024", steps, m)
+        for k, v in want.items():
+            assert got[k] == v or (np.isnan(v) and np.isnan(got[k])), (k, m)
+
+
+def test_bench_scoring_tool(shard_dir, tmp_path, capsys):
+    """``experiments.tools.bench_scoring``: one row per scene with the padded sizes, the median
+    of its timed calls and a digest that equals that of the scene's scores; bad shards: exit 2."""
+    from epd_jax import data, evaluate
+    from experiments.tools import bench_scoring
+
+    out = tmp_path / "bench.json"
+    args = ["--shards", str(shard_dir), "--runs", "2", "--samples", str(SAMPLES)]
+    assert bench_scoring.main([*args, "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    (one,) = res["sets"]
+    rows = {r["scenario_id"]: r for r in one["scenes"]}
+    assert sorted(rows) == ["s0", "s1", "s2"]
+    for rec in data.ShardDataset(shard_dir).records():
+        r = rows[rec["scenario_id"]]
+        want = evaluate.score_futures(rec, evaluate.baseline_futures("cv", rec, SAMPLES), "2024")
+        assert r["scores_digest"] == bench_scoring.scene_digest(want)
+        assert r["realism_meta_metric"] == want["realism_meta_metric"]
+        assert (r["agents_valid"], r["agents_padded"]) == (38, 64)
+        assert len(r["times_s"]) == 2 and r["median_s"] == float(np.median(r["times_s"]))
+    assert res["machine"]["wall_s"] > 0 and one["seconds_per_scene"] > 0
+    assert bench_scoring.main(["--shards", str(tmp_path / "none")]) == 2
+    assert "no manifest" in capsys.readouterr().err

@@ -303,6 +303,57 @@ def test_pruned_road_edge_search_is_exact_on_dense_edges():
     _edge_dist(pts, polys)  # asserts pruned == brute
 
 
+def test_uncertified_groups_alone_get_the_exhaustive_search():
+    """A few corners far from every edge fail the pruning certificate: they alone are searched
+    exhaustively (the rest keep the pruned answer), or, when more fail than ``fallback_groups``,
+    the whole search falls back; both equal the exhaustive search exactly."""
+    s = np.linspace(0, 400, 801)
+    polys = [
+        np.stack([s, 30 * np.sin(s / 60 + k), np.full_like(s, 0.1 * k)], 1).astype(np.float32)
+        + np.array([0, 25 * k, 0], np.float32)
+        for k in range(6)
+    ]
+    re = jnp.asarray(np.stack(polys))
+    seg = features.road_edge_segments(re, jnp.ones(re.shape[:2], bool))
+    rng = np.random.default_rng(5)
+    near = rng.uniform([0, -40], [400, 160], size=(40, 2))
+    far = rng.uniform([-3000, -3000], [-2000, 3000], size=(12, 2))  # km from every edge
+    pts = np.concatenate([near[:20], far[:5], near[20:], far[5:]]).astype(np.float32)
+    n = len(pts)
+    xyzh = jnp.zeros((n, 1, 4)).at[:, 0, :2].set(pts).at[:, 0, 2].set(0.5)
+    box = jnp.asarray([[2.0, 1.0, 1.5]] * n)
+    valid = jnp.ones((n, 1), bool)
+    # one group per object here (1 step x 4 corners); which fail the certificate at 2 chunks?
+    corners = features._bottom_corners(xyzh, box).reshape(n, 4, 3)
+    _, ok = features._nearest_pruned(corners, seg, 16, 2)
+    n_bad = int(np.sum(~np.asarray(ok)))
+    assert 8 < n_bad < n // 2  # the far corners (12), and not every group
+
+    def dist(prune, fallback_groups):
+        return np.asarray(
+            jax.jit(
+                lambda x: features.distance_to_road_edge(
+                    x,
+                    box,
+                    valid,
+                    seg,
+                    k_chunks=(2,),
+                    group_batch=8,
+                    prune=prune,
+                    fallback_groups=fallback_groups,
+                )
+            )(xyzh)
+        )
+
+    want = dist(False, 8)
+    for fallback_groups in (n_bad, 8, 64):  # enough for the failing groups / too few / all
+        np.testing.assert_array_equal(dist(True, fallback_groups), want)
+    is_far = np.zeros(n, bool)
+    is_far[20:25] = is_far[45:] = True
+    d = np.abs(want[:, 0])
+    assert np.all(d[is_far] > 1000) and np.all(d[~is_far] < 100)  # the far ones really are
+
+
 def test_a2_road_edges_merges_and_orients_ccw():
     from shapely.geometry import Polygon
 

@@ -307,15 +307,15 @@ def _nearest_pruned(q, seg, chunk: int, k: int):
     Segments are grouped into chunks of ``chunk`` consecutive segments with z-stretched AABBs.
     Each group of query points (one object's corners over a few steps) keeps its ``k`` chunks of
     smallest lower
-    bound, in index order (so "first on ties" is preserved). The result is exact when, for every
-    group, the (k+1)-th smallest lower bound exceeds the largest distance found: no unselected
-    segment can then be as close as the selected one.
+    bound, in index order (so "first on ties" is preserved). A group's result is exact when the
+    (k+1)-th smallest lower bound exceeds the largest distance found: no unselected segment can
+    then be as close as the selected one.
 
     Args:
       q: (G, P, 3) query points in groups.
 
     Returns:
-      best (G, P) flat segment index, certified () bool.
+      best (G, P) flat segment index, certified (G,) bool per group.
     """
     s_n = seg["start"].shape[0]
     n_c = -(-s_n // chunk)
@@ -343,7 +343,7 @@ def _nearest_pruned(q, seg, chunk: int, k: int):
     j = jnp.argmin(d3, axis=-1)
     best = jnp.take_along_axis(jnp.broadcast_to(cand[:, None], d3.shape), j[..., None], -1)[..., 0]
     dmin = jnp.take_along_axis(d3, j[..., None], -1)[..., 0].max(-1)  # (G,)
-    return best, jnp.all(next_lb > dmin)
+    return best, next_lb > dmin
 
 
 def _signed_from_best(q, best, seg):
@@ -396,21 +396,27 @@ def distance_to_road_edge(
     steps_per_group: int = 8,
     group_batch: int = 256,
     prune: bool = True,
+    fallback_groups: int = 256,
 ):
     """Signed distance to the road edge, max over the 4 bottom corners (metrics-and-formats-notes WOSAC §4.4).
 
     The nearest segment of each corner is the one with the smallest z-stretched 3D distance over
     all segments (first on ties); the value is the signed 2D distance. With ``prune`` the search
     runs per group (one object, ``steps_per_group`` consecutive steps, 4 corners each) over the
-    ``k_chunks[0]`` nearest chunks of ``chunk`` segments; unless every group passes the exactness
-    certificate it retries with ``k_chunks[1]`` chunks, then falls back to the exhaustive search
-    (nested ``lax.cond``), so the result is exact either way.
+    ``k_chunks[0]`` nearest chunks of ``chunk`` segments. Groups that fail the exactness
+    certificate (a corner far from every road edge: the nearest segment may lie outside the
+    chunks kept) get the exhaustive search, alone when there are at most ``fallback_groups`` of
+    them (one scene's few far-away agents then cost that many groups, not the whole search); with
+    more, the search retries every group with ``k_chunks[1]`` chunks, then exhaustively (nested
+    ``lax.cond``). The result is exact either way.
 
     Args:
       xyzh: (..., F, 4); box: (..., 3); valid: (..., F); seg: ``road_edge_segments`` output.
       chunk, k_chunks, steps_per_group: pruning granularity (k_chunks: increasing tuple).
       group_batch: groups per sequential batch (memory: group_batch x points x k_chunks x chunk).
       prune: use the certified pruned search.
+      fallback_groups: most uncertified groups searched exhaustively on their own (rounded up to
+        a multiple of ``group_batch``).
 
     Returns:
       (..., F) distance (> 0 off-road), -BIG where invalid.
@@ -438,19 +444,37 @@ def distance_to_road_edge(
     qp = jnp.concatenate([q, jnp.broadcast_to(q[:1], (nb * group_batch - g,) + q.shape[1:])], 0)
     qb = qp.reshape((nb, group_batch) + q.shape[1:])
 
-    def brute():
-        b = jax.lax.map(lambda x: _nearest_brute(x.reshape(-1, 3), seg).reshape(x.shape[:2]), qb)
+    def brute_of(batches):  # (b, group_batch, P, 3) -> (b * group_batch, P)
+        b = jax.lax.map(
+            lambda x: _nearest_brute(x.reshape(-1, 3), seg).reshape(x.shape[:2]), batches
+        )
         return b.reshape(-1, q.shape[1])
+
+    n_fix = min(nb, max(1, -(-fallback_groups // group_batch))) * group_batch
+
+    def patched(best, ok):
+        # exhaustive search of the uncertified groups only; the unused slots repeat group 0,
+        # whose exhaustive answer equals the certified one (no segment outside the kept chunks
+        # can tie when the certificate holds), so writing it back changes nothing
+        (fix,) = jnp.nonzero(~ok, size=n_fix, fill_value=0)
+        exact = brute_of(qp[fix].reshape((-1, group_batch) + q.shape[1:]))
+        return best.at[fix].set(exact)
 
     def pruned(level):
         if level == len(k_chunks):
-            return brute()
+            return brute_of(qb)
         best, ok = jax.lax.map(lambda x: _nearest_pruned(x, seg, chunk, k_chunks[level]), qb)
+        best, ok = best.reshape(-1, q.shape[1]), ok.reshape(-1)
+        n_bad = jnp.sum(~ok)
         return jax.lax.cond(
-            jnp.all(ok), lambda: best.reshape(-1, q.shape[1]), lambda: pruned(level + 1)
+            n_bad == 0,
+            lambda: best,
+            lambda: jax.lax.cond(
+                n_bad <= n_fix, lambda: patched(best, ok), lambda: pruned(level + 1)
+            ),
         )
 
-    best = pruned(0) if prune else brute()
+    best = pruned(0) if prune else brute_of(qb)
     dist = _signed_from_best(qp.reshape(-1, 3), best.reshape(-1), seg)
     dist = dist[: g * q.shape[1]].reshape(-1, n_w * w, 4)[:, :f].max(-1)
     return jnp.where(valid, dist.reshape(lead), -BIG)

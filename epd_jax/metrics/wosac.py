@@ -131,8 +131,16 @@ def _score(
     )
     log_f = feat(xyzh, log_valid)
     box_e = scene.box[eval_idx]
+    # The padding slots of the evaluated agents (up to max_eval) are masked here: their rows are
+    # other agents' tracks or all zeros, and zeros lie kilometres from a WOMD or A2 map, which
+    # would send the pruned road-edge search to its exhaustive fallback (their values are
+    # masked out of every score anyway).
     log_f["distance_to_road_edge"], log_f["offroad"] = _road_edge(
-        xyzh[eval_idx, c + 1 :], box_e, log_valid[eval_idx, c + 1 :], seg, edge_prune
+        xyzh[eval_idx, c + 1 :],
+        box_e,
+        log_valid[eval_idx, c + 1 :] & eval_valid[:, None],
+        seg,
+        edge_prune,
     )
     sim_valid = (
         jnp.concatenate(
@@ -148,7 +156,11 @@ def _score(
     sim_f = jax.lax.map(one_rollout, rollouts, batch_size=rollout_chunk)  # dict of (R, M, F)
     roll_e = rollouts[:, eval_idx].astype(jnp.float32)  # (R, M, F, 4)
     sim_f["distance_to_road_edge"], sim_f["offroad"] = _road_edge(
-        roll_e, box_e, jnp.ones(roll_e.shape[:-1], bool), seg, edge_prune
+        roll_e,
+        box_e,
+        jnp.broadcast_to(eval_valid[None, :, None], roll_e.shape[:-1]),
+        seg,
+        edge_prune,
     )
     if config.traffic_light:
         log_f["traffic_light"] = _traffic_light(
