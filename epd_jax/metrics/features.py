@@ -6,6 +6,8 @@ the history, exactly like the reference; callers cut to the simulated steps afte
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -406,7 +408,7 @@ def distance_to_road_edge(
     ``k_chunks[0]`` nearest chunks of ``chunk`` segments. Groups that fail the exactness
     certificate (a corner far from every road edge: the nearest segment may lie outside the
     chunks kept) get the exhaustive search, alone when there are at most ``fallback_groups`` of
-    them (one scene's few far-away agents then cost that many groups, not the whole search); with
+    them (one scene's few far-away agents then cost about that many groups, not the whole search); with
     more, the search retries every group with ``k_chunks[1]`` chunks, then exhaustively (nested
     ``lax.cond``). The result is exact either way.
 
@@ -415,8 +417,8 @@ def distance_to_road_edge(
       chunk, k_chunks, steps_per_group: pruning granularity (k_chunks: increasing tuple).
       group_batch: groups per sequential batch (memory: group_batch x points x k_chunks x chunk).
       prune: use the certified pruned search.
-      fallback_groups: most uncertified groups searched exhaustively on their own (rounded up to
-        a multiple of ``group_batch``).
+      fallback_groups: most uncertified groups searched exhaustively on their own (in buffers of
+        16, 64, ... groups up to this).
 
     Returns:
       (..., F) distance (> 0 off-road), -BIG where invalid.
@@ -450,14 +452,22 @@ def distance_to_road_edge(
         )
         return b.reshape(-1, q.shape[1])
 
-    n_fix = min(nb, max(1, -(-fallback_groups // group_batch))) * group_batch
+    # buffers for the uncertified groups, 16, 64, ... up to fallback_groups: the exhaustive
+    # search costs what the buffer holds, so a few failures get a small one
+    tiers, t = [], 16
+    while t < fallback_groups:
+        tiers.append(t)
+        t *= 4
+    tiers = sorted({min(x, nb * group_batch) for x in [*tiers, max(1, fallback_groups)]})
 
-    def patched(best, ok):
+    def patched(best, ok, size):
         # exhaustive search of the uncertified groups only; the unused slots repeat group 0,
         # whose exhaustive answer equals the certified one (no segment outside the kept chunks
         # can tie when the certificate holds), so writing it back changes nothing
-        (fix,) = jnp.nonzero(~ok, size=n_fix, fill_value=0)
-        exact = brute_of(qp[fix].reshape((-1, group_batch) + q.shape[1:]))
+        per = min(group_batch, size)
+        size = -(-size // per) * per
+        (fix,) = jnp.nonzero(~ok, size=size, fill_value=0)
+        exact = brute_of(qp[fix].reshape((-1, per) + q.shape[1:]))
         return best.at[fix].set(exact)
 
     def pruned(level):
@@ -466,12 +476,14 @@ def distance_to_road_edge(
         best, ok = jax.lax.map(lambda x: _nearest_pruned(x, seg, chunk, k_chunks[level]), qb)
         best, ok = best.reshape(-1, q.shape[1]), ok.reshape(-1)
         n_bad = jnp.sum(~ok)
-        return jax.lax.cond(
-            n_bad == 0,
-            lambda: best,
-            lambda: jax.lax.cond(
-                n_bad <= n_fix, lambda: patched(best, ok), lambda: pruned(level + 1)
-            ),
+        # branch 0: all certified; 1..len(tiers): the smallest buffer that holds the failures;
+        # last: more failures than the largest buffer -> the next level for every group
+        branch = jnp.where(n_bad == 0, 0, 1 + jnp.sum(n_bad > jnp.asarray(tiers)))
+        return jax.lax.switch(
+            branch,
+            [lambda: best]
+            + [functools.partial(patched, best, ok, size) for size in tiers]
+            + [lambda: pruned(level + 1)],
         )
 
     best = pruned(0) if prune else brute_of(qb)
