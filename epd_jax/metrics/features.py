@@ -408,9 +408,9 @@ def distance_to_road_edge(
     ``k_chunks[0]`` nearest chunks of ``chunk`` segments. Groups that fail the exactness
     certificate (a corner far from every road edge: the nearest segment may lie outside the
     chunks kept) get the exhaustive search, alone when there are at most ``fallback_groups`` of
-    them (one scene's few far-away agents then cost about that many groups, not the whole search); with
-    more, the search retries every group with ``k_chunks[1]`` chunks, then exhaustively (nested
-    ``lax.cond``). The result is exact either way.
+    them (a scene's few far-away agents then cost about that many groups, not the whole
+    search); with more, the search retries every group with ``k_chunks[1]`` chunks, then
+    exhaustively (nested ``lax.switch``). The result is exact either way.
 
     Args:
       xyzh: (..., F, 4); box: (..., 3); valid: (..., F); seg: ``road_edge_segments`` output.
