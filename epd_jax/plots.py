@@ -586,3 +586,37 @@ def plot_predictions(
             path=folder / f"{sid}_guided.png",
             title=f"{sid}: {UNGUIDED} vs {GUIDED}",
         )
+
+
+def plot_quality_curves(curves: Mapping[str, Sequence[Mapping[str, Any]]], bar_run: str, path=None):
+    """Realism meta (with the scenes' standard error) and the one-step minADE_1 against training
+    updates, one line per run; a dashed line at ``bar_run``'s last value (the bar the others race
+    to; ``epd_jax.quality.time_to_quality``)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    panels = (
+        ("realism_meta_metric", "realism meta metric (higher is better)"),
+        ("val_minADE_1", "one-step minADE$_1$ (m, lower is better)"),
+    )
+    for ax, (field, label) in zip(axes, panels):
+        for name, rs in curves.items():
+            rs = sorted((r for r in rs if "error" not in r), key=lambda r: r["step"])
+            if not rs:
+                continue
+            x = np.array([r["step"] for r in rs])
+            y = np.array([r.get(field, np.nan) for r in rs], float)
+            (line,) = ax.plot(x, y, "o-", label=name)
+            if field + "_std" in rs[0] and rs[0].get("num_scenes"):
+                se = np.array([r[field + "_std"] for r in rs]) / np.sqrt(rs[0]["num_scenes"])
+                ax.fill_between(x, y - se, y + se, color=line.get_color(), alpha=0.2)
+            if name == bar_run and np.isfinite(y[-1]):
+                ax.axhline(
+                    y[-1], color=line.get_color(), ls="--", lw=1, label=f"{name} at step {x[-1]}"
+                )
+        ax.set_xlabel("training updates")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_title("held-out realism (band: ± 1 standard error over scenes)", fontsize=9)
+    axes[1].set_title("validation monitor of the original (t = T, focal agents)", fontsize=9)
+    fig.tight_layout()
+    return _finish(fig, path)
