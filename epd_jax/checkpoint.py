@@ -396,7 +396,9 @@ def load_model(
     * a weights-only checkpoint (``export_model`` / ``save_params`` folder with ``params/``);
     * a training workdir with ``checkpoints/`` and ``config.json``: the train state at ``step``
       (default the latest); ``weights="ema"`` takes the EMA weights when the run kept them (the
-      raw ones otherwise, and ``source`` says so), ``"raw"`` the raw parameters;
+      raw ones otherwise, and ``source`` says so), ``"raw"`` the raw parameters (an
+      ``experiments.ablate`` run folder is one too; once its checkpoints are gone, its
+      ``params/`` export is loaded);
     * a workdir with only ``export/step_<N>`` folders: the newest export (or ``step``'s);
     * the name of a model shipped in the repository (``models/<name>``, ``shipped_models()``).
 
@@ -431,6 +433,13 @@ def resolve(path: str | pathlib.Path) -> pathlib.Path:
     return named if (named / "params").is_dir() else p
 
 
+def _is_export(path: pathlib.Path) -> bool:
+    """A ``save_params`` folder: its ``params`` and ``meta`` items. (An ``experiments.ablate`` run
+    folder holds one as ``params/`` beside ``checkpoints/``: that folder is a run, not an
+    export.)"""
+    return (path / "params").is_dir() and (path / "meta").is_dir()
+
+
 def _locate(path: str | pathlib.Path, step: int | None) -> tuple[str, pathlib.Path]:
     """("export", folder) or ("run", workdir) for a ``load_model`` path (the rules there)."""
     path = resolve(path)
@@ -440,10 +449,12 @@ def _locate(path: str | pathlib.Path, step: int | None) -> tuple[str, pathlib.Pa
             f"{path}: not a params checkpoint, training run or shipped model name (no such "
             f"folder; shipped models: {names})"
         )
-    if (path / "params").is_dir():
+    if _is_export(path):
         return "export", path
     if (path / "checkpoints").is_dir() and any((path / "checkpoints").iterdir()):
         return "run", path
+    if _is_export(path / "params"):  # an experiments.ablate run folder whose checkpoints are gone
+        return "export", path / "params"
     exports = sorted((path / "export").glob("step_*")) if (path / "export").is_dir() else []
     if step is not None:
         exports = [e for e in exports if e.name == f"step_{int(step):08d}"]

@@ -2,7 +2,7 @@
 
 ``checkpoint_curve(workdir, ...)`` evaluates the weights of every checkpoint of a training run
 (EMA where the run kept them, the raw parameters otherwise, as ``checkpoint.load_model``) the same
-way: the validation monitor (``loop.validate``: the run's own validation loss, and the original's
+way: the validation monitor (``ValidationMonitor``, ``loop.validate``: the run's own validation loss, and the original's
 one-step minADE_1 / minFDE_1 over focal agents at t = T, reference-notes section 7) and the realism
 metrics of sampled futures (``evaluate.timed_pass``). Its rows go to a JSON-lines file as they are
 made, one per (run, step), so an interrupted curve resumes at the next checkpoint, and a
@@ -54,25 +54,32 @@ def run_steps(workdir: str | pathlib.Path) -> list[int]:
         return ck.steps()
 
 
-def validation_monitor(model: checkpoint.LoadedModel, val_shards, key_seed: int = 0) -> dict:
-    """``loop.validate`` of a loaded model over every scene of ``val_shards``: val_loss (the
-    model's own objective), val_minADE_1 and val_minFDE_1 (m). The draws come from
-    ``key_seed``, the same for every checkpoint and run (the loop uses the run's seed)."""
-    cfg = model.config
-    val = loop.open_val(val_shards, cfg)
-    mesh = train.make_mesh()
-    eval_step = train.make_eval_step(model.graphdef, cfg)
-    state = types.SimpleNamespace(params=model.params, rest=model.rest)
-    with jax.transfer_guard("allow"):
-        return loop.validate(
-            eval_step,
-            state,
-            val,
-            cfg,
-            mesh,
-            jax.random.key(key_seed),
-            buckets=loop.val_buckets(val, cfg),
-        )
+class ValidationMonitor:
+    """``loop.validate`` of loaded models of one run config over every scene of ``val_shards``:
+    val_loss (the model's own objective), val_minADE_1 and val_minFDE_1 (m). The shards are opened
+    and the step compiled once; the draws come from ``key_seed``, the same for every checkpoint
+    and run (the training loop uses the run's seed)."""
+
+    def __init__(self, model: checkpoint.LoadedModel, val_shards, key_seed: int = 0):
+        self.cfg = model.config
+        self.val = loop.open_val(val_shards, self.cfg)
+        self.buckets = loop.val_buckets(self.val, self.cfg)
+        self.mesh = train.make_mesh()
+        self.eval_step = train.make_eval_step(model.graphdef, self.cfg)
+        self.key_seed = key_seed
+
+    def __call__(self, model: checkpoint.LoadedModel) -> dict:
+        state = types.SimpleNamespace(params=model.params, rest=model.rest)
+        with jax.transfer_guard("allow"):
+            return loop.validate(
+                self.eval_step,
+                state,
+                self.val,
+                self.cfg,
+                self.mesh,
+                jax.random.key(self.key_seed),
+                buckets=self.buckets,
+            )
 
 
 def _identity(workdir, val_shards, eval_shards, ecfg: EvalConfig) -> dict:
@@ -136,7 +143,7 @@ def checkpoint_curve(
         if missing:
             log(f"{name}: no checkpoint at steps {missing} in {workdir}/checkpoints (skipped)")
         wanted = [s for s in available if s in set(steps)]
-    scenes = None
+    scenes = monitor = None  # the same scenes and validation step for every checkpoint
     for k, step in enumerate(wanted):
         if step in have:
             continue
@@ -144,10 +151,11 @@ def checkpoint_curve(
         row: dict[str, Any] = {"name": name, "step": int(step), "identity": ident}
         try:
             model = checkpoint.load_model(workdir, "ema", step)
-            if scenes is None:  # the scenes are the same for every checkpoint of the run
+            if scenes is None:
                 scenes = evaluate.SceneSet(eval_shards, ecfg, model.config)
+                monitor = ValidationMonitor(model, val_shards)
             row["weights"] = model.weights
-            row.update(validation_monitor(model, val_shards))
+            row.update(monitor(model))
             res = evaluate.timed_pass(model, scenes, ecfg)
         except (checkpoint.CheckpointError, evaluate.EvalError, ValueError, OSError) as e:
             row["error"] = f"{type(e).__name__}: {e}"
@@ -169,6 +177,37 @@ def checkpoint_curve(
             f.write(json.dumps(outputs.json_clean(row)) + "\n")
         have[step] = row
     return [have[s] for s in sorted(have)]
+
+
+def check_same_run(workdirs: Sequence[str | pathlib.Path]) -> None:
+    """Refuses (``QualityError`` naming the fields) workdirs whose configs differ in more than the
+    budget and the bookkeeping (``loop.RESUMABLE_CHANGES``): folders that hold checkpoints of one
+    run (e.g. a bit-identical replay of its first updates with denser checkpoints)."""
+    configs = []
+    for wd in workdirs:
+        cfg = loop.read_run_config(wd)
+        if cfg is None:
+            raise QualityError(f"{wd}: no config.json")
+        configs.append(cfg)
+    for wd, cfg in zip(workdirs[1:], configs[1:]):
+        diff = {
+            k: v
+            for k, v in loop.config_changes(configs[0], cfg).items()
+            if k not in loop.RESUMABLE_CHANGES
+        }
+        if diff:
+            fields = "; ".join(f"{k} {a!r} vs {b!r}" for k, (a, b) in diff.items())
+            raise QualityError(f"{wd} is not a run of the config of {workdirs[0]}: {fields}")
+
+
+def merge_curves(parts: Sequence[Sequence[Mapping[str, Any]]]) -> list[dict]:
+    """Rows of one run from several folders (``check_same_run``), by step; a step in several
+    folders keeps the first folder's row."""
+    out: dict[int, dict] = {}
+    for rows in parts:
+        for r in rows:
+            out.setdefault(int(r["step"]), dict(r))
+    return [out[s] for s in sorted(out)]
 
 
 def first_reaching(

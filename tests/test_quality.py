@@ -5,23 +5,18 @@ and the updates-to-quality arithmetic on hand cases."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from test_eval import shard_dir  # noqa: F401  (module fixture: 3 real A2 scenes)
+from test_run_logic import TINY as RUN_LOGIC_TINY  # the tiny model and a 2-update budget
 
-from epd_jax import evaluate, quality
+from epd_jax import checkpoint, evaluate, quality
 from experiments import train as train_cli
 from experiments.tools import quality_curve
 
 TINY = {
-    "model.hidden": 16,
-    "model.num_heads": 2,
-    "model.num_freq_bands": 4,
-    "model.num_encoder_layers": 0,
-    "model.num_denoiser_layers": 1,
-    "train.batch_size": 2,
-    "train.max_steps": 2,
-    "train.log_every": 1,
+    **RUN_LOGIC_TINY,
     "train.eval_every": 1,
     "train.checkpoint_every": 1,
     "train.keep_checkpoints": 5,
@@ -124,58 +119,63 @@ def test_curve_reproduces_the_loops_validation_and_resumes(
 
 def test_curve_bad_input_is_one_line(tiny_run, shard_dir, tmp_path, capsys):  # noqa: F811
     out = tmp_path / "curve"
-    assert (
-        quality_curve.main(
-            [
-                "--run",
-                f"a={tiny_run}",
-                "--bar",
-                "b",
-                "--val-shards",
-                str(shard_dir),
-                "--shards",
-                str(shard_dir),
-                "--out",
-                str(out),
-            ]
+
+    def err_of(*args):  # exit 2 with one line on stderr
+        rc = quality_curve.main(
+            [*args, "--val-shards", str(shard_dir), "--shards", str(shard_dir), "--out", str(out)]
         )
-        == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1, (rc, lines)
+        return lines[0]
+
+    assert "--bar 'b' is not one of the runs ['a']" in err_of(
+        "--run", f"a={tiny_run}", "--bar", "b"
     )
-    assert "--bar 'b' is not one of the runs ['a']" in capsys.readouterr().err
-    assert (
-        quality_curve.main(
-            [
-                "--run",
-                f"a={tmp_path}",
-                "--bar",
-                "a",
-                "--val-shards",
-                str(shard_dir),
-                "--shards",
-                str(shard_dir),
-                "--out",
-                str(out),
-            ]
-        )
-        == 2
-    )
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "no checkpoints/ folder" in err[0]
-    assert (
-        quality_curve.main(
-            [
-                "--run",
-                "a",
-                "--bar",
-                "a",
-                "--val-shards",
-                str(shard_dir),
-                "--shards",
-                str(shard_dir),
-                "--out",
-                str(out),
-            ]
-        )
-        == 2
-    )
-    assert "expected NAME=VALUE" in capsys.readouterr().err
+    assert "no config.json" in err_of("--run", f"a={tmp_path}", "--bar", "a")
+    empty = tmp_path / "empty"  # a run's config but no checkpoints
+    empty.mkdir()
+    (empty / "config.json").write_text((tiny_run / "config.json").read_text())
+    assert "no checkpoints/ folder" in err_of("--run", f"a={empty}", "--bar", "a")
+    assert "--run 'a': expected NAME=WORKDIR" in err_of("--run", "a", "--bar", "a")
+    bad_spu = err_of("--run", f"a={tiny_run}", "--bar", "a", "--s-per-update", "a:1")
+    assert "--s-per-update 'a:1': expected NAME=VALUE" in bad_spu
+
+
+def test_one_run_in_several_folders(tiny_run, tmp_path):
+    """Folders of one run may differ in budget and bookkeeping only; rows merge by step."""
+    cfg = json.loads((tiny_run / "config.json").read_text())
+    replay, other = tmp_path / "replay", tmp_path / "other"
+    for d, section, key, value in (
+        (replay, "train", "checkpoint_every", 7),
+        (other, "train", "lr", 0.1),
+    ):
+        d.mkdir()
+        changed = json.loads(json.dumps(cfg))
+        changed[section][key] = value
+        (d / "config.json").write_text(json.dumps(changed))
+    quality.check_same_run([tiny_run, replay])
+    with pytest.raises(
+        quality.QualityError, match=r"not a run of the config .*train\.lr 0\.0005 vs 0\.1"
+    ):
+        quality.check_same_run([tiny_run, replay, other])
+    merged = quality.merge_curves(
+        [[{"step": 250, "v": "main"}, {"step": 500, "v": "main"}],
+         [{"step": 50, "v": "replay"}, {"step": 250, "v": "replay"}]]
+    )  # fmt: skip
+    assert [(r["step"], r["v"]) for r in merged] == [(50, "replay"), (250, "main"), (500, "main")]
+
+
+def test_an_ablation_run_folder_loads_its_checkpoints_not_its_export(tiny_run, tmp_path):
+    """experiments.ablate leaves params/ (the export) beside checkpoints/: with a step the
+    checkpoint is loaded (it used to be read as an export: an Orbax KeyError); without
+    checkpoints the export is."""
+    run = tmp_path / "seed_0"
+    shutil.copytree(tiny_run, run)
+    shutil.copytree(tiny_run / "export" / "step_00000002", run / "params")
+    shutil.rmtree(run / "export")
+    first = checkpoint.load_model(run, "raw", 1)
+    assert (first.step, first.weights) == (1, "raw")
+    assert checkpoint.load_model(run).step == 2
+    shutil.rmtree(run / "checkpoints")
+    exported = checkpoint.load_model(run)
+    assert (exported.weights, exported.step) == ("export", 2)

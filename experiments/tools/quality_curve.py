@@ -1,7 +1,8 @@
 """Quality along training runs' checkpoints, and the updates one run needs to reach another's.
 
 Every checkpoint of every ``--run NAME=WORKDIR`` (a training run folder with ``config.json`` and
-``checkpoints/``) is evaluated the same way (``epd_jax.quality.checkpoint_curve``): the validation
+``checkpoints/``; a NAME given several folders: one run's checkpoints in several places, checked to
+share the config up to budget and bookkeeping, rows merged by step) is evaluated the same way (``epd_jax.quality.checkpoint_curve``): the validation
 monitor over ``--val-shards`` and the realism metrics of ``--samples`` x ``--ddim-steps`` sampled
 futures on ``--shards`` (``--subset``). Rows go to ``OUT/curve.jsonl`` as they are made (a rerun
 resumes); then ``OUT/curve.{md,json,png}``: per-run tables, the updates each run needs to reach the
@@ -41,7 +42,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m experiments.tools.quality_curve", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument("--run", action="append", required=True, help="NAME=WORKDIR (repeat)")
+    p.add_argument(
+        "--run",
+        action="append",
+        required=True,
+        help="NAME=WORKDIR (repeat; one NAME may name several folders of one run, e.g. a "
+        "bit-identical replay of its first updates with denser checkpoints: rows merged by step)",
+    )
     p.add_argument("--bar", required=True, help="the run whose final quality is the bar")
     p.add_argument("--val-shards", required=True)
     p.add_argument("--shards", required=True, help="realism evaluation shards")
@@ -58,7 +65,14 @@ def main(argv=None) -> int:
     cli.setup(args)
     prog = "quality_curve"
     try:
-        runs = _pairs(args.run, "--run")
+        runs: dict[str, list[str]] = {}
+        for item in args.run:
+            name, sep, wd = item.partition("=")
+            if not sep or not name or not wd:
+                raise quality.QualityError(f"--run {item!r}: expected NAME=WORKDIR")
+            runs.setdefault(name, []).append(wd)
+        for wds in runs.values():
+            quality.check_same_run(wds)
         if args.bar not in runs:
             raise quality.QualityError(f"--bar {args.bar!r} is not one of the runs {sorted(runs)}")
         spu = _pairs(args.s_per_update, "--s-per-update", float)
@@ -76,16 +90,21 @@ def main(argv=None) -> int:
         outputs.check_writable(out.parent)
         journal = out.with_name(out.name + ".jsonl")
         curves = {
-            name: quality.checkpoint_curve(
-                wd,
-                val_shards=args.val_shards,
-                eval_shards=args.shards,
-                ecfg=ecfg,
-                out=journal,
-                name=name,
-                steps=steps,
+            name: quality.merge_curves(
+                [
+                    quality.checkpoint_curve(
+                        wd,
+                        val_shards=args.val_shards,
+                        eval_shards=args.shards,
+                        ecfg=ecfg,
+                        out=journal,
+                        name=name,
+                        steps=steps,
+                    )
+                    for wd in wds
+                ]
             )
-            for name, wd in runs.items()
+            for name, wds in runs.items()
         }
         ttq = quality.time_to_quality(curves, args.bar, spu)
     except cli.known_errors(quality.QualityError) as e:
