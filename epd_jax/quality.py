@@ -6,7 +6,7 @@ way: the validation monitor (``ValidationMonitor``, ``loop.validate``: the run's
 one-step minADE_1 / minFDE_1 over focal agents at t = T, reference-notes section 7) and the realism
 metrics of sampled futures (``evaluate.timed_pass``). Its rows go to a JSON-lines file as they are
 made, one per (run, step), so an interrupted curve resumes at the next checkpoint, and a
-checkpoint that cannot be loaded is recorded with its error and skipped.
+checkpoint that cannot be loaded is recorded with its error and skipped (a rerun tries it again).
 
 Validation losses of runs with different objectives (epsilon vs v prediction, other diffusion
 units) are different quantities and are not compared; the one-step minADE_1 (metres) and the
@@ -125,7 +125,7 @@ def checkpoint_curve(
 ) -> list[dict]:
     """Evaluates the checkpoints of one run (all, or ``steps`` among them), appending a row per
     checkpoint to ``out`` (JSON lines; rows already there for the same run and settings are kept
-    and not redone).
+    and not redone, except failed ones).
 
     Returns:
       the rows of this run and settings, by step: name, step, identity, weights ("ema" / "raw"),
@@ -134,7 +134,10 @@ def checkpoint_curve(
       evaluate has ``error`` instead.
     """
     ident = _identity(workdir, val_shards, eval_shards, ecfg)
-    have = {r["step"]: r for r in read_curve(out, ident) if r.get("name") == name}
+    # Rows already made are kept; a checkpoint that failed before is tried again.
+    have = {
+        r["step"]: r for r in read_curve(out, ident) if r.get("name") == name and "error" not in r
+    }
     available = run_steps(workdir)
     if steps is None:
         wanted = available
