@@ -2,9 +2,9 @@
 
 ``checkpoint_curve(workdir, ...)`` evaluates the weights of every checkpoint of a training run
 (EMA where the run kept them, the raw parameters otherwise, as ``checkpoint.load_model``) the same
-way: the validation monitor (``ValidationMonitor``, ``loop.validate``: the run's own validation loss, and the original's
-one-step minADE_1 / minFDE_1 over focal agents at t = T, reference-notes section 7) and the realism
-metrics of sampled futures (``evaluate.timed_pass``). Its rows go to a JSON-lines file as they are
+way: the validation monitor (``ValidationMonitor``, i.e. ``loop.validate``: the run's own
+validation loss, and the original's one-step minADE_1 / minFDE_1 over focal agents at t = T,
+reference-notes section 7) and the realism metrics of sampled futures (``evaluate.timed_pass``). Its rows go to a JSON-lines file as they are
 made, one per (run, step), so an interrupted curve resumes at the next checkpoint, and a
 checkpoint that cannot be loaded is recorded with its error and skipped (a rerun tries it again).
 

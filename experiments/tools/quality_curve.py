@@ -24,18 +24,36 @@ from epd_jax import cli, outputs, plots, quality
 from epd_jax.config import EvalConfig
 
 
-def _pairs(items, flag: str, cast=str) -> dict:
-    out = {}
+def _pairs(
+    items, flag: str, cast=str, what: str = "VALUE", split: bool = True
+) -> list[tuple[str, object]]:
+    """``NAME=VALUE`` items (each a comma list with ``split``) -> (name, cast(value)) in order."""
+    out = []
     for item in items:
-        for part in item.split(","):
+        for part in item.split(",") if split else [item]:
             name, sep, value = part.partition("=")
             if not sep or not name or not value:
-                raise quality.QualityError(f"{flag} {part!r}: expected NAME=VALUE")
+                raise quality.QualityError(f"{flag} {part!r}: expected NAME={what}")
             try:
-                out[name] = cast(value)
+                out.append((name, cast(value)))
             except ValueError as e:
                 raise quality.QualityError(f"{flag} {part!r}: {e}") from e
     return out
+
+
+def _eval_config(args) -> EvalConfig:
+    try:
+        return EvalConfig(
+            num_samples=args.samples,
+            ddim_steps=args.ddim_steps,
+            wosac_config=args.wosac_config,
+            subset=args.subset,
+            baselines=(),
+            batch_size=args.batch_size,
+            plots=0,
+        )
+    except ValueError as e:  # EvalConfig's own checks, named there
+        raise quality.QualityError(str(e)) from e
 
 
 def main(argv=None) -> int:
@@ -66,26 +84,18 @@ def main(argv=None) -> int:
     prog = "quality_curve"
     try:
         runs: dict[str, list[str]] = {}
-        for item in args.run:
-            name, sep, wd = item.partition("=")
-            if not sep or not name or not wd:
-                raise quality.QualityError(f"--run {item!r}: expected NAME=WORKDIR")
+        for name, wd in _pairs(args.run, "--run", what="WORKDIR", split=False):
             runs.setdefault(name, []).append(wd)
         for wds in runs.values():
             quality.check_same_run(wds)
         if args.bar not in runs:
             raise quality.QualityError(f"--bar {args.bar!r} is not one of the runs {sorted(runs)}")
-        spu = _pairs(args.s_per_update, "--s-per-update", float)
-        steps = [int(s) for s in args.steps.split(",")] if args.steps else None
-        ecfg = EvalConfig(
-            num_samples=args.samples,
-            ddim_steps=args.ddim_steps,
-            wosac_config=args.wosac_config,
-            subset=args.subset,
-            baselines=(),
-            batch_size=args.batch_size,
-            plots=0,
-        )
+        spu = dict(_pairs(args.s_per_update, "--s-per-update", float))
+        try:
+            steps = [int(s) for s in args.steps.split(",")] if args.steps else None
+        except ValueError as e:
+            raise quality.QualityError(f"--steps {args.steps!r}: a comma list of steps") from e
+        ecfg = _eval_config(args)
         out = pathlib.Path(args.out)
         outputs.check_writable(out.parent)
         journal = out.with_name(out.name + ".jsonl")
