@@ -733,12 +733,16 @@ def _collision_neighbors(x, y, heading, offset, mask, used, radius, margin, n_nb
     The neighbour search's distances are computed time-leading, (S, T, A, A) with the agents
     minor (XLA on CPU vectorises along the minor axis; the (S, A, A, T, 2) form was 7x slower
     alone). One-hot batched matmuls in place of the gathers were 2x faster in isolation but 1.5x
-    slower inside the guided sampler (bench_guidance, session 11), so the gathers stay."""
+    slower inside the guided sampler (bench_guidance, session 11), so the gathers stay; the
+    isolated benchmarks held the headings fixed, which hides the recomputation described below.
+    The pair sum's gradient is written out (``_disc_pairs``)."""
     s, a, t = x.shape
-    c, sn = jnp.cos(heading)[..., None], jnp.sin(heading)[..., None]  # (S, A, T, 1)
-    off = offset[None, :, None, :]
-    cx = x[..., None] + c * off  # (S, A, T, K)
-    cy = y[..., None] + sn * off
+    # Steps minor, (S, A, K, T) and below (S, A, N, K, K, T): the longest axis (20 strided
+    # steps) last, where XLA on CPU vectorises, not the discs (K = 3).
+    c, sn = jnp.cos(heading)[:, :, None, :], jnp.sin(heading)[:, :, None, :]  # (S, A, 1, T)
+    off = offset[None, :, :, None]
+    cx = x[:, :, None, :] + c * off  # (S, A, K, T)
+    cy = y[:, :, None, :] + sn * off
     px = jnp.swapaxes(jax.lax.stop_gradient(x), 1, 2)  # (S, T, A)
     py = jnp.swapaxes(jax.lax.stop_gradient(y), 1, 2)
     ddx, ddy = px[..., :, None] - px[..., None, :], py[..., :, None] - py[..., None, :]
@@ -755,18 +759,70 @@ def _collision_neighbors(x, y, heading, offset, mask, used, radius, margin, n_nb
     count = listed + jnp.swapaxes(listed, 1, 2)
     weight = jnp.where(nb_ok, 1.0 / jnp.maximum(jnp.take_along_axis(count, nb, axis=2), 1), 0.0)
 
-    def gather(v):  # (S, A, T, K) -> (S, A, N, T, K): the neighbours' values
-        return jax.vmap(lambda xs, ids: xs[ids])(v, nb)
+    # Each agent's own disc centres are gathered with its neighbours' (row 0 of ``ids``): read
+    # from a gather's output, they are computed once. Used directly, XLA fused their producers
+    # (the decoded heading's atan2, its cos and sin) into every element of the (S, A, N, K, K, T)
+    # pair arrays, recomputing them N K = 18 times per centre (an optimisation barrier did not
+    # stop it under the sampler's vmap and grad): 74 -> 24 ms per cost gradient of S1's
+    # sampled futures (S = 32, A = 50), and invisible in a benchmark whose headings are fixed
+    # inputs (session 15, BENCHMARKS "The collision cost's disc centres").
+    ids = jnp.concatenate([jnp.broadcast_to(jnp.arange(a)[None, :, None], (s, a, 1)), nb], axis=2)
 
-    cxj, cyj = gather(cx), gather(cy)
-    dx = cx[:, :, None, :, :, None] - cxj[:, :, :, :, None, :]  # (S, A, N, T, K, K)
-    dy = cy[:, :, None, :, :, None] - cyj[:, :, :, :, None, :]
-    rj = radius[nb]  # (S, A, N)
-    reach = radius[None, :, None, None, None, None] + rj[..., None, None, None] + margin
-    pen = _hinge2(reach - _safe_sqrt(dx * dx + dy * dy))
-    disc = used[None, :, None, None, :, None] & used[nb][:, :, :, None, None, :]
-    pen = jnp.where(disc, pen, 0.0)
-    return jnp.sum(pen * weight[..., None, None, None].astype(pen.dtype), axis=(1, 2, 3, 4, 5))
+    def gather(v):  # (S, A, K, T) -> (S, A, 1 + N, K, T): own, then the neighbours' values
+        return jax.vmap(lambda xs, i: xs[i])(v, ids)
+
+    gx, gy = gather(cx), gather(cy)
+    cx, cy, cxj, cyj = gx[:, :, 0], gy[:, :, 0], gx[:, :, 1:], gy[:, :, 1:]
+    reach = radius[None, :, None] + radius[nb] + margin  # (S, A, N)
+    disc = used[None, :, None, :, None] & used[nb][:, :, :, None, :]  # (S, A, N, K, K)
+    w = jnp.where(disc, weight[..., None, None], 0.0).astype(cx.dtype)
+    return _disc_pairs(cx, cy, cxj, cyj, reach.astype(cx.dtype), w)
+
+
+def _pair_terms(cx, cy, cxj, cyj, reach):
+    """(S, A, N, K, K, T) centre offsets dx, dy, distance and hinge max(reach - distance, 0)."""
+    dx = cx[:, :, None, :, None, :] - cxj[:, :, :, None, :, :]
+    dy = cy[:, :, None, :, None, :] - cyj[:, :, :, None, :, :]
+    dist = _safe_sqrt(dx * dx + dy * dy)
+    return dx, dy, dist, jnp.maximum(reach[..., None, None, None] - dist, 0.0)
+
+
+@jax.custom_vjp
+def _disc_pairs(cx, cy, cxj, cyj, reach, w):
+    """(S,) sum over (A, N, K, K', T) of w max(reach - |c_i - c_j|, 0)^2 for disc centres cx, cy
+    (S, A, K, T) and their neighbours' cxj, cyj (S, A, N, K', T); reach (S, A, N), pair weights
+    w (S, A, N, K, K') (no gradient to either).
+
+    Its gradient is written out (``_disc_pairs_fwd``): the automatic one materialises the
+    (S, A, N, K, K', T) offsets, distances and their cotangents in about ten separate passes,
+    most of a guided sampler's x0-mode correction step (session 15)."""
+    _, _, _, h = _pair_terms(cx, cy, cxj, cyj, reach)
+    return jnp.einsum("sankl,sanklt->s", w, h * h)
+
+
+def _disc_pairs_fwd(cx, cy, cxj, cyj, reach, w):
+    dx, dy, dist, h = _pair_terms(cx, cy, cxj, cyj, reach)
+    value = jnp.einsum("sankl,sanklt->s", w, h * h)
+    # d/d dx of w h^2 = -2 w h dx / |d| (0 where the discs coincide: the safe norm's gradient)
+    f = jnp.where(dist > 0, -2.0 * w[..., None] * h / jnp.where(dist > 0, dist, 1.0), 0.0)
+    fx, fy = f * dx, f * dy
+    grads = (
+        jnp.sum(fx, axis=(2, 4)),
+        jnp.sum(fy, axis=(2, 4)),
+        -jnp.sum(fx, axis=3),
+        -jnp.sum(fy, axis=3),
+    )
+    return value, (grads, reach, w)
+
+
+def _disc_pairs_bwd(res, ct):
+    (gcx, gcy, gcxj, gcyj), reach, w = res
+    c4 = ct[:, None, None, None]
+    c5 = ct[:, None, None, None, None]
+    return gcx * c4, gcy * c4, gcxj * c5, gcyj * c5, jnp.zeros_like(reach), jnp.zeros_like(w)
+
+
+_disc_pairs.defvjp(_disc_pairs_fwd, _disc_pairs_bwd)
 
 
 def stride_steps(num_steps: int, stride: int, first: bool = False) -> np.ndarray:

@@ -74,7 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--no-verify", action="store_true", help="read shards without checking their sha256"
     )
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument(
+        "--no-progress",
+        "--quiet",
+        dest="no_progress",
+        action="store_true",
+        help="no progress lines (--quiet, as in sweep and ablate)",
+    )
     cli.add_guidance_args(ap)
     return cli.add_common_args(ap)
 

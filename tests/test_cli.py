@@ -121,3 +121,13 @@ def test_orbax_and_xla_noise_is_filtered_unless_debug():
     loud = _python(FILTER.replace("sys.argv[1]", "'debug'"), env, timeout=60)
     assert "cpp level 3" not in loud.stdout
     assert "not finalized" in loud.stderr and "a warning a user needs" in loud.stderr
+
+
+def test_eval_takes_quiet_like_sweep_and_ablate():
+    """``experiments.eval --quiet`` is ``--no-progress`` (sweep and ablate spell it --quiet)."""
+    from experiments import eval as ev
+
+    ap = ev.build_parser()
+    assert ap.parse_args(["--checkpoint", "m", "--shards", "s", "--quiet"]).no_progress
+    assert ap.parse_args(["--checkpoint", "m", "--shards", "s", "--no-progress"]).no_progress
+    assert not ap.parse_args(["--checkpoint", "m", "--shards", "s"]).no_progress

@@ -144,6 +144,28 @@ def test_collision_neighbours_equal_the_dense_cost():
     g_dense = jax.grad(lambda t: jnp.sum(gc.collision({**fut, "traj": t}, scene)))(traj)
     g_nb = jax.grad(lambda t: jnp.sum(gc.collision({**fut, "traj": t}, scene, neighbors=2)))(traj)
     np.testing.assert_allclose(np.asarray(g_nb), np.asarray(g_dense), rtol=1e-4, atol=1e-5)
+
+    # ... with respect to the headings as well (the neighbour form's gradient is written out).
+    def by_heading(h, n):
+        return jnp.sum(gc.collision({**fut, "heading": h}, scene, neighbors=n))
+
+    gh_dense = jax.grad(by_heading)(heading, None)
+    assert np.max(np.abs(np.asarray(gh_dense))) > 0.1  # the headings matter here
+    np.testing.assert_allclose(
+        np.asarray(jax.grad(by_heading)(heading, 2)), np.asarray(gh_dense), rtol=1e-4, atol=1e-5
+    )
+    # Coincident disc centres (two cars on one spot): a finite gradient, 0 along the offset.
+    same = _fut(_static([[0, 0], [0, 0], [50, 0]], t=2))
+    g_same = jax.grad(
+        lambda t: jnp.sum(
+            gc.collision(
+                {**same, "traj": t},
+                gc.guidance_scene(_record([[0, 0], [0, 0], [50, 0]])),
+                neighbors=1,
+            )
+        )
+    )(same["traj"])
+    assert np.all(np.isfinite(np.asarray(g_same)))
     # Boxes with different disc counts (a pedestrian's one disc beside the cars' three): the
     # neighbours' radii and disc use are taken per neighbour, so the sum still equals the dense.
     mixed = gc.guidance_scene(_record(pos, sizes=[PED, CAR, PED, CAR, CAR]))
