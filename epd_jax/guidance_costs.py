@@ -793,9 +793,11 @@ def _disc_pairs(cx, cy, cxj, cyj, reach, w):
     (S, A, K, T) and their neighbours' cxj, cyj (S, A, N, K', T); reach (S, A, N), pair weights
     w (S, A, N, K, K') (no gradient to either).
 
-    Its gradient is written out (``_disc_pairs_fwd``): the automatic one materialises the
-    (S, A, N, K, K', T) offsets, distances and their cotangents in about ten separate passes,
-    most of a guided sampler's x0-mode correction step (session 15)."""
+    Its gradient is written out (``_disc_pairs_fwd``: the pair terms once, reduced to the
+    centres' gradients in the forward pass) where the automatic one passes over the
+    (S, A, N, K, K', T) offsets, distances and their cotangents several times: about 8 % of the
+    cost gradient's time on S1's sampled futures in a scratch timing (session 15); only first
+    derivatives are defined."""
     _, _, _, h = _pair_terms(cx, cy, cxj, cyj, reach)
     return jnp.einsum("sankl,sanklt->s", w, h * h)
 
