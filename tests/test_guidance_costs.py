@@ -154,16 +154,11 @@ def test_collision_neighbours_equal_the_dense_cost():
     np.testing.assert_allclose(
         np.asarray(jax.grad(by_heading)(heading, 2)), np.asarray(gh_dense), rtol=1e-4, atol=1e-5
     )
-    # Coincident disc centres (two cars on one spot): a finite gradient, 0 along the offset.
-    same = _fut(_static([[0, 0], [0, 0], [50, 0]], t=2))
+    # Coincident disc centres (two cars on one spot): a finite gradient (the safe norm's).
+    spot = [[0, 0], [0, 0], [50, 0]]
+    same, spot_scene = _fut(_static(spot, t=2)), gc.guidance_scene(_record(spot))
     g_same = jax.grad(
-        lambda t: jnp.sum(
-            gc.collision(
-                {**same, "traj": t},
-                gc.guidance_scene(_record([[0, 0], [0, 0], [50, 0]])),
-                neighbors=1,
-            )
-        )
+        lambda t: jnp.sum(gc.collision({**same, "traj": t}, spot_scene, neighbors=1))
     )(same["traj"])
     assert np.all(np.isfinite(np.asarray(g_same)))
     # Boxes with different disc counts (a pedestrian's one disc beside the cars' three): the
