@@ -198,20 +198,29 @@ class GuideInputs:
 
 
 def scene_futures(x0_m, agent_pos, agent_heading, model_cfg) -> dict:
-    """Scene-frame ``traj`` (S, A, T, 2), ``heading`` (S, A, T) and ``vel`` (S, A, T, 2) of
-    sampled x0 in metres (S, A, X), for the costs. Headings are atan2 of the velocity with a
-    zero-velocity guard (0 there, zero gradient), so stopped agents do not make the gradient
-    NaN."""
+    """Scene-frame ``traj`` (S, A, T, 2), ``heading`` (S, A, T), its unit vectors ``heading_dir``
+    (S, A, T, 2) and ``vel`` (S, A, T, 2) of sampled x0 in metres (S, A, X), for the costs.
+    Headings are atan2 of the velocity with a zero-velocity guard (0 there, zero gradient), so
+    stopped agents do not make the gradient NaN; ``heading_dir`` is the same direction as
+    v / |v| (the current heading where stopped), which the box costs read instead of cos / sin
+    of the angle: fused by XLA into the costs' consumers, the atan2 alone took 1.7 ms of each
+    cost gradient in a profile of the guided sampler on S1 (session 16, BENCHMARKS "Guidance at
+    the last step")."""
     dec = representation.of(model_cfg).decode(x0_m)
     traj_a, vel_a = dec["traj"], dec["vel"]
     vx, vy = vel_a[..., 0], vel_a[..., 1]
-    moving = vx * vx + vy * vy > 1e-12
+    sq = vx * vx + vy * vy
+    moving = sq > 1e-12
     head_a = jnp.arctan2(jnp.where(moving, vy, 0.0), jnp.where(moving, vx, 1.0))
+    inv = jax.lax.rsqrt(jnp.where(moving, sq, 1.0))
+    ca, sa = jnp.where(moving, vx * inv, 1.0), jnp.where(moving, vy * inv, 0.0)
     th = agent_heading.astype(x0_m.dtype)[None, :, None]
     org = agent_pos.astype(x0_m.dtype)[None, :, None, :]
+    ct, st = jnp.cos(th), jnp.sin(th)  # (1, A, 1): one per agent, rotated by hand below
     return {
         "traj": geometry.from_frame(traj_a, org, th),
         "heading": head_a + th,
+        "heading_dir": jnp.stack([ct * ca - st * sa, st * ca + ct * sa], axis=-1),
         "vel": geometry.rotate(vel_a, th),
     }
 

@@ -7,7 +7,11 @@ Inputs:
     (rad) in the **scene frame** (the sampler's ``traj_scene`` / ``heading_scene``: focal agent's
     current pose at the origin, x-axis along its heading; ``p_global = R(global_theta) p_scene +
     global_origin``), steps 1..T after the current one (0.1 s .. 6 s at 10 Hz); optionally ``vel``
-    (S, A, T, 2) m/s (``vel_scene``). ``scene_futures(outputs)`` picks these from a sampler output.
+    (S, A, T, 2) m/s (``vel_scene``) and ``heading_dir`` (S, A, T, 2), the unit vectors
+    (cos, sin) of ``heading``, which the box costs then use in place of cos / sin of the angle
+    (the guided sampler passes them: its headings come from the decoded velocities, and
+    v / |v| is cheaper to compute and differentiate than cos / sin of atan2(v); the two must
+    agree). ``scene_futures(outputs)`` picks these from a sampler output.
   * ``scene``: a ``GuidanceScene`` (below), built once per scene on the host by
     ``guidance_scene(record)``. Every field has a fixed, padded shape with a mask, so one compiled
     function serves every scene of the same sizes; it is a pytree (batch scenes with ``vmap``).
@@ -461,6 +465,24 @@ def _inputs(futures: Futures, scene: GuidanceScene):
     return traj, heading
 
 
+def _heading_dir(futures: Futures, heading, mask):
+    """(cos, sin) of the headings, each (S, A, T), (1, 0) for the agents outside ``mask`` (A,):
+    ``futures["heading_dir"]`` when given (checked against the headings' shape), else computed
+    from ``heading``. Masked before cos / sin, so garbage in a masked row (inf) gives no NaN
+    gradient."""
+    hd = futures.get("heading_dir") if hasattr(futures, "get") else None
+    m = mask[None, :, None]
+    if hd is None:
+        h = jnp.where(m, heading, 0.0)
+        return jnp.cos(h), jnp.sin(h)
+    hd = jnp.asarray(hd).astype(heading.dtype)
+    if hd.shape != heading.shape + (2,):
+        raise ValueError(
+            f"futures['heading_dir'] has shape {hd.shape}, expected {heading.shape + (2,)}"
+        )
+    return jnp.where(m, hd[..., 0], 1.0), jnp.where(m, hd[..., 1], 0.0)
+
+
 def agent_mask(scene: GuidanceScene, agents=None):
     """(A,) bool: the agents a cost counts (module docstring, "Agent selection")."""
     valid = jnp.asarray(scene.agent_valid, bool)
@@ -647,7 +669,8 @@ def longitudinal_kinematics(futures: Futures, scene: GuidanceScene, dt: float = 
     """
     traj, heading = _inputs(futures, scene)
     v = _fd_velocity(traj, scene, dt)
-    lon = v[..., 0] * jnp.cos(heading) + v[..., 1] * jnp.sin(heading)
+    c, sn = _heading_dir(futures, heading, jnp.ones(heading.shape[1], bool))
+    lon = v[..., 0] * c + v[..., 1] * sn
     acc = (lon[..., 1:] - lon[..., :-1]) / dt
     jerk = (acc[..., 1:] - acc[..., :-1]) / dt
     return lon, acc, jerk
@@ -687,15 +710,16 @@ def collision(
     """
     traj, heading = _inputs(futures, scene)
     mask = agent_mask(scene, agents)
+    hc, hs = _heading_dir(futures, heading, mask)  # (1, 0) for masked agents
     if int(step_stride) > 1:
-        traj, heading = _strided(traj, int(step_stride)), _strided(heading, int(step_stride))
+        k = int(step_stride)
+        traj, hc, hs = _strided(traj, k), _strided(hc, k), _strided(hs, k)
     # Masked after splitting x / y: the same where on the (..., 2) array made the neighbour form
     # 3x slower in a scan with traced masks, the guided sampler's case (in a one-hot form of the
     # neighbour cost; session 11).
     m3 = mask[None, :, None]
     x = jnp.where(m3, traj[..., 0], 0.0)  # (S, A, T)
     y = jnp.where(m3, traj[..., 1], 0.0)
-    heading = jnp.where(m3, heading, 0.0)
     s, a, t, _ = traj.shape
     dt = traj.dtype
     size = jnp.maximum(jnp.asarray(scene.agent_size, dt), MIN_BOX)
@@ -707,9 +731,9 @@ def collision(
     radius = jnp.sqrt((length / (2 * n)) ** 2 + (width / 2) ** 2)  # (A,)
     if neighbors is not None and int(neighbors) < a - 1:
         return _collision_neighbors(
-            x, y, heading, offset, mask, used, radius, margin, int(neighbors)
+            x, y, hc, hs, offset, mask, used, radius, margin, int(neighbors)
         )
-    c, sn = jnp.cos(heading)[..., None], jnp.sin(heading)[..., None]  # (S, A, T, 1)
+    c, sn = hc[..., None], hs[..., None]  # (S, A, T, 1)
     off = offset[None, :, None, :]
     cx = x[..., None] + c * off  # (S, A, T, K)
     cy = y[..., None] + sn * off
@@ -726,9 +750,10 @@ def collision(
     return jnp.sum(jnp.where(pair[None, None], pen, 0.0), axis=(1, 2, 3))
 
 
-def _collision_neighbors(x, y, heading, offset, mask, used, radius, margin, n_nb: int):
-    """``collision`` over each agent's ``n_nb`` nearest agents (its docstring); x, y, heading
-    (S, A, T) (zero for masked agents), offset (A, K), mask (A,), used (A, K), radius (A,).
+def _collision_neighbors(x, y, hc, hs, offset, mask, used, radius, margin, n_nb: int):
+    """``collision`` over each agent's ``n_nb`` nearest agents (its docstring); x, y (S, A, T)
+    (zero for masked agents), hc, hs (S, A, T) cos / sin of the headings ((1, 0) for masked
+    agents), offset (A, K), mask (A,), used (A, K), radius (A,).
 
     The neighbour search's distances are computed time-leading, (S, T, A, A) with the agents
     minor (XLA on CPU vectorises along the minor axis; the (S, A, A, T, 2) form was 7x slower
@@ -739,7 +764,7 @@ def _collision_neighbors(x, y, heading, offset, mask, used, radius, margin, n_nb
     s, a, t = x.shape
     # Steps minor, (S, A, K, T) and below (S, A, N, K, K, T): the longest axis (20 strided
     # steps) last, where XLA on CPU vectorises, not the discs (K = 3).
-    c, sn = jnp.cos(heading)[:, :, None, :], jnp.sin(heading)[:, :, None, :]  # (S, A, 1, T)
+    c, sn = hc[:, :, None, :], hs[:, :, None, :]  # (S, A, 1, T)
     off = offset[None, :, :, None]
     cx = x[:, :, None, :] + c * off  # (S, A, K, T)
     cy = y[:, :, None, :] + sn * off
@@ -868,16 +893,18 @@ def offroad(
     if np.shape(scene.edge_valid)[-1] == 0:  # no road edge in any scene of the batch
         return jnp.zeros(traj.shape[:1], traj.dtype)
     mask = agent_mask(scene, agents)
+    hc, hs = _heading_dir(futures, heading, mask)  # (1, 0) for masked agents
     traj, heading = _masked(traj, mask), _masked(heading, mask)
     if int(step_stride) > 1:
         k0 = int(step_stride)
         traj, heading = _strided(traj, k0, first=True), _strided(heading, k0, first=True)
+        hc, hs = _strided(hc, k0, first=True), _strided(hs, k0, first=True)
     if points == "corners":
         size = jnp.asarray(scene.agent_size, traj.dtype)
         shape = heading.shape
         length = jnp.broadcast_to(size[None, :, None, 0], shape)
         width = jnp.broadcast_to(size[None, :, None, 1], shape)
-        q = box_corners(traj, heading, length, width)  # (S, A, T, 4, 2)
+        q = box_corners(traj, heading, length, width, cos_sin=(hc, hs))  # (S, A, T, 4, 2)
     elif points == "centre":
         q = traj[..., None, :]
     else:
@@ -942,6 +969,7 @@ def comfort(
     traj, heading = _inputs(futures, scene)
     mask = agent_mask(scene, agents)
     masked = {"traj": _masked(traj, mask), "heading": _masked(heading, mask)}
+    masked["heading_dir"] = jnp.stack(_heading_dir(futures, heading, mask), axis=-1)
     _, acc, jerk = longitudinal_kinematics(masked, scene, dt)
     (a_lo, a_hi), (j_lo, j_hi) = _comfort_bands()
     c_acc = _hinge2(acc - a_hi) + _hinge2(a_lo - acc)

@@ -455,6 +455,28 @@ def test_sequence_representation(poly):
 # ---------------------------------------------------------------------------------------------
 
 
+def test_scene_futures_heading_dir_is_the_decoded_heading():
+    """``heading_dir`` (what the box costs read) is (cos, sin) of ``heading`` for moving agents and
+    the current heading for stopped ones, with finite gradients at zero velocity."""
+    rng = np.random.default_rng(3)
+    a = 5
+    x0 = rng.normal(0.0, 2.0, (2, a, TINY.model.x_dim)).astype(np.float32)
+    x0[:, 1] = 0.0  # agent 1 stands still: zero velocity at every step
+    pos = rng.normal(0.0, 10.0, (a, 2)).astype(np.float32)
+    head = rng.uniform(-3.0, 3.0, a).astype(np.float32)
+    f = guidance.scene_futures(jnp.asarray(x0), pos, head, TINY.model)
+    hd, h = np.asarray(f["heading_dir"]), np.asarray(f["heading"])
+    assert hd.shape == h.shape + (2,)
+    np.testing.assert_allclose(hd[..., 0], np.cos(h), atol=2e-6)
+    np.testing.assert_allclose(hd[..., 1], np.sin(h), atol=2e-6)
+    np.testing.assert_allclose(hd[:, 1, :, 0], np.cos(head[1]), atol=1e-6)
+    np.testing.assert_allclose(hd[:, 1, :, 1], np.sin(head[1]), atol=1e-6)
+    grad = jax.grad(
+        lambda v: jnp.sum(guidance.scene_futures(v, pos, head, TINY.model)["heading_dir"] ** 3)
+    )(jnp.asarray(x0))
+    assert np.all(np.isfinite(np.asarray(grad))) and np.all(np.asarray(grad)[:, 1] == 0.0)
+
+
 def test_config_and_spec_errors():
     with pytest.raises(ValueError, match="'colision'"):
         guidance.GuidanceConfig(costs=("colision",))

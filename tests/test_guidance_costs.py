@@ -528,6 +528,39 @@ def test_gradients_match_finite_differences(name):
     assert any(np.any(g[:, :2] != 0.0) for g in rows)
 
 
+def test_heading_dir_stands_in_for_the_heading_angle():
+    """Given ``heading_dir`` = (cos h, sin h), every cost and its gradient with respect to the
+    positions equal those computed from the angle h; a direction that disagrees with h is what
+    the box costs read; a wrongly shaped one is refused."""
+    scene, traj, heading, vel = _random_case(seed=2)
+    hd = np.stack([np.cos(heading), np.sin(heading)], axis=-1).astype(np.float32)
+    params = dict(_PARAMS, collision={"neighbors": 1}, offroad={"step_stride": 2})
+
+    def each(tr, with_dir, h=heading, d=hd):
+        fut = {"traj": tr, "heading": h, "vel": vel}
+        if with_dir:
+            fut["heading_dir"] = d
+        return jnp.stack([gc.COSTS[k](fut, scene, **params[k]) for k in sorted(params)])
+
+    tr = jnp.asarray(traj, jnp.float32)
+    angle, unit = each(tr, False), each(tr, True)
+    assert np.all(np.asarray(angle)[[0, 1, 4]] > 0)  # collision, comfort, offroad exercised
+    np.testing.assert_allclose(np.asarray(unit), np.asarray(angle), rtol=1e-5, atol=1e-6)
+    ga = jax.grad(lambda t: jnp.sum(each(t, False)))(tr)
+    gu = jax.grad(lambda t: jnp.sum(each(t, True)))(tr)
+    np.testing.assert_allclose(np.asarray(gu), np.asarray(ga), rtol=1e-4, atol=1e-4)
+    # the direction, not the angle, is read: a quarter turn of it equals a quarter turn of h
+    turned = np.stack([-hd[..., 1], hd[..., 0]], axis=-1)
+    np.testing.assert_allclose(
+        np.asarray(each(tr, True, d=turned)),
+        np.asarray(each(tr, False, h=heading + np.pi / 2)),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    with pytest.raises(ValueError, match="heading_dir"):
+        each(tr, True, d=hd[..., :1])
+
+
 def test_invalid_agents_contribute_nothing():
     scene, traj, heading, vel = _random_case(seed=4)
     weights = dict.fromkeys(_PARAMS, 1.0)

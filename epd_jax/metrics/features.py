@@ -86,11 +86,13 @@ def kinematic_masks(valid_f):
 # --- boxes --------------------------------------------------------------------------------------
 
 
-def box_corners(xy, heading, length, width):
+def box_corners(xy, heading, length, width, cos_sin=None):
     """Rectangle corners, CCW in the object frame (+L/2,+W/2), (-L/2,+W/2), (-L/2,-W/2), (+L/2,-W/2).
 
     Args:
       xy: (..., 2); heading, length, width: (...).
+      cos_sin: optional (cos(heading), sin(heading)), each (...), used in place of computing them
+        (``heading`` is then not read; the guidance costs pass the unit heading vectors).
 
     Returns:
       (..., 4, 2).
@@ -100,7 +102,8 @@ def box_corners(xy, heading, length, width):
     sw = jnp.array([1.0, 1.0, -1.0, -1.0], jnp.float32).reshape(shape)
     lx = (length / 2)[..., None] * sl
     ly = (width / 2)[..., None] * sw
-    c, s = jnp.cos(heading)[..., None], jnp.sin(heading)[..., None]
+    c, s = (jnp.cos(heading), jnp.sin(heading)) if cos_sin is None else cos_sin
+    c, s = c[..., None], s[..., None]
     x = c * lx - s * ly + xy[..., 0:1]
     y = s * lx + c * ly + xy[..., 1:2]
     return jnp.stack([x, y], axis=-1)
