@@ -894,17 +894,17 @@ def offroad(
         return jnp.zeros(traj.shape[:1], traj.dtype)
     mask = agent_mask(scene, agents)
     hc, hs = _heading_dir(futures, heading, mask)  # (1, 0) for masked agents
-    traj, heading = _masked(traj, mask), _masked(heading, mask)
+    traj = _masked(traj, mask)
     if int(step_stride) > 1:
         k0 = int(step_stride)
-        traj, heading = _strided(traj, k0, first=True), _strided(heading, k0, first=True)
+        traj = _strided(traj, k0, first=True)
         hc, hs = _strided(hc, k0, first=True), _strided(hs, k0, first=True)
     if points == "corners":
         size = jnp.asarray(scene.agent_size, traj.dtype)
-        shape = heading.shape
+        shape = hc.shape
         length = jnp.broadcast_to(size[None, :, None, 0], shape)
         width = jnp.broadcast_to(size[None, :, None, 1], shape)
-        q = box_corners(traj, heading, length, width, cos_sin=(hc, hs))  # (S, A, T, 4, 2)
+        q = box_corners(traj, None, length, width, cos_sin=(hc, hs))  # (S, A, T, 4, 2)
     elif points == "centre":
         q = traj[..., None, :]
     else:
