@@ -465,21 +465,24 @@ def _inputs(futures: Futures, scene: GuidanceScene):
     return traj, heading
 
 
-def _heading_dir(futures: Futures, heading, mask):
-    """(cos, sin) of the headings, each (S, A, T), (1, 0) for the agents outside ``mask`` (A,):
-    ``futures["heading_dir"]`` when given (checked against the headings' shape), else computed
-    from ``heading``. Masked before cos / sin, so garbage in a masked row (inf) gives no NaN
-    gradient."""
-    hd = futures.get("heading_dir") if hasattr(futures, "get") else None
+def _heading_dir(futures: Futures, heading, mask=None):
+    """(cos, sin) of the headings, each (S, A, T), (1, 0) for the agents outside ``mask`` (A,;
+    None: every agent kept): ``futures["heading_dir"]`` when given (checked against the
+    headings' shape), else computed from ``heading``. Masked before cos / sin, so garbage in a
+    masked row (inf) gives no NaN gradient."""
+    hd = futures.get("heading_dir")
+    if hd is not None:
+        hd = jnp.asarray(hd).astype(heading.dtype)
+        if hd.shape != heading.shape + (2,):
+            raise ValueError(
+                f"futures['heading_dir'] has shape {hd.shape}, expected {heading.shape + (2,)}"
+            )
+    if mask is None:
+        return (jnp.cos(heading), jnp.sin(heading)) if hd is None else (hd[..., 0], hd[..., 1])
     m = mask[None, :, None]
     if hd is None:
         h = jnp.where(m, heading, 0.0)
         return jnp.cos(h), jnp.sin(h)
-    hd = jnp.asarray(hd).astype(heading.dtype)
-    if hd.shape != heading.shape + (2,):
-        raise ValueError(
-            f"futures['heading_dir'] has shape {hd.shape}, expected {heading.shape + (2,)}"
-        )
     return jnp.where(m, hd[..., 0], 1.0), jnp.where(m, hd[..., 1], 0.0)
 
 
@@ -669,7 +672,7 @@ def longitudinal_kinematics(futures: Futures, scene: GuidanceScene, dt: float = 
     """
     traj, heading = _inputs(futures, scene)
     v = _fd_velocity(traj, scene, dt)
-    c, sn = _heading_dir(futures, heading, jnp.ones(heading.shape[1], bool))
+    c, sn = _heading_dir(futures, heading)
     lon = v[..., 0] * c + v[..., 1] * sn
     acc = (lon[..., 1:] - lon[..., :-1]) / dt
     jerk = (acc[..., 1:] - acc[..., :-1]) / dt
